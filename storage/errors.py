@@ -1,0 +1,7 @@
+"""The one base class for bad input: the CLI turns it into a message and exit code 2."""
+
+from __future__ import annotations
+
+
+class InputError(ValueError):
+    """Input that cannot be used. The message names the file, the field and the value."""
