@@ -132,6 +132,7 @@ class Scene:
     cameras: tuple[Camera, ...]
     pairs: tuple[Pair, ...] = ()
     main_cameras: tuple[str, ...] | None = None
+    bounds: np.ndarray | None = field(default=None, repr=False)  # (2, 3) world box [min, max], optional
     extra: dict = field(default_factory=dict, repr=False)  # unknown top-level keys, kept on rewrite
 
     def camera(self, camera_id: str) -> Camera:
@@ -164,6 +165,9 @@ class Scene:
         }
         if self.main_cameras is not None:
             out["main_cameras"] = list(self.main_cameras)
+        if self.bounds is not None:
+            b = np.asarray(self.bounds, dtype=float)
+            out["bounds"] = {"min": b[0].tolist(), "max": b[1].tolist()}
         for key, value in self.extra.items():
             out.setdefault(key, value)
         return out
@@ -411,8 +415,21 @@ def load_scene(root, *, check_files: bool = True) -> Scene:
                 if m not in seen_ids:
                     chk.add("scene.json", "main_cameras", main, f"unknown camera {m!r}")
             main = tuple(main)
+    bounds = None
+    if "bounds" in raw:
+        rb = raw["bounds"]
+        if not isinstance(rb, dict):
+            chk.add("scene.json", "bounds", rb, "must be {'min': [x, y, z], 'max': [x, y, z]}")
+        else:
+            lo = chk.matrix("scene.json", "bounds.min", rb.get("min"), (3,))
+            hi = chk.matrix("scene.json", "bounds.max", rb.get("max"), (3,))
+            if lo is not None and hi is not None:
+                if np.all(lo < hi):
+                    bounds = np.stack([lo, hi])
+                else:
+                    chk.add("scene.json", "bounds", rb, "min must be below max on every axis")
     for key in raw:
-        if key not in ("format", "cameras", "pairs", "main_cameras", "comment", "credit", "source"):
+        if key not in ("format", "cameras", "pairs", "main_cameras", "bounds", "comment", "credit", "source"):
             chk.add("scene.json", key, "...", "unknown top-level field")
     if check_files:
         by_id = {c.id: c for c in cameras}
@@ -440,7 +457,7 @@ def load_scene(root, *, check_files: bool = True) -> Scene:
     if chk.problems:
         raise SceneError(_prefix(root, chk.problems))
     extra = {k: raw[k] for k in ("comment", "credit", "source") if k in raw}
-    return Scene(root, tuple(cameras), tuple(pairs), main, extra)
+    return Scene(root, tuple(cameras), tuple(pairs), main, bounds, extra)
 
 
 def _prefix(root: Path, problems: list[Problem]) -> list[Problem]:
