@@ -270,7 +270,7 @@ def _parse_camera(chk: _Checker, i: int, raw) -> Camera | None:
     C = chk.matrix(file, f"{where}.C", raw.get("C"), (3,))
     k_ok = _check_K(chk, file, f"{where}.K", K)
     r_ok = _check_R(chk, file, f"{where}.R", R)
-    if None in (cid, image, dims[0], dims[1], C) or not (k_ok and r_ok):
+    if any(v is None for v in (cid, image, dims[0], dims[1], C)) or not (k_ok and r_ok):
         return None
     return Camera(cid, image, dims[0], dims[1], K, R, C)
 

@@ -1,0 +1,30 @@
+# depfusion: `make demo` and `make test` set everything up on a fresh machine.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+DEMO   := out/demo
+
+.PHONY: demo test install clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+# The main job on the bundled templeRing subset (scenes/templeRing, 9 views).
+demo: $(STAMP)
+	rm -rf $(DEMO)
+	$(BIN)/depfusion import middlebury scenes/templeRing/templeR_par.txt --images scenes/templeRing --out $(DEMO)/scene
+	$(BIN)/depfusion match $(DEMO)/scene
+	$(BIN)/depfusion validate $(DEMO)/scene
+	$(BIN)/depfusion ingest $(DEMO)/scene --out $(DEMO)/templeRing.zarr
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+clean:
+	rm -rf $(VENV) out .pytest_cache
