@@ -1,0 +1,118 @@
+"""Every constant of the fusion, in one frozen dataclass (thesis chapter 3).
+
+Each field has its thesis default and the section it comes from. Where the
+thesis names a quantity but gives no number, the default is ours and the
+comment says so. :meth:`FusionOptions.check` raises a ``ValueError`` naming
+the field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+__all__ = ["FusionOptions"]
+
+
+@dataclass(frozen=True)
+class FusionOptions:
+    # --- iteration, 3.7 and 5.2 ---------------------------------------------------------
+    num_iterations: int = 10  # 3.7: "5 to 10 iterations"; 10 used in every experiment of ch. 4
+    min_iterations: int = 3  # ours: convergence (5.2) is not tested before this many iterations
+    max_changed_fraction: float = 0.002  # ours (5.2): converged when visibility labels changed and
+    # repaired correspondences, as fractions of visible pixels / matches, both stay below this
+
+    # --- camera selection, 3.2 --------------------------------------------------------------
+    min_pairs_per_main_camera: int = 2  # 3.2: a main camera is in at least two disparity maps
+
+    # --- initial visibility, 3.3.2 ----------------------------------------------------------
+    alpha: float = 1.0 / 3.0  # eq. (3.5): weight of the initial data visibility
+    beta: float = 0.075  # eq. (3.5): shift towards v = 1; thesis range (0.05, 0.1)
+    data_blur_sigma_px: float = 2.0  # eq. (3.5): sigma of G(sigma^2), pixels (thesis gives no value)
+    maxflow_smoothness: float = 0.15  # nu of eq. (2.71), 3.3.2: "the ideal value of nu = 0.15"
+
+    # --- discontinuity, 3.4 -----------------------------------------------------------------
+    min_interpolation_neighbours: int = 3  # N_min of eq. (3.9) (thesis gives no value)
+    max_interpolation_radius_px: int = 5  # r_max of eq. (3.9), pixels (thesis gives no value)
+    sigma_lambda: float = 1.0  # sigma_lambda of eqs. (3.10), (2.44): "sigma_lambda = 1 is fixed", 3.4.3
+    discontinuity_factor: float = 20.0  # K_D of 3.4.3: delta_0 = K_D * median error (no value given)
+
+    # --- depth system, 3.5 ------------------------------------------------------------------
+    surface_order: int = 2  # O of 3.5.3, eqs. (2.31), (2.37), (2.41); order 2 in all experiments, 4.2
+    smoothing_sigma: float = 2.0  # sigma of the surface model, 4.2 ("order 2, sigma = 2");
+    # sigma_c,p = smoothing_sigma * contrast_p, eq. (2.28)
+    min_contrast: float = 0.05  # ours: floor of the normalised contrast in sigma_c,p (keeps weights finite)
+    solver_tolerance: float = 1e-6  # relative residual Lambda_rel of eq. (3.25), 3.9.1
+    solver_max_iterations_per_camera: int = 200  # 3.9.1: "200 x |T_m| iterations"
+    centre_prior_weight: float = 1e-3  # ours: gauge, weak prior tying each main centre to its input,
+    # relative to a projective equation (0 fixes nothing; supporting cameras are always fixed)
+    estimate_centres: bool = True  # 3.5.5: re-estimate main camera centres with the depths
+
+    # --- visibility, 3.6 --------------------------------------------------------------------
+    sigma_image_sq: float = 0.16  # sigma_I^2 of eq. (3.23), 3.6.1 (colours in [0, 1])
+    sigma_lambda0_sq: float = 1.0  # sigma^2_lambda0 of eq. (3.26) (thesis gives no value)
+    histogram_bin_width: int = 4  # w_bin of 3.6.3
+    histogram_threshold: float = 0.02  # h0 of eq. (3.28), 3.6.3
+
+    # --- visualisation, 3.8 -----------------------------------------------------------------
+    redundancy_low: float = 0.9  # 3.8.1: r < 0.9 -> data removed
+    redundancy_high: float = 1.1  # 3.8.1: r in [0.9, 1.1] -> lower camera number loses
+
+    def check(self) -> "FusionOptions":
+        """Raise ``ValueError`` naming the first field out of range; return self."""
+        checks = [
+            ("num_iterations", self.num_iterations >= 1, "must be >= 1"),
+            ("min_iterations", self.min_iterations >= 1, "must be >= 1"),
+            ("max_changed_fraction", 0 <= self.max_changed_fraction < 1, "must be in [0, 1)"),
+            ("min_pairs_per_main_camera", self.min_pairs_per_main_camera >= 1, "must be >= 1"),
+            ("alpha", 0 <= self.alpha <= 1, "must be in [0, 1]"),
+            ("beta", -1 < self.beta < 1, "must be in (-1, 1)"),
+            ("data_blur_sigma_px", self.data_blur_sigma_px >= 0, "must be >= 0"),
+            ("maxflow_smoothness", self.maxflow_smoothness >= 0, "must be >= 0"),
+            ("min_interpolation_neighbours", self.min_interpolation_neighbours >= 1, "must be >= 1"),
+            ("max_interpolation_radius_px", self.max_interpolation_radius_px >= 1, "must be >= 1"),
+            ("sigma_lambda", self.sigma_lambda > 0, "must be > 0"),
+            ("discontinuity_factor", self.discontinuity_factor > 0, "must be > 0"),
+            ("surface_order", self.surface_order in (0, 1, 2), "must be 0, 1 or 2"),
+            ("smoothing_sigma", self.smoothing_sigma > 0, "must be > 0"),
+            ("min_contrast", 0 < self.min_contrast <= 1, "must be in (0, 1]"),
+            ("solver_tolerance", 0 < self.solver_tolerance < 1, "must be in (0, 1)"),
+            ("solver_max_iterations_per_camera", self.solver_max_iterations_per_camera >= 1, "must be >= 1"),
+            ("centre_prior_weight", self.centre_prior_weight >= 0, "must be >= 0"),
+            ("sigma_image_sq", self.sigma_image_sq > 0, "must be > 0"),
+            ("sigma_lambda0_sq", self.sigma_lambda0_sq > 0, "must be > 0"),
+            ("histogram_bin_width", self.histogram_bin_width in (1, 2, 4, 8, 16, 32), "must divide 256: 1, 2, 4, ..., 32"),
+            ("histogram_threshold", 0 <= self.histogram_threshold < 1, "must be in [0, 1)"),
+            ("redundancy_low", 0 < self.redundancy_low <= 1, "must be in (0, 1]"),
+            ("redundancy_high", self.redundancy_high >= self.redundancy_low, "must be >= redundancy_low"),
+        ]
+        for name, ok, why in checks:
+            if not ok:
+                raise ValueError(f"FusionOptions.{name} = {getattr(self, name)!r}: {why}")
+        return self
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict, *, source: str = "config") -> "FusionOptions":
+        """Options from a mapping (e.g. a JSON config); unknown keys are an error naming them."""
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ValueError(f"{source}: unknown option(s) {', '.join(unknown)}")
+        converted = {}
+        for name, value in values.items():
+            default = getattr(cls(), name)
+            kind = type(default)
+            if kind is bool:
+                if not isinstance(value, bool):
+                    raise ValueError(f"{source}: {name} = {value!r}: must be true or false")
+            elif kind is int:
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise ValueError(f"{source}: {name} = {value!r}: must be an integer")
+            elif kind is float:
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    raise ValueError(f"{source}: {name} = {value!r}: must be a number")
+                value = float(value)
+            converted[name] = value
+        return replace(cls(), **converted).check()
