@@ -67,7 +67,7 @@ def cmd_ingest(args) -> int:
 def cmd_import_middlebury(args) -> int:
     from storage.middlebury import import_middlebury
 
-    scene = import_middlebury(args.par_file, args.images, args.out, views=args.views)
+    scene = import_middlebury(args.par_file, args.images, args.out, views=args.views, overwrite=args.overwrite)
     print(f"wrote scene {scene.root}: {len(scene.cameras)} cameras")
     return 0
 
@@ -75,7 +75,7 @@ def cmd_import_middlebury(args) -> int:
 def cmd_import_colmap(args) -> int:
     from storage.colmap import import_colmap
 
-    scene = import_colmap(args.model_dir, args.images, args.out)
+    scene = import_colmap(args.model_dir, args.images, args.out, overwrite=args.overwrite)
     print(f"wrote scene {scene.root}: {len(scene.cameras)} cameras")
     return 0
 
@@ -125,11 +125,13 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--images", type=Path, required=True, help="folder holding the images it names")
     q.add_argument("--out", type=Path, required=True, help="scene folder to create")
     q.add_argument("--views", type=_views, default=None, help="view numbers to keep, e.g. 13-31 (default: all with images)")
+    q.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     q.set_defaults(func=cmd_import_middlebury)
     q = isub.add_parser("colmap", help="a COLMAP sparse model (text or binary)")
     q.add_argument("model_dir", type=Path, help="folder with cameras/images/points3D .txt or .bin")
     q.add_argument("--images", type=Path, required=True, help="folder holding the images")
     q.add_argument("--out", type=Path, required=True, help="scene folder to create")
+    q.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     q.set_defaults(func=cmd_import_colmap)
 
     p = sub.add_parser("match", help="choose pairs and run dense stereo matching (SGBM) into the scene")
