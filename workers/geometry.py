@@ -150,10 +150,18 @@ def triangulate(P1, P2, x1, x2):
         axis=1,
     )  # (N, 4, 4)
     A /= np.linalg.norm(A, axis=2, keepdims=True)
-    _, _, vt = np.linalg.svd(A)
-    X = vt[:, -1, :]
+    # inhomogeneous least squares: A[:, :, :3] X = -A[:, :, 3], via the 3x3 normal
+    # equations solved in closed form (vectorised Cramer's rule: far faster than a
+    # batched SVD, and as exact for points in front of both cameras)
+    M = np.einsum("nki,nkj->nij", A[:, :, :3], A[:, :, :3])
+    r = -np.einsum("nki,nk->ni", A[:, :, :3], A[:, :, 3])
+    c0 = np.cross(M[:, 1], M[:, 2])
+    det = np.einsum("ni,ni->n", M[:, 0], c0)
+    c1 = np.cross(M[:, 2], M[:, 0])
+    c2 = np.cross(M[:, 0], M[:, 1])
+    # M is symmetric, so its inverse is [c0 c1 c2] / det
     with np.errstate(divide="ignore", invalid="ignore"):
-        return X[:, :3] / X[:, 3:4]
+        return (c0 * r[:, :1] + c1 * r[:, 1:2] + c2 * r[:, 2:3]) / det[:, None]
 
 
 def fundamental_matrix(K1, R1, C1, K2, R2, C2):

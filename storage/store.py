@@ -1,0 +1,629 @@
+"""The depfusion zarr v3 store (layout 1): ingest a scene, read it back, and record pipeline steps.
+
+A store is a zarr v3 group (a directory ``OUT.zarr``) holding the validated
+scene (cameras, images, pairwise matches with their triangulated points) and,
+later, the per-iteration state of the fusion (thesis 2.1.4, 3.1: depth maps
+Lambda, visibility maps V, discontinuities D, residuals, camera centres C and
+repaired correspondences X per iteration). The full layout is in
+``docs/storage.md``.
+
+Writing pipeline state is done step by step: a task writes its arrays with
+:meth:`Store.write_array` (each array is built in ``_staging/`` and renamed
+into place, so a reader never sees half an array) and then calls
+:meth:`Store.commit`, which writes one small marker group ``commits/<step>``.
+Markers are separate files, so concurrent tasks (dask workers, processes)
+committing different steps never overwrite each other. A reader trusts only
+arrays of committed steps (:meth:`Store.committed`, :meth:`Store.read_array`
+with ``step=``).
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import logging
+import os
+import re
+import shutil
+import uuid
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+import zarr
+import zarr.errors
+
+from .errors import InputError
+from .images import read_image as _read_image_file
+from .scene import FORMAT as SCENE_FORMAT
+from .scene import Camera, Scene, load_scene, read_matches, read_pair_disparity
+
+__all__ = [
+    "LAYOUT",
+    "StoreError",
+    "Store",
+    "ingest",
+    "open_store",
+    "open_input",
+    "state_path",
+    "STATE_FIELDS",
+]
+
+log = logging.getLogger(__name__)
+
+LAYOUT = 1
+ATTRS_KEY = "depfusion"
+COMMIT_KEY = "depfusion_commit"
+IMAGE_CHUNK = 256  # image and per-pixel state tiles are IMAGE_CHUNK x IMAGE_CHUNK
+MATCH_CHUNK = 65536  # rows per chunk of match lists
+TRIANGULATE_BLOCK = 262144  # matches triangulated at once during ingest
+_RESERVED = ("_staging", "commits")
+_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")  # path components and step names
+
+#: Per-pixel state of one main camera per iteration (thesis 2.1.3, 3.1); dims ("y", "x").
+STATE_FIELDS = {
+    "depth": np.float32,  # z-depth lambda, eq. (2.1); NaN where undefined
+    "visibility": np.uint8,  # 0 hidden, 1 visible interpolated, 2 visible data-supported
+    "discontinuity": np.uint8,  # 0/1, thesis 3.4
+    "residual": np.float32,  # depth residual, thesis 3.5
+}
+
+
+class StoreError(InputError):
+    """A path that is not a usable depfusion store; the message names path, field and value."""
+
+
+def state_path(iteration: int, name: str, camera: str | None = None) -> str:
+    """Store path of a piece of per-iteration state.
+
+    ``state_path(2, "depth", "cam03") == "state/it002/cam03/depth"``;
+    ``state_path(2, "centres") == "state/it002/centres"``.
+    """
+    if isinstance(iteration, bool) or not isinstance(iteration, (int, np.integer)) or iteration < 0:
+        raise ValueError(f"iteration must be a non-negative integer, got {iteration!r}")
+    parts = ["state", f"it{int(iteration):03d}"]
+    if camera is not None:
+        parts.append(camera)
+    parts.append(name)
+    return _check_path("/".join(parts))
+
+
+# ---------------------------------------------------------------------------
+# small helpers
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _check_path(path: str) -> str:
+    if not isinstance(path, str) or not path:
+        raise ValueError(f"path must be a non-empty string like 'state/it000/cam/depth', got {path!r}")
+    parts = path.strip("/").split("/")
+    for part in parts:
+        if not _NAME_RE.match(part) or part == "zarr.json":
+            raise ValueError(f"path {path!r}: component {part!r} must match {_NAME_RE.pattern}")
+    return "/".join(parts)
+
+
+def _check_step(step: str) -> str:
+    if not isinstance(step, str) or not _NAME_RE.match(step) or step == "zarr.json":
+        raise ValueError(f"step_name {step!r} must match {_NAME_RE.pattern} (no '/'), e.g. 'it002.cam03.depth'")
+    return step
+
+
+def _json_ready(value, what: str):
+    try:
+        return json.loads(json.dumps(value, allow_nan=False))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} must be JSON-serialisable (no NaN): {exc}") from None
+
+
+def _tile_chunks(shape: tuple[int, ...], dims: Sequence[str]) -> tuple[int, ...]:
+    """Default chunks: 256x256 tiles over ("y", "x"), MATCH_CHUNK rows along other first axes."""
+    chunks = []
+    for i, (n, d) in enumerate(zip(shape, dims)):
+        if d in ("y", "x"):
+            chunks.append(min(n, IMAGE_CHUNK))
+        elif i == 0:
+            chunks.append(min(n, MATCH_CHUNK))
+        else:
+            chunks.append(n)
+    return tuple(max(1, c) for c in chunks)
+
+
+def _put_array(group: zarr.Group, name: str, data: np.ndarray, dims: Sequence[str], chunks=None, attrs=None):
+    data = np.ascontiguousarray(data)
+    dims = tuple(dims)
+    if len(dims) != data.ndim:
+        raise ValueError(f"dims {dims} has {len(dims)} names for a {data.ndim}-D array {name!r}")
+    chunks = tuple(chunks) if chunks is not None else _tile_chunks(data.shape, dims)
+    if len(chunks) != data.ndim:
+        raise ValueError(f"chunks {chunks} does not match the {data.ndim}-D array {name!r}")
+    arr = group.create_array(
+        name,
+        shape=data.shape,
+        dtype=data.dtype,
+        chunks=chunks,
+        dimension_names=dims,
+        attributes=attrs or {},
+        overwrite=True,
+    )
+    if data.size:
+        arr[...] = data
+    return arr
+
+
+def _replace_dir(src: Path, dst: Path, trash: Path) -> None:
+    """Move directory ``src`` to ``dst``, replacing whatever ``dst`` held (local filesystems)."""
+    for _ in range(20):
+        try:
+            os.rename(src, dst)
+            return
+        except OSError as exc:
+            if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY, errno.EISDIR, errno.ENOTDIR):
+                raise
+        old = trash / f"{uuid.uuid4().hex}.old"
+        try:
+            os.rename(dst, old)
+        except FileNotFoundError:
+            continue  # someone else moved it away; try again
+        shutil.rmtree(old, ignore_errors=True)
+    raise OSError(f"cannot move {src} to {dst}: it keeps reappearing")
+
+
+def _is_depfusion_store(path: Path) -> bool:
+    try:
+        meta = json.loads((path / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and isinstance(meta.get("attributes", {}).get(ATTRS_KEY), dict)
+
+
+# ---------------------------------------------------------------------------
+# the store
+
+
+class Store:
+    """An opened depfusion store. Use :func:`open_store` (or :func:`ingest`) to get one."""
+
+    def __init__(self, path: Path, group: zarr.Group, info: dict, mode: str):
+        self.path = path
+        self.mode = mode
+        self._root = group
+        self._info = info
+
+    def __repr__(self) -> str:
+        return f"Store({str(self.path)!r}, mode={self.mode!r})"
+
+    # -- scene content ----------------------------------------------------
+
+    @property
+    def info(self) -> dict:
+        """The root ``depfusion`` attributes (a copy)."""
+        return json.loads(json.dumps(self._info))
+
+    @property
+    def camera_ids(self) -> tuple[str, ...]:
+        return tuple(self._info["camera_ids"])
+
+    @property
+    def main_cameras(self) -> tuple[str, ...] | None:
+        main = self._info.get("main_cameras")
+        return None if main is None else tuple(main)
+
+    @property
+    def bounds(self) -> np.ndarray | None:
+        """(2, 3) world box [min; max] or None."""
+        b = self._info.get("bounds")
+        return None if b is None else np.asarray(b, dtype=np.float64)
+
+    def camera_index(self, camera_id: str) -> int:
+        try:
+            return self.camera_ids.index(camera_id)
+        except ValueError:
+            raise KeyError(f"no camera {camera_id!r} in store {self.path}") from None
+
+    def cameras(self) -> tuple[Camera, ...]:
+        """The input cameras; ``Camera.image`` is the array path ``images/<id>`` inside the store."""
+        K = self._root["cameras/K"][...]
+        R = self._root["cameras/R"][...]
+        C = self._root["cameras/C"][...]
+        size = self._root["cameras/size"][...]
+        return tuple(
+            Camera(cid, f"images/{cid}", int(size[i, 0]), int(size[i, 1]), K[i], R[i], C[i])
+            for i, cid in enumerate(self.camera_ids)
+        )
+
+    def read_image(self, camera_id: str) -> np.ndarray:
+        """The image of a camera, ``(H, W, 3) uint8`` RGB."""
+        self.camera_index(camera_id)
+        return self._root[f"images/{camera_id}"][...]
+
+    def pair_names(self) -> tuple[str, ...]:
+        """Names ``<a>-<b>`` of the stored pairs, in scene order."""
+        return tuple(self._info.get("pairs", ()))
+
+    def read_pair(self, name: str) -> tuple[tuple[str, str], np.ndarray, np.ndarray, np.ndarray]:
+        """``((a, b), xi, xj, X)``: matches (N, 2) float32 in cameras a and b, points (N, 3) float64."""
+        if name not in self.pair_names():
+            raise KeyError(f"no pair {name!r} in store {self.path} (has {list(self.pair_names())})")
+        g = self._root[f"pairs/{name}"]
+        a, b = g.attrs["cameras"]
+        return (a, b), g["xi"][...], g["xj"][...], g["X"][...]
+
+    # -- generic arrays and steps -------------------------------------------
+
+    def exists(self, path: str) -> bool:
+        return self._node(_check_path(path)) is not None
+
+    def open_array(self, path: str) -> zarr.Array:
+        """The zarr array at ``path`` (lazy; e.g. for ``dask.array.from_zarr``)."""
+        path = _check_path(path)
+        try:
+            node = self._root[path]
+        except KeyError:
+            raise KeyError(f"no array {path!r} in store {self.path}") from None
+        if not isinstance(node, zarr.Array):
+            raise KeyError(f"{path!r} in store {self.path} is a group, not an array")
+        return node
+
+    def read_array(self, path: str, *, step: str | None = None) -> np.ndarray:
+        """Read a whole array; with ``step``, refuse it unless that step is committed."""
+        if step is not None and self.committed(step) is None:
+            raise KeyError(f"step {step!r} is not committed in store {self.path}; {path!r} is not trusted")
+        return self.open_array(path)[...]
+
+    def write_array(
+        self,
+        path: str,
+        array,
+        *,
+        dims: Sequence[str],
+        chunks: Sequence[int] | None = None,
+        attrs: dict | None = None,
+        step: str | None = None,
+    ) -> str:
+        """Write ``array`` at ``path`` (e.g. ``state/it002/cam03/depth``), replacing any old one.
+
+        The array is written completely under ``_staging/`` and then renamed
+        into place, so readers see either the old or the new array. Missing
+        parent groups are created. With ``step``, that step's commit marker
+        is removed first: a re-run step is untrusted until committed again.
+
+        Parameters
+        ----------
+        path : str
+            Slash-separated store path; components match ``[A-Za-z0-9_][A-Za-z0-9_.-]*``.
+        array : array_like
+            Data, any shape and numeric/bool dtype.
+        dims : sequence of str
+            One dimension name per axis (zarr v3 ``dimension_names``).
+        chunks : sequence of int, optional
+            Default: 256x256 tiles over ("y", "x"), 65536 rows along a first list axis.
+        attrs : dict, optional
+            JSON attributes of the array.
+        step : str, optional
+            Step this array belongs to (uncommitted before writing).
+
+        Returns
+        -------
+        path : str
+            The normalised path.
+        """
+        self._writable()
+        path = _check_path(path)
+        if path.split("/")[0] in _RESERVED:
+            raise ValueError(f"path {path!r} is reserved for the store's own bookkeeping")
+        data = np.asarray(array)
+        attrs = _json_ready(attrs or {}, "attrs")
+        if isinstance(self._node(path), zarr.Group):
+            raise ValueError(f"{path!r} in store {self.path} is a group; refusing to replace it by an array")
+        if step is not None:
+            self.uncommit(step)
+        staged = self.path / "_staging" / uuid.uuid4().hex
+        try:
+            _put_array(self._root["_staging"], staged.name, data, dims, chunks, attrs)
+            if "/" in path:
+                self._ensure_groups(path.rsplit("/", 1)[0])
+            _replace_dir(staged, self.path / path, staged.parent)
+        except BaseException:
+            shutil.rmtree(staged, ignore_errors=True)
+            raise
+        log.debug("wrote %s %s %s into %s", path, data.shape, data.dtype, self.path)
+        return path
+
+    def commit(self, step_name: str, metadata: dict | None = None, *, arrays: Iterable[str] = ()) -> dict:
+        """Record that ``step_name`` is complete, once its ``arrays`` are all written.
+
+        Writes the marker group ``commits/<step_name>`` (its own zarr.json),
+        so concurrent commits of different steps cannot overwrite each other.
+        Committing again replaces the marker.
+
+        Returns the record: ``{"step", "committed" (ISO time), "metadata", "arrays"}``.
+        """
+        self._writable()
+        step = _check_step(step_name)
+        metadata = _json_ready(metadata or {}, "metadata")
+        arrays = [_check_path(a) for a in arrays]
+        for a in arrays:
+            if not self.exists(a):
+                raise ValueError(f"cannot commit step {step!r}: array {a!r} does not exist in {self.path}")
+        record = {"step": step, "committed": _now(), "metadata": metadata, "arrays": arrays}
+        commits = self._root["commits"]
+        try:
+            commits.create_group(step, attributes={COMMIT_KEY: record})
+        except (zarr.errors.ContainsGroupError, FileExistsError):
+            commits[step].attrs.put({COMMIT_KEY: record})
+        log.debug("committed step %s in %s", step, self.path)
+        return record
+
+    def uncommit(self, step_name: str) -> None:
+        """Remove the marker of ``step_name`` (no error if it was not committed)."""
+        self._writable()
+        step = _check_step(step_name)
+        shutil.rmtree(self.path / "commits" / step, ignore_errors=True)
+
+    def committed(self, step_name: str) -> dict | None:
+        """The record of a committed step (see :meth:`commit`), or None."""
+        step = _check_step(step_name)
+        file = self.path / "commits" / step / "zarr.json"
+        try:
+            meta = json.loads(file.read_text())
+        except FileNotFoundError:
+            return None
+        except ValueError:
+            return None  # a marker being rewritten by another process: not trusted yet
+        record = meta.get("attributes", {}).get(COMMIT_KEY)
+        return record if isinstance(record, dict) else None
+
+    def steps(self) -> dict[str, dict]:
+        """All committed steps, name -> record, sorted by name."""
+        root = self.path / "commits"
+        out = {}
+        for entry in sorted(os.listdir(root)) if root.is_dir() else ():
+            if _NAME_RE.match(entry) and entry != "zarr.json" and (root / entry).is_dir():
+                record = self.committed(entry)
+                if record is not None:
+                    out[entry] = record
+        return out
+
+    # -- internals ----------------------------------------------------------
+
+    def _writable(self):
+        if self.mode == "r":
+            raise ValueError(f"store {self.path} is open read-only; open it with mode='r+' to write")
+
+    def _node(self, path: str):
+        try:
+            return self._root[path]
+        except KeyError:
+            return None
+
+    def _ensure_groups(self, path: str) -> None:
+        group = self._root
+        for part in path.split("/"):
+            try:
+                node = group[part]
+            except KeyError:
+                try:
+                    node = group.create_group(part)
+                except (zarr.errors.ContainsGroupError, FileExistsError):
+                    node = group[part]  # created concurrently by another task
+            if not isinstance(node, zarr.Group):
+                raise ValueError(f"{node.path!r} in store {self.path} is an array, not a group")
+            group = node
+
+
+def open_store(path, mode: str = "r") -> Store:
+    """Open an existing depfusion store of layout :data:`LAYOUT`.
+
+    Parameters
+    ----------
+    path : path-like
+        The store directory (``OUT.zarr``).
+    mode : {"r", "r+"}
+        Read-only, or read and write (steps, state arrays).
+
+    Raises
+    ------
+    StoreError
+        If ``path`` is not a depfusion store or has another layout version.
+    """
+    if mode not in ("r", "r+"):
+        raise ValueError(f"mode must be 'r' or 'r+', got {mode!r}")
+    path = Path(path)
+    meta_file = path / "zarr.json"
+    if not meta_file.is_file():
+        raise StoreError(f"{path}: (zarr.json) = missing: not a zarr v3 store, so not a depfusion store")
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise StoreError(f"{meta_file}: (file) = {str(meta_file)!r}: not valid JSON: {exc}") from None
+    if not isinstance(meta, dict) or meta.get("node_type") != "group":
+        kind = meta.get("node_type") if isinstance(meta, dict) else type(meta).__name__
+        raise StoreError(f"{meta_file}: node_type = {kind!r}: a depfusion store is a zarr v3 group")
+    info = meta.get("attributes", {}).get(ATTRS_KEY)
+    if not isinstance(info, dict):
+        raise StoreError(
+            f"{meta_file}: attributes.{ATTRS_KEY} = {info!r}: not a depfusion store "
+            "(make one with `depfusion ingest SCENE --out OUT.zarr`)"
+        )
+    layout = info.get("layout")
+    if layout != LAYOUT:
+        raise StoreError(
+            f"{meta_file}: {ATTRS_KEY}.layout = {layout!r}: this depfusion reads layout {LAYOUT} only; "
+            "re-create the store with `depfusion ingest SCENE --out OUT.zarr --overwrite`"
+        )
+    for key in ("camera_ids", "pairs"):
+        if not isinstance(info.get(key), list):
+            raise StoreError(f"{meta_file}: {ATTRS_KEY}.{key} = {info.get(key)!r}: must be a list")
+    try:
+        group = zarr.open_group(path, mode=mode)
+    except (zarr.errors.BaseZarrError, OSError, ValueError) as exc:
+        raise StoreError(f"{path}: (store) = {str(path)!r}: cannot open as zarr group: {exc}") from None
+    return Store(path, group, info, mode)
+
+
+def open_input(path) -> tuple[str, Scene | Store]:
+    """Open a scene folder or a store: ``("scene", Scene)`` or ``("store", Store)`` (read-only).
+
+    Raises
+    ------
+    InputError
+        Naming the path if it is neither (or the scene is invalid, or the store of another layout).
+    """
+    path = Path(path)
+    if (path / "scene.json").is_file():
+        return "scene", load_scene(path)
+    if (path / "zarr.json").is_file():
+        return "store", open_store(path, mode="r")
+    what = "does not exist" if not path.exists() else "has neither scene.json nor zarr.json"
+    raise InputError(f"{path}: (input) = {str(path)!r}: {what}; expected a scene folder or a depfusion store")
+
+
+# ---------------------------------------------------------------------------
+# ingest
+
+
+def _pair_matches(scene: Scene, pair) -> tuple[np.ndarray, np.ndarray, str]:
+    if pair.matches is not None:
+        xi, xj = read_matches(scene.root, pair)
+        return xi, xj, "matches"
+    from workers.stereo import disparity_to_matches  # lazy: heavy, and optional for match-only scenes
+
+    disparity = read_pair_disparity(scene.root, pair)
+    ca, cb = scene.camera(pair.cameras[0]), scene.camera(pair.cameras[1])
+    xi, xj = disparity_to_matches(
+        disparity, pair.H1, pair.H2, shape1=(ca.height, ca.width), shape2=(cb.height, cb.width)
+    )  # matches outside either image are dropped
+    return np.asarray(xi, dtype=np.float32), np.asarray(xj, dtype=np.float32), "disparity"
+
+
+def _write_scene_arrays(scene: Scene, root: zarr.Group) -> dict:
+    from workers.geometry import triangulate
+
+    cams = scene.cameras
+    g = root.create_group("cameras")
+    _put_array(g, "K", np.stack([c.K for c in cams]).astype(np.float64), ("camera", "row", "col"))
+    _put_array(g, "R", np.stack([c.R for c in cams]).astype(np.float64), ("camera", "row", "col"))
+    _put_array(g, "C", np.stack([np.reshape(c.C, 3) for c in cams]).astype(np.float64), ("camera", "xyz"))
+    _put_array(g, "size", np.array([[c.width, c.height] for c in cams], dtype=np.int32), ("camera", "wh"))
+
+    g = root.create_group("images")
+    for cam in cams:
+        img = _read_image_file(scene.path(cam.image))
+        _put_array(g, cam.id, img, ("y", "x", "channel"), chunks=(min(img.shape[0], IMAGE_CHUNK), min(img.shape[1], IMAGE_CHUNK), 3))
+        log.info("ingest: image %s %dx%d", cam.id, img.shape[1], img.shape[0])
+
+    g = root.create_group("pairs")
+    counts = {}
+    for pair in scene.pairs:
+        a, b = pair.cameras
+        ia, ib = scene.camera_index(a), scene.camera_index(b)
+        xi, xj, kind = _pair_matches(scene, pair)
+        X = np.zeros((xi.shape[0], 3))
+        for lo in range(0, xi.shape[0], TRIANGULATE_BLOCK):  # blocks bound the (N, 4, 4) DLT temporaries
+            hi = lo + TRIANGULATE_BLOCK
+            X[lo:hi] = triangulate(cams[ia].P, cams[ib].P, xi[lo:hi], xj[lo:hi])
+        pg = g.create_group(pair.name, attributes={"cameras": [a, b], "from": kind, "n_matches": int(xi.shape[0])})
+        _put_array(pg, "xi", xi, ("match", "xy"))
+        _put_array(pg, "xj", xj, ("match", "xy"))
+        _put_array(pg, "X", np.asarray(X, dtype=np.float64), ("match", "xyz"))
+        _put_array(pg, "cameras", np.array([ia, ib], dtype=np.int32), ("side",))
+        counts[pair.name] = int(xi.shape[0])
+        log.info("ingest: pair %s, %d matches from %s", pair.name, xi.shape[0], kind)
+    return counts
+
+
+def ingest(scene_root, out, *, overwrite: bool = False) -> Path:
+    """Validate a scene and write it into a new store ``out`` (layout 1).
+
+    Pairs given as disparity maps become matches via
+    ``workers.stereo.disparity_to_matches``; every pair's matches are
+    triangulated (``workers.geometry.triangulate``). The store is written to
+    ``out.tmp-<pid>`` and renamed to ``out`` at the end, so a failed ingest
+    leaves nothing behind.
+
+    Parameters
+    ----------
+    scene_root : path-like
+        Scene folder (``scene.json``).
+    out : path-like
+        Store to create.
+    overwrite : bool
+        Replace an existing store ``out`` (only after the new one is complete).
+        Only a depfusion store or an empty directory is ever replaced.
+
+    Returns
+    -------
+    out : Path
+
+    Raises
+    ------
+    InputError
+        Invalid scene (:class:`storage.scene.SceneError`) or ``out`` exists.
+    """
+    out = Path(out)
+    scene = load_scene(scene_root)
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise StoreError(f"{out}: --out = {str(out)!r}: already exists; pass --overwrite to replace it")
+        if not (_is_depfusion_store(out) or (out.is_dir() and not any(out.iterdir()))):
+            raise StoreError(
+                f"{out}: --out = {str(out)!r}: exists and is not a depfusion store; refusing to replace it"
+            )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
+    old = out.with_name(f"{out.name}.old-{os.getpid()}")
+    for stale in (tmp, old):
+        if stale.exists():
+            shutil.rmtree(stale)
+    try:
+        info = {
+            "layout": LAYOUT,
+            "scene_format": SCENE_FORMAT,
+            "created": _now(),
+            "source": str(Path(scene_root).resolve()),
+            "camera_ids": list(scene.camera_ids),
+            "main_cameras": None if scene.main_cameras is None else list(scene.main_cameras),
+            "bounds": None if scene.bounds is None else np.asarray(scene.bounds, dtype=float).tolist(),
+            "pairs": [p.name for p in scene.pairs],
+            "scene_extra": _json_ready(dict(scene.extra), "scene extra fields"),
+        }
+        root = zarr.open_group(tmp, mode="w-", attributes={ATTRS_KEY: info})
+        counts = _write_scene_arrays(scene, root)
+        root.create_group("state")
+        root.create_group("commits")
+        root.create_group("_staging")
+        store = Store(tmp, root, info, "r+")
+        store.commit(
+            "ingest",
+            {
+                "source": info["source"],
+                "n_cameras": len(scene.cameras),
+                "n_pairs": len(scene.pairs),
+                "n_matches": counts,
+            },
+            arrays=["cameras/K", "cameras/R", "cameras/C", "cameras/size"]
+            + [f"images/{c}" for c in scene.camera_ids]
+            + [f"pairs/{n}/{a}" for n in counts for a in ("xi", "xj", "X", "cameras")],
+        )
+        moved_old = False
+        if out.exists() or out.is_symlink():
+            os.rename(out, old)
+            moved_old = True
+        try:
+            os.rename(tmp, out)
+        except BaseException:
+            if moved_old:
+                os.rename(old, out)
+            raise
+        if moved_old:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log.info("ingest: wrote store %s (%d cameras, %d pairs)", out, len(scene.cameras), len(scene.pairs))
+    return out
