@@ -1,0 +1,176 @@
+"""Discontinuity kernels (thesis 3.4): interpolation, local depth error, bwmorph."""
+
+import numpy as np
+import pytest
+
+from workers.discontinuity import (
+    bwmorph_bridge,
+    bwmorph_clean,
+    bwmorph_diag,
+    bwmorph_thin,
+    detect_discontinuities,
+    interpolate_depths,
+    local_depth_error,
+)
+
+
+def _bw(rows):
+    return np.array([[c == "1" for c in r] for r in rows.split()], dtype=bool)
+
+
+# --- bwmorph lookup tables ---------------------------------------------------------------
+def test_clean_removes_only_isolated_pixels():
+    bw = _bw("10000 00000 00100 00010 00000")
+    out = bwmorph_clean(bw)
+    np.testing.assert_array_equal(out, _bw("00000 00000 00100 00010 00000"))
+
+
+def test_bridge_matlab_documentation_example():
+    bw = _bw("100 101 001")
+    np.testing.assert_array_equal(bwmorph_bridge(bw), _bw("110 111 011"))
+
+
+def test_bridge_gap_and_same_side_corner_exception():
+    # a one-pixel gap in a line is bridged
+    bw = _bw("00000 00000 11011 00000 00000")
+    np.testing.assert_array_equal(bwmorph_bridge(bw), _bw("00000 00000 11111 00000 00000"))
+    # two pixels two apart vertically: the pixel between them is bridged (two opposite
+    # 4-neighbours), the ones beside it see two corners on the same side: left alone
+    bw = _bw("00000 01000 00000 01000 00000")
+    np.testing.assert_array_equal(bwmorph_bridge(bw), _bw("00000 01000 01000 01000 00000"))
+    # 1-pixels that are already connected are not bridged
+    bw = _bw("00000 01100 00000 00000 00000")
+    np.testing.assert_array_equal(bwmorph_bridge(bw), bw)
+
+
+def test_diag_fills_diagonal_background_connection():
+    # the background pixels (1,1) and (2,2) touch only diagonally across the
+    # foreground diagonal (1,2)-(2,1); both are filled (symmetric rule)
+    bw = _bw("00000 00100 01000 00000 00000")
+    np.testing.assert_array_equal(bwmorph_diag(bw), _bw("00000 01100 01100 00000 00000"))
+    # an axis-aligned line has no diagonal background connection
+    line = _bw("00000 00000 11111 00000 00000")
+    np.testing.assert_array_equal(bwmorph_diag(line), line)
+    # a diagonal line becomes 4-connected
+    d = bwmorph_diag(np.eye(5, dtype=bool))
+    assert d.sum() > 5 and np.all(d[np.arange(4), np.arange(1, 5)] | d[np.arange(1, 5), np.arange(4)])
+
+
+def test_thin_bar_to_centre_line_and_skimage_doc_example():
+    bar = np.zeros((7, 11), bool)
+    bar[2:5, 1:10] = True
+    expected = np.zeros_like(bar)
+    expected[3, 2:9] = True
+    np.testing.assert_array_equal(bwmorph_thin(bar), expected)
+    sq = np.zeros((7, 7), bool)
+    sq[1:-1, 2:-2] = True
+    sq[0, 1] = True
+    expected = np.zeros_like(sq)
+    expected[[0, 1, 2, 3, 4], [1, 2, 3, 3, 3]] = True
+    np.testing.assert_array_equal(bwmorph_thin(sq), expected)
+    # one pass of a line does nothing
+    np.testing.assert_array_equal(bwmorph_thin(expected, max_iterations=1), expected)
+
+
+def test_thin_keeps_ring_around_hole():
+    ring = np.zeros((11, 11), bool)
+    ring[1:10, 1:10] = True
+    ring[4:7, 4:7] = False
+    out = bwmorph_thin(ring)
+    assert out.sum() < ring.sum() and not out[4:7, 4:7].any()
+    from scipy import ndimage
+
+    # still one 8-connected object enclosing the hole (Euler number preserved)
+    assert ndimage.label(out, structure=np.ones((3, 3)))[1] == 1
+    assert ndimage.label(~out)[1] == 2
+
+
+# --- interpolation, eq. (3.9) ----------------------------------------------------------------
+def test_median_interpolation_preserves_step():
+    h, w = 12, 20
+    depth = np.where(np.arange(w) < 10, 1.0, 2.0)[None, :].repeat(h, 0)
+    wanted = np.zeros((h, w), bool)
+    wanted[2:10:2, 9] = True  # last column of the near side, every other row
+    wanted[5, 10] = True  # first column of the far side
+    known = ~wanted
+    out, failed = interpolate_depths(np.where(known, depth, 0.0), known, wanted)
+    assert not failed.any()
+    # 3 x 3 windows hold 5 near and 2 far depths: the median keeps the near side
+    # (a mean would blend to 1.29)
+    np.testing.assert_array_equal(out[2:10:2, 9], 1.0)
+    assert out[5, 10] == 2.0
+    np.testing.assert_array_equal(out[known], depth[known])  # known depths untouched
+    assert out.dtype == np.float32
+
+
+def test_interpolation_grows_radius_and_fails_beyond_rmax():
+    depth = np.zeros((30, 30))
+    known = np.zeros((30, 30), bool)
+    known[0, 0:3] = True
+    depth[0, 0:3] = [1.0, 2.0, 4.0]
+    wanted = np.zeros((30, 30), bool)
+    wanted[1, 1] = True  # r = 1 sees all three -> median 2
+    wanted[4, 1] = True  # needs r = 4
+    wanted[20, 20] = True  # nothing within r_max -> failure
+    wanted[6, 1] = True  # needs r = 6 > r_max = 5
+    out, failed = interpolate_depths(depth, known, wanted)
+    assert out[1, 1] == 2.0 and out[4, 1] == 2.0
+    np.testing.assert_array_equal(np.argwhere(failed), [[6, 1], [20, 20]])
+    # N_min = 4 is never reached: everything fails; N_min = 2 takes the even median
+    _, failed = interpolate_depths(depth, known, wanted, min_interpolation_neighbours=4)
+    assert failed.sum() == 4
+    known2 = known.copy()
+    known2[0, 2] = False
+    out, _ = interpolate_depths(depth, known2, wanted, min_interpolation_neighbours=2)
+    assert out[1, 1] == 1.5  # mean of the two middle values
+    with pytest.raises(ValueError, match="max_interpolation_radius_px"):
+        interpolate_depths(depth, known, wanted, max_interpolation_radius_px=0)
+    with pytest.raises(ValueError, match="wanted"):
+        interpolate_depths(depth, known, wanted[:5])
+
+
+# --- local depth error and detection, eqs. (3.10)-(3.12) ---------------------------------------
+def test_local_depth_error_counts_visible_neighbours_only():
+    depth = np.array([[1.0, 2.0, 4.0], [1.0, 1.0, 1.0]])
+    vis = np.array([[True, True, False], [True, True, True]])
+    err, norm = local_depth_error(depth, vis, sigma_lambda=1.0)
+    # pixel (0,1): neighbours (0,0) visible diff 1, (0,2) invisible, (1,1) diff 1 -> 2 / 2
+    assert err[0, 1] == pytest.approx(1.0)
+    assert norm[0, 1] == pytest.approx(0.5)  # eq. (3.11): / lambda = 2
+    assert err[0, 2] == 0 and norm[0, 2] == 0
+    assert err[1, 2] == 0  # its only visible neighbour (1,1) has the same depth
+    err2, _ = local_depth_error(depth, vis, sigma_lambda=2.0)
+    np.testing.assert_allclose(err2, err / 4)
+
+
+def test_two_planes_give_a_line_along_the_step():
+    h, w = 30, 40
+    x = np.arange(w)[None, :].repeat(h, 0).astype(float)
+    depth = np.where(x < 20, 1.0 + 0.001 * x, 1.5 + 0.001 * x)  # tilted planes, step at x = 20
+    vis = np.ones((h, w), bool)
+    _, norm = local_depth_error(depth, vis)
+    d, thr = detect_discontinuities(norm, vis)
+    assert thr == pytest.approx(20.0 * np.median(norm))
+    assert thr > 0
+    assert not d[:, :18].any() and not d[:, 22:].any()
+    # one line: every inner row has exactly one discontinuity pixel at the step
+    inner = d[2:-2, 18:22]
+    np.testing.assert_array_equal(inner.sum(axis=1), 1)
+    assert np.all(np.isin(np.nonzero(inner)[1] + 18, [19, 20]))
+    # the stored threshold is reused
+    d2, thr2 = detect_discontinuities(norm, vis, threshold=thr)
+    assert thr2 == thr
+    np.testing.assert_array_equal(d2, d)
+
+
+def test_detection_ignores_invisible_and_zero_error():
+    norm = np.zeros((10, 10), np.float32)
+    vis = np.ones((10, 10), bool)
+    d, thr = detect_discontinuities(norm, vis)
+    assert thr == 0 and not d.any()
+    norm[:, 5] = 1.0
+    vis[:, 5] = False
+    d, _ = detect_discontinuities(norm, vis, threshold=0.5)
+    assert not d.any()
+    with pytest.raises(ValueError, match="threshold"):
+        detect_discontinuities(norm, vis, threshold=-1.0)

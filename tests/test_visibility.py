@@ -1,0 +1,165 @@
+"""Visibility kernels (thesis 3.6): penalties and the two max-flow passes."""
+
+import numpy as np
+import pytest
+
+from workers.initialise import data_penalty
+from workers.visibility import (
+    depth_error_8,
+    estimate_visibility,
+    gather_colours,
+    image_colour_error,
+    invisible_histogram,
+    residual_sigma,
+)
+
+BLUE = (0, 0, 255)
+RED = (255, 0, 0)
+
+
+# --- colour error, eq. (3.23) ----------------------------------------------------------------
+def test_image_colour_error_mean_per_pixel_and_clip():
+    img = np.zeros((3, 4, 3), np.uint8)
+    img[1, 1] = (255, 255, 255)
+    idx = np.array([5, 5, 0, -1, 7])
+    cj = np.array([[255, 255, 255], [255, 255, 0], [0, 0, 255], [9, 9, 9], [51, 0, 0]], np.uint8)
+    pen = image_colour_error(img, idx, cj, sigma_image_sq=2.0)
+    # pixel 5: differences 0 and 1 (one channel) -> mean 0.5 / (2 * 2) = 0.125
+    assert pen[1, 1] == pytest.approx(0.125)
+    assert pen[0, 0] == pytest.approx(1.0 / 4.0)
+    assert pen[1, 3] == pytest.approx(0.2**2 / 4.0)
+    assert pen.sum() == pytest.approx(0.125 + 0.25 + 0.01)
+    # with the default sigma_I^2 = 0.16 a full channel difference saturates
+    assert image_colour_error(img, idx, cj)[0, 0] == 1.0
+    # float colours are taken as [0, 1]
+    pen_f = image_colour_error(img, idx, cj / 255.0, sigma_image_sq=2.0)
+    np.testing.assert_allclose(pen_f, pen, atol=1e-7)
+    with pytest.raises(ValueError, match="colours_j"):
+        image_colour_error(img, idx, cj[:2])
+
+
+def test_gather_colours():
+    img = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
+    out = gather_colours(img, np.array([4, -1, 0]))
+    np.testing.assert_array_equal(out, [img[1, 1], [0, 0, 0], img[0, 0]])
+
+
+# --- depth error with residual, eqs. (3.24)-(3.26) -------------------------------------------
+def test_residual_sigma():
+    s = residual_sigma(np.array([[0.5, -2.0], [0.0, 1.0]]), 0.5, sigma_lambda0_sq=2.0)
+    np.testing.assert_allclose(s[0], [2.0, 0.5])  # 2 / (|r| / 0.5)
+    assert s[1, 0] > 1e10  # floored: exact fit -> huge variance
+    assert s[1, 1] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="relative_residual"):
+        residual_sigma(np.ones(3), 0.0)
+
+
+def test_depth_error_8_outlier_and_neighbours():
+    depth = np.ones((9, 9))
+    depth[4, 4] = 1.1
+    vis = np.ones((9, 9), bool)
+    vis[0, :] = False
+    depth[0, :] = 50.0  # invisible: must not count
+    err = depth_error_8(depth, vis, 0.5)
+    assert err[4, 4] == pytest.approx(0.01, rel=1e-5)  # mean over 8 of 0.01 / (2 * 0.5)
+    assert err[3, 3] == pytest.approx(0.01 / 8, rel=1e-5)
+    assert err[1, 4] == 0.0  # its row-0 neighbours are invisible
+    assert err[0, 4] == 0.0
+    # per-pixel sigma^2 and the border average over the available neighbours only
+    sig = np.full((9, 9), 0.5)
+    sig[4, 4] = 0.05
+    err2 = depth_error_8(depth, vis, sig)
+    assert err2[4, 4] == pytest.approx(0.1, rel=1e-5)
+    d = np.zeros((3, 3))
+    d[0, 0] = 1.0
+    e = depth_error_8(d, np.ones((3, 3), bool), 0.5)
+    assert e[0, 0] == pytest.approx(1.0)  # 3 neighbours, each 1, mean 1 / (2 * 0.5)
+    with pytest.raises(ValueError, match="residual_sigma_sq"):
+        depth_error_8(d, np.ones((3, 3), bool), 0.0)
+
+
+# --- invisible histogram, eqs. (3.27)-(3.28) -------------------------------------------------
+def test_invisible_histogram_matches_background_colour():
+    img = np.zeros((20, 30, 3), np.uint8)
+    img[:, :] = RED
+    img[:, :10] = BLUE
+    img[:, 10:13] = (2, 1, 254)  # same bin as blue (width 4)
+    vis = np.ones((20, 30), bool)
+    vis[:, :10] = False
+    h = invisible_histogram(img, vis)
+    assert h.dtype == np.float32
+    np.testing.assert_allclose(h[:, :13], 1.0)  # all invisible pixels share that bin
+    np.testing.assert_array_equal(h[:, 14:], 0.0)
+    # nothing invisible -> no response
+    np.testing.assert_array_equal(invisible_histogram(img, np.ones((20, 30), bool)), 0)
+
+
+def test_invisible_histogram_inhomogeneous_background_is_suppressed():
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (40, 40, 3)).astype(np.uint8)
+    vis = np.zeros((40, 40), bool)
+    h = invisible_histogram(img, vis)  # every bin holds << 2 % of the pixels
+    np.testing.assert_array_equal(h, 0)
+    h0 = invisible_histogram(img, vis, histogram_threshold=0.0)
+    assert 0 < h0.max() < 0.02
+
+
+# --- the two max-flow passes, 3.6.4 -----------------------------------------------------------
+def _zeros(shape):
+    return np.zeros(shape, np.float32)
+
+
+def test_plane_outlier_is_hidden_data_and_stays_visible():
+    shape = (20, 20)
+    data = np.full(shape, 2, np.uint8)
+    depth = np.ones(shape)
+    depth[10, 10] = 1.1
+    vis = data > 0
+    derr = depth_error_8(depth, vis, 0.01 / 1.8)  # outlier 0.9, neighbours 0.11
+    assert derr[10, 10] == pytest.approx(0.9, rel=1e-4)
+    pen = data_penalty(data)
+    v = estimate_visibility(data, _zeros(shape), invisible_histogram(
+        np.zeros(shape + (3,), np.uint8), vis), derr, pen)
+    expected = np.full(shape, 2, np.uint8)
+    expected[10, 10] = 1  # data hidden, depth to be interpolated
+    np.testing.assert_array_equal(v, expected)
+
+
+def test_overlap_border_in_background_colour_is_hidden():
+    shape = (24, 40)
+    img = np.zeros(shape + (3,), np.uint8)
+    img[:] = RED
+    img[:, :15] = BLUE  # background
+    data = np.zeros(shape, np.uint8)
+    data[:, 11:] = 2  # stereo overlapped the object by 4 px into the background
+    vis = data > 0  # current visibility: background hidden
+    hist = invisible_histogram(img, vis)
+    v = estimate_visibility(data, _zeros(shape), hist, _zeros(shape), data_penalty(data))
+    assert (v[:, :15] == 0).all()  # the overlap strip is hidden
+    assert (v[:, 16:] == 2).all()
+    assert (v[:, 15] == 2).all()
+
+
+def test_colour_error_hides_data_and_holes_are_filled():
+    shape = (30, 30)
+    data = np.zeros(shape, np.uint8)
+    data[5:25, 5:25] = 2
+    data[13:16, 13:16] = 0  # a hole in the data
+    cerr = _zeros(shape)
+    cerr[5:9, 18:25] = 1.0  # inconsistent colours across the cameras
+    v = estimate_visibility(data, cerr, _zeros(shape), _zeros(shape), data_penalty(data))
+    assert (v[13:16, 13:16] == 1).all()
+    assert (v[5:9, 18:25] == 0).all()
+    assert (v[10:25, 5:12] == 2).all()
+    assert (v[:, 28:] == 0).all() and (v[28:, :] == 0).all()
+    disc = np.zeros(shape, bool)
+    disc[20, :] = True
+    v2 = estimate_visibility(
+        data, cerr, _zeros(shape), _zeros(shape), data_penalty(data), discontinuity=disc
+    )
+    assert (v2[20] == 0).all()
+    np.testing.assert_array_equal(v2[~disc], v[~disc])
+    with pytest.raises(ValueError, match="depth_error"):
+        estimate_visibility(data, cerr, cerr, -cerr - 1, cerr)
+    with pytest.raises(ValueError, match="data_vis"):
+        estimate_visibility(np.ones(shape, np.uint8), cerr, cerr, cerr, cerr)

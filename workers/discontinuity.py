@@ -1,0 +1,404 @@
+"""Discontinuity estimation of one main camera, thesis section 3.4.
+
+Depth interpolation for newly visible pixels (edge-preserving median,
+eq. (3.9)), the local depth error on the visible 4-neighbourhood
+(eqs. (3.10), (3.11)), thresholding (eq. (3.12)) and the binary morphology
+of MATLAB's ``bwmorph``: 'clean', 'bridge', 'thin', 'diag'.
+
+The morphology uses 3 x 3 lookup tables over a correlation with a
+powers-of-two kernel, as ``bwmorph``/``applylut`` do; outside the image is 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = [
+    "interpolate_depths",
+    "local_depth_error",
+    "detect_discontinuities",
+    "bwmorph_clean",
+    "bwmorph_bridge",
+    "bwmorph_thin",
+    "bwmorph_diag",
+]
+
+# ---------------------------------------------------------------------------------------
+# 3 x 3 neighbourhood codes. Bit k of the code is the neighbour ``_OFFSETS[k]`` (dy, dx);
+# bit 8 is the centre. Order: E, NE, N, NW, W, SW, S, SE (counter-clockwise from east,
+# i.e. x1 .. x8 of Lam, Lee & Suen 1992).
+_OFFSETS = [(0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1), (1, 0), (1, 1)]
+_KERNEL = np.zeros((3, 3), dtype=np.int32)
+for _k, (_dy, _dx) in enumerate(_OFFSETS):
+    _KERNEL[1 + _dy, 1 + _dx] = 1 << _k
+_KERNEL[1, 1] = 1 << 8
+
+
+def _codes(bw):
+    """(H, W) int32 neighbourhood code of every pixel, zero padding (``applylut``)."""
+    return ndimage.correlate(bw.astype(np.int32), _KERNEL, mode="constant", cval=0)
+
+
+def _bits(code):
+    return [(code >> k) & 1 for k in range(9)]
+
+
+def _ring_components(b):
+    """Number of 8-connected components of the set neighbours (centre excluded)."""
+    cells = [k for k in range(8) if b[k]]
+    parent = {k: k for k in cells}
+
+    def find(k):
+        while parent[k] != k:
+            k = parent[k]
+        return k
+
+    for i in cells:
+        for j in cells:
+            (yi, xi), (yj, xj) = _OFFSETS[i], _OFFSETS[j]
+            if i < j and max(abs(yi - yj), abs(xi - xj)) == 1:
+                parent[find(i)] = find(j)
+    return len({find(k) for k in cells})
+
+
+def _build_luts():
+    clean = np.zeros(512, dtype=bool)
+    bridge = np.zeros(512, dtype=bool)
+    diag = np.zeros(512, dtype=bool)
+    corner_pairs = {(1 << 1) | (1 << 3), (1 << 3) | (1 << 5), (1 << 5) | (1 << 7), (1 << 7) | (1 << 1)}
+    # (edge a, edge b, corner between them)
+    elbows = [(2, 0, 1), (2, 4, 3), (6, 4, 5), (6, 0, 7)]
+    for code in range(512):
+        b = _bits(code)
+        ring = code & 0xFF
+        if b[8]:
+            # 'clean': a 1 stays unless all 8 neighbours are 0.
+            clean[code] = ring != 0
+            bridge[code] = True
+            diag[code] = True
+            continue
+        # 'bridge': a 0 becomes 1 if its 1-neighbours form at least two 8-connected
+        # groups, except two lone corners on the same side (which MATLAB leaves:
+        # 119 of the 256 patterns fire, as its documentation states).
+        bridge[code] = _ring_components(b) >= 2 and ring not in corner_pairs
+        # 'diag': a 0 becomes 1 if two of its 4-neighbours at a right angle are 1 and
+        # the corner between them is 0 -- the centre and that corner are background
+        # pixels connected only diagonally; filling removes the 8-connection.
+        diag[code] = any(b[e1] and b[e2] and not b[c] for e1, e2, c in elbows)
+    return clean, bridge, diag
+
+
+def _build_thin_luts():
+    """Deletion LUTs of the two sub-iterations of Lam, Lee & Suen (1992), Algorithm A1
+    (Guo & Hall 1989), p. 879 -- the algorithm of MATLAB's ``bwmorph(bw, 'thin')``."""
+    first = np.zeros(512, dtype=bool)
+    second = np.zeros(512, dtype=bool)
+    for code in range(512):
+        x = _bits(code)  # x[0] .. x[7] = x1 .. x8
+        if not x[8]:
+            continue
+        # G1: crossing number X_H(p) = 1.
+        xh = sum(1 for i in (0, 2, 4, 6) if not x[i] and (x[i + 1] or x[(i + 2) % 8]))
+        # G2: 2 <= min(n1, n2) <= 3.
+        n1 = sum(1 for k in (1, 3, 5, 7) if x[k - 1] or x[k])
+        n2 = sum(1 for k in (1, 3, 5, 7) if x[k] or x[(k + 1) % 8])
+        g12 = xh == 1 and 2 <= min(n1, n2) <= 3
+        # G3: (x2 | x3 | ~x8) & x1 == 0;  G3': (x6 | x7 | ~x4) & x5 == 0.
+        g3 = not ((x[1] or x[2] or not x[7]) and x[0])
+        g3p = not ((x[5] or x[6] or not x[3]) and x[4])
+        first[code] = g12 and g3
+        second[code] = g12 and g3p
+    return first, second
+
+
+_CLEAN_LUT, _BRIDGE_LUT, _DIAG_LUT = _build_luts()
+_THIN_LUT1, _THIN_LUT2 = _build_thin_luts()
+
+
+def _as_bw(bw, name="bw"):
+    bw = np.asarray(bw)
+    if bw.ndim != 2:
+        raise ValueError(f"{name} must be a (H, W) array, got shape {bw.shape}")
+    return bw.astype(bool)
+
+
+def bwmorph_clean(bw):
+    """MATLAB ``bwmorph(bw, 'clean')``: remove isolated 1s (no 8-neighbour set).
+
+    Parameters
+    ----------
+    bw : (H, W) array_like of bool
+
+    Returns
+    -------
+    (H, W) ndarray of bool
+    """
+    bw = _as_bw(bw)
+    return _CLEAN_LUT[_codes(bw)]
+
+
+def bwmorph_bridge(bw):
+    """MATLAB ``bwmorph(bw, 'bridge')``: set 0s that have two unconnected 1-neighbours.
+
+    Parameters
+    ----------
+    bw : (H, W) array_like of bool
+
+    Returns
+    -------
+    (H, W) ndarray of bool
+    """
+    bw = _as_bw(bw)
+    return _BRIDGE_LUT[_codes(bw)]
+
+
+def bwmorph_diag(bw):
+    """MATLAB ``bwmorph(bw, 'diag')``: diagonal fill eliminating 8-connectivity of the
+    background.
+
+    Parameters
+    ----------
+    bw : (H, W) array_like of bool
+
+    Returns
+    -------
+    (H, W) ndarray of bool
+    """
+    bw = _as_bw(bw)
+    return _DIAG_LUT[_codes(bw)]
+
+
+def bwmorph_thin(bw, *, max_iterations=None):
+    """MATLAB ``bwmorph(bw, 'thin', Inf)``: thin objects to lines.
+
+    Two sub-iterations per pass (Lam, Lee & Suen 1992, Algorithm A1), each a
+    parallel deletion by lookup table; repeated until nothing changes (or
+    ``max_iterations`` passes).
+
+    Parameters
+    ----------
+    bw : (H, W) array_like of bool
+    max_iterations : int, optional
+        Number of passes; default until convergence (``n = Inf``).
+
+    Returns
+    -------
+    (H, W) ndarray of bool
+    """
+    skel = _as_bw(bw).copy()
+    if max_iterations is not None and max_iterations < 0:
+        raise ValueError(f"max_iterations must be >= 0, got {max_iterations}")
+    done = 0
+    while max_iterations is None or done < max_iterations:
+        before = int(skel.sum())
+        for lut in (_THIN_LUT1, _THIN_LUT2):
+            skel[lut[_codes(skel)]] = False
+        done += 1
+        if int(skel.sum()) == before:
+            break
+    return skel
+
+
+# ---------------------------------------------------------------------------------------
+def _check_depth_mask(depth, mask, depth_name, mask_name):
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"{depth_name} must be a (H, W) array, got shape {depth.shape}")
+    mask = np.asarray(mask)
+    if mask.shape != depth.shape:
+        raise ValueError(f"{mask_name} must have shape {depth.shape}, got {mask.shape}")
+    return depth, mask.astype(bool)
+
+
+def interpolate_depths(
+    depth,
+    known,
+    wanted,
+    *,
+    min_interpolation_neighbours=3,
+    max_interpolation_radius_px=5,
+    max_chunk_elements=1 << 22,
+):
+    """Edge-preserving median interpolation of unknown depths, eq. (3.9).
+
+    ``lambda_p = median(lambda_q | q in N*(p, N_min, r_max), v_q >= 1)``: for each
+    wanted pixel the median of the known depths in the smallest square window
+    of radius ``r = 1 .. r_max`` (Chebyshev distance, ``(2r + 1)^2`` pixels,
+    including ``p`` itself if known) that holds at least ``N_min`` of them.
+    An even count takes the mean of the two middle values (as MATLAB's
+    ``median``). Vectorised per radius over the still unresolved pixels.
+
+    Parameters
+    ----------
+    depth : (H, W) array_like of float
+        Depths; read only where ``known``.
+    known : (H, W) array_like of bool
+        Known visible depths of the previous iteration (``v >= 1`` with a depth).
+    wanted : (H, W) array_like of bool
+        Pixels to interpolate (typically ``v = 1`` without a depth).
+    min_interpolation_neighbours : int
+        ``N_min >= 1``.
+    max_interpolation_radius_px : int
+        ``r_max >= 1``.
+    max_chunk_elements : int
+        Memory bound of one gathered block (pixels x window); not a thesis constant.
+
+    Returns
+    -------
+    depth_out : (H, W) ndarray of float32
+        ``depth`` with the interpolated values at the resolved wanted pixels
+        (failed wanted pixels keep their input value).
+    failed : (H, W) ndarray of bool
+        Wanted pixels with fewer than ``N_min`` known depths within ``r_max``;
+        the caller sets ``v = 0`` there (3.4.1).
+    """
+    depth, known = _check_depth_mask(depth, known, "depth", "known")
+    wanted = np.asarray(wanted)
+    if wanted.shape != depth.shape:
+        raise ValueError(f"wanted must have shape {depth.shape}, got {wanted.shape}")
+    wanted = wanted.astype(bool)
+    n_min = int(min_interpolation_neighbours)
+    r_max = int(max_interpolation_radius_px)
+    if n_min < 1:
+        raise ValueError(f"min_interpolation_neighbours must be >= 1, got {min_interpolation_neighbours}")
+    if r_max < 1:
+        raise ValueError(f"max_interpolation_radius_px must be >= 1, got {max_interpolation_radius_px}")
+    h, w = depth.shape
+    values = np.where(known, depth, np.nan).astype(np.float32)
+    if np.any(~np.isfinite(values[known])):
+        raise ValueError("depth must be finite where known")
+    padded = np.pad(values, r_max, mode="constant", constant_values=np.nan)
+    count_known = known.astype(np.int32)
+
+    out = depth.astype(np.float32, copy=True)
+    rows, cols = np.nonzero(wanted)
+    unresolved = np.ones(rows.shape, dtype=bool)
+    for r in range(1, r_max + 1):
+        if not unresolved.any():
+            break
+        # cheap pre-test: number of known pixels in the (2r+1)^2 window
+        win = 2 * r + 1
+        counts = ndimage.uniform_filter(
+            count_known.astype(np.float64), size=win, mode="constant", cval=0.0
+        ) * (win * win)
+        counts = np.rint(counts).astype(np.int64)
+        todo = np.nonzero(unresolved)[0]
+        todo = todo[counts[rows[todo], cols[todo]] >= n_min]
+        if todo.size == 0:
+            continue
+        dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
+        dy = dy.ravel()
+        dx = dx.ravel()
+        chunk = max(1, int(max_chunk_elements) // (win * win))
+        for start in range(0, todo.size, chunk):
+            sel = todo[start : start + chunk]
+            # gather the window of every selected pixel from the padded array
+            block = padded[(rows[sel] + r_max)[:, None] + dy, (cols[sel] + r_max)[:, None] + dx]
+            block.sort(axis=1)  # NaN (unknown) last
+            k = np.sum(~np.isnan(block), axis=1)
+            lo = (k - 1) // 2
+            hi = k // 2
+            med = 0.5 * (
+                np.take_along_axis(block, lo[:, None], axis=1)[:, 0]
+                + np.take_along_axis(block, hi[:, None], axis=1)[:, 0]
+            )  # eq. (3.9)
+            out[rows[sel], cols[sel]] = med
+            unresolved[sel] = False
+    failed = np.zeros((h, w), dtype=bool)
+    failed[rows[unresolved], cols[unresolved]] = True
+    return out, failed
+
+
+def local_depth_error(depth, visible, *, sigma_lambda=1.0):
+    """Local depth error on the visible 4-neighbourhood, eqs. (3.10) and (3.11).
+
+    ``delta_p = 1 / (2 sigma_lambda^2) sum_{q in N4(p), v_p, v_q >= 1} (lambda_p - lambda_q)^2``
+    (eq. (3.10)) and the normalised ``delta'_p = delta_p / lambda_p`` (eq. (3.11),
+    as printed: divided by the depth, not its square).
+
+    Parameters
+    ----------
+    depth : (H, W) array_like of float
+    visible : (H, W) array_like of bool
+        ``v >= 1``.
+    sigma_lambda : float
+        ``sigma_lambda > 0`` (3.4.3: fixed to 1).
+
+    Returns
+    -------
+    error : (H, W) ndarray of float32
+        ``delta``; 0 at invisible pixels.
+    normalised_error : (H, W) ndarray of float32
+        ``delta'``; 0 at invisible pixels and where ``lambda <= 0``.
+    """
+    depth, visible = _check_depth_mask(depth, visible, "depth", "visible")
+    if not sigma_lambda > 0:
+        raise ValueError(f"sigma_lambda must be > 0, got {sigma_lambda}")
+    lam = np.where(visible, depth, 0.0).astype(np.float64)
+    if not np.all(np.isfinite(lam)):
+        raise ValueError("depth must be finite where visible")
+    err = np.zeros(lam.shape)
+    # horizontal and vertical pairs, each counted at both ends
+    for axis in (0, 1):
+        a = [slice(None)] * 2
+        b = [slice(None)] * 2
+        a[axis] = slice(None, -1)
+        b[axis] = slice(1, None)
+        a, b = tuple(a), tuple(b)
+        both = visible[a] & visible[b]
+        sq = np.where(both, (lam[a] - lam[b]) ** 2, 0.0)
+        err[a] += sq
+        err[b] += sq
+    err /= 2.0 * sigma_lambda**2  # eq. (3.10)
+    norm = np.zeros_like(err)
+    np.divide(err, lam, out=norm, where=visible & (lam > 0))  # eq. (3.11)
+    return err.astype(np.float32), norm.astype(np.float32)
+
+
+def detect_discontinuities(normalised_error, visible, *, threshold=None, discontinuity_factor=20.0):
+    """Discontinuity map by thresholding and ``bwmorph``, eq. (3.12) and 3.4.3.
+
+    ``d_p = 1`` if ``delta'_p >= delta_0`` (eq. (3.12)) at visible pixels, with
+    ``delta_0 = K_D * median(delta' over visible pixels)`` when ``threshold`` is
+    None (the first iteration; the caller keeps the returned threshold for
+    later ones). A zero error is never a discontinuity (so a median of 0, e.g.
+    on exact fronto-parallel planes, does not flag every visible pixel).
+    Then 'clean', 'bridge', 'thin' (to convergence) and 'diag', in this order.
+
+    Parameters
+    ----------
+    normalised_error : (H, W) array_like of float
+        ``delta'`` of eq. (3.11).
+    visible : (H, W) array_like of bool
+        ``v >= 1``.
+    threshold : float, optional
+        ``delta_0``; computed when None.
+    discontinuity_factor : float
+        ``K_D > 0``.
+
+    Returns
+    -------
+    discontinuity : (H, W) ndarray of bool
+        ``D*``; the caller sets ``v = 0`` where it is True.
+    threshold : float
+        ``delta_0`` used.
+    """
+    err, visible = _check_depth_mask(normalised_error, visible, "normalised_error", "visible")
+    err = err.astype(np.float64)
+    if not np.all(np.isfinite(err[visible])):
+        raise ValueError("normalised_error must be finite where visible")
+    if threshold is None:
+        if not discontinuity_factor > 0:
+            raise ValueError(f"discontinuity_factor must be > 0, got {discontinuity_factor}")
+        threshold = float(discontinuity_factor * np.median(err[visible])) if visible.any() else 0.0
+    else:
+        threshold = float(threshold)
+        if not np.isfinite(threshold) or threshold < 0:
+            raise ValueError(f"threshold must be finite and >= 0, got {threshold}")
+    raw = visible & (err >= threshold) & (err > 0)  # eq. (3.12)
+    d = bwmorph_clean(raw)
+    d = bwmorph_bridge(d)
+    d = bwmorph_thin(d)
+    d = bwmorph_diag(d)
+    return d, threshold

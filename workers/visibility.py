@@ -1,0 +1,346 @@
+"""Visibility estimation of one main camera, thesis section 3.6.
+
+Penalty functions for the max-flow of eq. (2.71) -- the image colour error
+(3.6.1, eq. (3.23)), the local depth error with residual (3.6.2,
+eqs. (3.24)-(3.26)), the invisible colour histogram (3.6.3, eqs. (3.27),
+(3.28)) -- and the two max-flow passes with data hiding (3.6.4).
+
+Visibility labels: 0 hidden, 1 interpolated, 2 data-supported.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from workers.maxflow_grid import binary_maxflow
+
+__all__ = [
+    "gather_colours",
+    "image_colour_error",
+    "residual_sigma",
+    "depth_error_8",
+    "invisible_histogram",
+    "estimate_visibility",
+]
+
+
+def _image(image, name):
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"{name} must be a (H, W, 3) uint8 array, got {image.shape} {image.dtype}")
+    return image
+
+
+def _index(pixel_index, n_pixels, name):
+    idx = np.asarray(pixel_index)
+    if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
+        raise ValueError(f"{name} must be a 1-D integer array, got {idx.shape} {idx.dtype}")
+    if idx.size and (idx.min() < -1 or idx.max() >= n_pixels):
+        raise ValueError(f"{name} must be -1 or in [0, {n_pixels}), got [{idx.min()}, {idx.max()}]")
+    return idx.astype(np.int64, copy=False)
+
+
+def _map(a, shape, name, dtype=np.float64):
+    a = np.asarray(a)
+    if a.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {a.shape}")
+    return a.astype(dtype, copy=False)
+
+
+def gather_colours(image, pixel_index):
+    """Colours of an image at row-major pixel indices.
+
+    Parameters
+    ----------
+    image : (H, W, 3) ndarray of uint8
+    pixel_index : (N,) array_like of int
+        -1 for points not in the image.
+
+    Returns
+    -------
+    colours : (N, 3) ndarray of uint8
+        0 where ``pixel_index`` is -1.
+    """
+    image = _image(image, "image")
+    h, w, _ = image.shape
+    idx = _index(pixel_index, h * w, "pixel_index")
+    flat = image.reshape(-1, 3)
+    out = np.zeros((idx.size, 3), dtype=np.uint8)
+    ok = idx >= 0
+    out[ok] = flat[idx[ok]]
+    return out
+
+
+def image_colour_error(image_i, pixel_index_i, colours_j, *, sigma_image_sq=0.16):
+    """Image colour error penalty ``D_Ierr``, eq. (3.23).
+
+    ``d_p = 1 / (2 sigma_I^2 |chi_p|) sum_{(q, j) in chi_p} ||I_i(p) - I_j(q)||^2``:
+    the squared colour difference (colours in [0, 1], summed over the three
+    channels) between pixel ``p`` of camera i and the pixel of each
+    correspondence projecting to ``p`` in its other camera, averaged with a
+    collector and a counter per pixel, then clipped to [0, 1]. Pixels without
+    correspondences get 0.
+
+    Note: the thesis gives ``sigma_I^2 = 0.16`` "so that 1/(2 sigma_I^2) = 30";
+    these disagree (0.16 gives 3.125; 30 needs sigma_I^2 = 1/60). The option
+    value is used as given.
+
+    Parameters
+    ----------
+    image_i : (H, W, 3) ndarray of uint8
+        Image of camera i.
+    pixel_index_i : (N,) array_like of int
+        Row-major pixel of each correspondence in camera i; -1 to ignore (set
+        it to -1 also where the other projection is outside its image or not
+        visible there). Correspondences of several pairs may be concatenated.
+    colours_j : (N, 3) array_like
+        Colour of each correspondence in its other camera: uint8 (scaled by
+        1/255) or float already in [0, 1] (e.g. from :func:`gather_colours`).
+    sigma_image_sq : float
+        ``sigma_I^2 > 0``.
+
+    Returns
+    -------
+    penalty : (H, W) ndarray of float32 in [0, 1]
+    """
+    image_i = _image(image_i, "image_i")
+    h, w, _ = image_i.shape
+    idx = _index(pixel_index_i, h * w, "pixel_index_i")
+    colours_j = np.asarray(colours_j)
+    if colours_j.shape != (idx.size, 3):
+        raise ValueError(f"colours_j must have shape ({idx.size}, 3), got {colours_j.shape}")
+    if colours_j.dtype == np.uint8:
+        cj = colours_j.astype(np.float64) / 255.0
+    else:
+        cj = colours_j.astype(np.float64)
+        if cj.size and (not np.all(np.isfinite(cj)) or cj.min() < 0 or cj.max() > 1):
+            raise ValueError("colours_j of float dtype must lie in [0, 1]")
+    if not sigma_image_sq > 0:
+        raise ValueError(f"sigma_image_sq must be > 0, got {sigma_image_sq}")
+    ok = idx >= 0
+    p = idx[ok]
+    ci = image_i.reshape(-1, 3)[p].astype(np.float64) / 255.0
+    sq = np.sum((ci - cj[ok]) ** 2, axis=1)
+    collector = np.bincount(p, weights=sq, minlength=h * w)
+    counter = np.bincount(p, minlength=h * w)
+    mean = np.zeros(h * w)
+    np.divide(collector, counter, out=mean, where=counter > 0)
+    penalty = mean / (2.0 * sigma_image_sq)  # eq. (3.23)
+    return np.clip(penalty, 0.0, 1.0).reshape(h, w).astype(np.float32)
+
+
+def residual_sigma(residual, relative_residual, *, sigma_lambda0_sq=1.0, min_residual=1e-12):
+    """Per-pixel depth variance ``Sigma_lambda`` from the solver residual, eqs. (3.25)-(3.26).
+
+    ``Lambda_res = |A Lambda - B| / Lambda_rel`` (eq. (3.25); the absolute value,
+    since a variance must be positive) with ``Lambda_rel = ||A Lambda - B|| / ||B||``,
+    and ``Sigma_lambda = sigma_lambda0^2 / Lambda_res`` (eq. (3.26)). The
+    division is guarded by the floor ``min_residual`` on ``Lambda_res`` (an
+    exactly fitted pixel gets a very large variance, hence almost no depth error).
+
+    Parameters
+    ----------
+    residual : array_like of float
+        Residual ``A Lambda - B`` mapped to the pixels (any shape, e.g. (H, W)).
+    relative_residual : float
+        ``Lambda_rel > 0``.
+    sigma_lambda0_sq : float
+        ``sigma_lambda0^2 > 0``.
+    min_residual : float
+        Floor of ``Lambda_res`` (> 0); an implementation guard, not a thesis constant.
+
+    Returns
+    -------
+    sigma_sq : ndarray of float32, same shape as ``residual``
+        ``(sigma^i_lambda,p)^2`` for :func:`depth_error_8`.
+    """
+    residual = np.asarray(residual, dtype=np.float64)
+    if not np.all(np.isfinite(residual)):
+        raise ValueError("residual must be finite")
+    relative_residual = float(relative_residual)
+    if not relative_residual > 0 or not np.isfinite(relative_residual):
+        raise ValueError(f"relative_residual must be finite and > 0, got {relative_residual}")
+    if not sigma_lambda0_sq > 0:
+        raise ValueError(f"sigma_lambda0_sq must be > 0, got {sigma_lambda0_sq}")
+    if not min_residual > 0:
+        raise ValueError(f"min_residual must be > 0, got {min_residual}")
+    res = np.abs(residual) / relative_residual  # eq. (3.25)
+    sigma_sq = sigma_lambda0_sq / np.maximum(res, min_residual)  # eq. (3.26)
+    return np.minimum(sigma_sq, np.finfo(np.float32).max).astype(np.float32)
+
+
+_NEIGHBOURS_8 = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+
+
+def depth_error_8(depth, visible, residual_sigma_sq):
+    """Local depth error with residual ``D_Lambda_err``, eq. (3.24).
+
+    ``d_p = 1 / (2 (sigma_lambda,p)^2 |N(p|V)|) sum_{q in N8(p|V)} (lambda_p - lambda_q)^2``
+    over the visible 8-neighbours (Figure 3.11) of a visible pixel ``p``. Not
+    clipped here (the caller's sum in :func:`estimate_visibility` is).
+
+    Parameters
+    ----------
+    depth : (H, W) array_like of float
+    visible : (H, W) array_like of bool
+        ``v >= 1``.
+    residual_sigma_sq : float or (H, W) array_like of float
+        ``(sigma^i_lambda,p)^2 > 0``, e.g. from :func:`residual_sigma`.
+
+    Returns
+    -------
+    error : (H, W) ndarray of float32
+        0 at invisible pixels and at pixels without visible neighbours.
+    """
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be a (H, W) array, got shape {depth.shape}")
+    shape = depth.shape
+    visible = _map(visible, shape, "visible", bool)
+    sig = np.broadcast_to(np.asarray(residual_sigma_sq, dtype=np.float64), shape) \
+        if np.ndim(residual_sigma_sq) == 0 else _map(residual_sigma_sq, shape, "residual_sigma_sq")
+    if not np.all(sig[visible] > 0):
+        raise ValueError("residual_sigma_sq must be > 0 where visible")
+    lam = np.where(visible, depth, 0.0).astype(np.float64)
+    if not np.all(np.isfinite(lam)):
+        raise ValueError("depth must be finite where visible")
+    h, w = shape
+    pl = np.pad(lam, 1)
+    pv = np.pad(visible, 1)
+    total = np.zeros(shape)
+    count = np.zeros(shape)
+    for dy, dx in _NEIGHBOURS_8:
+        nb = pl[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+        nv = pv[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w] & visible
+        total += np.where(nv, (lam - nb) ** 2, 0.0)
+        count += nv
+    out = np.zeros(shape)
+    np.divide(total, 2.0 * sig * count, out=out, where=count > 0)  # eq. (3.24)
+    return out.astype(np.float32)
+
+
+def invisible_histogram(image, visible, *, histogram_bin_width=4, histogram_threshold=0.02):
+    """Invisible colour histogram match ``D*_Ihist``, eqs. (3.27)-(3.28).
+
+    A 3-D RGB histogram with bins of width ``w_bin`` is fed with the colours
+    of the invisible pixels (``v = 0``). The counts are divided by the number
+    of invisible pixels, so ``h_inv`` is a share in [0, 1] and the threshold
+    ``h0 = 0.02`` means "at least 2 % of the invisible pixels have this
+    colour". The response of every pixel is the share of its bin
+    (eq. (3.27)), median filtered 3 x 3 (``mode='reflect'``) and set to 0
+    below ``h0`` (eq. (3.28)).
+
+    Parameters
+    ----------
+    image : (H, W, 3) ndarray of uint8
+    visible : (H, W) array_like of bool
+        ``v >= 1``; the invisible pixels are its complement.
+    histogram_bin_width : int
+        ``w_bin``, a power of two dividing 256.
+    histogram_threshold : float
+        ``h0`` in [0, 1).
+
+    Returns
+    -------
+    penalty : (H, W) ndarray of float32 in [0, 1]
+        0 everywhere when no pixel is invisible.
+    """
+    image = _image(image, "image")
+    h, w, _ = image.shape
+    visible = _map(visible, (h, w), "visible", bool)
+    wbin = int(histogram_bin_width)
+    if wbin not in (1, 2, 4, 8, 16, 32) or wbin != histogram_bin_width:
+        raise ValueError(f"histogram_bin_width must be 1, 2, 4, ..., 32, got {histogram_bin_width}")
+    if not 0.0 <= histogram_threshold < 1.0:
+        raise ValueError(f"histogram_threshold must be in [0, 1), got {histogram_threshold}")
+    invisible = ~visible
+    n_inv = int(invisible.sum())
+    if n_inv == 0:
+        return np.zeros((h, w), dtype=np.float32)
+    nb = 256 // wbin
+    q = (image // wbin).astype(np.int64)
+    bins = (q[:, :, 0] * nb + q[:, :, 1]) * nb + q[:, :, 2]
+    hist = np.bincount(bins[invisible], minlength=nb**3) / n_inv  # share of invisible pixels
+    d = hist[bins]  # eq. (3.27)
+    d = ndimage.median_filter(d, size=3, mode="reflect")
+    d = np.where(d >= histogram_threshold, d, 0.0)  # eq. (3.28)
+    return d.astype(np.float32)
+
+
+def estimate_visibility(
+    data_vis,
+    colour_error,
+    histogram_match,
+    depth_error,
+    data_penalty,
+    *,
+    maxflow_smoothness=0.15,
+    discontinuity=None,
+):
+    """The two max-flow passes of 3.6.4.
+
+    1. ``C_I = maxflow(D*_Ihist + D_Ierr + D_data, nu)``.
+    2. ``v = C_I``, read for three labels: ``v = 2`` where ``C_I = 1`` and data
+       exist, ``v = 1`` where ``C_I = 1`` without data, ``v = 0`` where
+       ``C_I = 0`` (data can be hidden, never created, 2.3.2).
+    3. ``C_Lambda = maxflow(D_Lambda_err + D_data, nu)``.
+    4. ``v = 1`` where ``C_Lambda = 0`` and ``v = 2`` (data hidden, depth
+       interpolated by the model).
+
+    The previous labels do not enter: step 2 replaces them. The summed
+    penalties are clipped to [0, 1] (the domain of ``D'`` in eq. (2.72)).
+
+    Parameters
+    ----------
+    data_vis : (H, W) array_like
+        Current data support: bool, or uint8 with values 0/2 (eq. (3.4)).
+    colour_error : (H, W) array_like of float
+        ``D_Ierr`` (:func:`image_colour_error`).
+    histogram_match : (H, W) array_like of float
+        ``D*_Ihist`` (:func:`invisible_histogram`).
+    depth_error : (H, W) array_like of float
+        ``D_Lambda_err`` (:func:`depth_error_8`).
+    data_penalty : (H, W) array_like of float
+        ``D_data`` of eq. (3.5) for ``data_vis``
+        (:func:`workers.initialise.data_penalty`).
+    maxflow_smoothness : float
+        ``nu``.
+    discontinuity : (H, W) array_like of bool, optional
+        If given, ``v = 0`` is kept there afterwards (3.4.3: ``v = 0`` for
+        ``d = 1``), so the discontinuity lines survive the passes.
+
+    Returns
+    -------
+    visibility : (H, W) ndarray of uint8 in {0, 1, 2}
+    """
+    a = np.asarray(data_vis)
+    if a.ndim != 2:
+        raise ValueError(f"data_vis must be a (H, W) array, got shape {a.shape}")
+    if a.dtype == bool:
+        data = a
+    elif np.issubdtype(a.dtype, np.integer) and np.all((a == 0) | (a == 2)):
+        data = a == 2
+    else:
+        raise ValueError("data_vis must be bool or integer with values 0/2")
+    shape = data.shape
+    maps = {}
+    for name, m in (
+        ("colour_error", colour_error),
+        ("histogram_match", histogram_match),
+        ("depth_error", depth_error),
+        ("data_penalty", data_penalty),
+    ):
+        m = _map(m, shape, name)
+        if not np.all(np.isfinite(m)) or m.min() < 0:
+            raise ValueError(f"{name} must be finite and >= 0")
+        maps[name] = m
+    image_pen = np.clip(maps["histogram_match"] + maps["colour_error"] + maps["data_penalty"], 0, 1)
+    c_image = binary_maxflow(image_pen, maxflow_smoothness)  # step 1
+    v = np.where(c_image, np.where(data, 2, 1), 0).astype(np.uint8)  # step 2
+    depth_pen = np.clip(maps["depth_error"] + maps["data_penalty"], 0, 1)
+    c_depth = binary_maxflow(depth_pen, maxflow_smoothness)  # step 3
+    v[~c_depth & (v == 2)] = 1  # step 4
+    if discontinuity is not None:
+        v[_map(discontinuity, shape, "discontinuity", bool)] = 0
+    return v
