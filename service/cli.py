@@ -87,6 +87,7 @@ def cmd_match(args) -> int:
         args.scene,
         pairs=args.pairs,
         max_pairs_per_camera=args.max_pairs_per_camera,
+        dark_threshold=args.dark_threshold,
     )
     print(report)
     return 0
@@ -138,6 +139,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scene", type=Path, help="scene folder")
     p.add_argument("--pairs", default="auto", help="'auto' or a file of 'camA camB' lines")
     p.add_argument("--max-pairs-per-camera", type=int, default=2, help="pairs chosen per camera with --pairs auto (default 2)")
+    p.add_argument(
+        "--dark-threshold",
+        type=float,
+        default=0.22,
+        help="ignore pixels whose brightest channel is below this share of white (near-black backgrounds); 0 = off",
+    )
     p.set_defaults(func=cmd_match)
 
     p = sub.add_parser("synth", help="render a synthetic scene with exact ground truth")
