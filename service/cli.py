@@ -96,7 +96,16 @@ def cmd_match(args) -> int:
 def cmd_synth(args) -> int:
     from service.synth import make_synthetic
 
-    scene = make_synthetic(args.name, args.out, seed=args.seed, perturb_centres=args.perturb_centres)
+    scene = make_synthetic(
+        args.name,
+        args.out,
+        seed=args.seed,
+        perturb_centres=args.perturb_centres,
+        width=args.width,
+        height=args.height,
+        num_cameras=args.num_cameras,
+        overwrite=args.overwrite,
+    )
     print(f"wrote scene {scene.root}: {len(scene.cameras)} cameras, {len(scene.pairs)} pairs")
     return 0
 
@@ -158,6 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FRACTION",
         help="move the written camera centres by this fraction of the mean depth, after matching",
     )
+    p.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
+    p.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")
+    p.add_argument("--num-cameras", type=int, default=6, help="cameras on the arc (default 6)")
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     p.set_defaults(func=cmd_synth)
     return parser
 

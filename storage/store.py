@@ -245,6 +245,13 @@ class Store:
         """Names ``<a>-<b>`` of the stored pairs, in scene order."""
         return tuple(self._info.get("pairs", ()))
 
+    def pair_cameras(self, name: str) -> tuple[str, str]:
+        """The two camera ids ``(a, b)`` of a stored pair, without reading its arrays."""
+        if name not in self.pair_names():
+            raise KeyError(f"no pair {name!r} in store {self.path} (has {list(self.pair_names())})")
+        a, b = self._root[f"pairs/{name}"].attrs["cameras"]
+        return a, b
+
     def read_pair(self, name: str) -> tuple[tuple[str, str], np.ndarray, np.ndarray, np.ndarray]:
         """``((a, b), xi, xj, X)``: matches (N, 2) float32 in cameras a and b, points (N, 3) float64."""
         if name not in self.pair_names():

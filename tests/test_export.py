@@ -8,7 +8,7 @@ import numpy as np
 import plyfile
 import pytest
 
-from storage.export import MeshPart, write_ply, write_vrml
+from storage.mesh import MeshPart, write_ply, write_vrml
 from workers import mesh
 
 

@@ -1,4 +1,4 @@
-"""Mesh output files, thesis 3.8.5: binary PLY and VRML 2.0.
+"""Mesh files, thesis 3.8.5: binary PLY and VRML 2.0 writers, and a PLY reader.
 
 The input of both writers is a sequence of :class:`MeshPart`, one per main
 camera (the output of ``workers.mesh.camera_mesh`` plus the camera's id and
@@ -22,11 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import InputError
 from .images import atomic_write_bytes
 
-__all__ = ["MeshPart", "write_ply", "write_vrml"]
+__all__ = ["MeshPart", "MeshFileError", "write_ply", "write_vrml", "read_ply"]
 
 _CHUNK = 65536  # rows formatted per string operation in the VRML writer
+
+
+class MeshFileError(InputError):
+    """A PLY file that cannot be read; the message names the file."""
 
 
 @dataclass(frozen=True)
@@ -196,3 +201,61 @@ def write_vrml(path, meshes) -> None:
         text.append(_format_rows(p.faces, "      %d, %d, %d, -1,\n"))
         text.append("    ]\n  }\n}\n")
     atomic_write_bytes(Path(path), "".join(text).encode("utf-8"))
+
+
+_PLY_TYPES = {"char": "i1", "uchar": "u1", "int8": "i1", "uint8": "u1", "short": "<i2", "ushort": "<u2",
+              "int16": "<i2", "uint16": "<u2", "int": "<i4", "uint": "<u4", "int32": "<i4", "uint32": "<u4",
+              "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8"}
+
+
+def read_ply(path):
+    """Read a binary little-endian triangle PLY (as written by :func:`write_ply`).
+
+    Returns
+    -------
+    vertices : (V, 3) float64
+    faces : (F, 3) int64
+    colors : (V, 3) uint8 or None
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise MeshFileError(f"{path}: file is missing")
+    data = path.read_bytes()
+    end = data.find(b"end_header\n")
+    if not data.startswith(b"ply\n") or end < 0:
+        raise MeshFileError(f"{path}: not a PLY file")
+    lines = data[:end].decode("ascii", "replace").splitlines()
+    if "format binary_little_endian 1.0" not in lines:
+        raise MeshFileError(f"{path}: only binary_little_endian PLY is supported")
+    elements, current = [], None
+    for line in lines:
+        parts = line.split()
+        if parts[:1] == ["element"]:
+            current = (parts[1], int(parts[2]), [])
+            elements.append(current)
+        elif parts[:1] == ["property"] and current is not None:
+            current[2].append(parts[1:])
+    offset = end + len(b"end_header\n")
+    out = {}
+    for name, count, props in elements:
+        if props and props[0][0] == "list":
+            if len(props) != 1 or props[0][1] not in ("uchar", "uint8"):
+                raise MeshFileError(f"{path}: element {name}: unsupported list layout")
+            dt = np.dtype([("n", "u1"), ("i", _PLY_TYPES[props[0][2]], (3,))])
+            arr = np.frombuffer(data, dtype=dt, count=count, offset=offset)
+            if count and np.any(arr["n"] != 3):
+                raise MeshFileError(f"{path}: element {name}: only triangles are supported")
+        else:
+            dt = np.dtype([(p[1], _PLY_TYPES[p[0]]) for p in props])
+            arr = np.frombuffer(data, dtype=dt, count=count, offset=offset)
+        offset += dt.itemsize * count
+        out[name] = arr
+    if "vertex" not in out or "face" not in out:
+        raise MeshFileError(f"{path}: needs vertex and face elements")
+    v = out["vertex"]
+    V = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
+    F = out["face"]["i"].astype(np.int64)
+    C = None
+    if v.dtype.names and "red" in v.dtype.names:
+        C = np.stack([v["red"], v["green"], v["blue"]], axis=1).astype(np.uint8)
+    return V, F, C

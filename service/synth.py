@@ -1,0 +1,230 @@
+"""Synthetic scenes with exact ground truth, for testing the fusion.
+
+``make_synthetic(name, out)`` builds one of :data:`SCENES` from analytic
+primitives (:mod:`workers.render`), renders textured views from cameras on an
+arc, writes the scene with ground truth (:mod:`storage.synth`), runs the
+project's matcher (:func:`service.match.match_scene`) on it and finally, if
+asked, perturbs the written camera centres (the true ones stay in
+``gt/cameras_true.json``). See ``docs/synthetic.md``.
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from storage.errors import InputError
+from storage.scene import Camera, Scene, load_scene, write_scene
+from storage.synth import staged_directory, write_synthetic_scene
+from workers import render as rd
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SCENES", "SyntheticSpec", "SynthError", "scene_spec", "make_synthetic"]
+
+SCENES = ("castle", "relief", "vase")
+MESH_TOLERANCE = 1e-4  # chord deviation of gt/mesh.ply, as a fraction of the camera distance
+MATCH_DARK_THRESHOLD = 0.06  # the matcher ignores pixels darker than this: the black background (plus
+# noise, < 0.04) but no textured surface (every surface is brighter than 0.08 in some channel)
+
+
+class SynthError(InputError):
+    """Bad arguments to ``depfusion synth``; the message names the argument and its value."""
+
+
+@dataclass(frozen=True)
+class SyntheticSpec:
+    """An analytic scene and the arc of cameras that looks at it."""
+
+    name: str
+    primitives: tuple
+    materials: tuple
+    target: tuple[float, float, float]
+    distance: float
+    elevation_deg: float
+    baseline_angle_deg: float = 10.0
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)  # black: "nothing", masked by the matcher
+    light: tuple[float, float, float] = (0.45, -0.35, 0.82)
+    ambient: float = 0.4
+
+
+def _castle(seed: int) -> SyntheticSpec:
+    M = (
+        rd.Material((0.45, 0.55, 0.3), scale=0.025, contrast=0.65),  # 0 ground
+        rd.Material((0.8, 0.74, 0.6), scale=0.018, contrast=0.65),  # 1 stone
+        rd.Material((0.75, 0.3, 0.22), scale=0.015, contrast=0.65),  # 2 roof tiles
+        rd.Material((0.6, 0.6, 0.65), scale=0.018, contrast=0.65),  # 3 grey stone
+    )
+    P = [
+        rd.box((-3.0, -3.0, -0.1), (3.0, 3.0, 0.0), material=0),
+        # keep with a ridged roof
+        rd.box((-0.6, -0.4, 0.0), (0.6, 0.5, 0.9), material=1),
+        rd.gable_roof((-0.65, -0.45, 0.9), (0.65, 0.55), 0.4, axis=0, material=2),
+        # towers with pyramid roofs
+        rd.box((-1.35, 0.15, 0.0), (-0.85, 0.65, 1.4), material=3),
+        rd.pyramid_roof((-1.4, 0.1, 1.4), (-0.8, 0.7), 0.5, material=2),
+        rd.box((0.85, -0.95, 0.0), (1.25, -0.55, 1.1), material=3),
+        rd.pyramid_roof((0.8, -1.0, 1.1), (1.3, -0.5), 0.45, material=2),
+        # front wall and gate tower: occluders in front of the keep
+        rd.box((-1.1, -1.25, 0.0), (0.8, -1.1, 0.45), material=1),
+        rd.box((-0.25, -1.35, 0.0), (0.2, -1.0, 0.7), material=3),
+        rd.pyramid_roof((-0.3, -1.4, 0.7), (0.25, -0.95), 0.3, material=2),
+        # a house with a roof ridge along y
+        rd.box((0.9, 0.3, 0.0), (1.6, 0.95, 0.5), material=1),
+        rd.gable_roof((0.85, 0.25, 0.5), (1.65, 1.0), 0.35, axis=1, material=2),
+    ]
+    return SyntheticSpec("castle", tuple(P), M, (0.0, -0.1, 0.5), 6.0, 30.0, 10.0)
+
+
+def _relief(seed: int) -> SyntheticSpec:
+    rng = np.random.default_rng([seed, 101])
+    n = 10
+    bumps = np.column_stack([
+        rng.uniform(-2.0, 2.0, n), rng.uniform(-2.0, 2.0, n), rng.uniform(0.28, 0.6, n),
+        rng.choice([-1.0, 1.0], n, p=[0.3, 0.7]) * rng.uniform(0.08, 0.3, n),
+    ])
+    ang = rng.uniform(0, np.pi, 2)
+    k = rng.uniform(2.5, 5.0, 2)
+    waves = np.column_stack([k * np.cos(ang), k * np.sin(ang), rng.uniform(0, 2 * np.pi, 2), rng.uniform(0.02, 0.04, 2)])
+    hf = rd.HeightField((-2.4, 2.4), (-2.4, 2.4), -0.6, 0.0, bumps, waves, material=0)
+    M = (rd.Material((0.72, 0.62, 0.48), scale=0.016, contrast=0.65),)
+    return SyntheticSpec("relief", (hf,), M, (0.0, 0.0, 0.0), 4.5, 55.0, 10.0)
+
+
+def _vase(seed: int) -> SyntheticSpec:
+    M = (
+        rd.Material((0.5, 0.5, 0.45), scale=0.025, contrast=0.65),  # 0 table
+        rd.Material((0.3, 0.45, 0.75), scale=0.012, contrast=0.65),  # 1 glaze
+        rd.Material((0.85, 0.5, 0.2), scale=0.012, contrast=0.65),  # 2 ball
+    )
+    body = rd.Revolution((0.0, 0.0), 0.0, 1.4, 0.18, [(0.45, 0.25, 0.30), (1.1, 0.1, -0.06), (1.4, 0.08, 0.08)], material=1)
+    a = np.radians(-40.0)  # handle on the side towards the cameras
+    radial = np.array([np.cos(a), np.sin(a), 0.0])
+    handle = rd.Torus(tuple(0.36 * radial + [0, 0, 0.85]), (-np.sin(a), np.cos(a), 0.0), 0.26, 0.045, material=1)
+    ball = rd.Sphere((-0.7, -0.65, 0.22), 0.22, material=2)
+    table = rd.box((-2.5, -2.5, -0.1), (2.5, 2.5, 0.0), material=0)
+    return SyntheticSpec("vase", (table, body, handle, ball), M, (0.0, 0.0, 0.6), 4.0, 25.0, 10.0)
+
+
+_BUILDERS = {"castle": _castle, "relief": _relief, "vase": _vase}
+
+
+def scene_spec(name: str, *, seed: int = 0) -> SyntheticSpec:
+    """The analytic scene ``name`` (one of :data:`SCENES`)."""
+    if name not in _BUILDERS:
+        raise SynthError(f"synth: name = {name!r}: unknown scene, choose one of {', '.join(SCENES)}")
+    return _BUILDERS[name](int(seed))
+
+
+def _check_args(name, seed, perturb_centres, width, height, num_cameras, samples, threads):
+    if name not in _BUILDERS:
+        raise SynthError(f"synth: name = {name!r}: unknown scene, choose one of {', '.join(SCENES)}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise SynthError(f"synth: seed = {seed!r}: must be a non-negative integer")
+    if not (isinstance(perturb_centres, (int, float)) and 0.0 <= perturb_centres < 1.0):
+        raise SynthError(f"synth: perturb_centres = {perturb_centres!r}: must be a fraction in [0, 1)")
+    for key, value, low in (("width", width, 16), ("height", height, 16), ("num_cameras", num_cameras, 2),
+                            ("samples", samples, 1), ("threads", threads, 1)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise SynthError(f"synth: {key} = {value!r}: must be an integer >= {low}")
+
+
+def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=480, num_cameras=6,
+                   match=True, overwrite=False, samples=2, threads=2) -> Scene:
+    """Render the synthetic scene ``name`` with exact ground truth into the folder ``out``.
+
+    Steps: build the analytic scene; render every camera (2x2 supersampled,
+    textured, Lambertian, noise sigma 2/255) and its exact depth at pixel
+    centres; triangulate the surfaces (chord deviation below
+    ``MESH_TOLERANCE * distance``); write scene and ground truth; run
+    :func:`service.match.match_scene` (unless ``match=False``); then move each
+    written camera centre by a seeded random vector of length
+    ``perturb_centres * mean depth``. Everything is built in a temporary folder
+    and renamed to ``out`` when complete.
+
+    Parameters
+    ----------
+    name : {"castle", "relief", "vase"}
+    out : path of the scene folder to create (must be absent or empty unless ``overwrite``).
+    seed : int, selects texture, image noise, relief geometry and the perturbation.
+    perturb_centres : float in [0, 1), fraction of the mean depth.
+    width, height : image size in pixels.
+    num_cameras : int, cameras on the arc.
+    match : bool, run the matcher (``False`` only for tests of the renderer).
+    overwrite : bool, replace a non-empty ``out``.
+    samples : int, supersampling per pixel side.
+    threads : int, threads rendering cameras in parallel.
+
+    Returns
+    -------
+    Scene, as loaded back from ``out``.
+    """
+    _check_args(name, seed, perturb_centres, width, height, num_cameras, samples, threads)
+    out = Path(out)
+    spec = scene_spec(name, seed=seed)
+    rig = rd.arc_cameras(spec.target, spec.distance, spec.elevation_deg, num_cameras, width=width, height=height,
+                         baseline_angle_deg=spec.baseline_angle_deg)
+    ids = [f"cam{i:02d}" for i in range(num_cameras)]
+    t0 = time.perf_counter()
+
+    def one(i):
+        K, R, C = rig[i]
+        img = rd.render(spec.primitives, spec.materials, K, R, C, width, height, samples=samples, seed=seed,
+                        noise_seed=[seed, 3, i], background=spec.background, light=spec.light, ambient=spec.ambient)
+        depth = rd.depth_map(spec.primitives, K, R, C, width, height)
+        return img, depth
+
+    with ThreadPoolExecutor(int(threads)) as pool:
+        results = list(pool.map(one, range(num_cameras)))
+    images = {cid: r[0] for cid, r in zip(ids, results)}
+    depths = {cid: r[1].astype(np.float32) for cid, r in zip(ids, results)}
+    t_render = time.perf_counter() - t0
+    tolerance = MESH_TOLERANCE * spec.distance
+    mesh = rd.scene_mesh(spec.primitives, spec.materials, tolerance=tolerance, seed=seed)
+    t_mesh = time.perf_counter() - t0 - t_render
+    log.info("synth %s: rendered %d cameras in %.2f s, mesh %d faces in %.2f s", name, num_cameras, t_render,
+             len(mesh[1]), t_mesh)
+    valid = np.concatenate([d[d > 0] for d in depths.values()])
+    if valid.size == 0:
+        raise RuntimeError(f"synthetic scene {name!r}: no camera sees any surface")
+    mean_depth = float(valid.astype(np.float64).mean())
+    box = np.array([p.bounds() for p in spec.primitives])
+    bounds = np.stack([box[:, 0].min(axis=0), box[:, 1].max(axis=0)])
+    cameras = tuple(Camera(cid, f"images/{cid}.png", width, height, K, R, C) for cid, (K, R, C) in zip(ids, rig))
+    info = {
+        "name": name, "seed": int(seed), "width": int(width), "height": int(height), "num_cameras": int(num_cameras),
+        "supersampling": int(samples), "noise_sigma": 2.0 / 255.0, "mesh_tolerance": tolerance,
+        "mean_depth": mean_depth, "perturb_centres": float(perturb_centres),
+        "perturb_length": float(perturb_centres) * mean_depth,
+    }
+    with staged_directory(out, overwrite=overwrite) as tmp:
+        scene = Scene(tmp, cameras, (), None, bounds, {"comment": f"synthetic scene {name!r}, seed {seed}"})
+        write_synthetic_scene(tmp, scene, images, depths, mesh, {c.id: c.C for c in cameras}, info)
+        if match:
+            try:
+                from service.match import match_scene
+            except ImportError as exc:
+                raise RuntimeError("service.match.match_scene is not available; "
+                                   "make_synthetic(..., match=False) skips matching") from exc
+            t1 = time.perf_counter()
+            kwargs = {}
+            if "dark_threshold" in inspect.signature(match_scene).parameters:
+                kwargs["dark_threshold"] = MATCH_DARK_THRESHOLD
+            report = match_scene(tmp, **kwargs)
+            log.info("synth %s: matched in %.2f s: %s", name, time.perf_counter() - t1, report)
+        if perturb_centres > 0:
+            written = load_scene(tmp, check_files=False)
+            rng = np.random.default_rng([int(seed), 2])
+            moved = []
+            for cam in written.cameras:
+                v = rng.normal(size=3)
+                v *= perturb_centres * mean_depth / np.linalg.norm(v)
+                moved.append(Camera(cam.id, cam.image, cam.width, cam.height, cam.K, cam.R, cam.C + v))
+            write_scene(Scene(tmp, tuple(moved), written.pairs, written.main_cameras, written.bounds, written.extra), tmp)
+    return load_scene(out)
