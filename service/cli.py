@@ -48,11 +48,11 @@ def _fraction(text: str) -> float:
 
 
 def cmd_validate(args) -> int:
-    from service.validate import summarize
-    from storage.scene import load_scene
+    from service.validate import summarize, summarize_store
+    from storage.store import open_input
 
-    scene = load_scene(args.scene)
-    print(summarize(scene))
+    kind, obj = open_input(args.scene)
+    print(summarize(obj) if kind == "scene" else summarize_store(obj))
     return 0
 
 
@@ -118,8 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("validate", help="check a scene and print a one-screen summary")
-    p.add_argument("scene", type=Path, help="scene folder (with scene.json)")
+    p = sub.add_parser("validate", help="check a scene (or a store) and print a one-screen summary")
+    p.add_argument("scene", type=Path, help="scene folder (with scene.json) or a depfusion zarr store")
     p.set_defaults(func=cmd_validate)
 
     p = sub.add_parser("ingest", help="write a scene into a zarr v3 store")

@@ -14,7 +14,7 @@ import numpy as np
 from storage.scene import Camera, Pair, Scene, read_matches, read_pair_disparity
 from workers import geometry
 
-__all__ = ["PairStatistics", "pair_statistics", "summarize", "format_summary"]
+__all__ = ["PairStatistics", "pair_statistics", "summarize", "summarize_store", "format_summary"]
 
 
 @dataclass(frozen=True)
@@ -88,6 +88,17 @@ def summarize(scene: Scene) -> str:
     for pair, xi, xj in _scene_pair_matches(scene):
         stats.append(pair_statistics(pair.name, scene.camera(pair.cameras[0]), scene.camera(pair.cameras[1]), xi, xj))
     return format_summary(f"scene {scene.root}: valid ({scene.to_json()['format']})", scene.cameras, stats, scene.main_cameras)
+
+
+def summarize_store(store) -> str:
+    """The same summary for an ingested store (opening it checks its layout version)."""
+    cams = {c.id: c for c in store.cameras()}
+    stats = []
+    for name in store.pair_names():
+        (a, b), xi, xj, _ = store.read_pair(name)
+        stats.append(pair_statistics(name, cams[a], cams[b], xi, xj))
+    title = f"store {store.path}: valid (layout {store.info.get('layout')})"
+    return format_summary(title, tuple(cams.values()), stats, store.main_cameras)
 
 
 def _id_range(ids: list[str]) -> str:
