@@ -165,4 +165,4 @@ def test_cli_validate_exit_codes(tiny_scene, capsys):
 
 def test_missing_scene_json(tmp_path, capsys):
     assert main(["validate", str(tmp_path)]) == 2
-    assert "scene.json is missing" in capsys.readouterr().err
+    assert "has neither scene.json nor zarr.json" in capsys.readouterr().err
