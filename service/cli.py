@@ -110,6 +110,66 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def _camera_list(text: str) -> list[str]:
+    ids = [t for t in text.split(",") if t]
+    if not ids:
+        raise argparse.ArgumentTypeError(f"{text!r} names no camera; use a,b,c")
+    return ids
+
+
+def cmd_run(args) -> int:
+    from service.fusion import run_fusion
+    from storage.config import ConfigError, read_config
+    from storage.store import copy_store, ingest, open_input
+    from workers.options import FusionOptions
+
+    values = read_config(args.config) if args.config else {}
+    if args.iterations is not None:
+        values["num_iterations"] = args.iterations
+    if args.order is not None:
+        values["surface_order"] = args.order
+    try:
+        options = FusionOptions.from_dict(values, source=str(args.config or "command line"))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    kind, obj = open_input(args.input)
+    if kind == "scene":
+        store = ingest(args.input, args.out, overwrite=args.overwrite)
+    elif Path(args.input).resolve() != Path(args.out).resolve():
+        store = copy_store(args.input, args.out, overwrite=args.overwrite)
+    else:
+        store = Path(args.out)
+
+    def progress(entry):
+        labels = entry["labels"]
+        line = f"iteration {entry['iteration']:>2}: hidden {labels[0]:,} interpolated {labels[1]:,} data {labels[2]:,}"
+        if entry["iteration"] > 0:
+            s = entry["solver"]
+            shift = max(entry["centre_shift"].values(), default=0.0)
+            line += (
+                f" | repaired {entry['repaired']:,} split {entry['split']:,} | solve {s['method']} "
+                f"{s['iterations']} it, residual {s['relative_residual']:.1e} | max centre shift {shift:.3g}"
+                f" | {entry['seconds']['wall']:.1f} s"
+            )
+        print(line, flush=True)
+
+    result = run_fusion(store, options, main_cameras=args.main_cameras, scheduler=args.scheduler, progress=progress)
+    state = "converged" if result.converged else "stopped"
+    print(f"fused {store}: main cameras {', '.join(result.main)}; {state} after {result.iterations} iterations, {result.seconds:.1f} s")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from service.export import export_mesh
+
+    out = args.output or Path(args.store).with_suffix(f".{args.format}")
+    summary = export_mesh(
+        args.store, out, format=args.format, redundancy_removal=not args.no_redundancy_removal, cameras=args.cameras
+    )
+    print(summary)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="depfusion",
@@ -155,6 +215,25 @@ def build_parser() -> argparse.ArgumentParser:
         help="ignore pixels whose brightest channel is below this share of white (near-black backgrounds); 0 = off",
     )
     p.set_defaults(func=cmd_match)
+
+    p = sub.add_parser("run", help="fuse a scene or store into depth and visibility maps (thesis ch. 3)")
+    p.add_argument("input", type=Path, help="scene folder or depfusion store")
+    p.add_argument("--out", type=Path, required=True, help="output store (a scene is ingested into it)")
+    p.add_argument("--iterations", type=int, default=None, help="iterations (default 10, thesis 3.7); stops earlier on convergence")
+    p.add_argument("--main-cameras", type=_camera_list, default=None, help="main cameras a,b,c (default: automatic, thesis 3.2)")
+    p.add_argument("--order", type=int, choices=(0, 1, 2), default=None, help="surface model order (default 2)")
+    p.add_argument("--config", type=Path, default=None, help="JSON file of options (see docs/fusion.md)")
+    p.add_argument("--scheduler", choices=("threads", "processes", "sync"), default="threads", help="local dask scheduler")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out store")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("export", help="write the fused surface as a mesh (PLY or VRML)")
+    p.add_argument("store", type=Path, help="a fused store")
+    p.add_argument("--format", choices=("ply", "wrl"), default="ply", help="mesh format (default ply)")
+    p.add_argument("-o", "--output", type=Path, default=None, help="file to write (default: STORE with the format's suffix)")
+    p.add_argument("--cameras", type=_camera_list, default=None, help="only these main cameras")
+    p.add_argument("--no-redundancy-removal", action="store_true", help="keep every camera's full surface (skip thesis 3.8.1)")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("synth", help="render a synthetic scene with exact ground truth")
     p.add_argument("name", help="scene kind: castle, relief or vase")

@@ -634,3 +634,26 @@ def ingest(scene_root, out, *, overwrite: bool = False) -> Path:
         raise
     log.info("ingest: wrote store %s (%d cameras, %d pairs)", out, len(scene.cameras), len(scene.pairs))
     return out
+
+
+def copy_store(src, dst, *, overwrite: bool = False) -> Path:
+    """Copy a depfusion store to ``dst`` (staged, then renamed), e.g. to fuse into a new output."""
+    src_store = open_store(src)
+    dst = Path(dst)
+    if dst.exists():
+        if not overwrite:
+            raise StoreError(f"{dst}: (output) = {str(dst)!r}: exists; pass --overwrite to replace it")
+        if not (_is_depfusion_store(dst) or (dst.is_dir() and not any(dst.iterdir()))):
+            raise StoreError(f"{dst}: (output) = {str(dst)!r}: exists and is not a depfusion store; refusing to replace it")
+    tmp = dst.with_name(f"{dst.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        shutil.copytree(src_store.path, tmp)
+        if dst.exists():
+            _replace_dir(tmp, dst, tmp.parent)
+        else:
+            os.replace(tmp, dst)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return dst

@@ -46,12 +46,20 @@ def test_gather_colours():
 
 # --- depth error with residual, eqs. (3.24)-(3.26) -------------------------------------------
 def test_residual_sigma():
-    s = residual_sigma(np.array([[0.5, -2.0], [0.0, 1.0]]), 0.5, sigma_lambda0_sq=2.0)
-    np.testing.assert_allclose(s[0], [2.0, 0.5])  # 2 / (|r| / 0.5)
-    assert s[1, 0] > 1e10  # floored: exact fit -> huge variance
-    assert s[1, 1] == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="relative_residual"):
-        residual_sigma(np.ones(3), 0.0)
+    depth = np.full((2, 3), 2.0)
+    residual = np.array([[1.0, 1.0, 1.0], [10.0, 0.1, 1e6]])
+    vis = np.ones((2, 3), bool)
+    vis[1, 2] = False  # invisible: not in the median, variance 1
+    s = residual_sigma(residual, depth, vis, sigma_lambda0_sq=1e-4, max_ratio=10.0)
+    # median residual 1: typical pixels get sigma0^2 lambda^2
+    np.testing.assert_allclose(s[0], 4e-4, rtol=1e-6)
+    np.testing.assert_allclose(s[1, :2], [4e-5, 4e-3], rtol=1e-6)  # ten times the residual -> a tenth
+    assert s[1, 2] == 1.0
+    # scale-free: doubling all depths scales the variance by four, scaling residuals changes nothing
+    s2 = residual_sigma(residual * 7.0, depth * 2.0, vis, sigma_lambda0_sq=1e-4)
+    np.testing.assert_allclose(s2[vis], 4 * s[vis], rtol=1e-6)
+    with pytest.raises(ValueError, match="sigma_lambda0_sq"):
+        residual_sigma(residual, depth, vis, sigma_lambda0_sq=0.0)
 
 
 def test_depth_error_8_outlier_and_neighbours():

@@ -43,13 +43,16 @@ class FusionOptions:
     min_contrast: float = 0.05  # ours: floor of the normalised contrast in sigma_c,p (keeps weights finite)
     solver_tolerance: float = 1e-6  # relative residual Lambda_rel of eq. (3.25), 3.9.1
     solver_max_iterations_per_camera: int = 200  # 3.9.1: "200 x |T_m| iterations"
-    centre_prior_weight: float = 1e-3  # ours: gauge, weak prior tying each main centre to its input,
+    centre_prior_weight: float = 0.1  # ours: gauge, weak prior tying each main centre to its input,
     # relative to a projective equation (0 fixes nothing; supporting cameras are always fixed)
     estimate_centres: bool = True  # 3.5.5: re-estimate main camera centres with the depths
+    solver_method: str = "default"  # ours, 3.5.4: "default" (the fastest measured) or a
+    # workers.depth_system.SolverMethod value: "cg_amg", "cg_jacobi", "lsmr", "splu"
 
     # --- visibility, 3.6 --------------------------------------------------------------------
     sigma_image_sq: float = 0.16  # sigma_I^2 of eq. (3.23), 3.6.1 (colours in [0, 1])
-    sigma_lambda0_sq: float = 1.0  # sigma^2_lambda0 of eq. (3.26) (thesis gives no value)
+    sigma_lambda0_sq: float = 1e-4  # sigma^2_lambda0 of eq. (3.26), relative to depth^2 (1% of the
+    # depth; thesis gives no value or unit, see workers.visibility.residual_sigma)
     histogram_bin_width: int = 4  # w_bin of 3.6.3
     histogram_threshold: float = 0.02  # h0 of eq. (3.28), 3.6.3
 
@@ -78,6 +81,8 @@ class FusionOptions:
             ("solver_tolerance", 0 < self.solver_tolerance < 1, "must be in (0, 1)"),
             ("solver_max_iterations_per_camera", self.solver_max_iterations_per_camera >= 1, "must be >= 1"),
             ("centre_prior_weight", self.centre_prior_weight >= 0, "must be >= 0"),
+            ("solver_method", self.solver_method in ("default", "cg_amg", "cg_jacobi", "lsmr", "splu"),
+             "must be default, cg_amg, cg_jacobi, lsmr or splu"),
             ("sigma_image_sq", self.sigma_image_sq > 0, "must be > 0"),
             ("sigma_lambda0_sq", self.sigma_lambda0_sq > 0, "must be > 0"),
             ("histogram_bin_width", self.histogram_bin_width in (1, 2, 4, 8, 16, 32), "must divide 256: 1, 2, 4, ..., 32"),
@@ -110,6 +115,9 @@ class FusionOptions:
             elif kind is int:
                 if isinstance(value, bool) or not isinstance(value, int):
                     raise ValueError(f"{source}: {name} = {value!r}: must be an integer")
+            elif kind is str:
+                if not isinstance(value, str):
+                    raise ValueError(f"{source}: {name} = {value!r}: must be a string")
             elif kind is float:
                 if isinstance(value, bool) or not isinstance(value, (int, float)):
                     raise ValueError(f"{source}: {name} = {value!r}: must be a number")

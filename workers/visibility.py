@@ -130,44 +130,60 @@ def image_colour_error(image_i, pixel_index_i, colours_j, *, sigma_image_sq=0.16
     return np.clip(penalty, 0.0, 1.0).reshape(h, w).astype(np.float32)
 
 
-def residual_sigma(residual, relative_residual, *, sigma_lambda0_sq=1.0, min_residual=1e-12):
+def residual_sigma(residual, depth, visible, *, sigma_lambda0_sq=1e-4, max_ratio=10.0):
     """Per-pixel depth variance ``Sigma_lambda`` from the solver residual, eqs. (3.25)-(3.26).
 
-    ``Lambda_res = |A Lambda - B| / Lambda_rel`` (eq. (3.25); the absolute value,
-    since a variance must be positive) with ``Lambda_rel = ||A Lambda - B|| / ||B||``,
-    and ``Sigma_lambda = sigma_lambda0^2 / Lambda_res`` (eq. (3.26)). The
-    division is guarded by the floor ``min_residual`` on ``Lambda_res`` (an
-    exactly fitted pixel gets a very large variance, hence almost no depth error).
+    Eq. (3.26) reads ``Sigma_lambda = sigma_lambda0^2 / Lambda_res`` with the
+    residual ``Lambda_res`` of eq. (3.25) normalised by the total relative
+    residual. The thesis gives no value of ``sigma_lambda0`` and no unit, and
+    a squared depth difference scales with the depth squared, so we make both
+    scale-free: the residual is taken relative to its median over the visible
+    pixels (the normalisation of (3.25) then cancels), and the variance is
+    relative to the depth::
+
+        Sigma_p = sigma_lambda0^2 * lambda_p^2 / clip(|Lambda_res,p| / median|Lambda_res|, 1/max_ratio, max_ratio)
+
+    so a pixel of typical residual tolerates depth differences of about
+    ``sigma_lambda0 * lambda`` to its neighbours, and one with a ten times
+    larger residual (a likely outlier, 2.3) tolerates about a third of that.
 
     Parameters
     ----------
-    residual : array_like of float
-        Residual ``A Lambda - B`` mapped to the pixels (any shape, e.g. (H, W)).
-    relative_residual : float
-        ``Lambda_rel > 0``.
+    residual : (H, W) array_like of float
+        ``Lambda_res`` mapped to the pixels (any sign; its magnitude is used).
+    depth : (H, W) array_like of float
+        Depths ``lambda`` after the solve.
+    visible : (H, W) array_like of bool
+        Pixels with ``v >= 1`` (the unknowns of the solve).
     sigma_lambda0_sq : float
-        ``sigma_lambda0^2 > 0``.
-    min_residual : float
-        Floor of ``Lambda_res`` (> 0); an implementation guard, not a thesis constant.
+        ``sigma_lambda0^2``, a relative variance (``1e-4``: 1% of the depth).
+    max_ratio : float
+        Bound of the residual ratio either way (> 1); an implementation guard.
 
     Returns
     -------
-    sigma_sq : ndarray of float32, same shape as ``residual``
-        ``(sigma^i_lambda,p)^2`` for :func:`depth_error_8`.
+    sigma_sq : (H, W) ndarray of float32
+        ``(sigma^i_lambda,p)^2`` in depth units squared for :func:`depth_error_8`;
+        1 at invisible pixels (unused there).
     """
-    residual = np.asarray(residual, dtype=np.float64)
+    residual = np.abs(np.asarray(residual, dtype=np.float64))
+    depth = np.asarray(depth, dtype=np.float64)
+    visible = np.asarray(visible, dtype=bool)
+    if residual.shape != depth.shape or visible.shape != depth.shape:
+        raise ValueError(f"residual, depth and visible must have one shape, got {residual.shape}, {depth.shape}, {visible.shape}")
     if not np.all(np.isfinite(residual)):
         raise ValueError("residual must be finite")
-    relative_residual = float(relative_residual)
-    if not relative_residual > 0 or not np.isfinite(relative_residual):
-        raise ValueError(f"relative_residual must be finite and > 0, got {relative_residual}")
     if not sigma_lambda0_sq > 0:
         raise ValueError(f"sigma_lambda0_sq must be > 0, got {sigma_lambda0_sq}")
-    if not min_residual > 0:
-        raise ValueError(f"min_residual must be > 0, got {min_residual}")
-    res = np.abs(residual) / relative_residual  # eq. (3.25)
-    sigma_sq = sigma_lambda0_sq / np.maximum(res, min_residual)  # eq. (3.26)
-    return np.minimum(sigma_sq, np.finfo(np.float32).max).astype(np.float32)
+    if not max_ratio > 1:
+        raise ValueError(f"max_ratio must be > 1, got {max_ratio}")
+    ok = visible & (depth > 0)
+    median = float(np.median(residual[ok])) if ok.any() else 0.0
+    ratio = residual / median if median > 0 else np.ones_like(residual)  # eq. (3.25), normalised
+    ratio = np.clip(ratio, 1.0 / max_ratio, max_ratio)
+    sigma_sq = np.ones(depth.shape)
+    sigma_sq[ok] = sigma_lambda0_sq * depth[ok] ** 2 / ratio[ok]  # eq. (3.26)
+    return sigma_sq.astype(np.float32)
 
 
 _NEIGHBOURS_8 = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]

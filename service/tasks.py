@@ -1,0 +1,382 @@
+"""The fusion's dask tasks: each loads its arrays from the store, calls kernels,
+writes its results, commits its step and returns a small receipt.
+
+A task's step name is its dask key (``visibility-it002-cam03``). Running a
+task again rewrites its arrays and commits again, so retries are harmless.
+Only receipts (and, for the depth solve, the sparse equation blocks) travel
+through the scheduler.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from storage.store import open_store
+from workers import depth_system as ds
+from workers import geometry
+from workers import discontinuity as disc_k
+from workers import initialise as init_k
+from workers import repair as repair_k
+from workers import visibility as vis_k
+
+from .plan import Plan
+from .state import cameras_at, pair_points, read_state, step_name, write_state
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "initialise_task",
+    "discontinuity_task",
+    "equations_task",
+    "depth_task",
+    "repair_task",
+    "visibility_task",
+    "label_counts",
+]
+
+
+def label_counts(visibility: np.ndarray) -> list[int]:
+    """Pixels per visibility label 0, 1, 2."""
+    return np.bincount(np.asarray(visibility, dtype=np.uint8).ravel(), minlength=3)[:3].tolist()
+
+
+def _project_pair(cam, X, width, height):
+    return init_k.project_points(cam.K, cam.R, cam.C, X, width, height)
+
+
+def _camera_correspondences(store, plan: Plan, iteration: int, camera: str, cams, *, with_colours=False):
+    """Projections into ``camera`` of the correspondences of all its pairs.
+
+    Returns pixel index (N,), depth (N,), data-visible flag of this side (N,),
+    and with ``with_colours`` the colours at the other camera's projection
+    (N, 3) with -1 rows where that projection falls outside.
+    """
+    cam = cams[camera]
+    idx_all, depth_all, flag_all, colour_all = [], [], [], []
+    for pair, side, other in plan.pairs_of(camera):
+        X, visible = pair_points(store, iteration, pair.name)
+        idx, depth = _project_pair(cam, X, cam.width, cam.height)
+        flag = visible[:, side] & (idx >= 0)
+        if with_colours:
+            oc = cams[other]
+            idx_o, _ = _project_pair(oc, X, oc.width, oc.height)
+            other_ok = idx_o >= 0
+            if plan.is_main(other):
+                flag &= visible[:, 1 - side] & other_ok
+            colours = np.full((len(X), 3), -1, dtype=np.int16)
+            image_o = store.read_image(other)
+            colours[other_ok] = vis_k.gather_colours(image_o, idx_o[other_ok])
+            colour_all.append(colours)
+        idx_all.append(idx)
+        depth_all.append(depth)
+        flag_all.append(flag)
+    cat = (lambda parts, dt: np.concatenate(parts) if parts else np.zeros(0, dt))
+    out = (cat(idx_all, np.int64), cat(depth_all, np.float64), cat(flag_all, bool))
+    if with_colours:
+        out += (np.concatenate(colour_all) if colour_all else np.zeros((0, 3), np.int16),)
+    return out
+
+
+def initialise_task(plan: Plan, camera: str) -> dict:
+    """Initialisation of one main camera, thesis 3.3: data visibility (3.4),
+    "blind" max-flow visibility (3.5)-(3.7), mean depths (3.8), contrast (3.3.4)."""
+    t0 = time.perf_counter()
+    o = plan.options
+    store = open_store(plan.store, "r+")
+    step = step_name("initialise", 0, camera)
+    cams = cameras_at(store, 0)
+    cam = cams[camera]
+    shape = (cam.height, cam.width)
+    idx, depth, flag = _camera_correspondences(store, plan, 0, camera, cams)
+    data_vis = init_k.data_visibility(idx[flag], shape)  # eq. (3.4)
+    mean = init_k.mean_depth(idx[flag], depth[flag], shape)  # eq. (3.8)
+    visibility = init_k.initial_visibility(
+        data_vis,
+        alpha=o.alpha,
+        beta=o.beta,
+        data_blur_sigma_px=o.data_blur_sigma_px,
+        maxflow_smoothness=o.maxflow_smoothness,
+    )  # eqs. (3.5)-(3.7)
+    contrast = init_k.image_contrast(store.read_image(camera))
+    arrays = [
+        write_state(store, 0, camera, "depth", mean.astype(np.float32), step=step),
+        write_state(store, 0, camera, "visibility", visibility, step=step),
+        write_state(store, 0, camera, "contrast", contrast.astype(np.float32), step=step),
+    ]
+    receipt = {
+        "camera": camera,
+        "labels": label_counts(visibility),
+        "correspondences": int(np.count_nonzero(flag)),
+        "seconds": time.perf_counter() - t0,
+    }
+    store.commit(step, receipt, arrays=arrays)
+    return receipt
+
+
+def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float | None) -> dict:
+    """Discontinuity estimation of one main camera, thesis 3.4: median
+    interpolation of newly visible depths (3.9), local depth error (3.10)-(3.11),
+    thresholding (3.12) and bwmorph; ``v = 0`` on discontinuities and where the
+    interpolation failed. ``threshold`` is delta_0 of the first iteration (None then)."""
+    t0 = time.perf_counter()
+    o = plan.options
+    store = open_store(plan.store, "r+")
+    step = step_name("discontinuity", iteration, camera)
+    depth = read_state(store, iteration - 1, camera, "depth").astype(np.float32)
+    visibility = read_state(store, iteration - 1, camera, "visibility").copy()
+    visible = visibility >= 1
+    known = visible & (depth > 0)
+    wanted = visible & ~(depth > 0)
+    depth, failed = disc_k.interpolate_depths(
+        depth,
+        known,
+        wanted,
+        min_interpolation_neighbours=o.min_interpolation_neighbours,
+        max_interpolation_radius_px=o.max_interpolation_radius_px,
+    )  # eq. (3.9)
+    visibility[failed] = 0  # 3.4.1: interpolation failed -> hidden
+    visible = visibility >= 1
+    _, normalised = disc_k.local_depth_error(depth, visible, sigma_lambda=o.sigma_lambda)  # eqs. (3.10)-(3.11)
+    discontinuity, used = disc_k.detect_discontinuities(
+        normalised, visible, threshold=threshold, discontinuity_factor=o.discontinuity_factor
+    )  # eq. (3.12)
+    visibility[discontinuity] = 0  # 3.4.3: v = 0 where d = 1
+    depth[visibility == 0] = 0
+    arrays = [
+        write_state(store, iteration, camera, "depth_interpolated", depth, step=step),
+        write_state(store, iteration, camera, "visibility_discontinuity", visibility, step=step),
+        write_state(store, iteration, camera, "discontinuity", discontinuity.astype(np.uint8), step=step),
+    ]
+    receipt = {
+        "camera": camera,
+        "interpolated": int(np.count_nonzero(wanted & ~failed)),
+        "interpolation_failed": int(np.count_nonzero(failed)),
+        "discontinuity_pixels": int(np.count_nonzero(discontinuity)),
+        "threshold": used,
+        "labels": label_counts(visibility),
+        "seconds": time.perf_counter() - t0,
+    }
+    store.commit(step, receipt, arrays=arrays)
+    return receipt
+
+
+def _oriented(plan: Plan, pair):
+    """(i, j) of a pair with ``i`` a main camera, and whether the sides were swapped."""
+    a, b = pair.cameras
+    if plan.is_main(a):
+        return a, b, False
+    return b, a, True
+
+
+def _owned_pairs(plan: Plan, camera: str):
+    """Pairs whose projective equations the equations task of ``camera`` builds:
+    each pair once, by its first main camera."""
+    for pair, _, _ in plan.pairs_of(camera):
+        i, _, _ = _oriented(plan, pair)
+        if i == camera:
+            yield pair
+
+
+def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
+    """Equation blocks of one main camera, thesis 3.5.1-3.5.3: the surface model
+    rows with order fallback (2.31), (2.37), (2.41) and the projective rows
+    (2.49) / (3.14) of the pairs it owns. Returns the blocks (for the solve) and
+    writes the model-order map."""
+    t0 = time.perf_counter()
+    o = plan.options
+    store = open_store(plan.store, "r+")
+    step = step_name("equations", iteration, camera)
+    cams = cameras_at(store, iteration - 1)
+    visibility = read_state(store, iteration, camera, "visibility_discontinuity")
+    contrast = read_state(store, 0, camera, "contrast")
+    surface, order = ds.surface_equations(
+        visibility,
+        contrast,
+        camera=camera,
+        surface_order=o.surface_order,
+        smoothing_sigma=o.smoothing_sigma,
+        min_contrast=o.min_contrast,
+    )
+    blocks = [surface]
+    n_corr = 0
+    for pair in _owned_pairs(plan, camera):
+        i, j, swapped = _oriented(plan, pair)
+        X, _ = pair_points(store, iteration - 1, pair.name)
+        ci, cj = cams[i], cams[j]
+        pi, _ = init_k.project_points(ci.K, ci.R, ci.C, X, ci.width, ci.height)  # eq. (3.13)
+        pj, _ = init_k.project_points(cj.K, cj.R, cj.C, X, cj.width, cj.height)
+        j_main = plan.is_main(j)
+        vis_j = read_state(store, iteration, j, "visibility_discontinuity") if j_main else None
+        block = ds.projective_equations(
+            ci, cj, X, pi, pj, visibility, vis_j, j_is_main=j_main, sigma_lambda=o.sigma_lambda,
+            subpixel_i=geometry.project(ci.K, ci.R, ci.C, X)[0],
+            subpixel_j=geometry.project(cj.K, cj.R, cj.C, X)[0],
+        )
+        n_corr += block.n_rows // (2 if j_main else 1)
+        blocks.append(block)
+    arrays = [write_state(store, iteration, camera, "order", order.astype(np.int8), step=step)]
+    receipt = {
+        "camera": camera,
+        "surface_rows": surface.n_rows,
+        "correspondences_used": n_corr,
+        "seconds": time.perf_counter() - t0,
+    }
+    store.commit(step, receipt, arrays=arrays)
+    return {"receipt": receipt, "blocks": blocks}
+
+
+def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
+    """The coupled depth system over all main cameras, thesis 3.5.4-3.5.5: one
+    reduction that assembles the blocks (3.15), solves the least squares (3.19)
+    warm-started from the interpolated depths, and writes the depths, the
+    residual (3.25) and the updated centres (3.20)."""
+    t0 = time.perf_counter()
+    o = plan.options
+    store = open_store(plan.store, "r+")
+    step = step_name("depth", iteration)
+    cams = cameras_at(store, iteration - 1)
+    main = list(plan.main)
+    visibilities = [read_state(store, iteration, c, "visibility_discontinuity") for c in main]
+    depths0 = [read_state(store, iteration, c, "depth_interpolated") for c in main]
+    layout = ds.UnknownLayout.from_visibility(
+        main, visibilities, np.stack([cams[c].C for c in main]), estimate_centres=o.estimate_centres
+    )
+    blocks = [b for e in equations for b in e["blocks"]]
+    blocks.append(ds.centre_prior(layout, blocks, centre_prior_weight=o.centre_prior_weight, sigma_lambda=o.sigma_lambda))
+    t_build = time.perf_counter()
+    A, b = ds.assemble(blocks, layout)  # eq. (3.15)
+    x0 = ds.initial_vector(layout, depths0)
+    maxiter = o.solver_max_iterations_per_camera * len(main)
+    method = None if o.solver_method == "default" else o.solver_method
+    x, info = ds.solve(A, b, x0, method=method, tol=o.solver_tolerance, maxiter=max(maxiter, 1000))  # (3.18)-(3.19)
+    solution = ds.unpack(x, layout, cameras=[cams[c] for c in main])
+    residuals, _ = ds.residual_map(A, x, b, layout)  # eq. (3.25)
+    centres = np.stack([cams[c].C for c in plan.camera_ids])
+    for k, c in enumerate(main):
+        centres[plan.camera_number(c)] = solution.centres[k]
+    arrays = []
+    for k, c in enumerate(main):
+        arrays.append(write_state(store, iteration, c, "depth", solution.depths[k], step=step))
+        arrays.append(write_state(store, iteration, c, "residual", np.asarray(residuals[k], np.float32), step=step))
+    arrays.append(write_state(store, iteration, None, "centres", centres, step=step))
+    receipt = {
+        "unknowns": int(layout.n_unknowns),
+        "equations": int(A.shape[0]),
+        "nonzeros": int(A.nnz),
+        "solver": info,
+        "centre_shift": {c: float(solution.centre_shift[k]) for k, c in enumerate(main)},
+        "build_seconds": t_build - t0,
+        "seconds": time.perf_counter() - t0,
+    }
+    store.commit(step, receipt, arrays=arrays)
+    return receipt
+
+
+def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
+    """Repair of one pair's correspondences, thesis 3.5.6, with the data
+    visibility moving with the matches (3.5.5)."""
+    t0 = time.perf_counter()
+    store = open_store(plan.store, "r+")
+    step = step_name("repair", iteration, pair_name)
+    pair = next(p for p in plan.pairs if p.name == pair_name)
+    i, j, swapped = _oriented(plan, pair)
+    before = cameras_at(store, iteration - 1)
+    after_ = cameras_at(store, iteration)
+    X, visible = pair_points(store, iteration - 1, pair_name)
+    pix = {}
+    for c in (i, j):
+        cam = before[c]
+        pix[c], _ = init_k.project_points(cam.K, cam.R, cam.C, X, cam.width, cam.height)
+    vis_i = read_state(store, iteration, i, "visibility_discontinuity")
+    depth_i = read_state(store, iteration, i, "depth")
+    j_main = plan.is_main(j)
+    vis_j = read_state(store, iteration, j, "visibility_discontinuity") if j_main else None
+    depth_j = read_state(store, iteration, j, "depth") if j_main else None
+    result = repair_k.repair_correspondences(
+        X, after_[i], after_[j], pix[i], pix[j], vis_i, vis_j, depth_i, depth_j
+    )
+    # per-side data visibility of every output row: repaired rows are data in both (3.5.6);
+    # the others keep data support where their pixel still has v = 2
+    src = result.source
+    keep_i = np.zeros(len(src), bool)
+    ok = pix[i][src] >= 0
+    keep_i[ok] = vis_i.reshape(-1)[pix[i][src][ok]] == 2
+    if j_main:
+        keep_j = np.zeros(len(src), bool)
+        ok = pix[j][src] >= 0
+        keep_j[ok] = vis_j.reshape(-1)[pix[j][src][ok]] == 2
+    else:
+        keep_j = np.ones(len(src), bool)
+    side_i = (keep_i & visible[src, 1 if swapped else 0]) | result.moved
+    side_j = (keep_j & visible[src, 0 if swapped else 1]) | result.moved
+    flags = np.stack([side_j, side_i] if swapped else [side_i, side_j], axis=1)
+    arrays = [
+        write_state(store, iteration, None, f"pairs/{pair_name}/X", result.X, step=step),
+        write_state(store, iteration, None, f"pairs/{pair_name}/visible", flags, step=step),
+    ]
+    receipt = {
+        "pair": pair_name,
+        "correspondences": int(len(result.X)),
+        "repaired": int(result.n_repaired),
+        "split": int(result.n_split),
+        "seconds": time.perf_counter() - t0,
+    }
+    store.commit(step, receipt, arrays=arrays)
+    return receipt
+
+
+def visibility_task(plan: Plan, iteration: int, camera: str, solve_receipt: dict, *after) -> dict:
+    """Visibility estimation of one main camera, thesis 3.6: image colour error
+    (3.23), depth error with residual sigma (3.24)-(3.26), invisible colour
+    histogram (3.27)-(3.28), the two max-flow passes (3.6.4)."""
+    t0 = time.perf_counter()
+    o = plan.options
+    store = open_store(plan.store, "r+")
+    step = step_name("visibility", iteration, camera)
+    cams = cameras_at(store, iteration)
+    cam = cams[camera]
+    shape = (cam.height, cam.width)
+    previous = read_state(store, iteration, camera, "visibility_discontinuity")
+    discontinuity = read_state(store, iteration, camera, "discontinuity").astype(bool)
+    depth = read_state(store, iteration, camera, "depth")
+    residual = read_state(store, iteration, camera, "residual")
+    image = store.read_image(camera)
+    idx, _, flag, colours = _camera_correspondences(store, plan, iteration, camera, cams, with_colours=True)
+    data_vis = init_k.data_visibility(idx[flag], shape)  # data visibility moved with the matches (3.5.5)
+    coloured = flag & (colours[:, 0] >= 0)
+    colour_error = vis_k.image_colour_error(
+        image, idx[coloured], colours[coloured].astype(np.uint8), sigma_image_sq=o.sigma_image_sq
+    )  # eq. (3.23)
+    histogram = vis_k.invisible_histogram(
+        image,
+        previous >= 1,
+        histogram_bin_width=o.histogram_bin_width,
+        histogram_threshold=o.histogram_threshold,
+    )  # eqs. (3.27)-(3.28)
+    sigma_sq = vis_k.residual_sigma(residual, depth, previous >= 1, sigma_lambda0_sq=o.sigma_lambda0_sq)  # (3.25)-(3.26)
+    depth_error = vis_k.depth_error_8(depth, previous >= 1, sigma_sq)  # eq. (3.24)
+    penalty = init_k.data_penalty(
+        data_vis, alpha=o.alpha, beta=o.beta, data_blur_sigma_px=o.data_blur_sigma_px
+    )  # eq. (3.5)
+    visibility = vis_k.estimate_visibility(
+        data_vis,
+        colour_error,
+        histogram,
+        depth_error,
+        penalty,
+        maxflow_smoothness=o.maxflow_smoothness,
+        discontinuity=discontinuity,
+    )  # 3.6.4
+    arrays = [write_state(store, iteration, camera, "visibility", visibility, step=step)]
+    receipt = {
+        "camera": camera,
+        "labels": label_counts(visibility),
+        "changed": int(np.count_nonzero(visibility != previous)),
+        "data_hidden": int(np.count_nonzero((data_vis == 2) & (visibility < 2))),
+        "seconds": time.perf_counter() - t0,
+    }
+    store.commit(step, receipt, arrays=arrays)
+    return receipt

@@ -1,0 +1,341 @@
+"""Depth system of thesis 3.5: surface model, projective rows, assembly, solvers."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from storage.scene import Camera
+from workers import depth_system as ds
+from workers.geometry import back_project, project
+from workers.repair import pixel_index
+
+
+def make_cam(cid, C, R=np.eye(3), f=40.0, W=40, H=30, cx=None, cy=None):
+    cx = (W - 1) / 2 if cx is None else cx
+    cy = (H - 1) / 2 if cy is None else cy
+    K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+    return Camera(cid, f"images/{cid}.png", W, H, K, np.asarray(R, float), np.asarray(C, float))
+
+
+def look_at(C, target=np.zeros(3)):
+    z = np.asarray(target, float) - np.asarray(C, float)
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    return np.vstack([x, np.cross(z, x), z])
+
+
+def apply_block(block, depth):
+    """Residual of each row for a depth map (pixel entries only)."""
+    return np.sum(block.vals * depth.reshape(-1)[block.cols], axis=1) - block.rhs
+
+
+# ---------------------------------------------------------------- surface model
+
+
+@pytest.mark.parametrize("order", [0, 1, 2])
+def test_stencil_reproduces_polynomial_of_its_order(order):
+    H, W = 12, 15
+    vis = np.full((H, W), 2, np.uint8)
+    yy, xx = np.mgrid[0:H, 0:W].astype(float)
+    exact = {0: np.full((H, W), 3.0), 1: 3 + 0.2 * xx - 0.1 * yy, 2: 3 + 0.2 * xx - 0.1 * yy + 0.03 * xx**2 + 0.02 * yy**2 - 0.01 * xx * yy}
+    block, omap = ds.surface_equations(vis, np.full((H, W), 0.5), surface_order=order)
+    full = (block.vals != 0).sum(axis=1) == order + 2  # rows of the model order (not the fallback)
+    assert full.sum() > 0.5 * block.n_rows
+    assert np.abs(apply_block(block, exact[order])[full]).max() < 1e-12
+    # a polynomial of the next degree is not reproduced
+    bumped = exact[order] + 0.01 * xx ** (order + 1)
+    assert np.abs(apply_block(block, bumped)[full]).max() > 1e-4
+    assert omap.max() == order and omap[0, 0] == order
+
+
+def test_surface_weights_follow_contrast():
+    vis = np.full((4, 6), 2, np.uint8)
+    contrast = np.full((4, 6), 0.5)
+    contrast[0, 0] = 0.0  # floored by min_contrast
+    block, _ = ds.surface_equations(vis, contrast, surface_order=0, smoothing_sigma=2.0, min_contrast=0.05)
+    first = np.flatnonzero(block.cols[:, 0] == 0)  # rows anchored at pixel 0 (x and y)
+    assert np.allclose(np.abs(block.vals[first]), 1 / (2.0 * 0.05))
+    other = np.flatnonzero(block.cols[:, 0] == 7)
+    assert np.allclose(np.abs(block.vals[other]), 1 / (2.0 * 0.5))
+
+
+def test_order_fallback_map_by_hand():
+    # visible 1 x 6 run in row 1 plus a 3-pixel column; forward stencils along x and y
+    vis = np.zeros((5, 8), np.uint8)
+    vis[1, 1:7] = 1  # x-run of 6: anchors 1,2,3 get order 2, 4 order 1, 5 order 0, 6 none
+    vis[2:4, 3] = 2  # column 3 runs y = 1..3 (3 pixels)
+    block, omap = ds.surface_equations(vis, np.full(vis.shape, 0.5), surface_order=2)
+    expected = np.full(vis.shape, -1, np.int8)
+    # row 1: x orders 2,2,2,1,0,none; y: only (1,3) has y-support (rows 1..3 -> order 1)
+    expected[1, 1:7] = [2, 2, 1, 1, 0, 0]  # (1,3): min(x=2, y=1) = 1; (1,6) anchors nothing -> 0
+    expected[2, 3] = 0  # y run 2..3: order 0 anchored at (2,3)
+    expected[3, 3] = 0  # anchors nothing
+    assert np.array_equal(omap, expected)
+    # rows: x: 3 order-2 + 1 order-1 + 1 order-0; y: (1,3) order 1, (2,3) order 0
+    nz = (block.vals != 0).sum(axis=1)
+    assert sorted(nz.tolist()) == sorted([4, 4, 4, 3, 2, 3, 2])
+    # an invisible pixel cuts stencils (a discontinuity has v = 0)
+    vis2 = np.full((1, 9), 1, np.uint8)
+    vis2[0, 4] = 0
+    _, omap2 = ds.surface_equations(vis2, np.full(vis2.shape, 0.5))
+    assert omap2.tolist() == [[2, 1, 0, 0, -1, 2, 1, 0, 0]]
+
+
+def test_surface_equations_bad_arguments():
+    with pytest.raises(ValueError, match="surface_order"):
+        ds.surface_equations(np.ones((3, 3)), np.ones((3, 3)), surface_order=3)
+    with pytest.raises(ValueError, match="contrast"):
+        ds.surface_equations(np.ones((3, 3)), np.ones((3, 4)))
+
+
+# ---------------------------------------------------------------- toy scenes
+
+
+def plane_scene():
+    """Two parallel main cameras on a fronto-parallel plane z = 5, integer disparity 4,
+    plus a supporting camera: every row is exact at the true depths."""
+    H, W = 30, 40
+    A = make_cam("a", [0, 0, 0])
+    B = make_cam("b", [0.5, 0, 0])
+    S = make_cam("s", [0.3, -0.4, -0.5], R=look_at([0.3, -0.4, -0.5], [0, 0, 5]), f=30.0)
+    Z = 5.0
+    vis = {}
+    for c in (A, B):
+        v = np.zeros((H, W), np.uint8)
+        v[3:27, 3:37] = 2
+        vis[c.id] = v
+    p = np.flatnonzero(vis["a"].ravel() == 2)
+    X_ab = back_project(A.K, A.R, A.C, np.c_[p % W, p // W], np.full(p.size, Z))
+    corr = [(A, B, X_ab, True)]
+    for c in (A, B):
+        q = np.flatnonzero(vis[c.id].ravel() == 2)
+        corr.append((c, S, back_project(c.K, c.R, c.C, np.c_[q % W, q // W], np.full(q.size, Z)), False))
+    return A, B, S, vis, corr, Z
+
+
+def build_system(mains, vis, corr, *, estimate_centres=True, contrast=0.5, **kw):
+    blocks = []
+    for c in mains:
+        blk, _ = ds.surface_equations(vis[c.id], np.full(vis[c.id].shape, contrast), camera=c.id)
+        blocks.append(blk)
+    for ci, cj, X, main in corr:
+        pi, pj = pixel_index(ci, X), pixel_index(cj, X)
+        blocks.append(ds.projective_equations(ci, cj, X, pi, pj, vis[ci.id], vis[cj.id] if main else None,
+                                              j_is_main=main, **kw))
+    layout = ds.UnknownLayout.from_visibility([c.id for c in mains], [vis[c.id] for c in mains],
+                                              [c.C for c in mains], estimate_centres=estimate_centres)
+    blocks.append(ds.centre_prior(layout, blocks))
+    A, b = ds.assemble(blocks, layout)
+    return A, b, layout
+
+
+def test_plane_exact_correspondences_give_exact_depths():
+    A, B, S, vis, corr, Z = plane_scene()
+    M, b, layout = build_system([A, B], vis, corr)
+    assert layout.n_unknowns == 2 * 24 * 34 + 6
+    x0 = ds.initial_vector(layout, [np.full((30, 40), 4.0)] * 2)
+    x, info = ds.solve(M, b, x0, method="cg_jacobi", tol=1e-12, maxiter=5000)
+    assert info["converged"]
+    sol = ds.unpack(x, layout, cameras=[A, B])
+    for cam, d in zip((A, B), sol.depths):
+        v = vis[cam.id] > 0
+        assert np.abs(d[v] - Z).max() / Z < 1e-6
+        assert np.all(d[~v] == 0) and d.dtype == np.float32
+    assert sol.centre_shift.max() < 1e-6 * Z
+    assert np.allclose(sol.P[1], B.P)
+
+
+def test_main_main_rows_in_both_directions_triangulate():
+    # one correspondence; principal points chosen so X projects onto pixel centres of both
+    X = np.array([[0.3, -0.2, 6.0]])
+    Ca, Cb = np.array([0.0, 0, 0]), np.array([2.0, 0.3, 0.5])
+    Ra, Rb = look_at(Ca, [0, 0, 6]), look_at(Cb, [0, 0, 6])
+    cams = []
+    for cid, C, R in (("a", Ca, Ra), ("b", Cb, Rb)):
+        c0 = make_cam(cid, C, R, W=20, H=20, cx=0, cy=0)
+        x, _ = project(c0.K, c0.R, c0.C, X)
+        cams.append(make_cam(cid, C, R, W=20, H=20, cx=10 - x[0, 0], cy=10 - x[0, 1]))
+    a, b_ = cams
+    vis = {c.id: np.full((20, 20), 2, np.uint8) for c in cams}
+    pa, pb = pixel_index(a, X), pixel_index(b_, X)
+    assert pa[0] == pb[0] == 10 + 10 * 20
+    block = ds.projective_equations(a, b_, X, pa, pb, vis["a"], vis["b"], j_is_main=True)
+    assert block.n_rows == 2
+    layout = ds.UnknownLayout.from_visibility(["a", "b"], [vis["a"] * 0 + (np.arange(400).reshape(20, 20) == 210) * 2] * 2,
+                                              [Ca, Cb], estimate_centres=False)
+    M, rhs = ds.assemble([block], layout)
+    assert M.shape == (2, 2)
+    lam = np.linalg.solve(M.toarray(), rhs)
+    truth = [project(c.K, c.R, c.C, X)[1][0] for c in cams]
+    assert np.allclose(lam, truth, rtol=1e-10)
+
+
+def test_supporting_rows_use_depth_of_X():
+    A = make_cam("a", [0, 0, 0])
+    S = make_cam("s", [1.0, 0, 0], R=look_at([1.0, 0, 0], [0, 0, 5]))
+    vis = np.full((30, 40), 2, np.uint8)
+    X = np.array([[0.1, 0.2, 5.0], [0.0, 0.0, 4.0]])
+    pa, ps = pixel_index(A, X), pixel_index(S, X)
+    vis_a = vis.copy()
+    vis_a.reshape(-1)[pa[1]] = 1  # second correspondence has no data support: no row
+    blk = ds.projective_equations(A, S, X, pa, ps, vis_a, None, j_is_main=False, sigma_lambda=2.0)
+    assert blk.n_rows == 1 and blk.width == 4
+    u, v = pa[0] % 40, pa[0] // 40
+    ray = A.R.T @ np.linalg.solve(A.K, [u, v, 1.0])
+    assert np.isclose(blk.vals[0, 0], S.R[2] @ ray / 2.0)
+    assert np.allclose(blk.vals[0, 1:], S.R[2] / 2.0)
+    assert np.isclose(blk.rhs[0], (S.R[2] @ S.C + S.R[2] @ (X[0] - S.C)) / 2.0)
+
+
+def test_perturbed_centre_moves_back_toward_truth():
+    # main camera 'a' with a wrong centre; three fixed supporting cameras; X are accurate
+    # points observed at known pixels of 'a' (tilted plane z = 0.1 x + 0.05 y)
+    H, W = 24, 32
+    Ct = np.array([0.0, 0, -5])
+    R = look_at(Ct)
+    a_true = make_cam("a", Ct, R, f=50.0, W=W, H=H)
+    delta = np.array([0.05, -0.03, 0.04])
+    a0 = make_cam("a", Ct + delta, R, f=50.0, W=W, H=H)
+    sups = [make_cam(f"s{k}", C, look_at(C), f=50.0, W=W, H=H)
+            for k, C in enumerate([np.array([1.5, 0, -5]), np.array([0, 1.5, -5]), np.array([-1.2, -1, -5])])]
+    p = np.arange(H * W)
+    uv = np.c_[p % W, p // W].astype(float)
+    rays = np.c_[uv, np.ones(p.size)] @ np.linalg.inv(a_true.K).T @ R
+    n = np.array([-0.1, -0.05, 1.0])
+    t = -(Ct @ n) / (rays @ n)
+    Y = back_project(a_true.K, R, Ct, uv, t)
+    vis = np.full((H, W), 2, np.uint8)
+    blocks = [ds.surface_equations(vis, np.full((H, W), 0.5), camera="a")[0]]
+    for S in sups:
+        ps = pixel_index(S, Y)
+        blocks.append(ds.projective_equations(a0, S, Y, p, ps, vis, None, j_is_main=False))
+    layout = ds.UnknownLayout.from_visibility(["a"], [vis], [a0.C])
+    blocks.append(ds.centre_prior(layout, blocks))
+    M, b = ds.assemble(blocks, layout)
+    x0 = ds.initial_vector(layout, [t.reshape(H, W)])
+    x, info = ds.solve(M, b, x0, method="cg_jacobi", tol=1e-10, maxiter=20000)
+    sol = ds.unpack(x, layout)
+    before = np.linalg.norm(delta)
+    after = np.linalg.norm(sol.centres[0] - Ct)
+    assert after < 0.5 * before
+    assert np.isclose(sol.centre_shift[0], np.linalg.norm(sol.centres[0] - a0.C))
+
+
+def test_noisy_correspondences_better_than_per_pixel_mean():
+    rng = np.random.default_rng(1)
+    A, B, S, vis, corr, Z = plane_scene()
+    W = 40
+    noisy = []
+    for ci, cj, X, main in corr:
+        noisy.append((ci, cj, X + rng.normal(0, 0.05, X.shape), main))
+    M, b, layout = build_system([A, B], vis, noisy, estimate_centres=False, contrast=0.2)
+    x0 = ds.initial_vector(layout, [np.full((30, 40), Z)] * 2)
+    x, info = ds.solve(M, b, x0, tol=1e-8)
+    sol = ds.unpack(x, layout)
+    # per-pixel mean of the depths of the correspondences of camera a
+    sums, counts = np.zeros(30 * W), np.zeros(30 * W)
+    for ci, cj, X, _ in noisy:
+        for cam in (ci, cj):
+            if cam.id != "a":
+                continue
+            pa = pixel_index(cam, X)
+            d = project(cam.K, cam.R, cam.C, X)[1]
+            ok = (pa >= 0) & (vis["a"].reshape(-1)[np.maximum(pa, 0)] == 2)
+            np.add.at(sums, pa[ok], d[ok])
+            np.add.at(counts, pa[ok], 1)
+    has = counts > 0
+    mean_err = np.sqrt(np.mean((sums[has] / counts[has] - Z) ** 2))
+    sol_err = np.sqrt(np.mean((sol.depths[0].reshape(-1)[has] - Z) ** 2))
+    assert sol_err < 0.5 * mean_err
+
+
+# ---------------------------------------------------------------- solvers
+
+
+@pytest.mark.parametrize("method", [m.value for m in ds.SolverMethod])
+def test_each_method_reaches_tolerance(method):
+    A_, B, S, vis, corr, Z = plane_scene()
+    rng = np.random.default_rng(2)
+    corr = [(ci, cj, X + rng.normal(0, 0.01, X.shape), m) for ci, cj, X, m in corr]
+    M, b, layout = build_system([A_, B], vis, corr)
+    x0 = ds.initial_vector(layout, [np.full((30, 40), 4.5)] * 2)
+    x, info = ds.solve(M, b, x0, method=ds.SolverMethod(method), tol=1e-6)
+    assert info["method"] == method
+    assert info["converged"] and info["relative_residual"] <= 1e-6
+    _, rel = ds.normal_residual(M, x, b)
+    assert np.isclose(rel, info["relative_residual"])
+    assert set(info) >= {"method", "iterations", "relative_residual", "seconds", "converged"}
+
+
+def test_bad_method_raises_naming_it():
+    M = ds.sp.eye(3, format="csr")
+    with pytest.raises(ValueError, match="method"):
+        ds.solve(M, np.ones(3), method="CG_JACOBI")
+    with pytest.raises(ValueError, match="'qmr'"):
+        ds.solve(M, np.ones(3), method="qmr")
+
+
+def test_not_converged_warns_with_remedy():
+    A_, B, S, vis, corr, Z = plane_scene()
+    M, b, layout = build_system([A_, B], vis, corr)
+    x0 = ds.initial_vector(layout, [np.full((30, 40), 1.0)] * 2)
+    with pytest.warns(RuntimeWarning, match="maxiter"):
+        _, info = ds.solve(M, b, x0, method="cg_jacobi", tol=1e-12, maxiter=2)
+    assert not info["converged"]
+
+
+def test_empty_columns_keep_x0():
+    vis = np.zeros((5, 5), np.uint8)
+    vis[2, 2] = 1  # isolated interpolated pixel: no row at all
+    vis[0, 0:3] = 2
+    blk, omap = ds.surface_equations(vis, np.full((5, 5), 0.5), camera="a")
+    assert omap[2, 2] == 0
+    layout = ds.UnknownLayout.from_visibility(["a"], [vis], [np.zeros(3)], estimate_centres=False)
+    pin = ds.EquationBlock(np.array([[0]], np.int32), np.zeros((1, 1), np.int8), np.ones((1, 1)),
+                           np.array([2.0]), ("a",), "test")
+    M, b = ds.assemble([blk, pin], layout)
+    x0 = np.array([0.0, 0, 0, 7.0])
+    for method in ("cg_jacobi", "lsmr", "splu"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            x, info = ds.solve(M, b, x0, method=method)
+        assert np.allclose(x[:3], 2.0) and x[3] == 7.0
+
+
+# ---------------------------------------------------------------- residual map
+
+
+def test_residual_map_reading_of_eq_3_25():
+    A_, B, S, vis, corr, Z = plane_scene()
+    M, b, layout = build_system([A_, B], vis, corr)
+    x = ds.initial_vector(layout, [np.full((30, 40), Z)] * 2)
+    x[5] += 0.1  # one wrong depth in camera a
+    maps, rel = ds.residual_map(M, x, b, layout)
+    r = M.T @ (M @ x - b)
+    assert np.isclose(rel, np.linalg.norm(r) / np.linalg.norm(M.T @ b))
+    assert np.isclose(np.linalg.norm(np.concatenate([m.ravel() for m in maps])) ** 2
+                      + np.sum((np.abs(r[layout.centre_offset:]) / rel) ** 2),
+                      np.linalg.norm(M.T @ b) ** 2)
+    pix = np.flatnonzero(layout.index_maps[0] == 5)[0]
+    assert maps[0].reshape(-1)[pix] == maps[0].max()
+    assert np.all(maps[0][vis["a"] == 0] == 0)
+    exact = ds.initial_vector(layout, [np.full((30, 40), Z)] * 2)
+    maps0, rel0 = ds.residual_map(M, exact, b, layout)
+    assert rel0 < 1e-12 and max(m.max() for m in maps0) >= 0
+
+
+def test_layout_and_assemble_checks():
+    vis = np.zeros((3, 4), np.uint8)
+    vis[1, 1:3] = 2
+    layout = ds.UnknownLayout.from_visibility(["a"], [vis], [[0, 0, 0]])
+    assert layout.n_unknowns == 5
+    assert layout.pixel_column("a", [5, 6, 0]).tolist() == [0, 1, -1]
+    assert layout.centre_column("a", 2) == 4
+    bad = ds.EquationBlock(np.array([[0]], np.int32), np.zeros((1, 1), np.int8), np.ones((1, 1)),
+                           np.zeros(1), ("a",), "test")
+    with pytest.raises(ValueError, match="invisible"):
+        ds.assemble([bad], layout)
+    with pytest.raises(ValueError, match="camera_ids"):
+        ds.UnknownLayout.from_visibility(["a", "a"], [vis, vis], np.zeros((2, 3)))

@@ -1,0 +1,94 @@
+"""The fusion job end to end on a tiny synthetic scene: graph, store state, restartable tasks, export."""
+
+import numpy as np
+import plyfile
+import pytest
+
+from service.cli import main
+from service.fusion import run_fusion
+from service.plan import make_plan
+from service.state import read_state
+from service.tasks import visibility_task
+from service.synth import make_synthetic
+from storage.store import ingest, open_store
+from workers.options import FusionOptions
+
+
+@pytest.fixture(scope="module")
+def fused(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fusion")
+    scene = make_synthetic("castle", root / "castle", width=160, height=120, num_cameras=4)
+    store = ingest(scene.root, root / "castle.zarr")
+    log = []
+    result = run_fusion(store, FusionOptions(num_iterations=2, min_iterations=1), scheduler="sync", progress=log.append)
+    return scene, store, result, log
+
+
+def test_every_step_is_committed(fused):
+    scene, store, result, log = fused
+    s = open_store(store)
+    steps = s.steps()
+    assert result.iterations == 2 and [e["iteration"] for e in log] == [0, 1, 2]
+    for c in result.main:
+        assert f"initialise-it000-{c}" in steps
+        for k in (1, 2):
+            assert f"discontinuity-it{k:03d}-{c}" in steps and f"equations-it{k:03d}-{c}" in steps
+        assert f"visibility-it001-{c}" in steps
+        assert f"visibility-it002-{c}" not in steps  # the last iteration ends with the depth step (3.7)
+    assert "depth-it001" in steps and "depth-it002" in steps and "fusion" in steps
+    assert all(f"repair-it002-{p}" in steps for p in s.pair_names())
+    entry = log[-1]
+    assert entry["solver"]["converged"] and entry["solver"]["relative_residual"] <= 1e-6
+    assert set(entry["seconds"]) >= {"discontinuity", "depth", "repair", "visibility", "wall"}
+
+
+def test_state_is_consistent(fused):
+    scene, store, result, _ = fused
+    s = open_store(store)
+    for c in result.main:
+        depth = read_state(s, 2, c, "depth")
+        vis = read_state(s, 2, c, "visibility_discontinuity")
+        assert set(np.unique(vis)) <= {0, 1, 2}
+        assert np.all(np.isfinite(depth))
+        assert np.all(depth[vis >= 1] > 0) and np.all(depth[vis == 0] == 0)
+        disc = read_state(s, 2, c, "discontinuity").astype(bool)
+        assert not np.any(disc & (vis >= 1))  # v = 0 on discontinuities (3.4.3)
+        gt = np.load(scene.root / "gt" / "depth" / f"{c}.npy")
+        ok = (vis == 2) & (gt > 0)
+        assert ok.sum() > 1000
+        assert np.median(np.abs(depth[ok] - gt[ok]) / gt[ok]) < 0.02
+    centres = s.read_array("state/it002/centres")
+    assert centres.shape == (len(s.camera_ids), 3) and np.all(np.isfinite(centres))
+
+
+def test_rerunning_a_task_is_harmless(fused):
+    _, store, result, _ = fused
+    s = open_store(store, "r+")
+    plan = make_plan(s, FusionOptions(num_iterations=2, min_iterations=1))
+    c = result.main[0]
+    before = read_state(s, 1, c, "visibility")
+    receipt = s.committed(f"depth-it001")["metadata"]
+    again = visibility_task(plan, 1, c, receipt)
+    assert np.array_equal(read_state(s, 1, c, "visibility"), before)
+    assert again["labels"] == np.bincount(before.ravel(), minlength=3)[:3].tolist()
+    assert s.committed(f"visibility-it001-{c}") is not None
+
+
+def test_export_ply_and_vrml(fused, tmp_path):
+    _, store, result, _ = fused
+    assert main(["export", str(store), "--format", "ply", "-o", str(tmp_path / "m.ply")]) == 0
+    ply = plyfile.PlyData.read(str(tmp_path / "m.ply"))
+    v, f = ply["vertex"], ply["face"]
+    assert v.count > 1000 and f.count > 1000
+    assert set(np.unique(v["camera"])) <= set(range(len(open_store(store).camera_ids)))
+    assert main(["export", str(store), "--format", "wrl", "-o", str(tmp_path / "m.wrl")]) == 0
+    text = (tmp_path / "m.wrl").read_text()
+    assert text.startswith("#VRML V2.0 utf8") and text.count("IndexedFaceSet") == len(result.main)
+
+
+def test_export_refuses_an_unfused_store(tmp_path, capsys):
+    scene = make_synthetic("castle", tmp_path / "c", width=96, height=72, num_cameras=3, match=False)
+    store = ingest(scene.root, tmp_path / "c.zarr")
+    assert main(["export", str(store), "-o", str(tmp_path / "x.ply")]) == 2
+    assert "no finished fusion" in capsys.readouterr().err
+    assert not (tmp_path / "x.ply").exists()

@@ -1,0 +1,1035 @@
+"""The coupled sparse least-squares depth system of thesis section 3.5.
+
+One linear system over all main cameras (eqs. (3.15)-(3.19)):
+
+* unknowns (eq. (3.16), :class:`UnknownLayout`): for each main camera, in the
+  order of ``camera_ids``, its visible pixels (``v >= 1``) in row-major order,
+  then 3 centre unknowns per main camera (all centres after all pixels);
+* surface-model rows per main camera (:func:`surface_equations`, eqs. (2.31),
+  (2.37), (2.41) with the order fallback of 3.5.3);
+* projective rows per pair (:func:`projective_equations`, eqs. (2.49), (3.14));
+* a weak centre prior fixing the gauge (:func:`centre_prior`).
+
+Each builder returns an :class:`EquationBlock` that refers to pixels by their
+row-major index *in its own camera* and to camera ids, so blocks can be built
+independently (one task per camera or pair) and offset into the global system
+once by :func:`assemble`. :func:`solve` solves the least-squares problem
+``min ||A x - b||`` (the normal equations (3.19)) warm-started from ``x0``;
+:func:`unpack` and :func:`residual_map` turn the solution back into per-camera
+depth maps, centres (3.5.5) and the residual ``Lambda_res`` of eq. (3.25).
+
+Every row is a weighted residual in depth units: surface rows are divided by
+``sigma_c,p`` (eq. (2.28)) and projective rows by ``sigma_lambda``
+(eq. (2.44)), so ``||A x - b||^2`` is twice the energy (2.44).
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from workers.geometry import projection_matrix
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "UnknownLayout",
+    "EquationBlock",
+    "SolverMethod",
+    "DepthSolution",
+    "surface_equations",
+    "projective_equations",
+    "centre_prior",
+    "assemble",
+    "initial_vector",
+    "solve",
+    "normal_residual",
+    "residual_map",
+    "unpack",
+]
+
+#: Finite-difference stencils of the surface model, index = order (3.5.3):
+#: order 0 eq. (2.31), order 1 eq. (2.37), order 2 eq. (2.41) (Pascal's triangle).
+STENCILS = (
+    np.array([1.0, -1.0]),
+    np.array([1.0, -2.0, 1.0]),
+    np.array([1.0, -3.0, 3.0, -1.0]),
+)
+
+
+# --------------------------------------------------------------------------------------
+# layout of the unknowns
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class UnknownLayout:
+    """Map (main camera, pixel) -> column of the system, eq. (3.16).
+
+    Columns ``pixel_offsets[k] : pixel_offsets[k + 1]`` are the visible pixels
+    of main camera ``k`` in row-major order; when ``estimate_centres`` the last
+    ``3 * len(camera_ids)`` columns are the centres (camera ``k``, coordinate
+    ``c`` at ``centre_offset + 3 k + c``). Without ``estimate_centres`` the
+    centres are constants (``centres``) and have no column.
+
+    Build it with :meth:`from_visibility`.
+    """
+
+    camera_ids: tuple
+    shapes: tuple  # ((H, W), ...)
+    pixel_offsets: np.ndarray = field(repr=False)  # (n_main + 1,) int64
+    index_maps: tuple = field(repr=False)  # per camera (H * W,) column or -1
+    centres: np.ndarray = field(repr=False)  # (n_main, 3) current centres
+    estimate_centres: bool = True
+
+    @classmethod
+    def from_visibility(cls, camera_ids, visibilities, centres, *, estimate_centres=True):
+        """Layout from the visibility maps of the main cameras.
+
+        Parameters
+        ----------
+        camera_ids : sequence of hashable
+            Main camera ids, in system order.
+        visibilities : sequence of (H, W) int arrays
+            Visibility ``v`` per main camera; pixels with ``v >= 1`` are unknowns.
+        centres : (n_main, 3) array_like
+            Current centres ``C`` of the main cameras.
+        estimate_centres : bool, optional
+            Centres are unknowns (3.5.5); otherwise constants.
+        """
+        camera_ids = tuple(camera_ids)
+        if len(set(camera_ids)) != len(camera_ids):
+            raise ValueError(f"camera_ids must be distinct, got {camera_ids!r}")
+        if len(visibilities) != len(camera_ids):
+            raise ValueError(
+                f"visibilities must have one map per camera: {len(visibilities)} != {len(camera_ids)}"
+            )
+        centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+        if centres.shape[0] != len(camera_ids):
+            raise ValueError(f"centres must have shape ({len(camera_ids)}, 3), got {centres.shape}")
+        counts, shapes = [], []
+        for k, vis in enumerate(visibilities):
+            vis = np.asarray(vis)
+            if vis.ndim != 2:
+                raise ValueError(f"visibilities[{k}] must be 2-D (H, W), got shape {vis.shape}")
+            shapes.append(tuple(int(s) for s in vis.shape))
+            counts.append(int(np.count_nonzero(vis >= 1)))
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        n_total = int(offsets[-1]) + (3 * len(camera_ids) if estimate_centres else 0)
+        dtype = np.int32 if n_total < 2**31 - 1 else np.int64
+        maps = []
+        for k, vis in enumerate(visibilities):
+            flat = np.asarray(vis).ravel() >= 1
+            m = np.full(flat.size, -1, dtype=dtype)
+            m[flat] = np.arange(offsets[k], offsets[k + 1], dtype=dtype)
+            maps.append(m)
+        return cls(camera_ids, tuple(shapes), offsets, tuple(maps), centres.copy(), bool(estimate_centres))
+
+    @property
+    def n_cameras(self) -> int:
+        return len(self.camera_ids)
+
+    @property
+    def n_pixels(self) -> int:
+        """Number of depth unknowns (visible pixels of all main cameras)."""
+        return int(self.pixel_offsets[-1])
+
+    @property
+    def centre_offset(self) -> int:
+        return self.n_pixels
+
+    @property
+    def n_unknowns(self) -> int:
+        return self.n_pixels + (3 * self.n_cameras if self.estimate_centres else 0)
+
+    def camera_index(self, camera_id) -> int:
+        try:
+            return self.camera_ids.index(camera_id)
+        except ValueError:
+            raise ValueError(f"camera {camera_id!r} is not a main camera of the layout") from None
+
+    def pixel_column(self, camera_id, pixel):
+        """Columns of row-major ``pixel`` indices of a main camera (-1 where invisible)."""
+        return self.index_maps[self.camera_index(camera_id)][np.asarray(pixel)]
+
+    def centre_column(self, camera_id, coordinate: int) -> int:
+        """Column of centre coordinate 0, 1, 2 of a main camera."""
+        if not self.estimate_centres:
+            raise ValueError("centre_column: centres are constants (estimate_centres=False)")
+        return self.centre_offset + 3 * self.camera_index(camera_id) + int(coordinate)
+
+
+# --------------------------------------------------------------------------------------
+# equation blocks
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EquationBlock:
+    """Rows of the system in camera-local indices, before :func:`assemble`.
+
+    Every row has the same number ``k`` of entries (padding entries have value
+    0), so the block is stored as dense ``(n_rows, k)`` arrays.
+
+    Attributes
+    ----------
+    cols : (n_rows, k) int32
+        Row-major pixel index in camera ``cameras[cams]`` (``>= 0``), or a
+        centre coordinate ``c`` of that camera coded as ``-1 - c``.
+    cams : (n_rows, k) int8
+        Index into ``cameras`` of each entry.
+    vals : (n_rows, k) float64
+        Coefficients (already weighted).
+    rhs : (n_rows,) float64
+        Right side (already weighted).
+    cameras : tuple
+        Camera ids the entries refer to.
+    kind : str
+        ``"surface"``, ``"projective"`` or ``"prior"``.
+    """
+
+    cols: np.ndarray = field(repr=False)
+    cams: np.ndarray = field(repr=False)
+    vals: np.ndarray = field(repr=False)
+    rhs: np.ndarray = field(repr=False)
+    cameras: tuple = ()
+    kind: str = ""
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.rhs.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.vals.shape[1]) if self.vals.ndim == 2 else 0
+
+    def centre_row_counts(self) -> dict:
+        """Number of rows with a centre entry, per camera id."""
+        out = {}
+        if self.n_rows == 0:
+            return out
+        centre = self.cols < 0
+        for k, cam in enumerate(self.cameras):
+            n = int(np.count_nonzero(np.any(centre & (self.cams == k), axis=1)))
+            if n:
+                out[cam] = out.get(cam, 0) + n
+        return out
+
+
+def _empty_block(width, cameras, kind):
+    return EquationBlock(
+        np.zeros((0, width), np.int32),
+        np.zeros((0, width), np.int8),
+        np.zeros((0, width), np.float64),
+        np.zeros(0, np.float64),
+        tuple(cameras),
+        kind,
+    )
+
+
+# --------------------------------------------------------------------------------------
+# surface model, 2.2.2 and 3.5.3
+# --------------------------------------------------------------------------------------
+
+
+def _fits(mask, order, axis):
+    """Pixels ``p`` whose forward stencil ``p .. p + order + 1`` along ``axis`` is in ``mask``.
+
+    A one-sided morphological erosion by shifted ANDs (3.5.3).
+    """
+    out = mask.copy()
+    n = mask.shape[axis]
+    for s in range(1, order + 2):
+        if s >= n:
+            out[...] = False
+            break
+        if axis == 1:
+            out[:, : n - s] &= mask[:, s:]
+            out[:, n - s :] = False
+        else:
+            out[: n - s, :] &= mask[s:, :]
+            out[n - s :, :] = False
+    return out
+
+
+def surface_equations(
+    visibility,
+    contrast,
+    *,
+    camera=0,
+    surface_order=2,
+    smoothing_sigma=2.0,
+    min_contrast=0.05,
+):
+    """Surface-model rows of one main camera with order fallback, 3.5.3.
+
+    For each direction (x, then y) and each visible pixel ``p`` the row
+    ``w_p * sum_k s_k lambda(p + k e)`` uses the forward stencil ``s`` of
+    order ``O`` starting at ``p`` (``[1, -1]`` eq. (2.31), ``[1, -2, 1]``
+    eq. (2.37), ``[1, -3, 3, -1]`` eq. (2.41), Pascal's triangle), where
+    ``O`` is the highest order ``<= surface_order`` whose whole support
+    ``p .. p + O + 1`` is visible: order ``O`` is applied to every unresolved
+    pixel with the support, those pixels are marked resolved, and the rest
+    falls back to ``O - 1``, down to order 0, the difference of two
+    neighbours (3.5.3; the support test is an erosion of the visibility mask,
+    done with shifted masks). A pixel whose forward neighbour is not visible
+    anchors no row in that direction; it is still tied by the row anchored at
+    its backward neighbour. Discontinuity pixels have ``v = 0`` and so cut
+    every stencil that crosses them.
+
+    Every row is weighted by ``1 / sigma_c,p`` with
+    ``sigma_c,p = smoothing_sigma * max(contrast_p, min_contrast)``
+    (eq. (2.28), ``p`` = the anchor pixel); the right side is 0.
+
+    Parameters
+    ----------
+    visibility : (H, W) int array
+        Visibility ``v`` (0 hidden, 1 interpolated, 2 data); unknowns are ``v >= 1``.
+    contrast : (H, W) float array
+        Normalised local contrast in [0, 1].
+    camera : hashable, optional
+        Camera id written into the block.
+    surface_order : {0, 1, 2}, optional
+        Highest order ``O`` of the model.
+    smoothing_sigma : float, optional
+        ``sigma`` of the surface model (4.2: 2).
+    min_contrast : float, optional
+        Floor of the contrast in ``sigma_c,p`` (keeps weights finite).
+
+    Returns
+    -------
+    block : EquationBlock
+        ``kind="surface"``, width ``surface_order + 2`` (rows of lower order
+        are padded with zeros).
+    order_map : (H, W) int8
+        Order used per visible pixel (like thesis Figure 3.6): the lowest
+        order among the rows it anchors in x and y; 0 for a visible pixel
+        that anchors no row (the last pixel of its runs, or an isolated
+        pixel, which gets no surface row at all); -1 where invisible.
+    """
+    visibility = np.asarray(visibility)
+    contrast = np.asarray(contrast, dtype=np.float64)
+    if visibility.ndim != 2:
+        raise ValueError(f"visibility must be 2-D (H, W), got shape {visibility.shape}")
+    if contrast.shape != visibility.shape:
+        raise ValueError(f"contrast must have the shape of visibility {visibility.shape}, got {contrast.shape}")
+    if surface_order not in (0, 1, 2):
+        raise ValueError(f"surface_order must be 0, 1 or 2, got {surface_order!r}")
+    if not smoothing_sigma > 0:
+        raise ValueError(f"smoothing_sigma must be > 0, got {smoothing_sigma!r}")
+    if not 0 < min_contrast <= 1:
+        raise ValueError(f"min_contrast must be in (0, 1], got {min_contrast!r}")
+    H, W = visibility.shape
+    visible = visibility >= 1
+    weight = 1.0 / (smoothing_sigma * np.maximum(np.nan_to_num(contrast, nan=0.0), min_contrast))
+    width = surface_order + 2
+    order_map = np.full((H, W), 127, dtype=np.int8)  # 127 = anchors nothing yet
+    cols_parts, vals_parts = [], []
+    for axis, step in ((1, 1), (0, W)):
+        unresolved = visible.copy()
+        for order in range(surface_order, -1, -1):
+            sel = _fits(visible, order, axis) & unresolved
+            unresolved &= ~sel
+            anchors = np.flatnonzero(sel).astype(np.int32)
+            if anchors.size == 0:
+                continue
+            flat = order_map.reshape(-1)
+            flat[anchors] = np.minimum(flat[anchors], order)
+            n = anchors.size
+            cols = np.empty((n, width), dtype=np.int32)
+            vals = np.zeros((n, width), dtype=np.float64)
+            w = weight.reshape(-1)[anchors]
+            for k in range(width):
+                if k <= order + 1:
+                    cols[:, k] = anchors + k * step
+                    vals[:, k] = w * STENCILS[order][k]
+                else:
+                    cols[:, k] = anchors  # padding entry, value 0
+            cols_parts.append(cols)
+            vals_parts.append(vals)
+    order_map[order_map == 127] = 0
+    order_map[~visible] = -1
+    if not cols_parts:
+        return _empty_block(width, (camera,), "surface"), order_map
+    cols = np.concatenate(cols_parts)
+    vals = np.concatenate(vals_parts)
+    block = EquationBlock(
+        cols, np.zeros(cols.shape, np.int8), vals, np.zeros(cols.shape[0]), (camera,), "surface"
+    )
+    return block, order_map
+
+
+# --------------------------------------------------------------------------------------
+# projective constraints, 2.2.1 and 3.5.2
+# --------------------------------------------------------------------------------------
+
+
+def _pixel_centres(pixel, width):
+    """Homogeneous pixel-centre coordinates (u, v) of row-major indices (3.3.1)."""
+    return (pixel % width).astype(np.float64), (pixel // width).astype(np.float64)
+
+
+def _ray_coefficients(cam_from, cam_to):
+    """Vector ``m`` with ``R_to(3) R_from^T K_from^-1 (u, v, 1)^T = m . (u, v, 1)``."""
+    R_to = np.asarray(cam_to.R, dtype=np.float64)
+    R_from = np.asarray(cam_from.R, dtype=np.float64)
+    K_from = np.asarray(cam_from.K, dtype=np.float64)
+    return R_to[2] @ R_from.T @ np.linalg.inv(K_from)
+
+
+def _check_index(name, index, n, size):
+    index = np.asarray(index).reshape(-1)
+    if index.shape[0] != n:
+        raise ValueError(f"{name} must have one entry per correspondence: {index.shape[0]} != {n}")
+    if not np.issubdtype(index.dtype, np.integer):
+        raise ValueError(f"{name} must be integer pixel indices, got dtype {index.dtype}")
+    if index.size and index.max() >= size:
+        raise ValueError(f"{name} has index {int(index.max())} >= image size {size}")
+    return index
+
+
+def projective_equations(
+    cam_i,
+    cam_j,
+    X,
+    pixel_index_i,
+    pixel_index_j,
+    visibility_i,
+    visibility_j,
+    *,
+    j_is_main,
+    sigma_lambda=1.0,
+    subpixel_i=None,
+    subpixel_j=None,
+):
+    """Projective rows of the correspondences of one pair, eqs. (2.49), (3.14).
+
+    A correspondence ``X`` seen at pixel ``p`` of main camera ``i`` and pixel
+    ``q`` of camera ``j`` gives (``x_ip`` = centre of pixel ``p``,
+    homogeneous, 3.3.1; ``R(3)`` = third row of ``R``)::
+
+        R_j(3) C_i + R_j(3) R_i^T K_i^-1 x_ip lambda_ip - lambda_jq = R_j(3) C_j   (2.49)
+
+    with unknowns ``lambda_ip``, ``lambda_jq`` and ``C_i``. When ``j`` is a
+    supporting camera (``j_is_main=False``), ``lambda_jq`` is the known z-depth
+    of ``X`` in ``j`` and moves to the right side (3.14); ``C_j`` is fixed.
+
+    For a main-main pair the rows are made in both directions: ``i -> j``
+    (above, ``C_i`` unknown, ``C_j`` at its current value) and ``j -> i``
+    (roles swapped, ``C_j`` unknown). Why both: (2.49) treats the two
+    cameras asymmetrically (the residual is a depth in ``j`` and only
+    ``C_i`` is estimated), so one direction would make the result depend on
+    the arbitrary order of the pair, would weight the depths of the two
+    cameras differently, and would never estimate the centre of a camera
+    that is only ever the second of its pairs. With both directions each
+    main centre is estimated from all its correspondences, each linearised
+    about the other camera's current centre (the other centre is updated in
+    its own rows and, across iterations, in the next system; 3.5.5). Most
+    important, (2.49) alone does not use where ``q`` is, only the depth in
+    ``j`` of the ray point of ``p``: one direction is the line
+    ``lambda_jq = a lambda_ip + c`` in the (``lambda_ip``, ``lambda_jq``)
+    plane and gives no depth by itself; the reverse direction is a second
+    line, and the two cross at the triangulated depths (unless ``a a' = 1``,
+    e.g. cameras with the same rotation, where main-main rows carry no depth
+    at all and only supporting cameras and the surface model fix it).
+
+    Note on the centres: ``C_i`` enters only as ``R_j(3) C_i``, a constant
+    depth offset of the pair that the depths can absorb, so the centres are
+    weakly determined (by the surface model and by several partners of
+    different viewing directions); :func:`centre_prior` keeps them regular.
+
+    Only correspondences with ``v_ip = 2`` and ``v_jq = 2`` (supporting
+    cameras count as visible) whose projections are inside both images
+    (pixel index ``>= 0``) make rows. Rows are weighted by ``1 / sigma_lambda``.
+
+    Parameters
+    ----------
+    cam_i, cam_j : Camera-like
+        Objects with ``id``, ``K``, ``R``, ``C``, ``width``, ``height``
+        (:class:`storage.scene.Camera`); ``cam_i`` is a main camera.
+    X : (M, 3) array_like
+        Correspondence points; used only for the known depth in a supporting ``j``.
+    pixel_index_i, pixel_index_j : (M,) int arrays
+        Row-major pixel index ``round(x) + round(y) * width`` of ``X`` in each
+        camera, -1 where outside the image or behind the camera (3.5.1).
+    visibility_i : (H_i, W_i) int array
+        Visibility of main camera ``i``.
+    visibility_j : (H_j, W_j) int array or None
+        Visibility of ``j``; ignored (treated as 2) when ``j`` is supporting.
+    j_is_main : bool
+        ``j`` is a main camera (its depths are unknowns).
+    sigma_lambda : float, optional
+        ``sigma_lambda`` of eq. (2.44) (3.4.3: 1).
+    subpixel_i, subpixel_j : (M, 2) arrays, optional
+        Sub-pixel projections of ``X`` in each camera. When given, the ray
+        ``x_ip`` of (2.49) runs through the correspondence's own projection
+        instead of the centre of its rounded pixel (the unknown is still the
+        depth of pixel ``p``). Rounding moves the ray by up to half a pixel,
+        which at a 10 degree triangulation angle is a depth error of about
+        ``0.5 / (f tan 10deg)``, 0.7% at f = 400 px, far above the matcher's
+        error; with the projection the equations are exact for exact data.
+
+    Returns
+    -------
+    block : EquationBlock
+        ``kind="projective"``, ``cameras=(cam_i.id, cam_j.id)``; width 5
+        (``lambda_ip``, ``lambda_jq``, ``C``) for a main-main pair, 4
+        (``lambda_ip``, ``C_i``) for a supporting ``j``. Main-main: first the
+        ``i -> j`` rows, then the ``j -> i`` rows, both over the same kept
+        correspondences.
+    """
+    if not sigma_lambda > 0:
+        raise ValueError(f"sigma_lambda must be > 0, got {sigma_lambda!r}")
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != 3:
+        raise ValueError(f"X must have shape (M, 3), got {X.shape}")
+    M = X.shape[0]
+    Wi, Hi = int(cam_i.width), int(cam_i.height)
+    Wj, Hj = int(cam_j.width), int(cam_j.height)
+    pi = _check_index("pixel_index_i", pixel_index_i, M, Wi * Hi)
+    pj = _check_index("pixel_index_j", pixel_index_j, M, Wj * Hj)
+    visibility_i = np.asarray(visibility_i)
+    if visibility_i.shape != (Hi, Wi):
+        raise ValueError(f"visibility_i must have shape {(Hi, Wi)} of camera {cam_i.id!r}, got {visibility_i.shape}")
+    keep = (pi >= 0) & (pj >= 0)
+    keep[keep] &= visibility_i.reshape(-1)[pi[keep]] == 2
+    if j_is_main:
+        if visibility_j is None:
+            raise ValueError("visibility_j is required when j_is_main")
+        visibility_j = np.asarray(visibility_j)
+        if visibility_j.shape != (Hj, Wj):
+            raise ValueError(
+                f"visibility_j must have shape {(Hj, Wj)} of camera {cam_j.id!r}, got {visibility_j.shape}"
+            )
+        keep[keep] &= visibility_j.reshape(-1)[pj[keep]] == 2
+    sub = {}
+    for name, arr in (("subpixel_i", subpixel_i), ("subpixel_j", subpixel_j)):
+        if arr is not None:
+            arr = np.asarray(arr, dtype=np.float64)
+            if arr.shape != (M, 2):
+                raise ValueError(f"{name} must have shape ({M}, 2), got {arr.shape}")
+            sub[name] = arr[keep]
+    pi = pi[keep].astype(np.int32)
+    pj = pj[keep].astype(np.int32)
+    n = pi.size
+    inv = 1.0 / sigma_lambda
+    cameras = (cam_i.id, cam_j.id)
+    Ci = np.asarray(cam_i.C, dtype=np.float64).reshape(3)
+    Cj = np.asarray(cam_j.C, dtype=np.float64).reshape(3)
+    Ri3 = np.asarray(cam_i.R, dtype=np.float64)[2]
+    Rj3 = np.asarray(cam_j.R, dtype=np.float64)[2]
+
+    def rows(p_from, p_to, cam_from, cam_to, R_to3, C_to, width_from, slot_from, slot_to, with_to, xy=None):
+        u, v = _pixel_centres(p_from, width_from) if xy is None else (xy[:, 0], xy[:, 1])
+        m = _ray_coefficients(cam_from, cam_to)
+        a = m[0] * u + m[1] * v + m[2]
+        k = 5 if with_to else 4
+        cols = np.empty((n, k), np.int32)
+        cams = np.empty((n, k), np.int8)
+        vals = np.empty((n, k), np.float64)
+        cols[:, 0], cams[:, 0], vals[:, 0] = p_from, slot_from, a * inv
+        c0 = 1
+        if with_to:
+            cols[:, 1], cams[:, 1], vals[:, 1] = p_to, slot_to, -inv
+            c0 = 2
+        for c in range(3):
+            cols[:, c0 + c], cams[:, c0 + c], vals[:, c0 + c] = -1 - c, slot_from, R_to3[c] * inv
+        rhs = np.full(n, float(R_to3 @ C_to) * inv)
+        return cols, cams, vals, rhs
+
+    if j_is_main:
+        a = rows(pi, pj, cam_i, cam_j, Rj3, Cj, Wi, 0, 1, True, sub.get("subpixel_i"))
+        b = rows(pj, pi, cam_j, cam_i, Ri3, Ci, Wj, 1, 0, True, sub.get("subpixel_j"))
+        cols, cams, vals, rhs = (np.concatenate([x, y]) for x, y in zip(a, b))
+    else:
+        cols, cams, vals, rhs = rows(pi, None, cam_i, cam_j, Rj3, Cj, Wi, 0, None, False, sub.get("subpixel_i"))
+        lam_j = (X[keep] - Cj) @ Rj3  # known z-depth of X in j, moved right (3.14)
+        rhs = rhs + lam_j * inv
+    return EquationBlock(cols, cams, vals, rhs, cameras, "projective")
+
+
+# --------------------------------------------------------------------------------------
+# gauge: weak centre prior
+# --------------------------------------------------------------------------------------
+
+
+def centre_prior(layout, blocks, *, centre_prior_weight=1e-3, sigma_lambda=1.0):
+    """Weak prior rows keeping each main centre near its input (the gauge).
+
+    Supporting cameras are always fixed. Each main camera ``i`` gets three
+    rows ``w_i (C_i,c - C^0_i,c) = 0`` with
+    ``w_i = centre_prior_weight * sqrt(n_i) / sigma_lambda``, where ``n_i`` is
+    the number of projective rows in ``blocks`` with ``C_i`` as unknown. A
+    projective row's centre coefficients ``R_j(3) / sigma_lambda`` have unit
+    norm over ``sigma_lambda``, so the ``n_i`` rows carry information
+    ``~ n_i / sigma_lambda^2`` about ``C_i`` and the prior carries
+    ``centre_prior_weight^2`` of that, whatever the number of
+    correspondences (scale-free). It pins the components of ``C_i`` that
+    the data do not see (e.g. across the optical axis of a single partner:
+    (2.49) only constrains ``R_j(3) C_i``) and makes the system regular.
+
+    Parameters
+    ----------
+    layout : UnknownLayout
+    blocks : iterable of EquationBlock
+        Projective blocks (others are ignored).
+    centre_prior_weight : float, optional
+        Relative weight; 0 gives no rows.
+    sigma_lambda : float, optional
+
+    Returns
+    -------
+    block : EquationBlock
+        ``kind="prior"``, width 1; empty when ``layout.estimate_centres`` is
+        False or the weight is 0.
+    """
+    if not centre_prior_weight >= 0:
+        raise ValueError(f"centre_prior_weight must be >= 0, got {centre_prior_weight!r}")
+    if not sigma_lambda > 0:
+        raise ValueError(f"sigma_lambda must be > 0, got {sigma_lambda!r}")
+    ids = layout.camera_ids
+    if not layout.estimate_centres or centre_prior_weight == 0:
+        return _empty_block(1, ids, "prior")
+    counts = dict.fromkeys(ids, 0)
+    for blk in blocks:
+        if blk.kind != "projective":
+            continue
+        for cam, n in blk.centre_row_counts().items():
+            if cam in counts:
+                counts[cam] += n
+    n_cam = len(ids)
+    w = np.array([centre_prior_weight * np.sqrt(max(counts[c], 1)) / sigma_lambda for c in ids])
+    w3 = np.repeat(w, 3)
+    cols = np.tile(np.array([-1, -2, -3], np.int32), n_cam)[:, None]
+    cams = np.repeat(np.arange(n_cam, dtype=np.int8), 3)[:, None]
+    return EquationBlock(cols, cams, w3[:, None].copy(), w3 * layout.centres.reshape(-1), ids, "prior")
+
+
+# --------------------------------------------------------------------------------------
+# assembly
+# --------------------------------------------------------------------------------------
+
+
+def assemble(blocks, layout):
+    """Offset the blocks into one sparse system ``A x = b``, eq. (3.15).
+
+    Pixel entries map through ``layout`` (an entry on a pixel that is not an
+    unknown is an error). Centre entries of main cameras map to the centre
+    columns, or, with ``layout.estimate_centres=False``, are moved to the
+    right side at the current centres. Vectorised: one pass per block and
+    camera, no loop over rows.
+
+    Parameters
+    ----------
+    blocks : sequence of EquationBlock
+    layout : UnknownLayout
+
+    Returns
+    -------
+    A : (n_rows, n_unknowns) scipy.sparse.csr_matrix
+        May contain explicit zeros (padding of lower-order surface rows).
+    b : (n_rows,) ndarray
+    """
+    blocks = [blk for blk in blocks if blk.n_rows]
+    n_rows = sum(blk.n_rows for blk in blocks)
+    nnz = sum(blk.vals.size for blk in blocks)
+    idx_dtype = np.int32 if max(layout.n_unknowns, nnz) < 2**31 - 1 else np.int64
+    indices = np.empty(nnz, idx_dtype)
+    data = np.empty(nnz, np.float64)
+    indptr = np.empty(n_rows + 1, np.int64)
+    indptr[0] = 0
+    b = np.empty(n_rows, np.float64)
+    r0 = e0 = 0
+    for blk in blocks:
+        n, k = blk.vals.shape
+        cols = blk.cols.reshape(-1)
+        cams = blk.cams.reshape(-1)
+        vals = blk.vals.reshape(-1).copy()
+        rhs = blk.rhs.copy()
+        glob = np.empty(cols.size, np.int64)
+        done = np.zeros(cols.size, bool)
+        is_centre = cols < 0
+        for slot, cam in enumerate(blk.cameras):
+            on = cams == slot
+            if not on.any():
+                continue
+            if cam not in layout.camera_ids:
+                raise ValueError(f"assemble: block {blk.kind!r} has entries on camera {cam!r}, not a main camera")
+            ci = layout.camera_index(cam)
+            pix = on & ~is_centre
+            g = layout.index_maps[ci][cols[pix]]
+            if g.size and g.min() < 0:
+                raise ValueError(
+                    f"assemble: block {blk.kind!r} refers to invisible pixels of camera {cam!r}"
+                )
+            glob[pix] = g
+            cen = on & is_centre
+            if cen.any():
+                coord = -1 - cols[cen]
+                if layout.estimate_centres:
+                    glob[cen] = layout.centre_offset + 3 * ci + coord
+                else:
+                    # constant centre: move to the right side, keep a zero entry
+                    contrib = vals[cen] * layout.centres[ci, coord]
+                    rows_of = np.flatnonzero(cen) // k
+                    rhs -= np.bincount(rows_of, weights=contrib, minlength=n)
+                    vals[cen] = 0.0  # dropped by eliminate_zeros below
+                    glob[cen] = 0
+            done |= on
+        if not done.all():
+            raise ValueError(f"assemble: block {blk.kind!r} has entries with a camera slot out of range")
+        indices[e0 : e0 + cols.size] = glob
+        data[e0 : e0 + cols.size] = vals
+        indptr[r0 + 1 : r0 + n + 1] = e0 + k * np.arange(1, n + 1)
+        b[r0 : r0 + n] = rhs
+        r0 += n
+        e0 += cols.size
+    if idx_dtype == np.int32:
+        indptr = indptr.astype(np.int32)
+    A = sp.csr_matrix((data, indices, indptr), shape=(n_rows, layout.n_unknowns))
+    A.eliminate_zeros()  # padding of lower-order surface rows, constant centres
+    return A, b
+
+
+def initial_vector(layout, depths):
+    """Warm start ``x0``: current depth maps at the pixel unknowns, current centres.
+
+    Parameters
+    ----------
+    layout : UnknownLayout
+    depths : sequence of (H, W) float arrays
+        Previous (or initial interpolated, 3.4) depths per main camera.
+
+    Returns
+    -------
+    x0 : (n_unknowns,) float64
+    """
+    if len(depths) != layout.n_cameras:
+        raise ValueError(f"depths must have one map per main camera: {len(depths)} != {layout.n_cameras}")
+    x0 = np.zeros(layout.n_unknowns)
+    for k, d in enumerate(depths):
+        d = np.asarray(d, dtype=np.float64)
+        if d.shape != layout.shapes[k]:
+            raise ValueError(f"depths[{k}] must have shape {layout.shapes[k]}, got {d.shape}")
+        m = layout.index_maps[k]
+        vis = m >= 0
+        x0[m[vis]] = d.reshape(-1)[vis]
+    if layout.estimate_centres:
+        x0[layout.centre_offset :] = layout.centres.reshape(-1)
+    return x0
+
+
+# --------------------------------------------------------------------------------------
+# solving, 3.5.4
+# --------------------------------------------------------------------------------------
+
+
+class SolverMethod(enum.Enum):
+    """Solvers of :func:`solve` (``method=`` takes a member or its exact value)."""
+
+    CG_AMG = "cg_amg"  # CG on A^T A, pyamg smoothed-aggregation preconditioner
+    CG_JACOBI = "cg_jacobi"  # CG on A^T A, diagonal preconditioner
+    LSMR = "lsmr"  # LSMR on A, column-scaled
+    SPLU = "splu"  # SuperLU of A^T A (COLAMD ordering); slow, small systems only
+
+
+def _available(method):
+    try:
+        if method is SolverMethod.CG_AMG:
+            import pyamg  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def default_method() -> "SolverMethod":
+    """The fastest method in benchmarks/solver.py: CG with a Jacobi preconditioner.
+
+    At thesis scale (1.5M unknowns) warm-started CG-Jacobi reaches 1e-6 in
+    tens of iterations; CHOLMOD (measured, then dropped), SuperLU and the pyamg
+    setup are one to two orders of magnitude slower and use more memory (fill-in of the coupled
+    four-camera graph).
+    """
+    return SolverMethod.CG_JACOBI
+
+
+def _as_method(method):
+    if method is None:
+        return default_method()
+    if isinstance(method, SolverMethod):
+        return method
+    try:
+        return SolverMethod(method)
+    except ValueError:
+        names = ", ".join(repr(m.value) for m in SolverMethod)
+        raise ValueError(f"method must be one of {names} or None, got {method!r}") from None
+
+
+def normal_residual(A, x, b, *, Atb=None):
+    """Residual of the normal equations (3.19): ``r = A^T (A x - b)`` and ``||r|| / ||A^T b||``."""
+    r = A.T @ (A @ x - b)
+    if Atb is None:
+        Atb = A.T @ b
+    nb = float(np.linalg.norm(Atb))
+    rel = float(np.linalg.norm(r)) / nb if nb > 0 else float(np.linalg.norm(r))
+    return r, rel
+
+
+def _normal_matrix(A):
+    """``A^T A`` as CSR (explicit zeros dropped) and its diagonal."""
+    At = A.T.tocsr()
+    N = (At @ A).tocsr()
+    N.eliminate_zeros()
+    return N
+
+
+def solve(A, b, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True):
+    """Least-squares solution of ``A x = b`` via the normal equations (3.18)-(3.19).
+
+    Warm-started from ``x0`` (previous depths, current centres; 3.5.4). The
+    stopping measure is the relative residual of the normal equations,
+    ``||A^T (A x - b)|| / ||A^T b||`` (eq. (3.25) with ``A`` and ``B`` of
+    (3.19)), to reach ``tol`` (3.9.1: 1e-6).
+
+    Unknowns that appear in no row (empty columns) keep their ``x0`` value.
+    Directions the system does not determine (e.g. a region of interpolated
+    pixels with no data at all) keep their ``x0`` component with the CG and
+    LSMR methods; the factorisations add a tiny shift ``1e-10 * mean(diag)``
+    to ``A^T A`` so that they stay defined.
+
+    Parameters
+    ----------
+    A : (n_rows, n) sparse matrix
+    b : (n_rows,) array
+    x0 : (n,) array, optional
+        Warm start (zeros if None).
+    method : SolverMethod or str or None, optional
+        ``"cg_amg"``, ``"cg_jacobi"``, ``"lsmr"``, ``"splu"``;
+        None picks :func:`default_method`.
+    tol : float, optional
+        Target relative residual.
+    maxiter : int, optional
+        Iteration limit of the iterative methods (default ``max(1000, n // 100)``;
+        the thesis used ``200 |T_m|`` QMR iterations, 3.9.1). Direct methods
+        run at most one step of iterative refinement.
+    check : bool, optional
+        Warn (``RuntimeWarning``, with a remedy) when ``tol`` is not reached.
+
+    Returns
+    -------
+    x : (n,) ndarray
+    info : dict
+        ``method`` (value string), ``iterations``, ``relative_residual``,
+        ``seconds``, ``converged``, ``initial_relative_residual``.
+    """
+    method = _as_method(method)
+    if not 0 < tol < 1:
+        raise ValueError(f"tol must be in (0, 1), got {tol!r}")
+    if not _available(method):
+        raise ValueError(f"method {method.value!r} is not available: install its package "
+                         f"(pip install 'depfusion[solvers]' for pyamg)")
+    A = sp.csr_matrix(A)
+    n = A.shape[1]
+    b = np.asarray(b, dtype=np.float64).reshape(-1)
+    if b.shape[0] != A.shape[0]:
+        raise ValueError(f"b must have {A.shape[0]} entries (rows of A), got {b.shape[0]}")
+    x0 = np.zeros(n) if x0 is None else np.asarray(x0, dtype=np.float64).reshape(-1).copy()
+    if x0.shape[0] != n:
+        raise ValueError(f"x0 must have {n} entries (columns of A), got {x0.shape[0]}")
+    if maxiter is None:
+        maxiter = max(1000, n // 100)
+    t0 = time.perf_counter()
+    Atb = A.T @ b
+    nb = float(np.linalg.norm(Atb)) or 1.0
+    r0 = Atb - A.T @ (A @ x0)
+    init_rel = float(np.linalg.norm(r0)) / nb
+    iterations = 0
+    if init_rel <= tol:
+        x = x0
+    elif method is SolverMethod.LSMR:
+        colnorm = np.sqrt(np.asarray(A.multiply(A).sum(axis=0)).ravel())
+        empty = colnorm == 0
+        scale = np.where(empty, 0.0, 1.0 / np.where(empty, 1.0, colnorm))
+        As = A @ sp.diags(scale)
+        rb = b - A @ x0
+        x = x0.copy()
+        # LSMR's own stop (||A^T r|| <= atol ||A|| ||r||) differs from ours: restart until ours holds
+        for _ in range(5):
+            res = spla.lsmr(As, rb, atol=tol * 1e-2, btol=tol * 1e-2, maxiter=maxiter - iterations)
+            x += scale * res[0]
+            iterations += int(res[2])
+            rb = b - A @ x
+            rel = float(np.linalg.norm(A.T @ rb)) / nb
+            if rel <= tol or iterations >= maxiter:
+                break
+    else:
+        N = _normal_matrix(A)
+        diag = N.diagonal()
+        empty = diag == 0
+        rhs_N = Atb
+        if empty.any():
+            N = N + sp.diags(empty.astype(np.float64))  # empty unknowns: x = x0
+            rhs_N = Atb.copy()
+            rhs_N[empty] = x0[empty]
+        if method is SolverMethod.SPLU:
+            shift = 1e-10 * float(diag[~empty].mean()) if (~empty).any() else 1.0
+            Ns = (N + shift * sp.eye(n, format="csr")).tocsc()
+            lu = spla.splu(Ns, permc_spec="COLAMD")
+            fsolve = lu.solve
+            x = x0 + fsolve(r0)
+            iterations = 1
+            r = rhs_N - N @ x
+            if np.linalg.norm(r) / nb > tol:  # one step of iterative refinement
+                x = x + fsolve(r)
+                iterations = 2
+        else:
+            if method is SolverMethod.CG_JACOBI:
+                dinv = 1.0 / np.where(empty, 1.0, diag)
+                M = spla.LinearOperator((n, n), matvec=lambda v: dinv * v, dtype=np.float64)
+            else:
+                import pyamg
+
+                ml = pyamg.smoothed_aggregation_solver(N, symmetry="symmetric", max_coarse=500)
+                M = ml.aspreconditioner(cycle="V")
+            count = [0]
+
+            def cb(_):
+                count[0] += 1
+
+            # rtol relative to ||A^T b||: exactly the measure of (3.25) in terms of (3.19)
+            dx, _ = spla.cg(N, r0, x0=np.zeros(n), rtol=tol * nb / max(float(np.linalg.norm(r0)), 1e-300),
+                            atol=0.0, maxiter=maxiter, M=M, callback=cb)
+            x = x0 + dx
+            iterations = count[0]
+    _, rel = normal_residual(A, x, b, Atb=Atb)
+    seconds = time.perf_counter() - t0
+    info = {
+        "method": method.value,
+        "iterations": int(iterations),
+        "relative_residual": rel,
+        "initial_relative_residual": init_rel,
+        "seconds": seconds,
+        "converged": bool(rel <= tol),
+    }
+    log.info("depth solve %s: %d iterations, relative residual %.3g (%.2f s)", method.value, iterations, rel, seconds)
+    if check and not info["converged"]:
+        warnings.warn(
+            f"depth solve ({method.value}) did not reach relative residual {tol:g}: "
+            f"{rel:.3g} after {iterations} iterations. Increase maxiter, use method='splu' "
+            f"(a direct factorisation), or check the system for unknowns without data "
+            f"(regions of interpolated pixels far from any correspondence).",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return x, info
+
+
+# --------------------------------------------------------------------------------------
+# results: depth maps, centres, residual (3.5.5, 3.6.2)
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class DepthSolution:
+    """Per-camera results of the depth solve.
+
+    Attributes
+    ----------
+    depths : list of (H, W) float32
+        Depth ``lambda`` per main camera, 0 where invisible.
+    centres : (n_main, 3) float64
+        Updated centres (the input centres when not estimated).
+    centre_shift : (n_main,) float64
+        ``||C_new - C_old||`` per main camera.
+    P : list of (3, 4) ndarray or None
+        ``K R [I | -C]`` with the new centres (eq. (3.20)) when cameras were given.
+    """
+
+    depths: list
+    centres: np.ndarray
+    centre_shift: np.ndarray
+    P: list | None = None
+
+
+def unpack(x, layout, *, cameras=None):
+    """Depth maps and updated centres from the solution vector (3.5.5).
+
+    Parameters
+    ----------
+    x : (n_unknowns,) array
+    layout : UnknownLayout
+    cameras : sequence of Camera-like, optional
+        Main cameras in layout order (``K``, ``R``); when given the new
+        camera matrices ``P = K R [I | -C]`` (eq. (3.20)) are returned too.
+
+    Returns
+    -------
+    DepthSolution
+    """
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    if x.shape[0] != layout.n_unknowns:
+        raise ValueError(f"x must have {layout.n_unknowns} entries, got {x.shape[0]}")
+    depths = []
+    for k, shape in enumerate(layout.shapes):
+        m = layout.index_maps[k]
+        d = np.zeros(m.size, np.float32)
+        vis = m >= 0
+        d[vis] = x[m[vis]]
+        depths.append(d.reshape(shape))
+    if layout.estimate_centres:
+        centres = x[layout.centre_offset :].reshape(-1, 3).copy()
+    else:
+        centres = layout.centres.copy()
+    shift = np.linalg.norm(centres - layout.centres, axis=1)
+    P = None
+    if cameras is not None:
+        if len(cameras) != layout.n_cameras:
+            raise ValueError(f"cameras must list the {layout.n_cameras} main cameras, got {len(cameras)}")
+        P = [projection_matrix(c.K, c.R, centres[k]) for k, c in enumerate(cameras)]
+    return DepthSolution(depths, centres, shift, P)
+
+
+def residual_map(A, x, b, layout):
+    """Per-pixel residual ``Lambda_res`` of eq. (3.25), for eq. (3.26).
+
+    Our reading of (3.25): in terms of the normal equations (3.19),
+    ``Lambda_res = |A^T (A x - b)| / Lambda_rel`` element-wise, with the
+    total relative residual ``Lambda_rel = ||A^T (A x - b)|| / ||A^T b||``.
+    So ``||Lambda_res||_2 = ||A^T b||``: the map shows how the remaining
+    residual is distributed over the unknowns, independent of how far the
+    solver went; it is large where the data and the surface model disagree
+    (Figure 3.8, lower). Eq. (3.26) then uses ``Sigma_lambda =
+    sigma_lambda0^2 / Lambda_res``. When the residual is exactly zero the map
+    is 0.
+
+    Parameters
+    ----------
+    A : (n_rows, n_unknowns) sparse matrix
+    x : (n_unknowns,) array
+    b : (n_rows,) array
+    layout : UnknownLayout
+
+    Returns
+    -------
+    maps : list of (H, W) float32
+        ``Lambda_res`` per main camera, 0 where invisible.
+    relative_residual : float
+        ``Lambda_rel``.
+    """
+    r, rel = normal_residual(A, np.asarray(x, dtype=np.float64), np.asarray(b, dtype=np.float64))
+    scaled = np.abs(r) / rel if rel > 0 else np.zeros_like(r)
+    maps = []
+    for k, shape in enumerate(layout.shapes):
+        m = layout.index_maps[k]
+        out = np.zeros(m.size, np.float32)
+        vis = m >= 0
+        out[vis] = scaled[m[vis]]
+        maps.append(out.reshape(shape))
+    return maps, rel
