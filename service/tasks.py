@@ -210,13 +210,17 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         pj, _ = init_k.project_points(cj.K, cj.R, cj.C, X, cj.width, cj.height)
         j_main = plan.is_main(j)
         vis_j = read_state(store, iteration, j, "visibility_discontinuity") if j_main else None
+        xi = geometry.project(ci.K, ci.R, ci.C, X)[0]
+        xj = geometry.project(cj.K, cj.R, cj.C, X)[0]
         block = ds.projective_equations(
             ci, cj, X, pi, pj, visibility, vis_j, j_is_main=j_main, sigma_lambda=o.sigma_lambda,
-            subpixel_i=geometry.project(ci.K, ci.R, ci.C, X)[0],
-            subpixel_j=geometry.project(cj.K, cj.R, cj.C, X)[0],
-        )
+            subpixel_i=xi, subpixel_j=xj,
+        )  # eqs. (2.49), (3.14)
         n_corr += block.n_rows // (2 if j_main else 1)
         blocks.append(block)
+        blocks.append(ds.data_equations(ci, X, pi, visibility, subpixel=xi, sigma_lambda=o.sigma_lambda))  # (2.50)
+        if j_main:
+            blocks.append(ds.data_equations(cj, X, pj, vis_j, subpixel=xj, sigma_lambda=o.sigma_lambda))
     arrays = [write_state(store, iteration, camera, "order", order.astype(np.int8), step=step)]
     receipt = {
         "camera": camera,

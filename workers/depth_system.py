@@ -46,6 +46,7 @@ __all__ = [
     "DepthSolution",
     "surface_equations",
     "projective_equations",
+    "data_equations",
     "centre_prior",
     "assemble",
     "initial_vector",
@@ -376,6 +377,27 @@ def _pixel_centres(pixel, width):
     return (pixel % width).astype(np.float64), (pixel // width).astype(np.float64)
 
 
+def _bilinear(xy, p_round, visibility, width, height):
+    """Bilinear weights of the 4 pixels around sub-pixel points (x right, y down).
+
+    Where one of the 4 pixels is outside the image or not an unknown
+    (``v = 0``), the rounded pixel takes weight 1 (nearest neighbour).
+    Returns ``index (n, 4)`` row-major pixels and ``weight (n, 4)``.
+    """
+    x, y = xy[:, 0], xy[:, 1]
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.floor(y).astype(np.int64)
+    fx, fy = x - x0, y - y0
+    index = np.stack([y0 * width + x0, y0 * width + x0 + 1, (y0 + 1) * width + x0, (y0 + 1) * width + x0 + 1], axis=1)
+    weight = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+    ok = (x0 >= 0) & (x0 + 1 < width) & (y0 >= 0) & (y0 + 1 < height)
+    flat = np.asarray(visibility).reshape(-1)
+    ok[ok] &= np.all(flat[index[ok]] >= 1, axis=1)
+    index[~ok] = p_round[~ok, None]
+    weight[~ok] = (1.0, 0.0, 0.0, 0.0)
+    return index, weight
+
+
 def _ray_coefficients(cam_from, cam_to):
     """Vector ``m`` with ``R_to(3) R_from^T K_from^-1 (u, v, 1)^T = m . (u, v, 1)``."""
     R_to = np.asarray(cam_to.R, dtype=np.float64)
@@ -470,11 +492,15 @@ def projective_equations(
     subpixel_i, subpixel_j : (M, 2) arrays, optional
         Sub-pixel projections of ``X`` in each camera. When given, the ray
         ``x_ip`` of (2.49) runs through the correspondence's own projection
-        instead of the centre of its rounded pixel (the unknown is still the
-        depth of pixel ``p``). Rounding moves the ray by up to half a pixel,
-        which at a 10 degree triangulation angle is a depth error of about
-        ``0.5 / (f tan 10deg)``, 0.7% at f = 400 px, far above the matcher's
-        error; with the projection the equations are exact for exact data.
+        and the depths ``lambda_ip``, ``lambda_jq`` at it are the bilinear
+        interpolation of the 4 surrounding pixels' depths (nearest pixel
+        where one of them is not an unknown). Our refinement of (2.49): with
+        the rounded pixel both the ray and the depth are off by up to half a
+        pixel, and the pair of rows (2.49) in both directions determines the
+        depth along the rays only to ``1 / sin^2`` of the triangulation angle
+        (z-depth agreement, not point agreement), so the rounding error is
+        amplified about 30 times at 10 degrees; with interpolation the rows
+        are exact for exact data on any locally planar surface.
 
     Returns
     -------
@@ -526,33 +552,111 @@ def projective_equations(
     Ri3 = np.asarray(cam_i.R, dtype=np.float64)[2]
     Rj3 = np.asarray(cam_j.R, dtype=np.float64)[2]
 
-    def rows(p_from, p_to, cam_from, cam_to, R_to3, C_to, width_from, slot_from, slot_to, with_to, xy=None):
-        u, v = _pixel_centres(p_from, width_from) if xy is None else (xy[:, 0], xy[:, 1])
+    def rows(p_from, p_to, cam_from, cam_to, R_to3, C_to, slot_from, slot_to, with_to, xy_from=None, xy_to=None,
+             vis_from=None, vis_to=None):
+        W_from, H_from = int(cam_from.width), int(cam_from.height)
+        if xy_from is None:
+            u, v = _pixel_centres(p_from, W_from)
+            idx_from, w_from = p_from[:, None], np.ones((n, 1))
+        else:
+            u, v = xy_from[:, 0], xy_from[:, 1]
+            idx_from, w_from = _bilinear(xy_from, p_from, vis_from, W_from, H_from)
+        if with_to:
+            if xy_to is None:
+                idx_to, w_to = p_to[:, None], np.ones((n, 1))
+            else:
+                idx_to, w_to = _bilinear(xy_to, p_to, vis_to, int(cam_to.width), int(cam_to.height))
         m = _ray_coefficients(cam_from, cam_to)
         a = m[0] * u + m[1] * v + m[2]
-        k = 5 if with_to else 4
+        kf = idx_from.shape[1]
+        kt = idx_to.shape[1] if with_to else 0
+        k = kf + kt + 3
         cols = np.empty((n, k), np.int32)
         cams = np.empty((n, k), np.int8)
         vals = np.empty((n, k), np.float64)
-        cols[:, 0], cams[:, 0], vals[:, 0] = p_from, slot_from, a * inv
-        c0 = 1
+        cols[:, :kf], cams[:, :kf], vals[:, :kf] = idx_from, slot_from, (a * inv)[:, None] * w_from
         if with_to:
-            cols[:, 1], cams[:, 1], vals[:, 1] = p_to, slot_to, -inv
-            c0 = 2
+            cols[:, kf:kf + kt], cams[:, kf:kf + kt], vals[:, kf:kf + kt] = idx_to, slot_to, -inv * w_to
+        c0 = kf + kt
         for c in range(3):
             cols[:, c0 + c], cams[:, c0 + c], vals[:, c0 + c] = -1 - c, slot_from, R_to3[c] * inv
         rhs = np.full(n, float(R_to3 @ C_to) * inv)
         return cols, cams, vals, rhs
 
     if j_is_main:
-        a = rows(pi, pj, cam_i, cam_j, Rj3, Cj, Wi, 0, 1, True, sub.get("subpixel_i"))
-        b = rows(pj, pi, cam_j, cam_i, Ri3, Ci, Wj, 1, 0, True, sub.get("subpixel_j"))
+        si, sj = sub.get("subpixel_i"), sub.get("subpixel_j")
+        a = rows(pi, pj, cam_i, cam_j, Rj3, Cj, 0, 1, True, si, sj, visibility_i, visibility_j)
+        b = rows(pj, pi, cam_j, cam_i, Ri3, Ci, 1, 0, True, sj, si, visibility_j, visibility_i)
         cols, cams, vals, rhs = (np.concatenate([x, y]) for x, y in zip(a, b))
     else:
-        cols, cams, vals, rhs = rows(pi, None, cam_i, cam_j, Rj3, Cj, Wi, 0, None, False, sub.get("subpixel_i"))
+        cols, cams, vals, rhs = rows(pi, None, cam_i, cam_j, Rj3, Cj, 0, None, False, sub.get("subpixel_i"), None,
+                                     visibility_i, None)
         lam_j = (X[keep] - Cj) @ Rj3  # known z-depth of X in j, moved right (3.14)
         rhs = rhs + lam_j * inv
     return EquationBlock(cols, cams, vals, rhs, cameras, "projective")
+
+
+def data_equations(cam, X, pixel_index, visibility, *, subpixel=None, sigma_lambda=1.0):
+    """Data rows ``(lambda_bar_ip - lambda_ip) / sigma_lambda`` of eq. (2.50).
+
+    ``lambda_bar`` is the depth of the correspondence itself, the z-depth of
+    ``X`` in the camera (the least-squares solution of its projective
+    constraints, eq. (2.18), for the current centres). One row per
+    correspondence whose pixel has ``v = 2``; with ``subpixel`` the depth at
+    the correspondence's projection is the bilinear interpolation of the 4
+    surrounding pixels (as in :func:`projective_equations`).
+
+    The projective rows (2.49) alone fix the depth along the rays only to
+    ``sin^2`` of the triangulation angle (they equate z-depths, not points),
+    a near-null direction that lets whole patches slide along the rays at
+    almost no cost; these rows anchor it, as eq. (2.50) does.
+
+    Parameters
+    ----------
+    cam : Camera-like
+        A main camera (``id``, ``K``, ``R``, ``C``, ``width``, ``height``).
+    X : (M, 3) array_like
+        Correspondence points.
+    pixel_index : (M,) int array
+        Row-major pixel of ``X`` in the camera (-1 outside).
+    visibility : (H, W) int array
+    subpixel : (M, 2) array, optional
+    sigma_lambda : float, optional
+
+    Returns
+    -------
+    block : EquationBlock
+        ``kind="data"``, width 1 (4 with ``subpixel``).
+    """
+    if not sigma_lambda > 0:
+        raise ValueError(f"sigma_lambda must be > 0, got {sigma_lambda!r}")
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != 3:
+        raise ValueError(f"X must have shape (M, 3), got {X.shape}")
+    M = X.shape[0]
+    W, H = int(cam.width), int(cam.height)
+    p = _check_index("pixel_index", pixel_index, M, W * H)
+    visibility = np.asarray(visibility)
+    if visibility.shape != (H, W):
+        raise ValueError(f"visibility must have shape {(H, W)} of camera {cam.id!r}, got {visibility.shape}")
+    keep = p >= 0
+    keep[keep] &= visibility.reshape(-1)[p[keep]] == 2
+    depth = (X[keep] - np.asarray(cam.C, dtype=np.float64).reshape(3)) @ np.asarray(cam.R, dtype=np.float64)[2]
+    keep_idx = np.flatnonzero(keep)
+    good = depth > 0
+    keep_idx, depth = keep_idx[good], depth[good]
+    p = p[keep_idx]
+    if subpixel is None:
+        idx, w = p[:, None], np.ones((p.size, 1))
+    else:
+        sub = np.asarray(subpixel, dtype=np.float64)
+        if sub.shape != (M, 2):
+            raise ValueError(f"subpixel must have shape ({M}, 2), got {sub.shape}")
+        idx, w = _bilinear(sub[keep_idx], p, visibility, W, H)
+    inv = 1.0 / sigma_lambda
+    return EquationBlock(
+        idx.astype(np.int32), np.zeros(idx.shape, np.int8), w * inv, depth * inv, (cam.id,), "data"
+    )
 
 
 # --------------------------------------------------------------------------------------
