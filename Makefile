@@ -22,6 +22,9 @@ demo: $(STAMP)
 	$(BIN)/depfusion match $(DEMO)/scene
 	$(BIN)/depfusion validate $(DEMO)/scene
 	$(BIN)/depfusion ingest $(DEMO)/scene --out $(DEMO)/templeRing.zarr
+	$(BIN)/depfusion run $(DEMO)/templeRing.zarr --out $(DEMO)/fused.zarr --iterations 5
+	$(BIN)/depfusion export $(DEMO)/fused.zarr --format ply -o $(DEMO)/templeRing.ply
+	$(BIN)/depfusion export $(DEMO)/fused.zarr --format wrl -o $(DEMO)/templeRing.wrl
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
