@@ -68,7 +68,7 @@ def test_depth_error_8_outlier_and_neighbours():
     vis = np.ones((9, 9), bool)
     vis[0, :] = False
     depth[0, :] = 50.0  # invisible: must not count
-    err = depth_error_8(depth, vis, 0.5)
+    err = depth_error_8(depth, vis, 0.5, planar=False)
     assert err[4, 4] == pytest.approx(0.01, rel=1e-5)  # mean over 8 of 0.01 / (2 * 0.5)
     assert err[3, 3] == pytest.approx(0.01 / 8, rel=1e-5)
     assert err[1, 4] == 0.0  # its row-0 neighbours are invisible
@@ -76,14 +76,32 @@ def test_depth_error_8_outlier_and_neighbours():
     # per-pixel sigma^2 and the border average over the available neighbours only
     sig = np.full((9, 9), 0.5)
     sig[4, 4] = 0.05
-    err2 = depth_error_8(depth, vis, sig)
+    err2 = depth_error_8(depth, vis, sig, planar=False)
     assert err2[4, 4] == pytest.approx(0.1, rel=1e-5)
     d = np.zeros((3, 3))
     d[0, 0] = 1.0
-    e = depth_error_8(d, np.ones((3, 3), bool), 0.5)
+    e = depth_error_8(d, np.ones((3, 3), bool), 0.5, planar=False)
     assert e[0, 0] == pytest.approx(1.0)  # 3 neighbours, each 1, mean 1 / (2 * 0.5)
     with pytest.raises(ValueError, match="residual_sigma_sq"):
         depth_error_8(d, np.ones((3, 3), bool), 0.0)
+
+
+def test_depth_error_8_planar_ignores_slopes_not_outliers():
+    yy, xx = np.mgrid[0:9, 0:9]
+    plane = 2.0 + 0.02 * xx + 0.01 * yy  # a sloped plane: 1% depth change a pixel
+    vis = np.ones((9, 9), bool)
+    err = depth_error_8(plane, vis, 0.5)
+    corners = np.zeros((9, 9), bool)
+    corners[::8, ::8] = True  # no opposite pair at all: they fall back to (3.24)
+    assert np.max(err[~corners]) < 1e-12 and np.all(err[corners] > 0)
+    assert np.min(depth_error_8(plane, vis, 0.5, planar=False)[1:-1, 1:-1]) > 1e-5  # literal (3.24) flags it
+    bumped = plane.copy()
+    bumped[4, 4] += 0.1
+    err = depth_error_8(bumped, vis, 0.5)
+    assert err[4, 4] == pytest.approx(0.01, rel=1e-6)  # 4 opposite pairs, each 0.1^2, / (2 * 0.5)
+    assert err[3, 3] == pytest.approx(0.05**2 / 4, rel=1e-6)  # only its diagonal pair sees the bump
+    # the border pixel has no opposite pair in x: its vertical pair still counts
+    assert err[0, 4] == pytest.approx(0.0, abs=1e-12)
 
 
 # --- invisible histogram, eqs. (3.27)-(3.28) -------------------------------------------------

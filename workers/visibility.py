@@ -189,12 +189,20 @@ def residual_sigma(residual, depth, visible, *, sigma_lambda0_sq=1e-4, max_ratio
 _NEIGHBOURS_8 = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 
 
-def depth_error_8(depth, visible, residual_sigma_sq):
+def depth_error_8(depth, visible, residual_sigma_sq, *, planar=True):
     """Local depth error with residual ``D_Lambda_err``, eq. (3.24).
 
     ``d_p = 1 / (2 (sigma_lambda,p)^2 |N(p|V)|) sum_{q in N8(p|V)} (lambda_p - lambda_q)^2``
     over the visible 8-neighbours (Figure 3.11) of a visible pixel ``p``. Not
     clipped here (the caller's sum in :func:`estimate_visibility` is).
+
+    With ``planar`` (the default) the 8 neighbours are taken as the 4 pairs of
+    opposite neighbours ``q-, q+`` (horizontal, vertical, both diagonals) and
+    the difference is ``lambda_p - (lambda_q- + lambda_q+) / 2``: "locally
+    flat" (2.3) read as locally planar, so that a sloped surface (a ground
+    plane seen obliquely changes its depth by about 1% a pixel) is not taken
+    for an error, while an outlier keeps its full difference. Pixels without
+    a visible opposite pair fall back to the differences of (3.24).
 
     Parameters
     ----------
@@ -231,6 +239,18 @@ def depth_error_8(depth, visible, residual_sigma_sq):
         nv = pv[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w] & visible
         total += np.where(nv, (lam - nb) ** 2, 0.0)
         count += nv
+    if planar:
+        ptotal = np.zeros(shape)
+        pcount = np.zeros(shape)
+        for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+            a = pl[1 - dy : 1 - dy + h, 1 - dx : 1 - dx + w]
+            b = pl[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+            both = pv[1 - dy : 1 - dy + h, 1 - dx : 1 - dx + w] & pv[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w] & visible
+            ptotal += np.where(both, (lam - 0.5 * (a + b)) ** 2, 0.0)
+            pcount += both
+        use = pcount > 0
+        total = np.where(use, ptotal, total)
+        count = np.where(use, pcount, count)
     out = np.zeros(shape)
     np.divide(total, 2.0 * sig * count, out=out, where=count > 0)  # eq. (3.24)
     return out.astype(np.float32)
