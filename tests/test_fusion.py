@@ -11,6 +11,7 @@ from service.state import read_state
 from service.tasks import visibility_task
 from service.synth import make_synthetic
 from storage.store import ingest, open_store
+from workers.evaluation import depth_quality
 from workers.options import FusionOptions
 
 
@@ -20,7 +21,7 @@ def fused(tmp_path_factory):
     scene = make_synthetic("castle", root / "castle", width=160, height=120, num_cameras=4)
     store = ingest(scene.root, root / "castle.zarr")
     log = []
-    result = run_fusion(store, FusionOptions(num_iterations=2, min_iterations=1), scheduler="sync", progress=log.append)
+    result = run_fusion(store, FusionOptions(num_iterations=3, min_iterations=3), scheduler="sync", progress=log.append)
     return scene, store, result, log
 
 
@@ -28,15 +29,15 @@ def test_every_step_is_committed(fused):
     scene, store, result, log = fused
     s = open_store(store)
     steps = s.steps()
-    assert result.iterations == 2 and [e["iteration"] for e in log] == [0, 1, 2]
+    assert result.iterations == 3 and [e["iteration"] for e in log] == [0, 1, 2, 3]
     for c in result.main:
         assert f"initialise-it000-{c}" in steps
-        for k in (1, 2):
+        for k in (1, 2, 3):
             assert f"discontinuity-it{k:03d}-{c}" in steps and f"equations-it{k:03d}-{c}" in steps
-        assert f"visibility-it001-{c}" in steps
-        assert f"visibility-it002-{c}" not in steps  # the last iteration ends with the depth step (3.7)
-    assert "depth-it001" in steps and "depth-it002" in steps and "fusion" in steps
-    assert all(f"repair-it002-{p}" in steps for p in s.pair_names())
+        assert f"visibility-it002-{c}" in steps
+        assert f"visibility-it003-{c}" not in steps  # the last iteration ends with the depth step (3.7)
+    assert all(f"depth-it{k:03d}" in steps for k in (1, 2, 3)) and "fusion" in steps
+    assert all(f"repair-it003-{p}" in steps for p in s.pair_names())
     entry = log[-1]
     assert entry["solver"]["converged"] and entry["solver"]["relative_residual"] <= 1e-6
     assert set(entry["seconds"]) >= {"discontinuity", "depth", "repair", "visibility", "wall"}
@@ -46,25 +47,49 @@ def test_state_is_consistent(fused):
     scene, store, result, _ = fused
     s = open_store(store)
     for c in result.main:
-        depth = read_state(s, 2, c, "depth")
-        vis = read_state(s, 2, c, "visibility_discontinuity")
+        depth = read_state(s, 3, c, "depth")
+        vis = read_state(s, 3, c, "visibility_discontinuity")
         assert set(np.unique(vis)) <= {0, 1, 2}
         assert np.all(np.isfinite(depth))
         assert np.all(depth[vis >= 1] > 0) and np.all(depth[vis == 0] == 0)
-        disc = read_state(s, 2, c, "discontinuity").astype(bool)
+        disc = read_state(s, 3, c, "discontinuity").astype(bool)
         assert not np.any(disc & (vis >= 1))  # v = 0 on discontinuities (3.4.3)
         gt = np.load(scene.root / "gt" / "depth" / f"{c}.npy")
         ok = (vis == 2) & (gt > 0)
         assert ok.sum() > 1000
         assert np.median(np.abs(depth[ok] - gt[ok]) / gt[ok]) < 0.02
-    centres = s.read_array("state/it002/centres")
+    centres = s.read_array("state/it003/centres")
     assert centres.shape == (len(s.camera_ids), 3) and np.all(np.isfinite(centres))
+
+
+def test_fused_depths_beat_the_per_pixel_mean(fused):
+    """Against the initial per-pixel mean depths (3.3.3), on exact ground truth.
+
+    Measured on this scene (160x120, 4 cameras, 3 iterations): median relative
+    error -23% to -25% per camera, floaters (> 5% off) -10% to -44%, the share
+    within 1% and the covered true surface about the same or higher. The
+    margins below are below those numbers, not the fusion issue's targets
+    (-30% median, floaters halved), which are not reached yet."""
+    scene, store, result, _ = fused
+    s = open_store(store)
+    before, after = [], []
+    for c in result.main:
+        gt = np.load(scene.root / "gt" / "depth" / f"{c}.npy")
+        d0 = read_state(s, 0, c, "depth")
+        before.append(depth_quality(d0, d0 > 0, gt))
+        after.append(depth_quality(read_state(s, 3, c, "depth"), read_state(s, 3, c, "visibility_discontinuity") >= 1, gt))
+    mean = lambda rows, key: float(np.mean([r[key] for r in rows]))  # noqa: E731
+    assert mean(after, "median") < 0.85 * mean(before, "median")
+    assert mean(after, "floaters") < 0.9 * mean(before, "floaters")
+    assert mean(after, "within") > mean(before, "within") - 0.01
+    assert mean(after, "coverage") > mean(before, "coverage") - 0.01
+    assert all(a["median"] < b["median"] for a, b in zip(after, before))
 
 
 def test_rerunning_a_task_is_harmless(fused):
     _, store, result, _ = fused
     s = open_store(store, "r+")
-    plan = make_plan(s, FusionOptions(num_iterations=2, min_iterations=1))
+    plan = make_plan(s, FusionOptions(num_iterations=3, min_iterations=3))
     c = result.main[0]
     before = read_state(s, 1, c, "visibility")
     receipt = s.committed(f"depth-it001")["metadata"]

@@ -43,7 +43,7 @@ class FusionOptions:
     min_contrast: float = 0.05  # ours: floor of the normalised contrast in sigma_c,p (keeps weights finite)
     solver_tolerance: float = 1e-6  # relative residual Lambda_rel of eq. (3.25), 3.9.1
     solver_max_iterations_per_camera: int = 200  # 3.9.1: "200 x |T_m| iterations"
-    centre_prior_weight: float = 0.1  # ours: gauge, weak prior tying each main centre to its input,
+    centre_prior_weight: float = 1.0  # ours: gauge, weak prior tying each main centre to its input,
     # relative to a projective equation (0 fixes nothing; supporting cameras are always fixed)
     estimate_centres: bool = True  # 3.5.5: re-estimate main camera centres with the depths
     solver_method: str = "default"  # ours, 3.5.4: "default" (the fastest measured) or a
