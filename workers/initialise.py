@@ -37,7 +37,8 @@ def _shape2(shape, name="shape"):
     return h, w
 
 
-def _pixel_index(pixel_index, n_pixels, name="pixel_index"):
+def check_pixel_index(pixel_index, n_pixels, name="pixel_index"):
+    """A 1-D int64 array of row-major pixel indices in ``[0, n_pixels)`` or -1 (outside)."""
     idx = np.asarray(pixel_index)
     if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
         raise ValueError(f"{name} must be a 1-D integer array, got {idx.shape} {idx.dtype}")
@@ -118,7 +119,7 @@ def data_visibility(pixel_index, shape):
         2 where at least one correspondence projects, else 0.
     """
     h, w = _shape2(shape)
-    idx = _pixel_index(pixel_index, h * w)
+    idx = check_pixel_index(pixel_index, h * w)
     out = np.zeros(h * w, dtype=np.uint8)
     out[idx[idx >= 0]] = 2  # eq. (3.4)
     return out.reshape(h, w)
@@ -142,7 +143,7 @@ def mean_depth(pixel_index, depth, shape):
         (a counter and a sum per pixel); 0 where K = 0.
     """
     h, w = _shape2(shape)
-    idx = _pixel_index(pixel_index, h * w)
+    idx = check_pixel_index(pixel_index, h * w)
     depth = np.asarray(depth, dtype=np.float64).reshape(-1)
     if depth.shape != idx.shape:
         raise ValueError(f"depth must have one value per pixel_index: {depth.shape} != {idx.shape}")

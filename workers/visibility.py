@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from workers.initialise import check_pixel_index
 from workers.maxflow_grid import binary_maxflow
 
 __all__ = [
@@ -30,15 +31,6 @@ def _image(image, name):
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"{name} must be a (H, W, 3) uint8 array, got {image.shape} {image.dtype}")
     return image
-
-
-def _index(pixel_index, n_pixels, name):
-    idx = np.asarray(pixel_index)
-    if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
-        raise ValueError(f"{name} must be a 1-D integer array, got {idx.shape} {idx.dtype}")
-    if idx.size and (idx.min() < -1 or idx.max() >= n_pixels):
-        raise ValueError(f"{name} must be -1 or in [0, {n_pixels}), got [{idx.min()}, {idx.max()}]")
-    return idx.astype(np.int64, copy=False)
 
 
 def _map(a, shape, name, dtype=np.float64):
@@ -64,7 +56,7 @@ def gather_colours(image, pixel_index):
     """
     image = _image(image, "image")
     h, w, _ = image.shape
-    idx = _index(pixel_index, h * w, "pixel_index")
+    idx = check_pixel_index(pixel_index, h * w, "pixel_index")
     flat = image.reshape(-1, 3)
     out = np.zeros((idx.size, 3), dtype=np.uint8)
     ok = idx >= 0
@@ -106,7 +98,7 @@ def image_colour_error(image_i, pixel_index_i, colours_j, *, sigma_image_sq=0.16
     """
     image_i = _image(image_i, "image_i")
     h, w, _ = image_i.shape
-    idx = _index(pixel_index_i, h * w, "pixel_index_i")
+    idx = check_pixel_index(pixel_index_i, h * w, "pixel_index_i")
     colours_j = np.asarray(colours_j)
     if colours_j.shape != (idx.size, 3):
         raise ValueError(f"colours_j must have shape ({idx.size}, 3), got {colours_j.shape}")
