@@ -122,6 +122,7 @@ def staged_scene_dir(out_dir, *, overwrite: bool = False):
     parent = out_dir.absolute().parent
     parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=parent))
+    os.chmod(tmp, 0o755)  # mkdtemp makes it private; a scene folder is an ordinary folder
     try:
         yield tmp
         load_scene(tmp)  # validate before anything is moved into place
