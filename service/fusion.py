@@ -87,7 +87,7 @@ def _iteration_graph(plan: Plan, k: int, thresholds: dict, final: bool):
             vis[c] = delayed(visibility_task, pure=False)(
                 plan, k, c, solve, *deps, dask_key_name=step_name("visibility", k, c)
             )
-    return disc, solve, repairs, vis
+    return disc, eqs, solve, repairs, vis
 
 
 def _compute(objs, scheduler):
@@ -148,13 +148,16 @@ def run_fusion(
         k += 1
         final = k == options.num_iterations or converged
         t0 = time.perf_counter()
-        disc, solve, repairs, vis = _iteration_graph(plan, k, thresholds, final)
-        out = _compute({"disc": list(disc.values()), "solve": solve, "repairs": list(repairs.values()), "vis": list(vis.values())}, scheduler)
+        disc, eqs, solve, repairs, vis = _iteration_graph(plan, k, thresholds, final)
+        graph = {"disc": list(disc.values()), "solve": solve, "repairs": list(repairs.values()), "vis": list(vis.values())}
+        out = _compute(graph, scheduler)
+        equations = [store.committed(step_name("equations", k, c)) for c in plan.main]
         seconds = time.perf_counter() - t0
         if k == 1:
             thresholds = {r["camera"]: r["threshold"] for r in out["disc"]}
         stage_seconds = {
             "discontinuity": sum(r["seconds"] for r in out["disc"]),
+            "equations": sum(e["metadata"]["seconds"] for e in equations if e),
             "depth": out["solve"]["seconds"],
             "repair": sum(r["seconds"] for r in out["repairs"]),
             "visibility": sum(r["seconds"] for r in out["vis"]),

@@ -1,0 +1,244 @@
+"""Benchmark of whole fusion iterations (thesis ch. 3) at thesis scale (3.9.1).
+
+Case: a synthetic scene (:func:`service.synth.make_synthetic`, default
+``castle``) with 6 cameras on an arc at 1100 x 850 (scale 1); the automatic
+pairs are the 5 neighbours, so the 4 middle cameras (2 pairs each) are main
+and the 2 end cameras support them. The thesis' reference case (3.9.1) is
+4 main cameras at 1100 x 850, ~1.5M visible pixels and ~3M correspondences,
+about one hour per iteration. Scale = number of pixels: image side *
+sqrt(scale).
+
+Scenes and ingested stores are cached under ``--workdir`` (rendering and
+matching are not timed); each timed run fuses a fresh copy of the store in a
+child process of this script (``--child``), so the peak RSS
+(``getrusage(RUSAGE_SELF).ru_maxrss`` + ``RUSAGE_CHILDREN``) is per size.
+Timed: the initialisation and each iteration (stage seconds from the
+iteration log; ``equations`` from the equations tasks' commits, which the log
+does not sum; ``solve`` = the CG/solver time inside ``depth``).
+
+    .venv/bin/python benchmarks/iteration.py                         # 0.25 0.5 1 2, sync
+    .venv/bin/python benchmarks/iteration.py --scales 1 --scheduler threads
+    .venv/bin/python benchmarks/iteration.py --scales 1 --profile depth --iterations 1
+
+The last line is ``iteration_s=<float> peak_rss_mb=<float>`` for scale 1:
+iteration_s is the wall time of iteration 1 (a complete iteration; with
+``--iterations 2`` the second one is the final, visibility-less one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import math
+import pstats
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+BASE_W, BASE_H = 1100, 850
+STAGES = ("discontinuity", "equations", "depth", "solve", "repair", "visibility", "wall")
+
+
+def size_of(scale: float) -> tuple[int, int]:
+    f = math.sqrt(scale)
+    return int(round(BASE_W * f)), int(round(BASE_H * f))
+
+
+def case_name(args, scale) -> str:
+    w, h = size_of(scale)
+    return f"{args.scene}_s{args.seed}_c{args.cameras}_p{args.pairs_per_camera}_{w}x{h}"
+
+
+def prepare(args, scale) -> dict:
+    """Render + match + ingest (cached); returns the scene's counts."""
+    from service.match import match_scene
+    from service.synth import MATCH_DARK_THRESHOLD, make_synthetic
+    from storage.scene import load_scene, read_matches
+    from storage.store import ingest
+
+    work = Path(args.workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    name = case_name(args, scale)
+    scene_dir, store_dir, info_file = work / name, work / f"{name}.zarr", work / f"{name}.json"
+    if info_file.exists() and store_dir.exists():
+        return json.loads(info_file.read_text())
+    w, h = size_of(scale)
+    t0 = time.perf_counter()
+    if not (scene_dir / "scene.json").exists():
+        make_synthetic(args.scene, scene_dir, width=w, height=h, num_cameras=args.cameras, seed=args.seed,
+                       match=args.pairs_per_camera == 2, overwrite=True)
+        if args.pairs_per_camera != 2:
+            match_scene(scene_dir, max_pairs_per_camera=args.pairs_per_camera, dark_threshold=MATCH_DARK_THRESHOLD)
+    t_scene = time.perf_counter() - t0
+    scene = load_scene(scene_dir)
+    matches = {f"{a}-{b}": int(len(read_matches(scene.root, p)[0])) for p in scene.pairs for a, b in [p.cameras]}
+    ingest(scene_dir, store_dir, overwrite=True)
+    info = {"scale": scale, "width": w, "height": h, "matches": matches, "scene_seconds": t_scene,
+            "ingest_seconds": time.perf_counter() - t0 - t_scene}
+    info_file.write_text(json.dumps(info))
+    return info
+
+
+def child(args, scale) -> dict:
+    """Fuse a fresh copy of the cached store; print one JSON line."""
+    from service import fusion as fusion_mod
+    from service.fusion import run_fusion
+    from storage.store import copy_store, open_store
+    from workers.options import FusionOptions
+
+    info = prepare(args, scale)
+    work = Path(args.workdir)
+    name = case_name(args, scale)
+    run_dir = work / f"{name}.run-{args.scheduler}.zarr"
+    shutil.rmtree(run_dir, ignore_errors=True)
+    copy_store(work / f"{name}.zarr", run_dir)
+
+    profiles = {}
+    if args.profile:
+        stage = args.profile
+        fn_name = f"{stage}_task"
+        original = getattr(fusion_mod, fn_name)
+
+        def profiled(*a, **kw):
+            prof = cProfile.Profile()
+            try:
+                return prof.runcall(original, *a, **kw)
+            finally:
+                s = io.StringIO()
+                pstats.Stats(prof, stream=s).sort_stats("cumulative").print_stats(args.profile_top)
+                profiles.setdefault(stage, []).append(s.getvalue())
+
+        setattr(fusion_mod, fn_name, profiled)
+
+    entries = []
+
+    def progress(entry):
+        entries.append(entry)
+        print(json.dumps({"iteration": entry["iteration"], "seconds": entry["seconds"]}), file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    result = run_fusion(run_dir, FusionOptions(num_iterations=args.iterations), scheduler=args.scheduler,
+                        progress=progress)
+    total = time.perf_counter() - t0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    rss_children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+
+    store = open_store(run_dir)
+    its = []
+    for e in entries[1:]:
+        k = e["iteration"]
+        sec = dict(e["seconds"])
+        sec["equations"] = sum(store.committed(f"equations-it{k:03d}-{c}")["metadata"]["seconds"] for c in result.main)
+        depth_rec = store.committed(f"depth-it{k:03d}")["metadata"]
+        sec["solve"] = float(depth_rec["solver"].get("seconds", float("nan")))
+        its.append({"iteration": k, "seconds": sec, "unknowns": e["unknowns"], "correspondences": e["correspondences"],
+                    "visible": e["labels"][1] + e["labels"][2], "labels": e["labels"],
+                    "equations": depth_rec["equations"], "nonzeros": depth_rec["nonzeros"],
+                    "solver": {k2: e["solver"].get(k2) for k2 in ("method", "iterations", "converged")}})
+    e0 = entries[0]
+    out = {
+        "scale": scale, "width": info["width"], "height": info["height"], "main": list(result.main),
+        "pixels": len(result.main) * info["width"] * info["height"], "matches": sum(info["matches"].values()),
+        "init_visible": e0["labels"][1] + e0["labels"][2], "init_seconds": e0["seconds"]["initialise"],
+        "iterations": its, "total_seconds": total, "peak_rss_mb": rss + rss_children,
+        "rss_self_mb": rss, "rss_children_mb": rss_children, "scheduler": str(args.scheduler), "profiles": profiles,
+    }
+    if not args.keep_runs:
+        shutil.rmtree(run_dir, ignore_errors=True)
+    return out
+
+
+def fmt_table(results) -> list[str]:
+    lines = []
+    hdr = (f"{'scale':>5} {'WxH':>9} {'pixels':>8} {'visible':>8} {'corresp':>8} {'unknowns':>8} {'init_s':>7} "
+           f"{'it':>2} " + " ".join(f"{s[:6]:>7}" for s in STAGES) + f" {'rss_MB':>7}")
+    lines.append(hdr)
+    for r in results:
+        for it in r["iterations"]:
+            s = it["seconds"]
+            lines.append(
+                f"{r['scale']:>5g} {r['width']:>4}x{r['height']:<4} {r['pixels'] / 1e6:>7.2f}M "
+                f"{it['visible'] / 1e6:>7.2f}M {it['correspondences'] / 1e6:>7.2f}M {it['unknowns'] / 1e6:>7.2f}M "
+                f"{r['init_seconds']:>7.1f} {it['iteration']:>2} "
+                + " ".join(f"{s.get(k, 0.0):>7.1f}" for k in STAGES) + f" {r['peak_rss_mb']:>7.0f}")
+    return lines
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scales", type=float, nargs="+", default=[0.25, 0.5, 1.0, 2.0])
+    ap.add_argument("--iterations", type=int, default=2)
+    ap.add_argument("--scheduler", default="sync", choices=("sync", "threads", "processes"))
+    ap.add_argument("--workdir", default="/tmp/depfusion-bench")
+    ap.add_argument("--scene", default="castle", choices=("castle", "relief", "vase"))
+    ap.add_argument("--cameras", type=int, default=6)
+    ap.add_argument("--pairs-per-camera", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per size (child) before it is killed")
+    ap.add_argument("--profile", choices=("discontinuity", "equations", "depth", "repair", "visibility"),
+                    help="cProfile this stage's tasks (sync scheduler) and print the top functions")
+    ap.add_argument("--profile-top", type=int, default=15)
+    ap.add_argument("--keep-runs", action="store_true", help="keep the fused store copies")
+    ap.add_argument("--child", type=float, help=argparse.SUPPRESS)
+    ap.add_argument("--prepare", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+
+    if args.child is not None:
+        res = prepare(args, args.child) if args.prepare else child(args, args.child)
+        print("RESULT " + json.dumps(res))
+        return 0
+
+    passthrough = ["--iterations", str(args.iterations), "--scheduler", args.scheduler, "--workdir", args.workdir,
+                   "--scene", args.scene, "--cameras", str(args.cameras), "--pairs-per-camera",
+                   str(args.pairs_per_camera), "--seed", str(args.seed), "--profile-top", str(args.profile_top)]
+    if args.profile:
+        passthrough += ["--profile", args.profile]
+    if args.keep_runs:
+        passthrough += ["--keep-runs"]
+    results = []
+    for scale in args.scales:
+        for prep in (True, False):
+            cmd = [sys.executable, __file__, "--child", str(scale)] + (["--prepare"] if prep else []) + passthrough
+            t0 = time.perf_counter()
+            try:
+                proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, timeout=args.timeout)
+            except subprocess.TimeoutExpired:
+                print(f"scale {scale:g}: {'prepare' if prep else 'fusion'} exceeded --timeout {args.timeout:g} s; skipped",
+                      flush=True)
+                break
+            line = next((ln for ln in proc.stdout.splitlines()[::-1] if ln.startswith("RESULT ")), None)
+            if proc.returncode != 0 or line is None:
+                print(f"scale {scale:g}: child failed (exit {proc.returncode}); skipped", flush=True)
+                break
+            res = json.loads(line[len("RESULT "):])
+            if prep:
+                print(f"scale {scale:g}: scene {res['width']}x{res['height']}, matches per pair {res['matches']} "
+                      f"(prepared in {time.perf_counter() - t0:.0f} s)", flush=True)
+                continue
+            results.append(res)
+            its = res["iterations"]
+            print(f"scale {scale:g}: main {res['main']}, matches {res['matches']}, init visible {res['init_visible']}, "
+                  f"solver {[it['solver'] for it in its]}, equations {[it['equations'] for it in its]}, "
+                  f"nnz {[it['nonzeros'] for it in its]}, total {res['total_seconds']:.1f} s, "
+                  f"rss self {res['rss_self_mb']:.0f} MB children {res['rss_children_mb']:.0f} MB", flush=True)
+            for stage, texts in res["profiles"].items():
+                for n, text in enumerate(texts, 1):
+                    print(f"--- cProfile {stage} call {n} (scale {scale:g}) ---")
+                    print(text)
+    print(f"scheduler={args.scheduler} scene={args.scene} iterations={args.iterations}")
+    for line in fmt_table(results):
+        print(line)
+    full = next((r for r in results if r["scale"] == 1.0), None)
+    if full is not None:
+        print(f"iteration_s={full['iterations'][0]['seconds']['wall']:.3f} peak_rss_mb={full['peak_rss_mb']:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
