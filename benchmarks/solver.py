@@ -33,11 +33,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from workers import depth_system as ds  # noqa: E402
-from workers.geometry import project  # noqa: E402
+from workers import depth_system as ds
+from workers.geometry import project
 
 
 def height(x, y):
