@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from storage.store import Store
+from storage.store import Store, StoreError
 from workers.cameras import select_main_cameras
 from workers.options import FusionOptions
 
@@ -55,11 +55,16 @@ def make_plan(store: Store, options: FusionOptions, *, main_cameras=None) -> Pla
     for name in store.pair_names():
         pairs.append(PairRef(name, store.pair_cameras(name)))
     given = main_cameras if main_cameras is not None else store.main_cameras
-    main = select_main_cameras(
-        store.camera_ids,
-        [p.cameras for p in pairs],
-        min_pairs_per_main_camera=options.min_pairs_per_main_camera,
-        given=given,
-    )
+    try:
+        main = select_main_cameras(
+            store.camera_ids,
+            [p.cameras for p in pairs],
+            min_pairs_per_main_camera=options.min_pairs_per_main_camera,
+            given=given,
+        )
+    except ValueError as exc:
+        field = "main_cameras" if given is not None else "pairs"
+        value = list(given) if given is not None else list(store.pair_names())
+        raise StoreError(f"{store.path}: {field} = {value}: {exc}") from None
     used = tuple(p for p in pairs if p.cameras[0] in main or p.cameras[1] in main)
     return Plan(str(store.path), tuple(store.camera_ids), main, used, options)

@@ -117,3 +117,22 @@ def test_export_refuses_an_unfused_store(tmp_path, capsys):
     assert main(["export", str(store), "-o", str(tmp_path / "x.ply")]) == 2
     assert "no finished fusion" in capsys.readouterr().err
     assert not (tmp_path / "x.ply").exists()
+
+
+def test_run_without_usable_pairs_is_a_clear_error(tmp_path, capsys):
+    scene = make_synthetic("castle", tmp_path / "c", width=96, height=72, num_cameras=3, match=False)
+    assert main(["run", str(scene.root), "--out", str(tmp_path / "o.zarr")]) == 2
+    err = capsys.readouterr().err
+    assert "pairs = []" in err and "no camera is in 2 or more pairs" in err
+    assert main(["run", str(tmp_path / "o.zarr"), "--out", str(tmp_path / "o.zarr"), "--main-cameras", "camX"]) == 2
+    assert "main_cameras = ['camX']" in capsys.readouterr().err
+
+
+def test_bad_config_names_the_field(tmp_path, capsys):
+    cfg = tmp_path / "c.json"
+    cfg.write_text('{"surface_order": 3}')
+    assert main(["run", str(tmp_path / "nothing"), "--out", str(tmp_path / "o.zarr"), "--config", str(cfg)]) == 2
+    assert "surface_order = 3" in capsys.readouterr().err
+    cfg.write_text('{"no_such_option": 1}')
+    assert main(["run", str(tmp_path / "nothing"), "--out", str(tmp_path / "o.zarr"), "--config", str(cfg)]) == 2
+    assert "unknown option(s) no_such_option" in capsys.readouterr().err
