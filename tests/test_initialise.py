@@ -141,11 +141,11 @@ def test_initial_visibility_fills_holes_not_far_regions():
 def test_data_penalty_reading_of_eq_3_5():
     data = np.zeros((30, 30), np.uint8)
     data[:, :15] = 2
-    pen = data_penalty(data, data_blur_sigma_px=0.0)
+    pen = data_penalty(data, beta=0.075, data_blur_sigma_px=0.0)
     # (1 + alpha)/2 - beta - alpha/2 V: V = 2 -> 1/3 - 0.075, V = 0 -> 2/3 - 0.075
     np.testing.assert_allclose(pen[0, 0], 1 / 3 - 0.075, atol=1e-6)
     np.testing.assert_allclose(pen[0, -1], 2 / 3 - 0.075, atol=1e-6)
-    blurred = data_penalty(data)
+    blurred = data_penalty(data, beta=0.075)
     assert blurred[0, 0] == pytest.approx(1 / 3 - 0.075, abs=1e-6)
     assert np.all(np.diff(blurred[10]) >= -1e-7)  # rises monotonically away from the data
     with pytest.raises(ValueError, match="data_vis"):

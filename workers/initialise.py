@@ -157,7 +157,7 @@ def mean_depth(pixel_index, depth, shape):
     return out.reshape(h, w).astype(np.float32)
 
 
-def data_penalty(data_vis, *, alpha=1.0 / 3.0, beta=0.075, data_blur_sigma_px=2.0):
+def data_penalty(data_vis, *, alpha=1.0 / 3.0, beta=0.05, data_blur_sigma_px=2.0):
     """Max-flow penalty ``D_data`` of the data visibility, eq. (3.5).
 
     Reading of eq. (3.5). Printed as ``G (x) (1 - alpha/2 + alpha/2 V(0) + beta)``,
@@ -204,7 +204,7 @@ def data_penalty(data_vis, *, alpha=1.0 / 3.0, beta=0.075, data_blur_sigma_px=2.
 
 
 def initial_visibility(
-    data_vis, *, alpha=1.0 / 3.0, beta=0.075, data_blur_sigma_px=2.0, maxflow_smoothness=0.15
+    data_vis, *, alpha=1.0 / 3.0, beta=0.05, data_blur_sigma_px=2.0, maxflow_smoothness=0.15
 ):
     """Initial visibility ``V*(0)`` by a blind max-flow, eqs. (3.5)-(3.7).
 

@@ -26,7 +26,8 @@ class FusionOptions:
 
     # --- initial visibility, 3.3.2 ----------------------------------------------------------
     alpha: float = 1.0 / 3.0  # eq. (3.5): weight of the initial data visibility
-    beta: float = 0.075  # eq. (3.5): shift towards v = 1; thesis range (0.05, 0.1)
+    beta: float = 0.05  # eq. (3.5): shift towards v = 1; thesis range (0.05, 0.1): the low end keeps
+    # fewer border overlaps (measured on the synthetic scenes, docs/fusion.md)
     data_blur_sigma_px: float = 2.0  # eq. (3.5): sigma of G(sigma^2), pixels (thesis gives no value)
     maxflow_smoothness: float = 0.15  # nu of eq. (2.71), 3.3.2: "the ideal value of nu = 0.15"
 
