@@ -66,10 +66,10 @@ def test_fused_depths_beat_the_per_pixel_mean(fused):
     """Against the initial per-pixel mean depths (3.3.3), on exact ground truth.
 
     Measured on this scene (160x120, 4 cameras, 3 iterations): median relative
-    error -23% to -25% per camera, floaters (> 5% off) -10% to -44%, the share
-    within 1% and the covered true surface about the same or higher. The
-    margins below are below those numbers, not the fusion issue's targets
-    (-30% median, floaters halved), which are not reached yet."""
+    error -26% to -27% per camera, floaters (> 5% off) -25% to -55%, the share
+    within 1% +2 to +5 points, the covered true surface -0.9 to +1.2 points.
+    The margins below are below those numbers, not the fusion issue's targets
+    (-30% median, floaters halved), which this small scene does not reach."""
     scene, store, result, _ = fused
     s = open_store(store)
     before, after = [], []
