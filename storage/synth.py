@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .images import atomic_write_bytes, write_image
+from .images import ImageFileError, atomic_write_bytes, read_raster, write_image
 from .mesh import MeshPart, write_ply
 from .scene import Scene, write_scene
 
@@ -161,15 +161,10 @@ def read_cameras_true(root) -> dict:
 def read_gt_depth(root, camera_id: str) -> np.ndarray:
     """The ground-truth z-depth map ``gt/depth/<camera_id>.npy`` (float32, 0 = no surface)."""
     path = Path(root) / "gt" / "depth" / f"{camera_id}.npy"
-    if not path.is_file():
-        raise GroundTruthError(f"{path}: (file) = {camera_id!r}: ground-truth depth is missing")
     try:
-        arr = np.load(path, allow_pickle=False)
-    except ValueError as exc:
-        raise GroundTruthError(f"{path}: (file): cannot read .npy ({exc})") from None
-    if arr.ndim != 2:
-        raise GroundTruthError(f"{path}: shape = {arr.shape}: must be 2-D")
-    return arr.astype(np.float32)
+        return read_raster(path)
+    except ImageFileError as exc:
+        raise GroundTruthError(f"ground-truth depth of {camera_id!r}: {exc}") from None
 
 
 def read_gt_info(root) -> dict:

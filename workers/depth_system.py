@@ -377,6 +377,16 @@ def _pixel_centres(pixel, width):
     return (pixel % width).astype(np.float64), (pixel // width).astype(np.float64)
 
 
+def _check_points(X, sigma_lambda):
+    """``X`` as (M, 3) float64 and ``M``; ``sigma_lambda`` checked positive."""
+    if not sigma_lambda > 0:
+        raise ValueError(f"sigma_lambda must be > 0, got {sigma_lambda!r}")
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != 3:
+        raise ValueError(f"X must have shape (M, 3), got {X.shape}")
+    return X, X.shape[0]
+
+
 def _bilinear(xy, p_round, visibility, width, height):
     """Bilinear weights of the 4 pixels around sub-pixel points (x right, y down).
 
@@ -511,12 +521,7 @@ def projective_equations(
         ``i -> j`` rows, then the ``j -> i`` rows, both over the same kept
         correspondences.
     """
-    if not sigma_lambda > 0:
-        raise ValueError(f"sigma_lambda must be > 0, got {sigma_lambda!r}")
-    X = np.asarray(X, dtype=np.float64)
-    if X.ndim != 2 or X.shape[1] != 3:
-        raise ValueError(f"X must have shape (M, 3), got {X.shape}")
-    M = X.shape[0]
+    X, M = _check_points(X, sigma_lambda)
     Wi, Hi = int(cam_i.width), int(cam_i.height)
     Wj, Hj = int(cam_j.width), int(cam_j.height)
     pi = _check_index("pixel_index_i", pixel_index_i, M, Wi * Hi)
@@ -628,12 +633,7 @@ def data_equations(cam, X, pixel_index, visibility, *, subpixel=None, sigma_lamb
     block : EquationBlock
         ``kind="data"``, width 1 (4 with ``subpixel``).
     """
-    if not sigma_lambda > 0:
-        raise ValueError(f"sigma_lambda must be > 0, got {sigma_lambda!r}")
-    X = np.asarray(X, dtype=np.float64)
-    if X.ndim != 2 or X.shape[1] != 3:
-        raise ValueError(f"X must have shape (M, 3), got {X.shape}")
-    M = X.shape[0]
+    X, M = _check_points(X, sigma_lambda)
     W, H = int(cam.width), int(cam.height)
     p = _check_index("pixel_index", pixel_index, M, W * H)
     visibility = np.asarray(visibility)
