@@ -44,7 +44,7 @@ from .tasks import (
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FusionResult", "run_fusion", "SCHEDULERS"]
+__all__ = ["FusionResult", "run_fusion", "has_converged", "SCHEDULERS"]
 
 #: Local dask schedulers ``run_fusion`` accepts (a distributed Client is also accepted).
 SCHEDULERS = ("threads", "processes", "sync")
@@ -63,6 +63,31 @@ class FusionResult:
 def _sum_labels(label_lists) -> list[int]:
     """Total pixels per visibility label over cameras."""
     return [sum(labels[k] for labels in label_lists) for k in range(3)]
+
+
+def has_converged(history: list[dict], options: FusionOptions) -> bool:
+    """The termination criterion of 5.2 (an open problem there) on the iteration logs.
+
+    Converged when, in the last iteration, the changed visibility labels and
+    the repaired correspondences are both a small fraction of the visible
+    pixels and of the correspondences (``max_changed_fraction``), or both
+    counts "stop changing": each is within ``convergence_tolerance`` of the
+    previous iteration's count.
+    """
+    if len(history) < 3:  # iteration 0 plus two iterations at least
+        return False
+    last, before = history[-1], history[-2]
+    visible = max(1, sum(last["labels"][1:]))
+    small = options.max_changed_fraction
+    if last["changed_labels"] / visible < small and last["repaired"] / max(1, last["correspondences"]) < small:
+        return True
+    tol = options.convergence_tolerance
+
+    def steady(key):
+        a, b = last[key], before[key]
+        return abs(a - b) <= tol * max(a, b, 1)
+
+    return steady("changed_labels") and steady("repaired")
 
 
 def _iteration_graph(plan: Plan, k: int, thresholds: dict, final: bool):
@@ -168,7 +193,6 @@ def run_fusion(
         split = sum(r["split"] for r in out["repairs"])
         labels_now = {r["camera"]: r["labels"] for r in (out["vis"] or out["disc"])}
         changed = sum(r.get("changed", 0) for r in out["vis"])
-        visible = max(1, sum(v[1] + v[2] for v in labels_now.values()))
         entry = {
             "iteration": k,
             "final": final,
@@ -189,10 +213,7 @@ def run_fusion(
             progress(entry)
         if final:
             break
-        # convergence, the open problem of 5.2: labels and repairs stop changing
-        if k >= options.min_iterations:
-            small = options.max_changed_fraction
-            converged = changed / visible < small and repaired / max(1, n_corr) < small
+        converged = k >= options.min_iterations and has_converged(history, options)
     result = FusionResult(str(store.path), plan.main, k, converged, history, time.perf_counter() - t_start)
     store.commit(
         "fusion",

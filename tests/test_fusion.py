@@ -136,3 +136,20 @@ def test_bad_config_names_the_field(tmp_path, capsys):
     cfg.write_text('{"no_such_option": 1}')
     assert main(["run", str(tmp_path / "nothing"), "--out", str(tmp_path / "o.zarr"), "--config", str(cfg)]) == 2
     assert "unknown option(s) no_such_option" in capsys.readouterr().err
+
+
+def test_convergence_criterion_of_5_2():
+    from service.fusion import has_converged
+
+    o = FusionOptions()  # max_changed_fraction 0.002, convergence_tolerance 0.05
+
+    def entry(changed, repaired, visible=100_000, corr=50_000):
+        return {"labels": [0, visible // 2, visible - visible // 2], "changed_labels": changed,
+                "repaired": repaired, "correspondences": corr}
+
+    it0 = {"labels": [0, 0, 100_000]}
+    assert not has_converged([it0, entry(10, 10)], o)  # one iteration is not enough
+    assert has_converged([it0, entry(5000, 900), entry(150, 90)], o)  # both fractions small
+    assert has_converged([it0, entry(4000, 1500), entry(4100, 1480)], o)  # both counts stopped changing
+    assert not has_converged([it0, entry(2700, 1500), entry(4700, 1480)], o)  # labels oscillate
+    assert not has_converged([it0, entry(4000, 700), entry(4000, 1800)], o)  # repairs still growing

@@ -18,8 +18,10 @@ class FusionOptions:
     # --- iteration, 3.7 and 5.2 ---------------------------------------------------------
     num_iterations: int = 10  # 3.7: "5 to 10 iterations"; 10 used in every experiment of ch. 4
     min_iterations: int = 3  # ours: convergence (5.2) is not tested before this many iterations
-    max_changed_fraction: float = 0.002  # ours (5.2): converged when visibility labels changed and
-    # repaired correspondences, as fractions of visible pixels / matches, both stay below this
+    max_changed_fraction: float = 0.002  # ours (5.2): converged when the changed visibility labels and
+    # the repaired correspondences, as fractions of visible pixels / correspondences, are both below this,
+    convergence_tolerance: float = 0.05  # ours (5.2): ... or when both counts "stop changing": each
+    # differs from the previous iteration's by less than this fraction
 
     # --- camera selection, 3.2 --------------------------------------------------------------
     min_pairs_per_main_camera: int = 2  # 3.2: a main camera is in at least two disparity maps
@@ -67,6 +69,7 @@ class FusionOptions:
             ("num_iterations", self.num_iterations >= 1, "must be >= 1"),
             ("min_iterations", self.min_iterations >= 1, "must be >= 1"),
             ("max_changed_fraction", 0 <= self.max_changed_fraction < 1, "must be in [0, 1)"),
+            ("convergence_tolerance", 0 <= self.convergence_tolerance < 1, "must be in [0, 1)"),
             ("min_pairs_per_main_camera", self.min_pairs_per_main_camera >= 1, "must be >= 1"),
             ("alpha", 0 <= self.alpha <= 1, "must be in [0, 1]"),
             ("beta", -1 < self.beta < 1, "must be in (-1, 1)"),
