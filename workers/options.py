@@ -127,4 +127,7 @@ class FusionOptions:
                     raise ValueError(f"{source}: {name} = {value!r}: must be a number")
                 value = float(value)
             converted[name] = value
-        return replace(cls(), **converted).check()
+        try:
+            return replace(cls(), **converted).check()
+        except ValueError as exc:
+            raise ValueError(f"{source}: {exc}") from None
