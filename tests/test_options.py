@@ -1,0 +1,46 @@
+import dataclasses
+
+import pytest
+
+from workers.options import FusionOptions
+
+
+def test_thesis_defaults():
+    o = FusionOptions().check()
+    assert o.alpha == pytest.approx(1 / 3)  # eq. (3.5)
+    assert 0.05 <= o.beta <= 0.1  # 3.3.2
+    assert o.maxflow_smoothness == 0.15  # nu, 3.3.2
+    assert o.sigma_image_sq == 0.16  # 3.6.1
+    assert o.histogram_bin_width == 4 and o.histogram_threshold == 0.02  # 3.6.3
+    assert o.surface_order == 2 and o.smoothing_sigma == 2.0  # 4.2
+    assert o.solver_tolerance == 1e-6  # 3.9.1
+    assert (o.redundancy_low, o.redundancy_high) == (0.9, 1.1)  # 3.8.1
+    assert o.num_iterations == 10  # 3.7
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        o.alpha = 0.5
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("surface_order", 3), ("alpha", 1.5), ("num_iterations", 0), ("histogram_bin_width", 3),
+     ("redundancy_high", 0.5), ("solver_tolerance", 0.0), ("solver_method", "qmr")],
+)
+def test_check_names_the_field(field, value):
+    with pytest.raises(ValueError, match=rf"FusionOptions\.{field} = "):
+        dataclasses.replace(FusionOptions(), **{field: value}).check()
+
+
+def test_from_dict():
+    o = FusionOptions.from_dict({"surface_order": 1, "beta": 0.1, "estimate_centres": False}, source="c.json")
+    assert (o.surface_order, o.beta, o.estimate_centres) == (1, 0.1, False)
+    o = FusionOptions.from_dict({"smoothing_sigma": 3})
+    assert o.smoothing_sigma == 3.0 and isinstance(o.smoothing_sigma, float)
+    with pytest.raises(ValueError, match="c.json: unknown option"):
+        FusionOptions.from_dict({"gamma": 1}, source="c.json")
+    with pytest.raises(ValueError, match="c.json: surface_order = 1.5: must be an integer"):
+        FusionOptions.from_dict({"surface_order": 1.5}, source="c.json")
+    with pytest.raises(ValueError, match="c.json: estimate_centres = 1: must be true or false"):
+        FusionOptions.from_dict({"estimate_centres": 1}, source="c.json")
+    with pytest.raises(ValueError, match=r"c.json: FusionOptions\.alpha = 2.0"):
+        FusionOptions.from_dict({"alpha": 2}, source="c.json")
+    assert FusionOptions.from_dict(FusionOptions().to_dict()) == FusionOptions()
