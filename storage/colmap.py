@@ -262,14 +262,18 @@ def _read_points_text(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def read_model_text(model_dir) -> ColmapModel:
     """Read ``cameras.txt``, ``images.txt`` and (optional) ``points3D.txt``."""
+    return _read_model(model_dir, ".txt", _read_cameras_text, _read_images_text, _read_points_text, "text")
+
+
+def _read_model(model_dir, suffix, read_cameras, read_images, read_points, encoding) -> ColmapModel:
     d = Path(model_dir)
-    cams = _read_cameras_text(d / "cameras.txt")
-    imgs = _read_images_text(d / "images.txt")
-    if (d / "points3D.txt").is_file():
-        pts, pids = _read_points_text(d / "points3D.txt")
+    cams = read_cameras(d / f"cameras{suffix}")
+    imgs = read_images(d / f"images{suffix}")
+    if (d / f"points3D{suffix}").is_file():
+        pts, pids = read_points(d / f"points3D{suffix}")
     else:
         pts, pids = np.zeros((0, 3)), np.zeros(0, np.int64)
-    return ColmapModel(cams, imgs, pts, pids, "text")
+    return ColmapModel(cams, imgs, pts, pids, encoding)
 
 
 # ---------------------------------------------------------------------------
@@ -381,14 +385,7 @@ def _read_points_binary(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def read_model_binary(model_dir) -> ColmapModel:
     """Read ``cameras.bin``, ``images.bin`` and (optional) ``points3D.bin``."""
-    d = Path(model_dir)
-    cams = _read_cameras_binary(d / "cameras.bin")
-    imgs = _read_images_binary(d / "images.bin")
-    if (d / "points3D.bin").is_file():
-        pts, pids = _read_points_binary(d / "points3D.bin")
-    else:
-        pts, pids = np.zeros((0, 3)), np.zeros(0, np.int64)
-    return ColmapModel(cams, imgs, pts, pids, "binary")
+    return _read_model(model_dir, ".bin", _read_cameras_binary, _read_images_binary, _read_points_binary, "binary")
 
 
 def read_model(model_dir) -> ColmapModel:

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .jsonfile import read_json
 from .images import ImageFileError, atomic_write_bytes, read_raster, write_image
 from .mesh import MeshPart, write_ply
 from .scene import Scene, write_scene
@@ -136,12 +137,7 @@ def write_synthetic_scene(root, scene: Scene, images: dict, depths: dict, mesh, 
 def read_cameras_true(root) -> dict:
     """``{camera id: (3,) ndarray}`` from ``root/gt/cameras_true.json``."""
     path = Path(root) / "gt" / "cameras_true.json"
-    if not path.is_file():
-        raise GroundTruthError(f"{path}: (file) = {str(path)!r}: file is missing")
-    try:
-        doc = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise GroundTruthError(f"{path}: (file): not valid JSON: {exc}") from None
+    doc = read_json(path, GroundTruthError)
     cams = doc.get("cameras") if isinstance(doc, dict) else None
     if not isinstance(cams, list):
         raise GroundTruthError(f"{path}: cameras = {cams!r}: must be a list")
@@ -169,7 +165,4 @@ def read_gt_depth(root, camera_id: str) -> np.ndarray:
 
 def read_gt_info(root) -> dict:
     """The description ``gt/info.json`` written with a synthetic scene."""
-    path = Path(root) / "gt" / "info.json"
-    if not path.is_file():
-        raise GroundTruthError(f"{path}: (file) = {str(path)!r}: file is missing")
-    return json.loads(path.read_text())
+    return read_json(Path(root) / "gt" / "info.json", GroundTruthError)

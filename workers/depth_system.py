@@ -160,6 +160,17 @@ class UnknownLayout:
         """Columns of row-major ``pixel`` indices of a main camera (-1 where invisible)."""
         return self.index_maps[self.camera_index(camera_id)][np.asarray(pixel)]
 
+    def to_maps(self, values):
+        """Per-camera (H, W) float32 maps of per-unknown ``values`` (0 where invisible)."""
+        maps = []
+        for k, shape in enumerate(self.shapes):
+            m = self.index_maps[k]
+            out = np.zeros(m.size, np.float32)
+            vis = m >= 0
+            out[vis] = values[m[vis]]
+            maps.append(out.reshape(shape))
+        return maps
+
     def centre_column(self, camera_id, coordinate: int) -> int:
         """Column of centre coordinate 0, 1, 2 of a main camera."""
         if not self.estimate_centres:
@@ -1080,13 +1091,7 @@ def unpack(x, layout, *, cameras=None):
     x = np.asarray(x, dtype=np.float64).reshape(-1)
     if x.shape[0] != layout.n_unknowns:
         raise ValueError(f"x must have {layout.n_unknowns} entries, got {x.shape[0]}")
-    depths = []
-    for k, shape in enumerate(layout.shapes):
-        m = layout.index_maps[k]
-        d = np.zeros(m.size, np.float32)
-        vis = m >= 0
-        d[vis] = x[m[vis]]
-        depths.append(d.reshape(shape))
+    depths = layout.to_maps(x)
     if layout.estimate_centres:
         centres = x[layout.centre_offset :].reshape(-1, 3).copy()
     else:
@@ -1129,11 +1134,4 @@ def residual_map(A, x, b, layout):
     """
     r, rel = normal_residual(A, np.asarray(x, dtype=np.float64), np.asarray(b, dtype=np.float64))
     scaled = np.abs(r) / rel if rel > 0 else np.zeros_like(r)
-    maps = []
-    for k, shape in enumerate(layout.shapes):
-        m = layout.index_maps[k]
-        out = np.zeros(m.size, np.float32)
-        vis = m >= 0
-        out[vis] = scaled[m[vis]]
-        maps.append(out.reshape(shape))
-    return maps, rel
+    return layout.to_maps(scaled), rel
