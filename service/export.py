@@ -3,8 +3,11 @@
 Per main camera: redundancy removal (3.8.1, eqs. (3.29)-(3.30), then a
 max-flow re-run on the remaining data visibility), back-projection (2.5),
 uniform grid triangulation (Figure 3.15, no triangles across
-discontinuities), texturing from the camera of origin (3.8.4); then a binary
-PLY or a VRML 2.0 file (3.8.5).
+discontinuities), texturing from the camera of origin (3.8.4); optionally a quadric
+decimation per camera (``simplify``, the thesis' future work "output mesh
+optimisation", ``workers.simplify``); then a binary PLY, a VRML 2.0 file
+(3.8.5), a glTF 2.0 binary (GLB) or an OBJ with vertex colours
+(``storage.mesh``), one node / shape / object per camera.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from storage.mesh import MeshPart, write_ply, write_vrml
+from storage.mesh import MeshPart, up_rotation, write_glb, write_obj, write_ply, write_vrml
 from storage.store import StoreError, open_store
 from workers import initialise as init_k
 from workers import mesh as mesh_k
@@ -27,7 +30,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["FORMATS", "ExportSummary", "final_state", "export_mesh"]
 
-FORMATS = ("ply", "wrl")
+FORMATS = ("ply", "glb", "obj", "wrl")
 
 
 @dataclass(frozen=True)
@@ -38,12 +41,17 @@ class ExportSummary:
     cameras: tuple[str, ...]
     vertices: int
     faces: int
+    simplify: float | None = None
+    faces_before: int | None = None  # before simplification (None: not simplified)
 
     def __str__(self) -> str:
-        return (
+        text = (
             f"wrote {self.path} ({self.format}): {self.vertices:,} vertices, {self.faces:,} triangles "
             f"from {len(self.cameras)} cameras, iteration {self.iteration}"
         )
+        if self.simplify is not None:
+            text += f"; simplified to {self.simplify:g} of {self.faces_before:,} triangles"
+        return text
 
 
 def final_state(store, iteration: int, camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -111,10 +119,55 @@ def _redundancy(store, plan: Plan, iteration, cams, states):
     return out
 
 
-def export_mesh(store_path, out, *, format: str = "ply", redundancy_removal: bool = True, cameras=None) -> ExportSummary:
-    """Write the mesh of a fused store to ``out`` (``format`` "ply" or "wrl")."""
+def check_simplify(ratio) -> float | None:
+    """``ratio`` as a float in (0, 1], or None; ValueError naming ``simplify`` otherwise."""
+    if ratio is None:
+        return None
+    try:
+        r = float(ratio)
+    except (TypeError, ValueError):
+        raise ValueError(f"simplify must be a number in (0, 1], got {ratio!r}") from None
+    if not (0.0 < r <= 1.0):
+        raise ValueError(f"simplify must be in (0, 1] (the fraction of triangles kept), got {ratio!r}")
+    return r
+
+
+def export_mesh(
+    store_path,
+    out,
+    *,
+    format: str = "ply",
+    redundancy_removal: bool = True,
+    cameras=None,
+    simplify: float | None = None,
+    y_up: bool = False,
+) -> ExportSummary:
+    """Write the mesh of a fused store to ``out``.
+
+    Parameters
+    ----------
+    store_path : str or Path
+        A fused store (``commits/fusion`` present).
+    out : str or Path
+        File to write (atomically).
+    format : {"ply", "glb", "obj", "wrl"}
+        Binary PLY, glTF 2.0 binary, Wavefront OBJ with ``v x y z r g b``
+        colours, or VRML 2.0 (see ``storage.mesh``).
+    redundancy_removal : bool
+        Thesis 3.8.1 (default True).
+    cameras : sequence of str, optional
+        Main cameras to export (default all).
+    simplify : float, optional
+        Fraction of triangles to keep per camera, in (0, 1], by quadric
+        decimation (``workers.simplify.simplify_mesh``); None or 1: none.
+    y_up : bool
+        GLB only: give the root node the rotation that takes the exported
+        cameras' mean up vector to +y (glTF's up); vertices stay in the
+        world frame. Ignored for the other formats (they have no transform).
+    """
     if format not in FORMATS:
         raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
+    simplify = check_simplify(simplify)
     store = open_store(store_path, "r")
     record = _fusion_record(store)
     iteration = int(record["iterations"])
@@ -132,17 +185,34 @@ def export_mesh(store_path, out, *, format: str = "ply", redundancy_removal: boo
     states = {c: final_state(store, iteration, c) for c in main}
     visibility = _redundancy(store, plan, iteration, cams, states) if redundancy_removal else {c: states[c][1] for c in main}
     parts = []
+    faces_before = 0
     for c in wanted:
         depth, _, discontinuity = states[c]
         cam = cams[c]
         vertices, faces, colours = mesh_k.camera_mesh(
             cam.K, cam.R, cam.C, depth, visibility[c] >= 1, store.read_image(c), discontinuity=discontinuity
         )
+        faces_before += len(faces)
+        if simplify is not None and simplify < 1.0 and len(faces):
+            from workers.simplify import simplify_mesh
+
+            vertices, faces, colours = simplify_mesh(vertices, faces, colours, ratio=simplify)
         parts.append(MeshPart(c, plan.camera_number(c), vertices, faces, colours))
     out = Path(out)
-    (write_ply if format == "ply" else write_vrml)(out, parts)
+    if format == "glb":
+        rotation = up_rotation(np.stack([cams[c].R for c in wanted])) if (y_up and wanted) else None
+        write_glb(out, parts, rotation=rotation)
+    else:
+        {"ply": write_ply, "obj": write_obj, "wrl": write_vrml}[format](out, parts)
     summary = ExportSummary(
-        out, format, iteration, wanted, sum(len(p.vertices) for p in parts), sum(len(p.faces) for p in parts)
+        out,
+        format,
+        iteration,
+        wanted,
+        sum(len(p.vertices) for p in parts),
+        sum(len(p.faces) for p in parts),
+        simplify,
+        faces_before if simplify is not None else None,
     )
     log.info("%s", summary)
     return summary

@@ -1,8 +1,8 @@
-"""Mesh files, thesis 3.8.5: binary PLY and VRML 2.0 writers, and a PLY reader.
+"""Mesh files, thesis 3.8.5: binary PLY, VRML 2.0, glTF 2.0 binary (GLB) and OBJ writers, and a PLY reader.
 
-The input of both writers is a sequence of :class:`MeshPart`, one per main
+The input of every writer is a sequence of :class:`MeshPart`, one per main
 camera (the output of ``workers.mesh.camera_mesh`` plus the camera's id and
-number). Both files are written atomically (temporary file and rename).
+number). Every file is written atomically (temporary file and rename).
 
 * :func:`write_ply` -- one binary little-endian PLY with all cameras' meshes
   concatenated; every vertex carries ``red, green, blue`` and ``camera`` (the
@@ -12,11 +12,25 @@ number). Both files are written atomically (temporary file and rename).
   named by ``DEF`` and a comment. Colours are per vertex and there is no
   ``Material``, so viewers show the image colours unlit; ``solid FALSE`` keeps
   the surface visible from behind too.
+* :func:`write_glb` -- glTF 2.0 binary, one ``mesh`` and one ``node`` per
+  camera, both named by the camera id, under one root node ``depfusion``;
+  ``POSITION`` float32, ``COLOR_0`` normalized uint8 RGBA, uint32 indices;
+  an unlit (``KHR_materials_unlit``), double-sided material so the image
+  colours show as they are. glTF is y-up and right-handed; the vertices are
+  the world frame of the calibration as is, and an optional ``rotation`` on
+  the root node (e.g. :func:`up_rotation` of the cameras) turns it upright
+  in viewers without touching the vertex data.
+* :func:`write_obj` -- Wavefront OBJ, one ``o <camera id>`` object per
+  camera, vertex colours as the common ``v x y z r g b`` extension (r, g, b
+  in [0, 1]; read by MeshLab, Blender 4.x, trimesh), 1-based face indices
+  into the file's global vertex list.
 """
 
 from __future__ import annotations
 
+import json
 import re
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,7 +39,7 @@ import numpy as np
 from .errors import InputError
 from .images import atomic_write_bytes
 
-__all__ = ["MeshPart", "MeshFileError", "write_ply", "write_vrml", "read_ply"]
+__all__ = ["MeshPart", "MeshFileError", "write_ply", "write_vrml", "write_glb", "write_obj", "up_rotation", "read_ply"]
 
 _CHUNK = 65536  # rows formatted per string operation in the VRML writer
 
@@ -200,6 +214,183 @@ def write_vrml(path, meshes) -> None:
         text.append("      ]\n    }\n    coordIndex [\n")
         text.append(_format_rows(p.faces, "      %d, %d, %d, -1,\n"))
         text.append("    ]\n  }\n}\n")
+    atomic_write_bytes(Path(path), "".join(text).encode("utf-8"))
+
+
+def up_rotation(camera_rotations) -> np.ndarray:
+    """Rotation taking the mean camera up vector to +y (glTF's up axis).
+
+    A camera ``P = K R [I | -C]`` has image y down, so its up vector in the
+    world is ``-R[1]`` (minus the second row of ``R``). The result is the
+    smallest rotation taking the normalised mean of these to ``(0, 1, 0)``
+    (Rodrigues' formula; a half turn about x if they point straight down).
+
+    Parameters
+    ----------
+    camera_rotations : (N, 3, 3) array_like
+        World-to-camera rotations ``R`` of the cameras, N >= 1.
+
+    Returns
+    -------
+    rotation : (3, 3) ndarray, float64
+        Proper rotation, ``rotation @ up_mean = (0, 1, 0)``.
+    """
+    R = np.asarray(camera_rotations, dtype=np.float64)
+    if R.ndim != 3 or R.shape[1:] != (3, 3) or len(R) == 0 or not np.all(np.isfinite(R)):
+        raise ValueError(f"camera_rotations must be a finite (N, 3, 3) array with N >= 1, got {R.shape}")
+    up = -R[:, 1, :].mean(axis=0)
+    norm = np.linalg.norm(up)
+    if norm < 1e-9:
+        raise ValueError("camera_rotations: the cameras' up vectors cancel out, no mean up direction")
+    a, b = up / norm, np.array([0.0, 1.0, 0.0])
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -1 + 1e-12:
+        return np.diag([1.0, -1.0, -1.0])  # half turn about x
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1 + c)
+
+
+def _pad4(data: bytes, fill: bytes = b"\x00") -> bytes:
+    return data + fill * (-len(data) % 4)
+
+
+_GLB_MAGIC, _GLB_JSON, _GLB_BIN = 0x46546C67, 0x4E4F534A, 0x004E4942
+_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+_FLOAT, _UNSIGNED_BYTE, _UNSIGNED_INT = 5126, 5121, 5125
+
+
+def write_glb(path, meshes, *, rotation=None) -> None:
+    """Write the meshes as one glTF 2.0 binary file (``.glb``), one node and mesh per camera.
+
+    Layout: scene 0 holds a root node ``depfusion`` whose children are one
+    node per part, named by its camera id (``extras``: ``camera_number``,
+    ``vertices``, ``faces``). A part with triangles has a mesh of the same
+    name with one triangle primitive: ``POSITION`` (float32 VEC3, accessor
+    ``min``/``max`` exact over the float32 values), ``COLOR_0`` (uint8 VEC4
+    normalized, alpha 255; 4 bytes per vertex keeps the 4-byte attribute
+    alignment the specification requires), indices uint32, and material 0:
+    white, metallic 0, roughness 1, double-sided, ``KHR_materials_unlit`` (the
+    colours are the images' and need no lighting, as in the VRML file). A
+    part without triangles is a node without mesh (glTF accessors cannot be
+    empty). Every buffer view starts at a multiple of 4 bytes; the JSON chunk
+    is padded with spaces, the binary chunk with zeros.
+
+    Frame: the vertices are the calibration's world coordinates (glTF calls
+    +y up, right-handed, metres; our world has whatever orientation and unit
+    the calibration gives). ``rotation`` (3x3 proper rotation, e.g.
+    :func:`up_rotation` of the cameras) is stored as the root node's matrix,
+    so viewers show the scene rotated while the vertex data stays in the
+    world frame.
+
+    Parameters
+    ----------
+    path : str or Path
+    meshes : sequence of MeshPart
+    rotation : (3, 3) array_like, optional
+        Root node rotation; None: identity (no ``matrix`` written).
+    """
+    parts = _parts(meshes)
+    matrix = None
+    if rotation is not None:
+        Q = np.asarray(rotation, dtype=np.float64)
+        if Q.shape != (3, 3) or not np.allclose(Q @ Q.T, np.eye(3), atol=1e-6) or np.linalg.det(Q) < 0:
+            raise ValueError(f"rotation must be a proper 3x3 rotation matrix, got {Q.tolist()}")
+        M = np.eye(4)
+        M[:3, :3] = Q
+        matrix = M.T.reshape(-1).tolist()  # glTF matrices are column-major
+    blob = bytearray()
+    views, accessors, meshes_json, nodes = [], [], [], []
+
+    def view(data: bytes, target: int) -> int:
+        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(data), "target": target})
+        blob.extend(_pad4(data))  # keeps every view's offset a multiple of 4
+        return len(views) - 1
+
+    for p in parts:
+        node = {"name": p.camera_id, "extras": {"camera_number": p.camera_number,
+                                                 "vertices": len(p.vertices), "faces": len(p.faces)}}
+        if len(p.faces):
+            if len(p.vertices) > np.iinfo(np.uint32).max:
+                raise ValueError(f"meshes: part {p.camera_id!r} has too many vertices for uint32 indices")
+            pos = np.ascontiguousarray(p.vertices, dtype="<f4")
+            rgba = np.empty((len(p.vertices), 4), dtype=np.uint8)
+            rgba[:, :3], rgba[:, 3] = p.colours, 255
+            idx = np.ascontiguousarray(p.faces, dtype="<u4")
+            a_pos = len(accessors)
+            accessors.append({"bufferView": view(pos.tobytes(), _ARRAY_BUFFER), "componentType": _FLOAT,
+                              "count": len(pos), "type": "VEC3",
+                              "min": pos.min(axis=0).astype(float).tolist(), "max": pos.max(axis=0).astype(float).tolist()})
+            accessors.append({"bufferView": view(rgba.tobytes(), _ARRAY_BUFFER), "componentType": _UNSIGNED_BYTE,
+                              "normalized": True, "count": len(rgba), "type": "VEC4"})
+            accessors.append({"bufferView": view(idx.tobytes(), _ELEMENT_ARRAY_BUFFER), "componentType": _UNSIGNED_INT,
+                              "count": int(idx.size), "type": "SCALAR",
+                              "min": [int(idx.min())], "max": [int(idx.max())]})
+            node["mesh"] = len(meshes_json)
+            meshes_json.append({"name": p.camera_id, "primitives": [{
+                "attributes": {"POSITION": a_pos, "COLOR_0": a_pos + 1}, "indices": a_pos + 2,
+                "material": 0, "mode": 4}]})
+        nodes.append(node)
+    root = {"name": "depfusion", "children": list(range(1, len(nodes) + 1))}
+    if matrix is not None:
+        root["matrix"] = matrix
+    if not nodes:
+        del root["children"]
+    gltf = {
+        "asset": {"version": "2.0", "generator": "depfusion (Tylecek 2008, 3.8.5)"},
+        "scene": 0,
+        "scenes": [{"name": "depfusion", "nodes": [0]}],
+        "nodes": [root] + nodes,
+    }
+    if meshes_json:
+        gltf.update({
+            "extensionsUsed": ["KHR_materials_unlit"],
+            "materials": [{"name": "vertex colours", "doubleSided": True, "extensions": {"KHR_materials_unlit": {}},
+                           "pbrMetallicRoughness": {"baseColorFactor": [1.0, 1.0, 1.0, 1.0],
+                                                    "metallicFactor": 0.0, "roughnessFactor": 1.0}}],
+            "meshes": meshes_json,
+            "accessors": accessors,
+            "bufferViews": views,
+            "buffers": [{"byteLength": len(blob)}],
+        })
+    js = _pad4(json.dumps(gltf, separators=(",", ":")).encode("utf-8"), b" ")
+    chunks = struct.pack("<II", len(js), _GLB_JSON) + js
+    if blob:
+        chunks += struct.pack("<II", len(blob), _GLB_BIN) + bytes(blob)
+    data = struct.pack("<III", _GLB_MAGIC, 2, 12 + len(chunks)) + chunks
+    atomic_write_bytes(Path(path), data)
+
+
+def _obj_name(text: str) -> str:
+    """An OBJ object name: one token, no whitespace or control characters."""
+    return re.sub(r"[\s\x00-\x1f\x7f]", "_", text)
+
+
+def write_obj(path, meshes) -> None:
+    """Write the meshes as a Wavefront OBJ with per-vertex colours, one object per camera.
+
+    Per part: ``o <camera id>`` (whitespace replaced by ``_``), its vertices
+    as ``v x y z r g b`` (coordinates with 9 significant digits, colours
+    ``value / 255`` with 6, enough to recover the uint8 exactly), then its
+    faces ``f a b c`` with 1-based indices into the file's global vertex list
+    (offset by the earlier parts' vertices). Comments give each part's camera
+    number and sizes. No normals, texture coordinates or materials.
+
+    Parameters
+    ----------
+    path : str or Path
+    meshes : sequence of MeshPart
+    """
+    parts = _parts(meshes)
+    text = [f"# depfusion mesh (Tylecek 2008, 3.8.5): {len(parts)} camera(s)\n",
+            "# vertex colours: v x y z r g b, r g b in [0, 1]\n"]
+    v0 = 0
+    for p in parts:
+        text.append(f"# camera {p.camera_number} {_comment(p.camera_id)}: {len(p.vertices)} vertices, {len(p.faces)} faces\n")
+        text.append(f"o {_obj_name(p.camera_id)}\n")
+        rows = np.concatenate([p.vertices, p.colours / 255.0], axis=1)
+        text.append(_format_rows(rows, "v %.9g %.9g %.9g %.6g %.6g %.6g\n"))
+        text.append(_format_rows(p.faces + (v0 + 1), "f %d %d %d\n"))
+        v0 += len(p.vertices)
     atomic_write_bytes(Path(path), "".join(text).encode("utf-8"))
 
 
