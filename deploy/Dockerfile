@@ -1,0 +1,34 @@
+# depfusion image: the package with exactly the pinned requirements of pyproject.toml
+# ([project].dependencies, resolved by `pip install .`), plus bokeh for the dask dashboard.
+# The same image runs the scheduler, the workers and `depfusion run`.
+#
+# Build from the repository root (the context must hold pyproject.toml):
+#   docker build -f deploy/Dockerfile -t depfusion:0.1.0 .
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY storage/ storage/
+COPY workers/ workers/
+COPY service/ service/
+
+# `.` installs depfusion and its [project].dependencies as pinned in pyproject.toml;
+# bokeh (not a dependency of the package) only serves the dashboard on port 8787.
+RUN pip install . "bokeh>=3.1,<4" \
+    && useradd --create-home --uid 1000 depfusion \
+    && mkdir -p /data \
+    && chown depfusion:depfusion /data
+
+# Stores and scenes live on a shared volume mounted here (a named volume, a PVC, NFS).
+VOLUME ["/data"]
+WORKDIR /data
+USER depfusion
+
+# 8786: scheduler comm, 8787: scheduler dashboard
+EXPOSE 8786 8787
+CMD ["depfusion", "--help"]
