@@ -1,5 +1,5 @@
 # depfusion image: the package with exactly the pinned requirements of pyproject.toml
-# ([project].dependencies, resolved by `pip install .`), plus bokeh for the dask dashboard.
+# ([project].dependencies, resolved by `pip install .`), bokeh (for the dask dashboard) among them.
 # The same image runs the scheduler, the workers and `depfusion run`.
 #
 # Build from the repository root (the context must hold pyproject.toml):
@@ -17,9 +17,9 @@ COPY storage/ storage/
 COPY workers/ workers/
 COPY service/ service/
 
-# `.` installs depfusion and its [project].dependencies as pinned in pyproject.toml;
-# bokeh (not a dependency of the package) only serves the dashboard on port 8787.
-RUN pip install . "bokeh>=3.1,<4" \
+# `.` installs depfusion and its [project].dependencies as pinned in pyproject.toml
+# (bokeh among them: it serves the dashboard on port 8787).
+RUN pip install . \
     && useradd --create-home --uid 1000 depfusion \
     && mkdir -p /data \
     && chown depfusion:depfusion /data

@@ -201,7 +201,8 @@ def test_dockerfile_installs_the_package_with_pyprojects_pinned_requirements():
         if name in extras:
             assert req.specifier == extras[name], f"{token} differs from pyproject's {extras[name]}"
         assert str(req.specifier), f"{token} has no version range"
-    assert [canonicalize_name(Requirement(t).name) for t in args if t != "."] == ["bokeh"]  # the dashboard only
+    assert args == ["."]  # exactly pyproject's pins, bokeh (the dashboard) among them
+    assert "bokeh" in pinned
     assert "USER depfusion" in lines and "WORKDIR /data" in lines
 
 
