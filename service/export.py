@@ -28,7 +28,7 @@ from .state import cameras_at, pair_points, read_state
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FORMATS", "ExportSummary", "final_state", "export_mesh"]
+__all__ = ["FORMATS", "ExportSummary", "FusedMesh", "final_state", "fused_mesh", "export_mesh"]
 
 FORMATS = ("ply", "glb", "obj", "wrl")
 
@@ -132,6 +132,54 @@ def check_simplify(ratio) -> float | None:
     return r
 
 
+@dataclass(frozen=True)
+class FusedMesh:
+    """The mesh of a fused store, per main camera, and the state it came from."""
+
+    iteration: int
+    plan: Plan
+    cameras: dict  # camera id -> storage.scene.Camera at ``iteration`` (centres re-estimated)
+    states: dict  # main camera id -> (depth, visibility, discontinuity), see ``final_state``
+    parts: list  # MeshPart per exported camera
+    faces_before: int  # triangles before simplification
+
+
+def fused_mesh(store_path, *, redundancy_removal: bool = True, cameras=None, simplify: float | None = None) -> FusedMesh:
+    """Build (without writing) the mesh ``export_mesh`` writes; the arguments are ``export_mesh``'s."""
+    simplify = check_simplify(simplify)
+    store = open_store(store_path, "r")
+    record = _fusion_record(store)
+    iteration = int(record["iterations"])
+    from workers.options import FusionOptions
+
+    options = FusionOptions.from_dict(record["options"], source=f"{store.path}/commits/fusion")
+    main = tuple(record["main_cameras"])
+    pairs = tuple(PairRef(n, store.pair_cameras(n)) for n in store.pair_names())
+    plan = Plan(str(store.path), tuple(store.camera_ids), main, pairs, options)
+    wanted = main if cameras is None else tuple(cameras)
+    unknown = [c for c in wanted if c not in main]
+    if unknown:
+        raise StoreError(f"{store.path}: --cameras = {','.join(unknown)}: not main cameras of the fusion ({', '.join(main)})")
+    cams = cameras_at(store, iteration)
+    states = {c: final_state(store, iteration, c) for c in main}
+    visibility = _redundancy(store, plan, iteration, cams, states) if redundancy_removal else {c: states[c][1] for c in main}
+    parts = []
+    faces_before = 0
+    for c in wanted:
+        depth, _, discontinuity = states[c]
+        cam = cams[c]
+        vertices, faces, colours = mesh_k.camera_mesh(
+            cam.K, cam.R, cam.C, depth, visibility[c] >= 1, store.read_image(c), discontinuity=discontinuity
+        )
+        faces_before += len(faces)
+        if simplify is not None and simplify < 1.0 and len(faces):
+            from workers.simplify import simplify_mesh
+
+            vertices, faces, colours = simplify_mesh(vertices, faces, colours, ratio=simplify)
+        parts.append(MeshPart(c, plan.camera_number(c), vertices, faces, colours))
+    return FusedMesh(iteration, plan, cams, states, parts, faces_before)
+
+
 def export_mesh(
     store_path,
     out,
@@ -168,36 +216,9 @@ def export_mesh(
     if format not in FORMATS:
         raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
     simplify = check_simplify(simplify)
-    store = open_store(store_path, "r")
-    record = _fusion_record(store)
-    iteration = int(record["iterations"])
-    from workers.options import FusionOptions
-
-    options = FusionOptions.from_dict(record["options"], source=f"{store.path}/commits/fusion")
-    main = tuple(record["main_cameras"])
-    pairs = tuple(PairRef(n, store.pair_cameras(n)) for n in store.pair_names())
-    plan = Plan(str(store.path), tuple(store.camera_ids), main, pairs, options)
-    wanted = main if cameras is None else tuple(cameras)
-    unknown = [c for c in wanted if c not in main]
-    if unknown:
-        raise StoreError(f"{store.path}: --cameras = {','.join(unknown)}: not main cameras of the fusion ({', '.join(main)})")
-    cams = cameras_at(store, iteration)
-    states = {c: final_state(store, iteration, c) for c in main}
-    visibility = _redundancy(store, plan, iteration, cams, states) if redundancy_removal else {c: states[c][1] for c in main}
-    parts = []
-    faces_before = 0
-    for c in wanted:
-        depth, _, discontinuity = states[c]
-        cam = cams[c]
-        vertices, faces, colours = mesh_k.camera_mesh(
-            cam.K, cam.R, cam.C, depth, visibility[c] >= 1, store.read_image(c), discontinuity=discontinuity
-        )
-        faces_before += len(faces)
-        if simplify is not None and simplify < 1.0 and len(faces):
-            from workers.simplify import simplify_mesh
-
-            vertices, faces, colours = simplify_mesh(vertices, faces, colours, ratio=simplify)
-        parts.append(MeshPart(c, plan.camera_number(c), vertices, faces, colours))
+    mesh = fused_mesh(store_path, redundancy_removal=redundancy_removal, cameras=cameras, simplify=simplify)
+    iteration, cams, parts, faces_before = mesh.iteration, mesh.cameras, mesh.parts, mesh.faces_before
+    wanted = tuple(p.camera_id for p in parts)
     out = Path(out)
     if format == "glb":
         rotation = up_rotation(np.stack([cams[c].R for c in wanted])) if (y_up and wanted) else None
