@@ -15,20 +15,32 @@ with the depth step (3.7: "terminate with step 4"). Tasks get the store path
 and an id, read their arrays, write their results and return small receipts;
 only receipts and the sparse equation blocks pass through the scheduler. Each
 finished iteration is committed as the step ``iteration-itKKK`` whose metadata
-holds the iteration's log.
+holds the iteration's log; ``iteration-it000`` also holds the plan (main
+cameras and options), so ``resume=True`` can continue from the last committed
+iteration with nothing but the store: the history of the convergence test,
+the discontinuity thresholds delta_0 of iteration 1 (its committed receipts)
+and all arrays are read back from it.
+
+Every task's result goes to the store before its receipt returns, so a task
+may run twice (a retry after a lost worker) and an interrupted iteration is
+simply run again. A ``FusionMonitor`` sees every finished task (progress,
+job state) and may stop the run between tasks (cancel).
 """
 
 from __future__ import annotations
 
 import logging
+import re
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 import dask
 from dask import delayed
+from dask.callbacks import Callback
+from dask.utils import key_split
 
-from storage.store import open_store
+from storage.store import StoreError, open_store
 from workers.options import FusionOptions
 
 from .plan import Plan, make_plan
@@ -44,10 +56,52 @@ from .tasks import (
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FusionResult", "run_fusion", "has_converged", "SCHEDULERS"]
+__all__ = [
+    "FusionResult",
+    "FusionMonitor",
+    "FusionStopped",
+    "SchedulerLost",
+    "run_fusion",
+    "has_converged",
+    "committed_history",
+    "SCHEDULERS",
+    "STAGES",
+    "FUSION_STEP",
+]
 
 #: Local dask schedulers ``run_fusion`` accepts (a distributed Client is also accepted).
 SCHEDULERS = ("threads", "processes", "sync")
+#: Stages in the order they run within an iteration (their task-key prefixes).
+STAGES = ("initialise", "discontinuity", "equations", "depth", "repair", "visibility")
+#: Step names the fusion commits (a new run uncommits them all first).
+FUSION_STEP = re.compile(r"^(?:(?:%s|iteration)-it\d{3}(?:-.*)?|fusion)$" % "|".join(STAGES))
+#: Retries of a task that raised (a task lost with its worker is rescheduled by dask anyway).
+TASK_RETRIES = 1
+_POLL = 0.2  # seconds between looks at a distributed computation
+
+
+class FusionStopped(Exception):
+    """Raised by a monitor's :meth:`FusionMonitor.check` to stop the run (e.g. a cancel request)."""
+
+
+class SchedulerLost(RuntimeError):
+    """The distributed scheduler went away while tasks were running."""
+
+
+class FusionMonitor:
+    """Hooks the fusion calls; the defaults do nothing. Must be cheap: called per task."""
+
+    def begin_iteration(self, iteration: int, totals: dict[str, int]) -> None:
+        """Iteration ``iteration`` starts with ``totals[stage]`` tasks per stage."""
+
+    def task_done(self, key: str) -> None:
+        """Task ``key`` (``<stage>-itKKK[-<id>]``) finished and committed."""
+
+    def end_iteration(self, entry: dict) -> None:
+        """Iteration committed; ``entry`` is its log (``iteration-itKKK`` metadata)."""
+
+    def check(self) -> None:
+        """Raise :class:`FusionStopped` to stop before the next task."""
 
 
 @dataclass
@@ -58,6 +112,7 @@ class FusionResult:
     converged: bool
     log: list[dict] = field(default_factory=list)
     seconds: float = 0.0
+    resumed_from: int | None = None
 
 
 def _sum_labels(label_lists) -> list[int]:
@@ -115,10 +170,108 @@ def _iteration_graph(plan: Plan, k: int, thresholds: dict, final: bool):
     return disc, eqs, solve, repairs, vis
 
 
-def _compute(objs, scheduler):
+class _LocalCallback(Callback):
+    """Per-task hook for dask's local schedulers (runs in the scheduling thread)."""
+
+    def __init__(self, monitor: FusionMonitor):
+        super().__init__()
+        self.monitor = monitor
+
+    def _posttask(self, key, result, dsk, state, worker_id):
+        self.monitor.task_done(key if isinstance(key, str) else str(key))
+        self.monitor.check()
+
+
+def _compute(tasks: list, scheduler, monitor: FusionMonitor, *, keep: list[bool] | None = None) -> list:
+    """Run delayed ``tasks``; results of those with ``keep`` (default all), None for the others.
+
+    With a distributed Client every task is a future, polled every 0.2 s: the
+    monitor sees each one finish and may stop the run (the futures are then
+    cancelled); a task that raised is retried once; losing the scheduler raises
+    :class:`SchedulerLost`.
+    """
+    keep = keep or [True] * len(tasks)
     if scheduler is None or isinstance(scheduler, str):
-        return dask.compute(objs, scheduler=scheduler or "threads")[0]
-    return scheduler.compute(objs, sync=True)  # a distributed.Client
+        monitor.check()
+        with _LocalCallback(monitor):
+            out = dask.compute(*tasks, scheduler=scheduler or "threads")
+        return [r if k else None for r, k in zip(out, keep)]
+    client = scheduler
+    futures = client.compute(tasks, retries=TASK_RETRIES)
+    try:
+        pending = list(futures)
+        while pending:
+            monitor.check()
+            still = []
+            for f in pending:
+                status = f.status
+                if status == "finished":
+                    monitor.task_done(str(f.key))
+                elif status == "error":
+                    f.result()  # raises the task's exception
+                elif status == "cancelled":
+                    raise SchedulerLost(f"task {f.key} was cancelled: lost the connection to the dask scheduler "
+                                        f"{client.scheduler.address if client.scheduler else ''}".rstrip())
+                else:  # pending, or "lost" with its worker: the scheduler computes it again
+                    still.append(f)
+            if still and len(still) == len(pending):
+                if client.status not in ("running", "connecting", "newly-created"):
+                    raise SchedulerLost(f"dask client is {client.status}: lost the dask scheduler")
+                time.sleep(_POLL)
+            pending = still
+        wanted = [f for f, k in zip(futures, keep) if k]
+        results = iter(client.gather(wanted))
+        return [next(results) if k else None for k in keep]
+    except BaseException:
+        try:
+            client.cancel(futures)
+        except Exception:  # noqa: BLE001 - the scheduler may be gone; nothing left to cancel then
+            pass
+        raise
+
+
+def committed_history(store) -> list[dict]:
+    """Logs of the committed iterations 0, 1, ... up to the first gap (the resume point)."""
+    history = []
+    while True:
+        record = store.committed(step_name("iteration", len(history)))
+        if record is None:
+            return history
+        history.append(record["metadata"])
+
+
+def _plan_record(plan: Plan, options: FusionOptions) -> dict:
+    return {"main_cameras": list(plan.main), "options": options.to_dict()}
+
+
+def _resume_state(store, plan: Plan, options: FusionOptions):
+    """History and thresholds of the committed iterations, checked against the plan."""
+    history = committed_history(store)
+    if not history:
+        return history, {}
+    recorded = history[0].get("plan")
+    if recorded is not None and (recorded["main_cameras"] != list(plan.main) or recorded["options"] != options.to_dict()):
+        raise StoreError(
+            f"{store.location}: iteration-it000.plan = {recorded}: the committed iterations were fused with other "
+            "main cameras or options; resume with the job's own (depfusion resume reads them from the store) "
+            "or start over with depfusion run --overwrite"
+        )
+    thresholds = {}
+    if len(history) > 1:
+        for c in plan.main:
+            rec = store.committed(step_name("discontinuity", 1, c))
+            if rec is None:
+                raise StoreError(f"{store.location}: commits/{step_name('discontinuity', 1, c)} = missing: "
+                                 "iteration 1 is committed without its discontinuity thresholds")
+            thresholds[c] = rec["metadata"]["threshold"]
+    return history, thresholds
+
+
+def _stage_record(receipts: list[dict], seconds_key="seconds", counts=()) -> dict:
+    rec = {"tasks": len(receipts), "seconds": float(sum(r.get(seconds_key, 0.0) for r in receipts))}
+    for c in counts:
+        rec[c] = sum(r.get(c, 0) for r in receipts)
+    return rec
 
 
 def run_fusion(
@@ -128,71 +281,122 @@ def run_fusion(
     main_cameras=None,
     scheduler="threads",
     progress: Callable[[dict], None] | None = None,
+    monitor: FusionMonitor | None = None,
+    resume: bool = False,
 ) -> FusionResult:
     """Fuse the correspondences of a store into depth and visibility maps (thesis ch. 3).
 
     Parameters
     ----------
-    store_path : path
+    store_path : path or URL
         An ingested store (``depfusion ingest``), opened read-write.
     options : FusionOptions, optional
-        Every constant; defaults are the thesis'.
+        Every constant; defaults are the thesis'. With ``resume`` and None, the
+        options recorded in the store's ``iteration-it000`` are used.
     main_cameras : sequence of str, optional
-        Main cameras (3.2); chosen automatically when None.
+        Main cameras (3.2); chosen automatically when None (with ``resume``: the recorded ones).
     scheduler : {"threads", "processes", "sync"} or distributed.Client
         Where the tasks run.
     progress : callable, optional
         Called with each iteration's log entry.
+    monitor : FusionMonitor, optional
+        Sees every task finish; its ``check`` may stop the run (:class:`FusionStopped`).
+    resume : bool
+        Continue after the last committed iteration instead of starting over
+        (a new run first uncommits every fusion step of an earlier one).
     """
     t_start = time.perf_counter()
-    options = (options or FusionOptions()).check()
+    monitor = monitor or FusionMonitor()
     if isinstance(scheduler, str) and scheduler not in SCHEDULERS:
         raise ValueError(f"scheduler must be one of {', '.join(SCHEDULERS)} or a distributed Client, got {scheduler!r}")
     store = open_store(store_path, "r+")
+    if resume and options is None:
+        first = store.committed(step_name("iteration", 0))
+        plan_rec = (first or {}).get("metadata", {}).get("plan")
+        if plan_rec:
+            options = FusionOptions.from_dict(plan_rec["options"], source=f"{store.location} iteration-it000")
+            main_cameras = main_cameras if main_cameras is not None else plan_rec["main_cameras"]
+    options = (options or FusionOptions()).check()
     plan = make_plan(store, options, main_cameras=main_cameras)
-    log.info("fusion of %s: main cameras %s, %d pairs", store.path, ", ".join(plan.main), len(plan.pairs))
+    log.info("fusion of %s: main cameras %s, %d pairs", store.location, ", ".join(plan.main), len(plan.pairs))
 
-    t0 = time.perf_counter()
-    init = {c: delayed(initialise_task, pure=False)(plan, c, dask_key_name=step_name("initialise", 0, c)) for c in plan.main}
-    init_receipts = _compute(list(init.values()), scheduler)
-    entry0 = {
-        "iteration": 0,
-        "labels": _sum_labels([r["labels"] for r in init_receipts]),
-        "correspondences": sum(r["correspondences"] for r in init_receipts),
-        "seconds": {"initialise": time.perf_counter() - t0},
-    }
-    store.commit(step_name("iteration", 0), entry0)
-    history = [entry0]
-    if progress:
-        progress(entry0)
+    if resume:
+        history, thresholds = _resume_state(store, plan, options)
+        if history:
+            log.info("resuming %s after committed iteration %d", store.location, len(history) - 1)
+    else:
+        for name in store.steps():
+            if FUSION_STEP.match(name):
+                store.uncommit(name)
+        history, thresholds = [], {}
+    resumed_from = len(history) - 1 if resume and history else None
 
-    thresholds: dict = {}
-    converged = False
-    k = 0
-    while k < options.num_iterations:
+    if not history:
+        t0 = time.perf_counter()
+        monitor.begin_iteration(0, {"initialise": len(plan.main)})
+        init = [delayed(initialise_task, pure=False)(plan, c, dask_key_name=step_name("initialise", 0, c)) for c in plan.main]
+        init_receipts = _compute(init, scheduler, monitor)
+        wall = time.perf_counter() - t0
+        entry0 = {
+            "iteration": 0,
+            "labels": _sum_labels([r["labels"] for r in init_receipts]),
+            "correspondences": sum(r["correspondences"] for r in init_receipts),
+            "seconds": {"initialise": wall},
+            "stages": {"initialise": dict(_stage_record(init_receipts, counts=("correspondences",)), wall=wall)},
+            "plan": _plan_record(plan, options),
+        }
+        store.commit(step_name("iteration", 0), entry0)
+        history.append(entry0)
+        monitor.end_iteration(entry0)
+        if progress:
+            progress(entry0)
+
+    k = len(history) - 1
+    done = k > 0 and history[-1].get("final", False)
+    converged = bool(history[-1].get("converged", False)) if done else (
+        k >= options.min_iterations and has_converged(history, options))
+    while not done and k < options.num_iterations:
         k += 1
         final = k == options.num_iterations or converged
         t0 = time.perf_counter()
         disc, eqs, solve, repairs, vis = _iteration_graph(plan, k, thresholds, final)
-        graph = {"disc": list(disc.values()), "solve": solve, "repairs": list(repairs.values()), "vis": list(vis.values())}
-        out = _compute(graph, scheduler)
+        groups = {"discontinuity": list(disc.values()), "equations": list(eqs.values()), "depth": [solve],
+                  "repair": list(repairs.values()), "visibility": list(vis.values())}
+        monitor.begin_iteration(k, {s: len(t) for s, t in groups.items() if t})
+        tasks = [t for ts in groups.values() for t in ts]
+        keep = [s != "equations" for s, ts in groups.items() for _ in ts]  # equation blocks stay on the workers
+        results = iter(_compute(tasks, scheduler, monitor, keep=keep))
+        out = {s: [next(results) for _ in ts] for s, ts in groups.items()}
+        solve_r = out["depth"][0]
         equations = [store.committed(step_name("equations", k, c)) for c in plan.main]
+        eq_receipts = [e["metadata"] for e in equations if e]
         seconds = time.perf_counter() - t0
         if k == 1:
-            thresholds = {r["camera"]: r["threshold"] for r in out["disc"]}
+            thresholds = {r["camera"]: r["threshold"] for r in out["discontinuity"]}
         stage_seconds = {
-            "discontinuity": sum(r["seconds"] for r in out["disc"]),
-            "equations": sum(e["metadata"]["seconds"] for e in equations if e),
-            "depth": out["solve"]["seconds"],
-            "repair": sum(r["seconds"] for r in out["repairs"]),
-            "visibility": sum(r["seconds"] for r in out["vis"]),
+            "discontinuity": sum(r["seconds"] for r in out["discontinuity"]),
+            "equations": sum(e["seconds"] for e in eq_receipts),
+            "depth": solve_r["seconds"],
+            "repair": sum(r["seconds"] for r in out["repair"]),
+            "visibility": sum(r["seconds"] for r in out["visibility"]),
             "wall": seconds,
         }
-        n_corr = sum(r["correspondences"] for r in out["repairs"])
-        repaired = sum(r["repaired"] for r in out["repairs"])
-        split = sum(r["split"] for r in out["repairs"])
-        labels_now = {r["camera"]: r["labels"] for r in (out["vis"] or out["disc"])}
-        changed = sum(r.get("changed", 0) for r in out["vis"])
+        n_corr = sum(r["correspondences"] for r in out["repair"])
+        repaired = sum(r["repaired"] for r in out["repair"])
+        split = sum(r["split"] for r in out["repair"])
+        labels_now = {r["camera"]: r["labels"] for r in (out["visibility"] or out["discontinuity"])}
+        changed = sum(r.get("changed", 0) for r in out["visibility"])
+        stages = {
+            "discontinuity": _stage_record(out["discontinuity"], counts=("interpolated", "interpolation_failed", "discontinuity_pixels")),
+            "equations": _stage_record(eq_receipts, counts=("surface_rows", "correspondences_used")),
+            "depth": {"tasks": 1, "seconds": solve_r["seconds"], "unknowns": solve_r["unknowns"],
+                      "equations": solve_r["equations"], "nonzeros": solve_r["nonzeros"],
+                      "solver_iterations": solve_r["solver"].get("iterations"),
+                      "relative_residual": solve_r["solver"].get("relative_residual")},
+            "repair": _stage_record(out["repair"], counts=("correspondences", "repaired", "split")),
+        }
+        if out["visibility"]:
+            stages["visibility"] = _stage_record(out["visibility"], counts=("changed", "data_hidden"))
         entry = {
             "iteration": k,
             "final": final,
@@ -202,22 +406,30 @@ def run_fusion(
             "repaired": repaired,
             "split": split,
             "correspondences": n_corr,
-            "solver": out["solve"]["solver"],
-            "unknowns": out["solve"]["unknowns"],
-            "centre_shift": out["solve"]["centre_shift"],
+            "solver": solve_r["solver"],
+            "unknowns": solve_r["unknowns"],
+            "centre_shift": solve_r["centre_shift"],
             "seconds": stage_seconds,
+            "stages": stages,
+            "converged": converged,
         }
         store.commit(step_name("iteration", k), entry)
         history.append(entry)
+        monitor.end_iteration(entry)
         if progress:
             progress(entry)
         if final:
             break
         converged = k >= options.min_iterations and has_converged(history, options)
-    result = FusionResult(str(store.path), plan.main, k, converged, history, time.perf_counter() - t_start)
+    result = FusionResult(store.location, plan.main, k, converged, history, time.perf_counter() - t_start, resumed_from)
     store.commit(
         "fusion",
         {"main_cameras": list(plan.main), "iterations": k, "converged": converged, "options": options.to_dict(),
-         "seconds": result.seconds},
+         "seconds": result.seconds, "resumed_from": resumed_from},
     )
     return result
+
+
+def stage_of(key: str) -> str:
+    """The stage of a task key: ``dask.utils.key_split('visibility-it002-cam03') == 'visibility'``."""
+    return key_split(key)

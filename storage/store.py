@@ -20,12 +20,14 @@ with ``step=``).
 from __future__ import annotations
 
 import errno
+import itertools
 import json
 import logging
 import os
 import re
 import shutil
 import uuid
+import weakref
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -33,6 +35,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import zarr
 import zarr.errors
+from zarr.abc.store import Store as ZarrStore
 
 from .errors import InputError
 from .images import read_image as _read_image_file
@@ -48,6 +51,9 @@ __all__ = [
     "open_input",
     "state_path",
     "STATE_FIELDS",
+    "copy_store",
+    "is_url",
+    "same_location",
 ]
 
 log = logging.getLogger(__name__)
@@ -58,7 +64,8 @@ COMMIT_KEY = "depfusion_commit"
 IMAGE_CHUNK = 256  # image and per-pixel state tiles are IMAGE_CHUNK x IMAGE_CHUNK
 MATCH_CHUNK = 65536  # rows per chunk of match lists
 TRIANGULATE_BLOCK = 262144  # matches triangulated at once during ingest
-_RESERVED = ("_staging", "commits")
+_RESERVED = ("_staging", "commits", "_job")
+_URL_RE = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")  # path components and step names
 
 #: Per-pixel state of one main camera per iteration (thesis 2.1.3, 3.1); dims ("y", "x").
@@ -181,6 +188,171 @@ def _is_depfusion_store(path: Path) -> bool:
     return isinstance(meta, dict) and isinstance(meta.get("attributes", {}).get(ATTRS_KEY), dict)
 
 
+def is_url(location) -> bool:
+    """True for an fsspec URL such as ``s3://bucket/out.zarr`` or ``file:///data/out.zarr``."""
+    return isinstance(location, str) and bool(_URL_RE.match(location))
+
+
+def _as_location(location):
+    """A local :class:`Path`, a URL string, or a zarr store object, from what the user gave."""
+    if isinstance(location, ZarrStore):
+        return location
+    if isinstance(location, str) and is_url(location):
+        if location.startswith("memory://") and location in _MEMORY:
+            return _MEMORY[location]
+        return location.rstrip("/")
+    return Path(location)
+
+
+def same_location(a, b) -> bool:
+    """Whether two store locations (paths or URLs) name the same store."""
+    a, b = _as_location(a), _as_location(b)
+    if isinstance(a, Path) and isinstance(b, Path):
+        return a.resolve() == b.resolve()
+    return a is b if isinstance(a, ZarrStore) or isinstance(b, ZarrStore) else str(a) == str(b)
+
+
+#: In-memory stores opened in this process, by their ``memory://<n>`` name (unit tests, in-process runs).
+_MEMORY: "weakref.WeakValueDictionary[str, ZarrStore]" = weakref.WeakValueDictionary()
+_MEMORY_IDS = itertools.count()
+
+
+def _memory_name(zstore) -> str:
+    for name, obj in list(_MEMORY.items()):
+        if obj is zstore:
+            return name
+    name = f"memory://store{next(_MEMORY_IDS)}"
+    _MEMORY[name] = zstore
+    return name
+
+
+class _LocalKeys:
+    """Small whole-file objects of a local store (commit markers, job records), by key."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+
+    def get(self, key: str) -> bytes | None:
+        try:
+            return (self.root / key).read_bytes()
+        except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
+            return None
+
+    @staticmethod
+    def _tmp(path: Path, data: bytes) -> Path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.partial")
+        tmp.write_bytes(data)
+        return tmp
+
+    def put(self, key: str, data: bytes) -> None:
+        """Atomically replace (temp file + rename)."""
+        path = self.root / key
+        os.replace(self._tmp(path, data), path)
+
+    def put_new(self, key: str, data: bytes) -> bool:
+        """Create ``key`` only if it does not exist (atomic: hard link); False if it existed."""
+        path = self.root / key
+        tmp = self._tmp(path, data)
+        try:
+            os.link(tmp, path)
+            return True
+        except FileExistsError:
+            return False
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    def delete(self, key: str) -> None:
+        (self.root / key).unlink(missing_ok=True)
+
+    def delete_dir(self, prefix: str) -> None:
+        shutil.rmtree(self.root / prefix, ignore_errors=True)
+
+    def list_dir(self, prefix: str) -> list[str]:
+        try:
+            return sorted(os.listdir(self.root / prefix))
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+
+
+class _ZarrKeys:
+    """The same operations through any zarr store (fsspec URL, MemoryStore)."""
+
+    def __init__(self, zstore: ZarrStore):
+        self.zs = zstore
+
+    @staticmethod
+    def _sync(coro):
+        from zarr.core.sync import sync
+
+        return sync(coro)
+
+    @staticmethod
+    def _buffer(data: bytes):
+        from zarr.core.buffer import default_buffer_prototype
+
+        return default_buffer_prototype().buffer.from_bytes(data)
+
+    def get(self, key: str) -> bytes | None:
+        from zarr.core.buffer import default_buffer_prototype
+
+        try:
+            buf = self._sync(self.zs.get(key, prototype=default_buffer_prototype()))
+        except (FileNotFoundError, KeyError):
+            return None
+        return None if buf is None else buf.to_bytes()
+
+    def put(self, key: str, data: bytes) -> None:
+        self._sync(self.zs.set(key, self._buffer(data)))
+
+    def put_new(self, key: str, data: bytes) -> bool:
+        """Create ``key`` if absent, then read it back: False when another writer's object is there.
+
+        Object stores have no portable exclusive create, so two writers racing within
+        the same instant can both see their own write; see docs/storage.md."""
+        self._sync(self.zs.set_if_not_exists(key, self._buffer(data)))
+        return self.get(key) == data
+
+    def delete(self, key: str) -> None:
+        try:
+            self._sync(self.zs.delete(key))
+        except FileNotFoundError:
+            pass
+
+    def delete_dir(self, prefix: str) -> None:
+        self._sync(self.zs.delete_dir(prefix))
+
+    def list_dir(self, prefix: str) -> list[str]:
+        async def listing():
+            return [k async for k in self.zs.list_dir(prefix)]
+
+        try:
+            return sorted(self._sync(listing()))
+        except FileNotFoundError:
+            return []
+
+    def list_prefix(self, prefix: str) -> list[str]:
+        async def listing():
+            return [k async for k in self.zs.list_prefix(prefix)]
+
+        return sorted(self._sync(listing()))
+
+
+def _zarr_store(location, mode: str, storage_options=None) -> ZarrStore:
+    """The zarr store object behind a URL or store object (not for local paths)."""
+    if isinstance(location, ZarrStore):
+        return location if mode != "r" or location.read_only else location.with_read_only(True)
+    from zarr.storage import FsspecStore
+
+    options = dict(storage_options or {})
+    if location.startswith(("file://", "local://")):
+        options.setdefault("auto_mkdir", True)  # fsspec's local filesystem does not create parents otherwise
+    try:
+        return FsspecStore.from_url(location, storage_options=options or None, read_only=(mode == "r"))
+    except (ImportError, ValueError, OSError, TypeError) as exc:
+        raise StoreError(f"{location}: (store) = {location!r}: cannot open the URL with fsspec: {exc}") from None
+
+
 # ---------------------------------------------------------------------------
 # the store
 
@@ -188,11 +360,20 @@ def _is_depfusion_store(path: Path) -> bool:
 class Store:
     """An opened depfusion store. Use :func:`open_store` (or :func:`ingest`) to get one."""
 
-    def __init__(self, path: Path, group: zarr.Group, info: dict, mode: str):
+    def __init__(self, path, group: zarr.Group, info: dict, mode: str, kv=None):
+        #: a local :class:`Path`, or the URL (``s3://...``, ``file://...``, ``memory://...``) as a string
         self.path = path
         self.mode = mode
         self._root = group
         self._info = info
+        self.local = isinstance(path, Path)
+        #: whole small objects by key (commit markers, ``_job/`` records); see :mod:`storage.jobstate`
+        self.kv = kv if kv is not None else _LocalKeys(path)
+
+    @property
+    def location(self) -> str:
+        """The path or URL as a string: what :func:`open_store` takes to open this store again."""
+        return str(self.path)
 
     def __repr__(self) -> str:
         return f"Store({str(self.path)!r}, mode={self.mode!r})"
@@ -329,6 +510,14 @@ class Store:
             raise ValueError(f"{path!r} in store {self.path} is a group; refusing to replace it by an array")
         if step is not None:
             self.uncommit(step)
+        if not self.local:
+            # no directory renames on object stores: write in place; the step's marker
+            # (removed above) stays the only trust signal until the task commits again
+            parent, _, name = path.rpartition("/")
+            if parent:
+                self._ensure_groups(parent)
+            _put_array(self._root[parent] if parent else self._root, name, data, dims, chunks, attrs)
+            return path
         staged = self.path / "_staging" / uuid.uuid4().hex
         try:
             _put_array(self._root["_staging"], staged.name, data, dims, chunks, attrs)
@@ -370,31 +559,46 @@ class Store:
         """Remove the marker of ``step_name`` (no error if it was not committed)."""
         self._writable()
         step = _check_step(step_name)
-        shutil.rmtree(self.path / "commits" / step, ignore_errors=True)
+        self.kv.delete_dir(f"commits/{step}")
 
     def committed(self, step_name: str) -> dict | None:
         """The record of a committed step (see :meth:`commit`), or None."""
         step = _check_step(step_name)
-        file = self.path / "commits" / step / "zarr.json"
-        try:
-            meta = json.loads(file.read_text())
-        except FileNotFoundError:
+        raw = self.kv.get(f"commits/{step}/zarr.json")
+        if raw is None:
             return None
+        try:
+            meta = json.loads(raw)
         except ValueError:
             return None  # a marker being rewritten by another process: not trusted yet
-        record = meta.get("attributes", {}).get(COMMIT_KEY)
+        record = meta.get("attributes", {}).get(COMMIT_KEY) if isinstance(meta, dict) else None
         return record if isinstance(record, dict) else None
 
     def steps(self) -> dict[str, dict]:
         """All committed steps, name -> record, sorted by name."""
-        root = self.path / "commits"
         out = {}
-        for entry in sorted(os.listdir(root)) if root.is_dir() else ():
-            if _NAME_RE.match(entry) and entry != "zarr.json" and (root / entry).is_dir():
+        for entry in self.kv.list_dir("commits"):
+            if _NAME_RE.match(entry) and entry != "zarr.json":
                 record = self.committed(entry)
                 if record is not None:
                     out[entry] = record
         return out
+
+    def clear_staging(self) -> int:
+        """Delete leftovers in ``_staging/`` (arrays of tasks killed mid-write); returns how many.
+
+        Only safe while no task writes, i.e. by the job holding the store's lock
+        before or after its tasks run."""
+        self._writable()
+        if not self.local:
+            return 0
+        n = 0
+        for entry in self.kv.list_dir("_staging"):
+            if entry != "zarr.json":
+                p = self.path / "_staging" / entry
+                shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+                n += 1
+        return n
 
     # -- internals ----------------------------------------------------------
 
@@ -423,15 +627,20 @@ class Store:
             group = node
 
 
-def open_store(path, mode: str = "r") -> Store:
+def open_store(path, mode: str = "r", *, storage_options: dict | None = None) -> Store:
     """Open an existing depfusion store of layout :data:`LAYOUT`.
 
     Parameters
     ----------
-    path : path-like
-        The store directory (``OUT.zarr``).
+    path : path-like, URL or zarr store
+        The store directory (``OUT.zarr``), an fsspec URL (``s3://bucket/out.zarr``,
+        ``file:///shared/out.zarr``; zarr's :class:`~zarr.storage.FsspecStore`), or a
+        zarr store object such as :class:`zarr.storage.MemoryStore`.
     mode : {"r", "r+"}
         Read-only, or read and write (steps, state arrays).
+    storage_options : dict, optional
+        Passed to fsspec for a URL (credentials are better left to the
+        filesystem's own configuration, which every worker also reads).
 
     Raises
     ------
@@ -440,7 +649,10 @@ def open_store(path, mode: str = "r") -> Store:
     """
     if mode not in ("r", "r+"):
         raise ValueError(f"mode must be 'r' or 'r+', got {mode!r}")
-    path = Path(path)
+    location = _as_location(path)
+    if not isinstance(location, Path):
+        return _open_zarr_store(location, mode, storage_options)
+    path = location
     meta_file = path / "zarr.json"
     if not meta_file.is_file():
         raise StoreError(f"{path}: (zarr.json) = missing: not a zarr v3 store, so not a depfusion store")
@@ -457,6 +669,15 @@ def open_store(path, mode: str = "r") -> Store:
             f"{meta_file}: attributes.{ATTRS_KEY} = {info!r}: not a depfusion store "
             "(make one with `depfusion ingest SCENE --out OUT.zarr`)"
         )
+    _check_info(meta_file, info)
+    try:
+        group = zarr.open_group(path, mode=mode)
+    except (zarr.errors.BaseZarrError, OSError, ValueError) as exc:
+        raise StoreError(f"{path}: (store) = {str(path)!r}: cannot open as zarr group: {exc}") from None
+    return Store(path, group, info, mode)
+
+
+def _check_info(meta_file, info) -> None:
     layout = info.get("layout")
     if layout != LAYOUT:
         raise StoreError(
@@ -466,11 +687,39 @@ def open_store(path, mode: str = "r") -> Store:
     for key in ("camera_ids", "pairs"):
         if not isinstance(info.get(key), list):
             raise StoreError(f"{meta_file}: {ATTRS_KEY}.{key} = {info.get(key)!r}: must be a list")
+
+
+def _open_zarr_store(location, mode: str, storage_options=None) -> Store:
+    """open_store for a URL or a zarr store object: everything through the zarr store API."""
+    zs = _zarr_store(location, mode, storage_options)
+    name = location if isinstance(location, str) else _memory_name(location)
+    kv = _ZarrKeys(zs)
+    meta_file = f"{name}/zarr.json"
     try:
-        group = zarr.open_group(path, mode=mode)
+        raw = kv.get("zarr.json")
+    except OSError as exc:
+        raise StoreError(f"{meta_file}: (file) = {meta_file!r}: cannot read: {exc}") from None
+    if raw is None:
+        raise StoreError(f"{name}: (zarr.json) = missing: not a zarr v3 store, so not a depfusion store")
+    try:
+        meta = json.loads(raw)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise StoreError(f"{meta_file}: (file) = {meta_file!r}: not valid JSON: {exc}") from None
+    if not isinstance(meta, dict) or meta.get("node_type") != "group":
+        kind = meta.get("node_type") if isinstance(meta, dict) else type(meta).__name__
+        raise StoreError(f"{meta_file}: node_type = {kind!r}: a depfusion store is a zarr v3 group")
+    info = meta.get("attributes", {}).get(ATTRS_KEY)
+    if not isinstance(info, dict):
+        raise StoreError(
+            f"{meta_file}: attributes.{ATTRS_KEY} = {info!r}: not a depfusion store "
+            "(make one with `depfusion ingest SCENE --out OUT.zarr`)"
+        )
+    _check_info(meta_file, info)
+    try:
+        group = zarr.open_group(zs, mode=mode)
     except (zarr.errors.BaseZarrError, OSError, ValueError) as exc:
-        raise StoreError(f"{path}: (store) = {str(path)!r}: cannot open as zarr group: {exc}") from None
-    return Store(path, group, info, mode)
+        raise StoreError(f"{name}: (store) = {name!r}: cannot open as zarr group: {exc}") from None
+    return Store(name, group, info, mode, kv=kv)
 
 
 def open_input(path) -> tuple[str, Scene | Store]:
@@ -481,6 +730,8 @@ def open_input(path) -> tuple[str, Scene | Store]:
     InputError
         Naming the path if it is neither (or the scene is invalid, or the store of another layout).
     """
+    if is_url(path) or isinstance(path, ZarrStore):
+        return "store", open_store(path, mode="r")
     path = Path(path)
     if (path / "scene.json").is_file():
         return "scene", load_scene(path)
@@ -544,6 +795,81 @@ def _write_scene_arrays(scene: Scene, root: zarr.Group) -> dict:
     return counts
 
 
+def _root_info(scene: Scene, scene_root) -> dict:
+    return {
+        "layout": LAYOUT,
+        "scene_format": SCENE_FORMAT,
+        "created": _now(),
+        "source": str(Path(scene_root).resolve()),
+        "camera_ids": list(scene.camera_ids),
+        "main_cameras": None if scene.main_cameras is None else list(scene.main_cameras),
+        "bounds": None if scene.bounds is None else np.asarray(scene.bounds, dtype=float).tolist(),
+        "pairs": [p.name for p in scene.pairs],
+        "scene_extra": _json_ready(dict(scene.extra), "scene extra fields"),
+    }
+
+
+def _fill_store(scene: Scene, root: zarr.Group, store: Store) -> Store:
+    """Write the scene's arrays and the bookkeeping groups into a new store, commit ``ingest``."""
+    counts = _write_scene_arrays(scene, root)
+    for name in ("state", "commits", "_staging", "_job"):
+        root.create_group(name)
+    store.commit(
+        "ingest",
+        {
+            "source": store._info["source"],
+            "n_cameras": len(scene.cameras),
+            "n_pairs": len(scene.pairs),
+            "n_matches": counts,
+        },
+        arrays=["cameras/K", "cameras/R", "cameras/C", "cameras/size"]
+        + [f"images/{c}" for c in scene.camera_ids]
+        + [f"pairs/{n}/{a}" for n in counts for a in ("xi", "xj", "X", "cameras")],
+    )
+    return store
+
+
+def _clear_zarr_target(zs, name: str, overwrite: bool, what: str) -> None:
+    """Refuse (or, with overwrite, empty) an existing store at a URL."""
+    kv = _ZarrKeys(zs)
+    raw = kv.get("zarr.json")
+    if raw is None and not kv.list_dir(""):
+        return
+    if not overwrite:
+        raise StoreError(f"{name}: {what} = {name!r}: already exists; pass --overwrite to replace it")
+    try:
+        ok = isinstance(json.loads(raw or b"null").get("attributes", {}).get(ATTRS_KEY), dict)
+    except (ValueError, AttributeError):
+        ok = False
+    if not ok:
+        raise StoreError(f"{name}: {what} = {name!r}: exists and is not a depfusion store; refusing to replace it")
+    kv.delete("zarr.json")  # first: the old store stops being a store before its arrays go
+    for key in kv.list_dir(""):
+        kv.delete_dir(key)
+        kv.delete(key)
+
+
+def _ingest_zarr_store(scene: Scene, scene_root, location, overwrite: bool) -> str:
+    """Ingest into a URL or zarr store object: written in place, the root's
+    ``depfusion`` attributes last (until then ``open_store`` refuses it)."""
+    zs = _zarr_store(location, "r+")
+    name = location if isinstance(location, str) else _memory_name(location)
+    _clear_zarr_target(zs, name, overwrite, "--out")
+    info = _root_info(scene, scene_root)
+    try:
+        root = zarr.open_group(zs, mode="w", attributes={"depfusion_incomplete": True})
+        _fill_store(scene, root, Store(name, root, info, "r+", kv=_ZarrKeys(zs)))
+        root.attrs.put({ATTRS_KEY: info})
+    except BaseException:
+        try:
+            _ZarrKeys(zs).delete("zarr.json")
+        except Exception:  # noqa: BLE001 - best effort; the store is not a depfusion store anyway
+            pass
+        raise
+    log.info("ingest: wrote store %s (%d cameras, %d pairs)", name, len(scene.cameras), len(scene.pairs))
+    return name
+
+
 def ingest(scene_root, out, *, overwrite: bool = False) -> Path:
     """Validate a scene and write it into a new store ``out`` (layout 1).
 
@@ -572,8 +898,11 @@ def ingest(scene_root, out, *, overwrite: bool = False) -> Path:
     InputError
         Invalid scene (:class:`storage.scene.SceneError`) or ``out`` exists.
     """
-    out = Path(out)
     scene = load_scene(scene_root)
+    location = _as_location(out)
+    if not isinstance(location, Path):
+        return _ingest_zarr_store(scene, scene_root, location, overwrite)
+    out = location
     if out.exists() or out.is_symlink():
         if not overwrite:
             raise StoreError(f"{out}: --out = {str(out)!r}: already exists; pass --overwrite to replace it")
@@ -588,35 +917,9 @@ def ingest(scene_root, out, *, overwrite: bool = False) -> Path:
         if stale.exists():
             shutil.rmtree(stale)
     try:
-        info = {
-            "layout": LAYOUT,
-            "scene_format": SCENE_FORMAT,
-            "created": _now(),
-            "source": str(Path(scene_root).resolve()),
-            "camera_ids": list(scene.camera_ids),
-            "main_cameras": None if scene.main_cameras is None else list(scene.main_cameras),
-            "bounds": None if scene.bounds is None else np.asarray(scene.bounds, dtype=float).tolist(),
-            "pairs": [p.name for p in scene.pairs],
-            "scene_extra": _json_ready(dict(scene.extra), "scene extra fields"),
-        }
+        info = _root_info(scene, scene_root)
         root = zarr.open_group(tmp, mode="w-", attributes={ATTRS_KEY: info})
-        counts = _write_scene_arrays(scene, root)
-        root.create_group("state")
-        root.create_group("commits")
-        root.create_group("_staging")
-        store = Store(tmp, root, info, "r+")
-        store.commit(
-            "ingest",
-            {
-                "source": info["source"],
-                "n_cameras": len(scene.cameras),
-                "n_pairs": len(scene.pairs),
-                "n_matches": counts,
-            },
-            arrays=["cameras/K", "cameras/R", "cameras/C", "cameras/size"]
-            + [f"images/{c}" for c in scene.camera_ids]
-            + [f"pairs/{n}/{a}" for n in counts for a in ("xi", "xj", "X", "cameras")],
-        )
+        store = _fill_store(scene, root, Store(tmp, root, info, "r+"))
         moved_old = False
         if out.exists() or out.is_symlink():
             os.rename(out, old)
@@ -637,9 +940,29 @@ def ingest(scene_root, out, *, overwrite: bool = False) -> Path:
 
 
 def copy_store(src, dst, *, overwrite: bool = False) -> Path:
-    """Copy a depfusion store to ``dst`` (staged, then renamed), e.g. to fuse into a new output."""
+    """Copy a depfusion store to ``dst`` (staged, then renamed), e.g. to fuse into a new output.
+
+    Either side may be a URL; then the objects are copied one by one, the root
+    ``zarr.json`` last (job records in ``_job/`` are not copied)."""
     src_store = open_store(src)
-    dst = Path(dst)
+    dst = _as_location(dst)
+    if not (src_store.local and isinstance(dst, Path)):
+        src_kv = src_store.kv if not src_store.local else _ZarrKeys(zarr.storage.LocalStore(src_store.path, read_only=True))
+        if isinstance(dst, Path):
+            dst.mkdir(parents=True, exist_ok=True)
+            zs, name = zarr.storage.LocalStore(dst), dst
+        else:
+            zs = _zarr_store(dst, "r+")
+            name = dst if isinstance(dst, str) else _memory_name(dst)
+        _clear_zarr_target(zs, str(name), overwrite, "(output)")
+        out = _ZarrKeys(zs)
+        for key in src_kv.list_prefix(""):
+            if key != "zarr.json" and not key.startswith(("_job/", "_staging/")):
+                out.put(key, src_kv.get(key))
+        for key in ("_job/zarr.json", "_staging/zarr.json", "zarr.json"):
+            raw = src_kv.get(key) or json.dumps({"zarr_format": 3, "node_type": "group", "attributes": {}}).encode()
+            out.put(key, raw)
+        return name
     if dst.exists():
         if not overwrite:
             raise StoreError(f"{dst}: (output) = {str(dst)!r}: exists; pass --overwrite to replace it")

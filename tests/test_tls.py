@@ -240,6 +240,7 @@ def test_depfusion_run_fuses_on_the_tls_cluster(certs, tls_cluster, tmp_path):
     refused = subprocess.run(bad, capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and "Traceback" not in refused.stderr, refused.stderr[-3000:]
     assert f"--scheduler = '{tls_cluster['address']}': a tls:// scheduler needs --tls-config" in refused.stderr
+    assert not (tmp_path / "other.zarr").exists()  # refused before anything was written
 
 
 # ------------------------------------------------------------- scene files are data

@@ -1,0 +1,217 @@
+"""Faults with real processes: ``dask scheduler`` and ``dask worker`` on 127.0.0.1, a detached driver.
+
+Each test kills something mid-iteration (the driver, a worker, the
+scheduler), lets the job finish or resumes it, and compares the final depth
+maps with an uninterrupted run at the solver's tolerance. Every process the
+tests start is killed in teardown; every wait has a timeout.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from service import jobs
+from service.cli import main
+from service.fusion import run_fusion
+from service.state import read_state
+from service.synth import make_synthetic
+from storage import jobstate
+from storage.store import copy_store, ingest, open_store
+from workers.options import FusionOptions
+
+ITERATIONS = 2
+OPTIONS = FusionOptions(num_iterations=ITERATIONS, min_iterations=ITERATIONS)
+TIMEOUT = 90  # seconds for any one wait
+
+
+class Procs:
+    """Processes started by a test: each in its own session, killed by pid (group) at the end."""
+
+    def __init__(self, tmp):
+        self.tmp, self.procs = tmp, []
+
+    def start(self, *args, name):
+        log = open(self.tmp / f"{name}.log", "ab")
+        proc = subprocess.Popen([sys.executable, "-m", "dask", *args], stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, start_new_session=True, cwd=self.tmp)
+        log.close()
+        self.procs.append(proc)
+        return proc
+
+    def scheduler(self, name="scheduler"):
+        file = self.tmp / f"{name}.json"
+        file.unlink(missing_ok=True)
+        proc = self.start("scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                          "--scheduler-file", str(file), name=name)
+        wait_for(lambda: file.exists() and json.loads(file.read_text() or "{}").get("address"), what="scheduler")
+        return proc, json.loads(file.read_text())["address"]
+
+    def worker(self, address, name):
+        return self.start("worker", address, "--nworkers", "1", "--nthreads", "1", "--no-nanny", "--no-dashboard",
+                          "--name", name, "--host", "127.0.0.1", "--death-timeout", "20", name=name)
+
+    def kill_all(self):
+        for proc in self.procs:
+            if proc.poll() is None:
+                try:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            proc.wait(10)
+
+
+def wait_for(condition, *, what, timeout=TIMEOUT, every=0.05):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(every)
+    raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
+
+
+def workers_up(address, n):
+    from distributed import Client
+
+    with Client(address, timeout=30) as client:
+        client.wait_for_workers(n, timeout=TIMEOUT)
+        return {w["name"]: (addr, w.get("pid")) for addr, w in client.scheduler_info(n_workers=-1)["workers"].items()}
+
+
+def final_maps(location):
+    s = open_store(location)
+    cams = s.committed("fusion")["metadata"]["main_cameras"]
+    return {c: (read_state(s, ITERATIONS, c, "depth"), read_state(s, ITERATIONS, c, "visibility_discontinuity"))
+            for c in cams}
+
+
+def assert_same_maps(got, want):
+    assert got.keys() == want.keys()
+    for c in want:
+        np.testing.assert_allclose(got[c][0], want[c][0], rtol=1e-5, atol=0, err_msg=c)
+        np.testing.assert_array_equal(got[c][1], want[c][1], err_msg=c)
+
+
+def assert_clean(location):
+    s = open_store(location)
+    assert [f"iteration-it{k:03d}" for k in range(ITERATIONS + 1)] == [n for n in s.steps() if n.startswith("iteration-")]
+    assert s.committed("fusion") is not None and jobstate.read_lock(s) is None
+    assert sorted(p.name for p in (s.path / "_staging").iterdir()) == ["zarr.json"]
+    assert jobs.job_status(location)["state"] == "done"
+
+
+def in_iteration(location, k, min_done=1):
+    """The job's record says iteration ``k`` is running with at least ``min_done`` finished tasks."""
+    rec = jobstate.read_job(open_store(location)) or {}
+    done = sum(d for d, _ in (rec.get("progress") or {}).values())
+    return rec.get("iteration") == k and k not in (rec.get("committed_iterations") or []) and done >= min_done
+
+
+@pytest.fixture(scope="module")
+def ingested(tmp_path_factory):
+    root = tmp_path_factory.mktemp("faults")
+    scene = make_synthetic("castle", root / "castle", width=160, height=120, num_cameras=4)
+    return ingest(scene.root, root / "ingested.zarr")
+
+
+@pytest.fixture(scope="module")
+def reference(ingested, tmp_path_factory):
+    out = copy_store(ingested, tmp_path_factory.mktemp("ref") / "ref.zarr")
+    run_fusion(out, OPTIONS, scheduler="sync")
+    return final_maps(out)
+
+
+@pytest.fixture
+def procs(tmp_path):
+    p = Procs(tmp_path)
+    yield p
+    p.kill_all()
+
+
+def submit(store, address, capsys):
+    assert main(["submit", str(store), "--out", str(store), "--scheduler", address, "--iterations", str(ITERATIONS)]) == 0
+    job_id = capsys.readouterr().out.strip()
+    lock = jobstate.read_lock(open_store(store))
+    assert lock["job_id"] == job_id
+    return job_id, lock["pid"]
+
+
+def test_driver_sigkill_mid_iteration_then_resume(ingested, reference, procs, tmp_path, capsys):
+    _, address = procs.scheduler()
+    procs.worker(address, "w1")
+    workers_up(address, 1)
+    store = copy_store(ingested, tmp_path / "job.zarr")
+    job_id, pid = submit(store, address, capsys)
+    # a second job on the same store is refused, naming the first
+    assert main(["submit", str(store), "--out", str(store), "--scheduler", address]) == 2
+    assert job_id in capsys.readouterr().err
+    wait_for(lambda: in_iteration(store, 1, min_done=2), what="iteration 1 under way")
+    os.kill(pid, signal.SIGKILL)
+    wait_for(lambda: jobs.job_status(store)["state"] == "failed", what="the dead driver seen", timeout=30)
+    status = jobs.job_status(store)
+    assert status["lock_state"] == "dead" and "resume" in status["error"] and status["committed_iterations"] == [0]
+    assert main(["run", str(store), "--out", str(store), "--scheduler", address]) == 2  # stale lock: resume only
+    assert "resume" in capsys.readouterr().err
+    assert main(["resume", str(store), "--scheduler", address]) == 0
+    assert "resumed after iteration 0" in capsys.readouterr().out
+    assert_clean(store)
+    assert_same_maps(final_maps(store), reference)
+
+
+def test_worker_sigkill_mid_task_job_completes(ingested, reference, procs, tmp_path, capsys):
+    from distributed import Client
+
+    _, address = procs.scheduler()
+    w1, w2 = procs.worker(address, "w1"), procs.worker(address, "w2")
+    workers_up(address, 2)
+    store = copy_store(ingested, tmp_path / "job.zarr")
+    submit(store, address, capsys)
+    with Client(address, timeout=30) as client:
+        wait_for(lambda: in_iteration(store, 1), what="iteration 1 under way")
+
+        def busy():
+            for addr, keys in client.processing().items():
+                if any("-it00" in str(k) for k in keys):
+                    return addr
+            return None
+
+        victim = wait_for(busy, what="a worker running a task")
+        pid = client.run(os.getpid, workers=[victim])[victim]
+        assert pid in (w1.pid, w2.pid)
+        os.kill(pid, signal.SIGKILL)
+        procs.worker(address, "w3")  # a second worker started after, as a cluster would
+    wait_for(lambda: jobs.job_status(store)["state"] in ("done", "failed"), what="the job to end")
+    status = jobs.job_status(store)
+    assert status["state"] == "done", status
+    assert_clean(store)
+    assert_same_maps(final_maps(store), reference)
+
+
+def test_scheduler_restart_then_resume(ingested, reference, procs, tmp_path, capsys):
+    sched, address = procs.scheduler()
+    worker = procs.worker(address, "w1")
+    workers_up(address, 1)
+    store = copy_store(ingested, tmp_path / "job.zarr")
+    submit(store, address, capsys)
+    wait_for(lambda: in_iteration(store, 1, min_done=2), what="iteration 1 under way")
+    os.killpg(sched.pid, signal.SIGKILL)
+    # the driver notices, marks the job failed and releases the lock
+    wait_for(lambda: jobs.job_status(store)["state"] == "failed" and jobstate.read_lock(open_store(store)) is None,
+             what="the driver to give up", timeout=60)
+    assert "scheduler" in (jobs.job_status(store)["error"] or "").lower()
+    if worker.poll() is None:
+        os.killpg(worker.pid, signal.SIGKILL)
+    _, address2 = procs.scheduler("scheduler2")
+    procs.worker(address2, "w2")
+    workers_up(address2, 1)
+    assert main(["resume", str(store), "--scheduler", address2]) == 0
+    assert_clean(store)
+    assert_same_maps(final_maps(store), reference)

@@ -1,0 +1,212 @@
+"""Jobs in one process: the store's lock, job state and log, status, cancel and resume (dask's sync scheduler)."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from dask.utils import key_split
+
+from service import jobs
+from service.cli import main
+from service.fusion import FusionMonitor, STAGES, run_fusion
+from service.state import read_state, step_name
+from service.synth import make_synthetic
+from storage import jobstate
+from storage.store import copy_store, ingest, open_store
+from workers.options import FusionOptions
+
+OPTIONS = FusionOptions(num_iterations=2, min_iterations=2)
+LAST = 2
+
+
+def final_maps(location, iteration=LAST):
+    s = open_store(location)
+    main_cams = s.committed("fusion")["metadata"]["main_cameras"]
+    return {c: (read_state(s, iteration, c, "depth"), read_state(s, iteration, c, "visibility_discontinuity"))
+            for c in main_cams}
+
+
+def assert_same_maps(got, want):
+    assert got.keys() == want.keys()
+    for c in want:
+        np.testing.assert_allclose(got[c][0], want[c][0], rtol=1e-5, atol=0, err_msg=c)  # solver tolerance 1e-6
+        np.testing.assert_array_equal(got[c][1], want[c][1], err_msg=c)
+
+
+@pytest.fixture(scope="module")
+def ingested(tmp_path_factory):
+    root = tmp_path_factory.mktemp("jobs")
+    scene = make_synthetic("castle", root / "castle", width=160, height=120, num_cameras=4)
+    return ingest(scene.root, root / "ingested.zarr")
+
+
+@pytest.fixture(scope="module")
+def reference(ingested, tmp_path_factory):
+    out = copy_store(ingested, tmp_path_factory.mktemp("ref") / "ref.zarr")
+    run_fusion(out, OPTIONS, scheduler="sync")
+    return final_maps(out)
+
+
+@pytest.fixture
+def store(ingested, tmp_path):
+    return copy_store(ingested, tmp_path / "job.zarr")
+
+
+def test_task_keys_name_their_stage():
+    for stage in STAGES:
+        for key in (step_name(stage, 2, "cam03"), step_name(stage, 12), step_name(stage, 1, "cam00-cam01")):
+            assert key_split(key) == stage
+
+
+def test_lock_refuses_a_second_job_and_names_the_first(store, capsys):
+    s = open_store(store, "r+")
+    lock = jobs.acquire_lock(s, "job-a")
+    assert lock["pid"] == os.getpid() and lock["host"] == socket.gethostname() and lock["started"]
+    with pytest.raises(jobs.JobLockedError) as exc:
+        jobs.acquire_lock(s, "job-b")
+    msg = str(exc.value)
+    assert "job-a" in msg and f"pid {os.getpid()}" in msg and socket.gethostname() in msg and lock["started"] in msg
+    with pytest.raises(jobs.JobLockedError):  # a live holder is never broken
+        jobs.acquire_lock(s, "job-b", break_stale=True)
+    # the command line refuses too (exit 2), naming the holder, and leaves the lock alone
+    assert main(["run", str(store), "--out", str(store), "--scheduler", "sync", "--iterations", "1"]) == 2
+    assert "job-a" in capsys.readouterr().err
+    assert jobstate.read_lock(s)["job_id"] == "job-a"
+    assert jobs.release_lock(s, "job-b") is False and jobs.release_lock(s, "job-a") is True
+    assert jobstate.read_lock(s) is None
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait(30)
+    return proc.pid
+
+
+def test_stale_lock_is_broken_by_resume_only(store):
+    s = open_store(store, "r+")
+    dead = {"job_id": "old", "pid": _dead_pid(), "pid_created": None, "host": socket.gethostname(), "started": "x"}
+    assert jobstate.create_lock(s, dead)
+    assert jobs.lock_state(jobstate.read_lock(s)) == "dead"
+    with pytest.raises(jobs.JobLockedError, match="resume"):
+        jobs.acquire_lock(s, "new")
+    other_host = dict(dead, host="elsewhere.example")
+    jobstate.write_lock(s, other_host)
+    assert jobs.lock_state(other_host) == "unknown"
+    with pytest.raises(jobs.JobLockedError, match="another host"):
+        jobs.acquire_lock(s, "new", break_stale=True)
+    jobstate.write_lock(s, dead)
+    assert jobs.acquire_lock(s, "new", break_stale=True)["job_id"] == "new"
+
+
+def test_run_records_state_log_and_status(store, reference, capsys):
+    assert main(["run", str(store), "--out", str(store), "--scheduler", "sync", "--iterations", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "iteration  2" in out and "fused" in out
+    assert main(["status", str(store), "--json"]) == 0
+    status = json.loads(capsys.readouterr().out)
+    assert status["state"] == "done" and status["iteration"] == 2 and status["committed_iterations"] == [0, 1, 2]
+    assert status["error"] is None and status["lock"] is None and status["elapsed_s"] > 0
+    assert set(status) >= {"state", "iteration", "stage", "committed_iterations", "error"}
+    assert status["progress"]["depth"] == [1, 1]
+    assert main(["status", str(store)]) == 0
+    text = capsys.readouterr().out
+    assert "done" in text and "committed  iterations [0, 1, 2]" in text
+    log = jobstate.read_log(open_store(store))
+    stages = [(r["iteration"], r["stage"]) for r in log if r["event"] == "stage"]
+    assert stages[0] == (0, "initialise")
+    assert {(1, s) for s in STAGES[1:]} <= set(stages) and (2, "visibility") not in stages
+    assert all(r["seconds"] >= 0 and r["tasks"] >= 1 for r in log if r["event"] == "stage")
+    assert [r["state"] for r in log if r["event"] == "job"] == ["running", "done"]
+    assert_same_maps(final_maps(store), reference)
+
+
+class _Crash(FusionMonitor):
+    """Raises (like a killed driver, without any cleanup) after ``n`` tasks of iteration ``k``."""
+
+    def __init__(self, k, n):
+        self.k, self.n, self.seen, self.it = k, n, 0, None
+
+    def begin_iteration(self, iteration, totals):
+        self.it = iteration
+
+    def task_done(self, key):
+        if self.it == self.k:
+            self.seen += 1
+            if self.seen == self.n:
+                raise SystemExit("crash")
+
+
+def test_resume_after_a_crash_mid_iteration_equals_an_uninterrupted_run(store, reference):
+    with pytest.raises(SystemExit):
+        run_fusion(store, OPTIONS, scheduler="sync", monitor=_Crash(2, 6))
+    s = open_store(store)
+    assert s.committed("iteration-it001") and not s.committed("iteration-it002") and not s.committed("fusion")
+    assert any("-it002" in name for name in s.steps())  # a part of iteration 2 was done; it is simply run again
+    result = run_fusion(store, None, scheduler="sync", resume=True)  # options and cameras from the store
+    assert result.resumed_from == 1 and result.iterations == 2 and [e["iteration"] for e in result.log] == [0, 1, 2]
+    assert_same_maps(final_maps(store), reference)
+    again = run_fusion(store, None, scheduler="sync", resume=True)  # nothing left to do
+    assert again.iterations == 2 and again.resumed_from == 2
+
+
+def test_resume_refuses_other_options(store):
+    with pytest.raises(SystemExit):
+        run_fusion(store, OPTIONS, scheduler="sync", monitor=_Crash(1, 2))
+    with pytest.raises(jobs.StoreError, match="other main cameras or options"):
+        run_fusion(store, FusionOptions(num_iterations=2, min_iterations=2, beta=0.06), scheduler="sync", resume=True)
+
+
+def test_cancel_stops_the_job_and_resume_finishes_it(store, reference):
+    s = open_store(store, "r+")
+    errors = []
+
+    def drive():
+        try:
+            jobs.run_job(store, OPTIONS, cluster=jobs.ClusterSpec("sync"))
+        except Exception as exc:  # noqa: BLE001
+            errors.append(exc)
+
+    t = threading.Thread(target=drive)
+    t.start()
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and 1 not in ((jobstate.read_job(s) or {}).get("committed_iterations") or []):
+        time.sleep(0.05)
+    status = jobs.cancel_job(store, wait=60)
+    t.join(60)
+    assert not t.is_alive()
+    assert status["state"] == "cancelled" and status["lock"] is None
+    assert len(errors) == 1 and type(errors[0]).__name__ == "FusionStopped"
+    assert not s.committed("fusion") and status["committed_iterations"][:2] == [0, 1]
+    with pytest.raises(jobs.JobError, match="no queued or running job"):
+        jobs.cancel_job(store)
+    result, record = jobs.run_job(store, resume=True, cluster=jobs.ClusterSpec("sync"))
+    assert record["command"] == "resume" and jobs.job_status(store)["state"] == "done"
+    assert_same_maps(final_maps(store), reference)
+
+
+def test_status_of_a_killed_driver_says_failed_and_how_to_resume(store, capsys):
+    s = open_store(store, "r+")
+    dead = _dead_pid()
+    jobstate.write_job(s, {"job_id": "j1", "state": "running", "iteration": 1, "stage": "depth", "started_ts": time.time(),
+                           "pid": dead, "host": socket.gethostname()})
+    jobstate.create_lock(s, {"job_id": "j1", "pid": dead, "host": socket.gethostname(), "started": "t"})
+    status = jobs.job_status(store)
+    assert status["state"] == "failed" and "resume" in status["error"] and status["lock_state"] == "dead"
+    assert main(["status", str(store)]) == 0
+    assert "failed" in capsys.readouterr().out
+
+
+def test_status_without_a_job(store, capsys):
+    assert main(["status", str(store), "--json"]) == 0
+    status = json.loads(capsys.readouterr().out)
+    assert status["state"] == "none" and status["committed_iterations"] == [] and status["error"] is None
+    assert main(["resume", str(store), "--scheduler", "sync"]) == 2
+    assert "no job to resume" in capsys.readouterr().err
