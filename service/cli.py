@@ -117,10 +117,13 @@ def _camera_list(text: str) -> list[str]:
     return ids
 
 
-def cmd_run(args) -> int:
-    from service.fusion import run_fusion
+def _location(text: str):
+    """A store or scene argument: an fsspec URL (``s3://...``, ``file://...``) stays a string, else a Path."""
+    return text if "://" in text else Path(text)
+
+
+def _fusion_options(args):
     from storage.config import ConfigError, read_config
-    from storage.store import copy_store, ingest, open_input
     from workers.options import FusionOptions
 
     values = read_config(args.config) if args.config else {}
@@ -129,34 +132,139 @@ def cmd_run(args) -> int:
     if args.order is not None:
         values["surface_order"] = args.order
     try:
-        options = FusionOptions.from_dict(values, source=str(args.config or "command line"))
+        return FusionOptions.from_dict(values, source=str(args.config or "command line"))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    kind, obj = open_input(args.input)
+
+
+def _cluster_spec(args):
+    from service.cluster import ClusterSpec
+
+    return ClusterSpec(
+        scheduler=args.scheduler,
+        workers=args.workers,
+        threads_per_worker=args.threads_per_worker,
+        memory_limit=args.memory_limit,
+        tls_config=None if args.tls_config is None else str(args.tls_config),
+    )
+
+
+def _prepare_store(args):
+    """Ingest a scene (or copy a store) into ``--out``; the store location."""
+    from storage.store import copy_store, ingest, open_input, same_location
+
+    kind, _ = open_input(args.input)
     if kind == "scene":
-        store = ingest(args.input, args.out, overwrite=args.overwrite)
-    elif Path(args.input).resolve() != Path(args.out).resolve():
-        store = copy_store(args.input, args.out, overwrite=args.overwrite)
-    else:
-        store = Path(args.out)
+        return ingest(args.input, args.out, overwrite=args.overwrite)
+    if not same_location(args.input, args.out):
+        return copy_store(args.input, args.out, overwrite=args.overwrite)
+    return args.out
 
-    def progress(entry):
-        labels = entry["labels"]
-        line = f"iteration {entry['iteration']:>2}: hidden {labels[0]:,} interpolated {labels[1]:,} data {labels[2]:,}"
-        if entry["iteration"] > 0:
-            s = entry["solver"]
-            shift = max(entry["centre_shift"].values(), default=0.0)
-            line += (
-                f" | repaired {entry['repaired']:,} split {entry['split']:,} | solve {s['method']} "
-                f"{s['iterations']} it, residual {s['relative_residual']:.1e} | max centre shift {shift:.3g}"
-                f" | {entry['seconds']['wall']:.1f} s"
-            )
-        print(line, flush=True)
 
-    result = run_fusion(store, options, main_cameras=args.main_cameras, scheduler=args.scheduler, progress=progress)
+def _print_iteration(entry):
+    labels = entry["labels"]
+    line = f"iteration {entry['iteration']:>2}: hidden {labels[0]:,} interpolated {labels[1]:,} data {labels[2]:,}"
+    if entry["iteration"] > 0:
+        s = entry["solver"]
+        shift = max(entry["centre_shift"].values(), default=0.0)
+        line += (
+            f" | repaired {entry['repaired']:,} split {entry['split']:,} | solve {s['method']} "
+            f"{s['iterations']} it, residual {s['relative_residual']:.1e} | max centre shift {shift:.3g}"
+            f" | {entry['seconds']['wall']:.1f} s"
+        )
+    print(line, flush=True)
+
+
+EXIT_FAILED, EXIT_CANCELLED = 1, 3
+
+
+def _drive(store, **kwargs) -> int:
+    """Run a job in this process (run, resume, or a detached driver), reporting how it ended."""
+    from service.fusion import FusionStopped, SchedulerLost
+    from service.jobs import run_job
+
+    def started(record):
+        print(f"job {record['job_id']} on {record['store']}", flush=True)
+        if record.get("dashboard"):
+            print(f"dashboard: {record['dashboard']}", flush=True)
+
+    try:
+        result, record = run_job(store, progress=_print_iteration, on_start=started, **kwargs)
+    except FusionStopped as exc:
+        print(f"depfusion {kwargs.get('resume') and 'resume' or 'run'}: job cancelled ({exc}); "
+              f"`depfusion resume {store}` continues it", file=sys.stderr)
+        return EXIT_CANCELLED
+    except SchedulerLost as exc:
+        print(f"depfusion: {exc}; the committed iterations are kept: `depfusion resume {store}` continues",
+              file=sys.stderr)
+        return EXIT_FAILED
     state = "converged" if result.converged else "stopped"
-    print(f"fused {store}: main cameras {', '.join(result.main)}; {state} after {result.iterations} iterations, {result.seconds:.1f} s")
+    resumed = f" (resumed after iteration {result.resumed_from})" if result.resumed_from is not None else ""
+    print(f"fused {store}: main cameras {', '.join(result.main)}; {state} after {result.iterations} iterations"
+          f"{resumed}, {result.seconds:.1f} s", flush=True)
     return 0
+
+
+def cmd_run(args) -> int:
+    if args.job_id is not None:  # the detached driver started by `depfusion submit`
+        return _drive(args.out, job_id=args.job_id, adopt=True, cluster=_cluster_spec(args))
+    options = _fusion_options(args)
+    cluster = _cluster_spec(args).check()  # before the store is made: bad flags leave nothing behind
+    store = _prepare_store(args)
+    return _drive(store, options=options, main_cameras=args.main_cameras, cluster=cluster, progress_bar=True)
+
+
+def cmd_submit(args) -> int:
+    from service.jobs import submit_job
+
+    options = _fusion_options(args)
+    cluster = _cluster_spec(args).check()  # before the store is made: bad flags leave nothing behind
+    store = _prepare_store(args)
+    record = submit_job(store, options, main_cameras=args.main_cameras, cluster=cluster, verbose=args.verbose)
+    print(record["job_id"])
+    print(f"submitted job {record['job_id']} on {record['store']} (driver pid {record['pid']}, log "
+          f"{record['log_file']}); `depfusion status {record['store']}`", file=sys.stderr)
+    return 0
+
+
+def cmd_resume(args) -> int:
+    if args.detach:
+        from service.jobs import submit_job
+
+        record = submit_job(args.store, cluster=_cluster_spec(args), resume=True, break_lock=args.break_lock,
+                            verbose=args.verbose)
+        print(record["job_id"])
+        return 0
+    return _drive(args.store, resume=True, break_lock=args.break_lock, cluster=_cluster_spec(args),
+                  progress_bar=True)
+
+
+def cmd_status(args) -> int:
+    import json
+
+    from service.jobs import format_status, job_status
+
+    status = job_status(args.store)
+    print(json.dumps(status, sort_keys=True) if args.json else format_status(status))
+    return 0
+
+
+def cmd_cancel(args) -> int:
+    from service.jobs import cancel_job, format_status
+
+    status = cancel_job(args.store, wait=args.wait)
+    print(format_status(status))
+    return 0 if status["state"] == "cancelled" else EXIT_FAILED
+
+
+def _keep_ratio(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be in (0, 1], the fraction of triangles kept")
+    return value
 
 
 def cmd_export(args) -> int:
@@ -164,7 +272,34 @@ def cmd_export(args) -> int:
 
     out = args.output or Path(args.store).with_suffix(f".{args.format}")
     summary = export_mesh(
-        args.store, out, format=args.format, redundancy_removal=not args.no_redundancy_removal, cameras=args.cameras
+        args.store,
+        out,
+        format=args.format,
+        redundancy_removal=not args.no_redundancy_removal,
+        cameras=args.cameras,
+        simplify=args.simplify,
+        y_up=args.y_up,
+    )
+    print(summary)
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    import json
+
+    from service.evaluate import evaluate, format_table
+
+    report = evaluate(args.result, args.gt, taus=args.tau, scene=args.scene, min_views=args.min_views)
+    print(json.dumps(report, allow_nan=False) if args.json else format_table(report))
+    return 0
+
+
+def cmd_report(args) -> int:
+    from service.report import build_report
+
+    summary = build_report(
+        args.store, args.output, cameras=args.cameras, dpi=args.dpi, processes=args.processes,
+        model=not args.no_3d, simplify=args.simplify,
     )
     print(summary)
     return 0
@@ -216,20 +351,57 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_match)
 
+    def cluster_options(p):
+        p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="tcp://HOST:PORT or tls://HOST:PORT of a running dask scheduler; threads, processes or "
+                            "sync for dask's in-process schedulers (default: a local cluster of processes on 127.0.0.1)")
+        p.add_argument("--workers", type=int, default=None, help="local cluster: worker processes (default: one per core)")
+        p.add_argument("--threads-per-worker", type=int, default=None, help="local cluster: threads per worker (default 1)")
+        p.add_argument("--memory-limit", default=None, help="local cluster: memory per worker, e.g. 2GiB (default: auto)")
+        p.add_argument("--tls-config", type=Path, default=None, help="JSON file naming ca_file, cert, key (see docs/service.md)")
+
+    def fusion_options(p):
+        p.add_argument("input", type=_location, help="scene folder or depfusion store (path or fsspec URL)")
+        p.add_argument("--out", type=_location, required=True, help="output store, a path or URL (a scene is ingested into it)")
+        p.add_argument("--iterations", type=int, default=None, help="iterations (default 10, thesis 3.7); stops earlier on convergence")
+        p.add_argument("--main-cameras", type=_camera_list, default=None, help="main cameras a,b,c (default: automatic, thesis 3.2)")
+        p.add_argument("--order", type=int, choices=(0, 1, 2), default=None, help="surface model order (default 2)")
+        p.add_argument("--config", type=Path, default=None, help="JSON file of options (see docs/fusion.md)")
+        p.add_argument("--overwrite", action="store_true", help="replace an existing --out store")
+        cluster_options(p)
+
     p = sub.add_parser("run", help="fuse a scene or store into depth and visibility maps (thesis ch. 3)")
-    p.add_argument("input", type=Path, help="scene folder or depfusion store")
-    p.add_argument("--out", type=Path, required=True, help="output store (a scene is ingested into it)")
-    p.add_argument("--iterations", type=int, default=None, help="iterations (default 10, thesis 3.7); stops earlier on convergence")
-    p.add_argument("--main-cameras", type=_camera_list, default=None, help="main cameras a,b,c (default: automatic, thesis 3.2)")
-    p.add_argument("--order", type=int, choices=(0, 1, 2), default=None, help="surface model order (default 2)")
-    p.add_argument("--config", type=Path, default=None, help="JSON file of options (see docs/fusion.md)")
-    p.add_argument("--scheduler", choices=("threads", "processes", "sync"), default="threads", help="local dask scheduler")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out store")
+    fusion_options(p)
+    p.add_argument("--job-id", default=None, help=argparse.SUPPRESS)  # the detached driver of `submit`
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("export", help="write the fused surface as a mesh (PLY or VRML)")
+    p = sub.add_parser("submit", help="like run, but detached: prints the job id and returns at once")
+    fusion_options(p)
+    p.set_defaults(func=cmd_submit)
+
+    p = sub.add_parser("status", help="state, iteration, stage, progress and last error of a store's job")
+    p.add_argument("store", type=_location, help="the job's store (path or URL)")
+    p.add_argument("--json", action="store_true", help="one JSON object (state, iteration, stage, committed_iterations, error, ...)")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("cancel", help="stop a store's running job cleanly (it can be resumed)")
+    p.add_argument("store", type=_location, help="the job's store (path or URL)")
+    p.add_argument("--wait", type=float, default=60.0, help="seconds to wait for the driver to stop (default 60)")
+    p.set_defaults(func=cmd_cancel)
+
+    p = sub.add_parser("resume", help="continue a killed or cancelled job from its last committed iteration")
+    p.add_argument("store", type=_location, help="the job's store (path or URL)")
+    p.add_argument("--detach", action="store_true", help="run detached, like submit")
+    p.add_argument("--break-lock", action="store_true", help="also break a lock held by a job on another host")
+    cluster_options(p)
+    p.set_defaults(func=cmd_resume)
+
+    p = sub.add_parser("export", help="write the fused surface as a mesh (PLY, glTF binary, OBJ or VRML)")
     p.add_argument("store", type=Path, help="a fused store")
-    p.add_argument("--format", choices=("ply", "wrl"), default="ply", help="mesh format (default ply)")
+    p.add_argument("--format", choices=("ply", "glb", "obj", "wrl"), default="ply", help="mesh format (default ply)")
+    p.add_argument("--simplify", type=_keep_ratio, default=None, metavar="RATIO",
+                   help="quadric decimation per camera keeping this fraction of the triangles, 0 < RATIO <= 1")
+    p.add_argument("--y-up", action="store_true", help="glb: rotate the root node so the cameras' mean up is +y")
     p.add_argument("-o", "--output", type=Path, default=None, help="file to write (default: STORE with the format's suffix)")
     p.add_argument("--cameras", type=_camera_list, default=None, help="only these main cameras")
     p.add_argument("--no-redundancy-removal", action="store_true", help="keep every camera's full surface (skip thesis 3.8.1)")
@@ -251,6 +423,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-cameras", type=int, default=6, help="cameras on the arc (default 6)")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("evaluate", help="score a mesh or fused store against the true surface (docs/evaluation.md)")
+    p.add_argument("result", type=Path, help="RESULT: a .ply or .glb mesh, or a fused store")
+    p.add_argument("--gt", type=Path, default=None, help="the true surface GT.ply/.glb (default SCENE/gt/mesh.ply)")
+    p.add_argument("--tau", action="append", default=None, metavar="T",
+                   help="threshold in world units, or a percentage of the mean camera depth like 0.5%%; "
+                        "repeat for several (default 0.5%% and 1%%)")
+    p.add_argument("--scene", type=Path, default=None,
+                   help="scene folder with cameras and gt/ (default: the store's source scene, or the folder of gt/)")
+    p.add_argument("--min-views", type=int, default=1, metavar="N",
+                   help="true surface counts as seen when N cameras see it (default 1)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("report", help="write PNG figures (thesis Figs. 3.2-3.14), convergence plots and index.html with a 3D view")
+    p.add_argument("store", type=Path, help="a fused store")
+    p.add_argument("-o", "--output", type=Path, required=True, help="report folder to create (a previous report there is replaced)")
+    p.add_argument("--cameras", type=_camera_list, default=None, help="only these main cameras")
+    p.add_argument("--dpi", type=int, default=72, help="figure resolution (default 72)")
+    p.add_argument("--processes", type=int, default=1, help="cameras drawn in parallel processes (default 1)")
+    p.add_argument("--simplify", type=_keep_ratio, default=None, metavar="RATIO",
+                   help="keep this fraction of the 3D view's triangles (quadric decimation), 0 < RATIO <= 1")
+    p.add_argument("--no-3d", action="store_true", help="no 3D view (skip the GLB export)")
+    p.set_defaults(func=cmd_report)
     return parser
 
 
