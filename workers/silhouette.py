@@ -12,7 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["foreground_mask", "silhouette_mask"]
+__all__ = ["foreground_mask", "silhouette_mask", "silhouette_consistency"]
 
 
 def _disk(radius):
@@ -64,3 +64,63 @@ def silhouette_mask(image, *, threshold=0.19, dilate=10, erode=7):
     if erode:
         mask = cv2.erode(mask, _disk(int(erode)), borderType=cv2.BORDER_CONSTANT, borderValue=1)
     return mask.astype(bool)
+
+
+def silhouette_consistency(vertices, cameras, masks):
+    """Share of points that lie inside the silhouette in every view that sees them.
+
+    A view "sees" a point when the point is in front of it and projects
+    (rounded to the nearest pixel, thesis 3.3.1) inside its image; occlusion
+    is not considered. A point seen by no view does not count. Points that
+    leave a silhouette somewhere are floaters or background (issue 5, 5).
+
+    Parameters
+    ----------
+    vertices : (N, 3) array_like
+        World points.
+    cameras : sequence of (K, R, C)
+        ``P = K R [I | -C]``, one per mask; (3, 3), (3, 3), (3,).
+    masks : sequence of (H, W) array_like of bool
+        Silhouettes (e.g. :func:`silhouette_mask`), True on the object.
+
+    Returns
+    -------
+    dict
+        ``share`` (float, NaN when no point is seen), ``seen`` points seen by
+        at least one view, ``inside`` of those inside every silhouette that
+        sees them, ``views_per_point`` mean number of views seeing a seen point.
+    """
+    X = np.asarray(vertices, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (N, 3), got {X.shape}")
+    cameras, masks = list(cameras), list(masks)
+    if len(cameras) != len(masks):
+        raise ValueError(f"cameras and masks must pair up, got {len(cameras)} cameras and {len(masks)} masks")
+    seen = np.zeros(len(X), np.int32)
+    outside = np.zeros(len(X), bool)
+    for k, ((K, R, C), mask) in enumerate(zip(cameras, masks)):
+        mask = np.asarray(mask, dtype=bool)
+        if mask.ndim != 2:
+            raise ValueError(f"masks[{k}] must be (H, W), got {mask.shape}")
+        H, W = mask.shape
+        xc = (X - np.asarray(C, dtype=np.float64).reshape(1, 3)) @ np.asarray(R, dtype=np.float64).T
+        front = xc[:, 2] > 0
+        x = xc @ np.asarray(K, dtype=np.float64).T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.rint(x[:, 0] / x[:, 2])
+            v = np.rint(x[:, 1] / x[:, 2])
+        inside_image = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        ui = u[inside_image].astype(np.int64)
+        vi = v[inside_image].astype(np.int64)
+        seen[inside_image] += 1
+        out_k = np.zeros(len(X), bool)
+        out_k[inside_image] = ~mask[vi, ui]
+        outside |= out_k
+    n_seen = int(np.count_nonzero(seen))
+    inside = int(np.count_nonzero((seen > 0) & ~outside))
+    return {
+        "share": inside / n_seen if n_seen else float("nan"),
+        "seen": n_seen,
+        "inside": inside,
+        "views_per_point": float(seen[seen > 0].mean()) if n_seen else 0.0,
+    }
