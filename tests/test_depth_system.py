@@ -339,3 +339,138 @@ def test_layout_and_assemble_checks():
         ds.assemble([bad], layout)
     with pytest.raises(ValueError, match="camera_ids"):
         ds.UnknownLayout.from_visibility(["a", "a"], [vis, vis], np.zeros((2, 3)))
+
+
+# ---------------------------------------------------------------- normal blocks (reduction)
+
+
+def three_camera_blocks(estimate_centres=True):
+    """Blocks of a 3-camera plane scene grouped as the equations tasks group them."""
+    Z, H, W = 5.0, 30, 40
+    cams = [make_cam("a", [0, 0, 0]), make_cam("b", [0.5, 0, 0]), make_cam("c", [1.0, 0.1, 0])]
+    S = make_cam("s", [0.3, -0.4, -0.5], R=look_at([0.3, -0.4, -0.5], [0, 0, 5]), f=30.0)
+    rng = np.random.default_rng(3)
+    vis = {}
+    for k, c in enumerate(cams):
+        v = np.zeros((H, W), np.uint8)
+        v[3 + k:27, 3:37 - k] = 2
+        v[10:14, 8:12] = 1  # some interpolated pixels
+        vis[c.id] = v
+    contrast = {c.id: rng.uniform(0, 1, (H, W)) for c in cams}
+    groups = []
+    for c, partners in ((cams[0], [(cams[1], True), (S, False)]), (cams[1], [(cams[2], True)]), (cams[2], [])):
+        blocks = [ds.surface_equations(vis[c.id], contrast[c.id], camera=c.id)[0]]
+        q = np.flatnonzero(vis[c.id].ravel() == 2)
+        X = back_project(c.K, c.R, c.C, np.c_[q % W, q // W] + rng.uniform(-0.4, 0.4, (q.size, 2)),
+                         Z + rng.normal(0, 0.01, q.size))
+        for cj, main in partners:
+            pi, pj = pixel_index(c, X), pixel_index(cj, X)
+            xi, xj = project(c.K, c.R, c.C, X)[0], project(cj.K, cj.R, cj.C, X)[0]
+            blocks.append(ds.projective_equations(c, cj, X, pi, pj, vis[c.id], vis[cj.id] if main else None,
+                                                  j_is_main=main, subpixel_i=xi, subpixel_j=xj))
+            blocks.append(ds.data_equations(c, X, pi, vis[c.id], subpixel=xi))
+        groups.append((c, blocks))
+    layout = ds.UnknownLayout.from_visibility([c.id for c in cams], [vis[c.id] for c in cams],
+                                              [c.C for c in cams], estimate_centres=estimate_centres)
+    return cams, vis, groups, layout
+
+
+def normal_blocks_of(cams, vis, groups, layout):
+    ids = [c.id for c in cams]
+    out = []
+    for c, blocks in groups:
+        touched = {cam for blk in blocks for cam in blk.cameras if cam in ids}
+        sub = [i for i in ids if i in touched]
+        local = ds.UnknownLayout.from_visibility(sub, [vis[i] for i in sub],
+                                                 [cams[ids.index(i)].C for i in sub],
+                                                 estimate_centres=layout.estimate_centres)
+        out.append(ds.normal_block(blocks, local))
+    return out
+
+
+@pytest.mark.parametrize("estimate_centres", [True, False])
+def test_normal_system_equals_normal_equations_of_the_rows(estimate_centres):
+    cams, vis, groups, layout = three_camera_blocks(estimate_centres)
+    all_blocks = [blk for _, blocks in groups for blk in blocks]
+    prior = ds.centre_prior(layout, all_blocks)
+    A, b = ds.assemble(all_blocks + [prior], layout)
+    nbs = normal_blocks_of(cams, vis, groups, layout)
+    counts = {}
+    for nb in nbs:
+        for cam, n in nb.centre_rows.items():
+            counts[cam] = counts.get(cam, 0) + n
+    prior2 = ds.centre_prior(layout, [ds.CentreRowCounts(counts)])
+    assert np.array_equal(prior2.vals, prior.vals) and np.array_equal(prior2.rhs, prior.rhs)
+    system = ds.normal_system(nbs, layout, rows=[prior2])
+    assert system.n_rows == A.shape[0]
+    N = (A.T @ A).toarray()
+    Atb = A.T @ b
+    assert np.allclose(system.to_csr().toarray(), N, rtol=0, atol=1e-9 * np.abs(N).max())
+    assert np.allclose(system.rhs, Atb, rtol=0, atol=1e-9 * np.abs(Atb).max())
+    assert np.allclose(system.diagonal, np.diag(N), rtol=1e-12)
+    rng = np.random.default_rng(0)
+    for _ in range(3):  # the factored product equals the explicit one
+        v = rng.normal(size=layout.n_unknowns)
+        assert np.allclose(system.matvec(v), N @ v, rtol=0, atol=1e-9 * np.abs(N @ v).max())
+    if estimate_centres:  # centre coefficients are few distinct rows: factored, not the identity
+        assert all(nb.groups.shape[0] < nb.groups.shape[1] + 3 for nb in nbs)
+        assert system.coupling_t.nnz > 0
+
+
+def test_solve_normal_matches_solve_on_rows():
+    cams, vis, groups, layout = three_camera_blocks()
+    all_blocks = [blk for _, blocks in groups for blk in blocks]
+    A, b = ds.assemble(all_blocks + [ds.centre_prior(layout, all_blocks)], layout)
+    nbs = normal_blocks_of(cams, vis, groups, layout)
+    counts = {}
+    for nb in nbs:
+        for cam, n in nb.centre_rows.items():
+            counts[cam] = counts.get(cam, 0) + n
+    system = ds.normal_system(nbs, layout, rows=[ds.centre_prior(layout, [ds.CentreRowCounts(counts)])])
+    x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
+    x_rows, info_rows = ds.solve(A, b, x0, method="cg_jacobi", tol=1e-6, maxiter=20000)
+    x, info = ds.solve_normal(system, x0, tol=1e-6, maxiter=20000)
+    assert info["converged"] and info["relative_residual"] <= 1e-6
+    _, rel = ds.normal_residual(A, x, b)  # the tolerance holds for the rows too
+    assert rel <= 1.01e-6
+    assert abs(info["iterations"] - info_rows["iterations"]) <= 2
+    scale = np.abs(x_rows).max()
+    assert np.abs(x - x_rows).max() < 1e-4 * scale
+    x_lu, info_lu = ds.solve_normal(system, x0, method="splu", tol=1e-6)
+    n = layout.n_pixels  # a direct solve: same depths to the accuracy 1e-6 gives (centres are weakly fixed)
+    assert info_lu["converged"] and np.abs(x_lu - x_rows)[:n].max() < 1e-3 * scale
+    maps, rel_map = ds.normal_residual_map(system, x)
+    maps_rows, rel_rows = ds.residual_map(A, x, b, layout)
+    assert np.isclose(rel_map, rel_rows, rtol=1e-6)
+    for m, mr in zip(maps, maps_rows):
+        assert np.allclose(m, mr, rtol=1e-4, atol=1e-6 * mr.max())
+    with pytest.raises(ValueError, match="lsmr"):
+        ds.solve_normal(system, x0, method="lsmr")
+
+
+def test_normal_system_rejects_other_visibility():
+    cams, vis, groups, layout = three_camera_blocks()
+    nbs = normal_blocks_of(cams, vis, groups, layout)
+    vis2 = dict(vis)
+    vis2["b"] = vis["b"].copy()
+    vis2["b"][20, 20] = 0
+    other = ds.UnknownLayout.from_visibility([c.id for c in cams], [vis2[c.id] for c in cams], [c.C for c in cams])
+    with pytest.raises(ValueError, match="pixels of camera 'b'"):
+        ds.normal_system(nbs, other)
+
+
+def test_solve_normal_empty_unknowns_keep_x0():
+    vis = np.zeros((5, 5), np.uint8)
+    vis[2, 2] = 1  # isolated interpolated pixel: no row at all
+    vis[0, 0:3] = 2
+    blk, _ = ds.surface_equations(vis, np.full((5, 5), 0.5), camera="a")
+    layout = ds.UnknownLayout.from_visibility(["a"], [vis], [np.zeros(3)], estimate_centres=False)
+    pin = ds.EquationBlock(np.array([[0]], np.int32), np.zeros((1, 1), np.int8), np.ones((1, 1)),
+                           np.array([2.0]), ("a",), "test")
+    system = ds.normal_system([ds.normal_block([blk, pin], layout)], layout)
+    x0 = np.array([0.0, 0, 0, 7.0])
+    for method in ("cg_jacobi", "splu"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            x, info = ds.solve_normal(system, x0, method=method)
+        assert np.allclose(x[:3], 2.0) and x[3] == 7.0

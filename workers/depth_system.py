@@ -18,6 +18,12 @@ once by :func:`assemble`. :func:`solve` solves the least-squares problem
 :func:`unpack` and :func:`residual_map` turn the solution back into per-camera
 depth maps, centres (3.5.5) and the residual ``Lambda_res`` of eq. (3.25).
 
+The fusion's reduction never builds ``A``: each equations task reduces its
+rows to a :class:`NormalBlock` (``A_B^T A_B``, ``A_B^T b_B`` over the cameras
+they touch, pixel-centre part factored), :func:`normal_system` sums them into
+a :class:`NormalSystem`, and :func:`solve_normal` / :func:`normal_residual_map`
+solve and measure on it (same tolerance and stopping measure as :func:`solve`).
+
 Every row is a weighted residual in depth units: surface rows are divided by
 ``sigma_c,p`` (eq. (2.28)) and projective rows by ``sigma_lambda``
 (eq. (2.44)), so ``||A x - b||^2`` is twice the energy (2.44).
@@ -53,6 +59,13 @@ __all__ = [
     "solve",
     "normal_residual",
     "residual_map",
+    "NormalBlock",
+    "NormalSystem",
+    "CentreRowCounts",
+    "normal_block",
+    "normal_system",
+    "solve_normal",
+    "normal_residual_map",
     "unpack",
 ]
 
@@ -903,6 +916,483 @@ def _normal_matrix(A):
     N = (At @ A).tocsr()
     N.eliminate_zeros()
     return N
+
+
+# --------------------------------------------------------------------------------------
+# normal equations built per block of rows, summed in the reduction (3.18)-(3.19)
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NormalBlock:
+    """Normal-equation contribution ``A_B^T A_B``, ``A_B^T b_B`` of some rows, in a local space.
+
+    The columns of the rows ``A_B`` are split into the depth unknowns of the
+    cameras ``cameras`` (camera-local visible pixels in row-major order, the
+    cameras one after the other, as :class:`UnknownLayout` orders them) and
+    their centres (``3 * len(cameras)``, when estimated). The centre columns
+    of such rows take few distinct values (the projective rows (2.49) of one
+    pair and direction all have the centre coefficients ``R_j(3) /
+    sigma_lambda``), so the pixel-centre block is kept factored as
+    ``A_p^T A_c = U G``: ``U = A_p^T E`` sums the pixel parts of the rows of
+    each distinct centre row (``E`` = row -> group indicator) and ``G`` holds
+    the distinct centre rows; this stores about a third of the entries that
+    the explicit (dense-row) block of ``A^T A`` has.
+
+    Build with :func:`normal_block`; sum with :func:`normal_system`.
+
+    Attributes
+    ----------
+    cameras : tuple
+        Main camera ids of the local space, in system order.
+    pixel_counts : tuple of int
+        Visible pixels per camera (checked against the global layout).
+    pixel : (n, n) scipy.sparse.csr_matrix
+        ``A_p^T A_p``; ``n = sum(pixel_counts)``.
+    coupling_t : (g, n) scipy.sparse.csr_matrix
+        ``U^T = E^T A_p``.
+    groups : (g, 3 * len(cameras)) ndarray
+        ``G``, distinct centre rows (the identity when they are not few).
+    centre : (3 * len(cameras),) * 2 ndarray
+        ``A_c^T A_c``.
+    rhs_pixel : (n,) ndarray
+        ``A_p^T b``.
+    rhs_centre : (3 * len(cameras),) ndarray
+        ``A_c^T b``.
+    centre_rows : dict
+        Projective rows with a centre unknown, per camera id (for :func:`centre_prior`).
+    n_rows : int
+        Rows summed.
+    """
+
+    cameras: tuple
+    pixel_counts: tuple
+    pixel: sp.csr_matrix = field(repr=False)
+    coupling_t: sp.csr_matrix = field(repr=False)
+    groups: np.ndarray = field(repr=False)
+    centre: np.ndarray = field(repr=False)
+    rhs_pixel: np.ndarray = field(repr=False)
+    rhs_centre: np.ndarray = field(repr=False)
+    centre_rows: dict = field(default_factory=dict)
+    n_rows: int = 0
+
+    @property
+    def nbytes(self) -> int:
+        mats = (self.pixel, self.coupling_t)
+        return int(sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes for m in mats)
+                   + self.rhs_pixel.nbytes + self.groups.nbytes + self.centre.nbytes)
+
+
+@dataclass(frozen=True)
+class CentreRowCounts:
+    """Projective-row counts per camera, standing in for the blocks in :func:`centre_prior`.
+
+    ``centre_prior`` reads only ``kind`` and ``centre_row_counts()`` of its
+    blocks; this carries the counts summed over :class:`NormalBlock`'s.
+    """
+
+    counts: dict
+    kind: str = "projective"
+
+    def centre_row_counts(self) -> dict:
+        return dict(self.counts)
+
+
+def _split_columns(A, n):
+    """CSR ``A`` -> (``A[:, :n]`` CSR, rows with entries ``>= n``, their dense ``A[rows, n:]``)."""
+    rowlen = np.diff(A.indptr)
+    row_of = np.repeat(np.arange(A.shape[0], dtype=np.int64), rowlen)
+    is_c = A.indices >= n
+    keep_p = ~is_c
+    counts = np.bincount(row_of[keep_p], minlength=A.shape[0])
+    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(A.indptr.dtype)
+    Ap = sp.csr_matrix((A.data[keep_p], A.indices[keep_p], indptr), shape=(A.shape[0], n))
+    row_c = row_of[is_c]
+    rows_c = np.flatnonzero(np.bincount(row_c, minlength=A.shape[0]))
+    nc = A.shape[1] - n
+    slot = np.zeros(A.shape[0], np.int64)
+    slot[rows_c] = np.arange(rows_c.size)
+    dense = np.zeros((rows_c.size, nc))
+    dense[slot[row_c], A.indices[is_c] - n] = A.data[is_c]
+    return Ap, rows_c, dense
+
+
+def _centre_groups(dense, *, max_groups=256):
+    """Distinct rows of ``dense`` (r, m): ``(G, group index per row)``, or identity when many."""
+    m = dense.shape[1]
+    if dense.shape[0] == 0:
+        return np.zeros((0, m)), np.zeros(0, np.int64)
+    probe = np.random.default_rng(12345).standard_normal(m)
+    key = dense @ probe
+    _, first, inv = np.unique(key, return_index=True, return_inverse=True)
+    G = dense[first]
+    if G.shape[0] <= max_groups and np.array_equal(G[inv], dense):
+        return G, inv
+    return None, None
+
+
+def normal_block(blocks, layout):
+    """Normal-equation block :class:`NormalBlock` of equation blocks, thesis (3.18)-(3.19).
+
+    Offsets ``blocks`` into ``layout`` (with :func:`assemble`, same checks and
+    handling of constant centres) and forms ``A^T A`` and ``A^T b`` of those
+    rows only, the pixel-centre part factored (see :class:`NormalBlock`).
+    ``layout`` is usually a sub-layout of the system's: the main cameras the
+    rows touch, in system order, built from the same visibility maps, so one
+    task per camera can form its block and the reduction
+    (:func:`normal_system`) only adds them.
+
+    Parameters
+    ----------
+    blocks : sequence of EquationBlock
+    layout : UnknownLayout
+
+    Returns
+    -------
+    NormalBlock
+    """
+    blocks = [blk for blk in blocks if blk.n_rows]
+    counts = {}
+    for blk in blocks:
+        if blk.kind == "projective":
+            for cam, k in blk.centre_row_counts().items():
+                counts[cam] = counts.get(cam, 0) + k
+    A, b = assemble(blocks, layout)
+    n_rows = A.shape[0]
+    n = layout.n_pixels
+    Ap, rows_c, dense = _split_columns(A, n)
+    del A
+    At = Ap.T.tocsr()
+    pixel = (At @ Ap).tocsr()
+    pixel.eliminate_zeros()
+    rhs_pixel = At @ b
+    del At
+    G, inv = _centre_groups(dense)
+    if G is None:  # many distinct centre rows: U = A_p^T A_c, G = identity
+        G = np.eye(dense.shape[1])
+        Ac = sp.csr_matrix((dense.ravel(), (np.repeat(np.arange(rows_c.size), dense.shape[1]),
+                                            np.tile(np.arange(dense.shape[1]), rows_c.size))),
+                           shape=(rows_c.size, dense.shape[1]))
+        coupling_t = (Ac.T.tocsr() @ Ap[rows_c]).tocsr()
+    else:
+        E_t = sp.csr_matrix((np.ones(rows_c.size), (inv, rows_c)), shape=(G.shape[0], n_rows))
+        coupling_t = (E_t @ Ap).tocsr()
+    coupling_t.eliminate_zeros()
+    centre = dense.T @ dense
+    rhs_centre = dense.T @ b[rows_c]
+    pixel_counts = tuple(int(layout.pixel_offsets[k + 1] - layout.pixel_offsets[k]) for k in range(layout.n_cameras))
+    if not layout.estimate_centres:
+        G = np.zeros((0, 0))
+        coupling_t = sp.csr_matrix((0, n))
+        centre = np.zeros((0, 0))
+        rhs_centre = np.zeros(0)
+    return NormalBlock(layout.camera_ids, pixel_counts, pixel, coupling_t, G, centre, rhs_pixel, rhs_centre,
+                       counts, n_rows)
+
+
+def _merge_rows(parts, n_rows, n_cols):
+    """Sum of CSR matrices whose rows/columns map injectively into an ``(n_rows, n_cols)`` CSR.
+
+    ``parts``: ``(M, row_map, col_map)``. Entries are placed row by row
+    without sorting (duplicates kept, which a product sums correctly).
+    """
+    lens = np.zeros(n_rows, np.int64)
+    for M, rmap, _ in parts:
+        lens[rmap] += np.diff(M.indptr)
+    indptr = np.zeros(n_rows + 1, np.int64)
+    np.cumsum(lens, out=indptr[1:])
+    nnz = int(indptr[-1])
+    idx_dtype = np.int32 if max(nnz, n_cols) < 2**31 - 1 else np.int64
+    indices = np.empty(nnz, idx_dtype)
+    data = np.empty(nnz, np.float64)
+    fill = indptr[:-1].copy()
+    for M, rmap, cmap in parts:
+        rl = np.diff(M.indptr)
+        dest = np.repeat(fill[rmap] - M.indptr[:-1], rl)
+        dest += np.arange(M.nnz, dtype=np.int64)
+        indices[dest] = cmap[M.indices]
+        data[dest] = M.data
+        fill[rmap] += rl
+        del dest
+    if idx_dtype == np.int32:
+        indptr = indptr.astype(np.int32)
+    out = sp.csr_matrix((data, indices, indptr), shape=(n_rows, n_cols))
+    out.has_sorted_indices = False
+    return out
+
+
+class NormalSystem:
+    """The normal equations ``N x = A^T b`` (3.19) of the whole system, summed from blocks.
+
+    ``N = [[P, U G], [G^T U^T, C]]`` over (pixel unknowns, centres): ``P``
+    one CSR matrix (the blocks' entries summed, rows sorted),
+    ``U`` (n_pixels, g) sparse and ``G`` (g, 3 n_main) dense the factored
+    pixel-centre block, ``C`` the (3 n_main)^2 centre block. A product
+    ``N x`` costs about one pass over ``P``. Build with :func:`normal_system`.
+
+    Attributes
+    ----------
+    layout : UnknownLayout
+    pixel, coupling, coupling_t, groups, centre : the parts above
+    rhs : (n_unknowns,) ndarray
+        ``A^T b``.
+    diagonal : (n_unknowns,) ndarray
+        Diagonal of ``N``.
+    n_rows : int
+        Equations summed.
+    """
+
+    def __init__(self, layout, pixel, coupling_t, groups, centre, rhs, diagonal, n_rows):
+        self.layout = layout
+        self.pixel = pixel
+        self.coupling_t = coupling_t
+        self.coupling = coupling_t.T.tocsr()
+        self.groups = groups
+        self.centre = centre
+        self.rhs = rhs
+        self.diagonal = diagonal
+        self.n_rows = int(n_rows)
+        self.shape = (layout.n_unknowns, layout.n_unknowns)
+
+    @property
+    def nnz(self) -> int:
+        """Stored entries (P, U, U^T, G, C)."""
+        return int(self.pixel.nnz + 2 * self.coupling_t.nnz + self.groups.size + self.centre.size)
+
+    def matvec(self, x):
+        """``N @ x`` for (n_unknowns,) ``x``."""
+        x = np.asarray(x, dtype=np.float64).reshape(-1)
+        n = self.layout.n_pixels
+        y = np.empty(self.shape[0])
+        y[:n] = self.pixel @ x[:n]
+        if self.shape[0] > n:
+            xc = x[n:]
+            if self.groups.shape[0]:
+                y[:n] += self.coupling @ (self.groups @ xc)
+                y[n:] = self.groups.T @ (self.coupling_t @ x[:n])
+            else:
+                y[n:] = 0.0
+            y[n:] += self.centre @ xc
+        return y
+
+    __matmul__ = matvec
+
+    def residual(self, x):
+        """``A^T (A x - b) = N x - A^T b`` and ``||.|| / ||A^T b||`` (3.25)."""
+        r = self.matvec(x) - self.rhs
+        nb = float(np.linalg.norm(self.rhs))
+        rel = float(np.linalg.norm(r)) / nb if nb > 0 else float(np.linalg.norm(r))
+        return r, rel
+
+    def to_csr(self):
+        """``N`` as one explicit CSR matrix (duplicates summed), e.g. for a factorisation."""
+        n = self.layout.n_pixels
+        m = self.shape[0] - n
+        pc = sp.csr_matrix(self.coupling @ sp.csr_matrix(self.groups)) if self.groups.shape[0] else sp.csr_matrix((n, m))
+        N = sp.bmat([[self.pixel, pc], [pc.T, sp.csr_matrix(self.centre) if m else None]], format="csr")
+        N.sum_duplicates()
+        return N
+
+
+def normal_system(normal_blocks, layout, *, rows=()):
+    """Sum :class:`NormalBlock` s (and extra equation rows) into the :class:`NormalSystem`.
+
+    Parameters
+    ----------
+    normal_blocks : iterable of NormalBlock
+        Their cameras must be main cameras of ``layout`` with the same visible
+        pixel counts (the same visibility maps).
+    layout : UnknownLayout
+        Layout of the whole system.
+    rows : sequence of EquationBlock, optional
+        Further rows (e.g. the :func:`centre_prior`), offset into ``layout``.
+
+    Returns
+    -------
+    NormalSystem
+    """
+    nblocks = list(normal_blocks)
+    if any(blk.n_rows for blk in rows):
+        nblocks.append(normal_block(rows, layout))
+    n = layout.n_pixels
+    nc = layout.n_unknowns - n
+    rhs = np.zeros(layout.n_unknowns)
+    diagonal = np.zeros(layout.n_unknowns)
+    centre = np.zeros((nc, nc))
+    parts, cparts, groups = [], [], []
+    g0 = 0
+    n_rows = 0
+    for nb in nblocks:
+        pmap, cmap = [], []
+        for k, cam in enumerate(nb.cameras):
+            ci = layout.camera_index(cam)
+            o0, o1 = int(layout.pixel_offsets[ci]), int(layout.pixel_offsets[ci + 1])
+            if o1 - o0 != nb.pixel_counts[k]:
+                raise ValueError(f"normal_system: block has {nb.pixel_counts[k]} pixels of camera {cam!r}, "
+                                 f"the layout {o1 - o0} (built from other visibility maps?)")
+            pmap.append(np.arange(o0, o1, dtype=np.int64))
+            cmap.append(3 * ci + np.arange(3))
+        pmap = np.concatenate(pmap) if pmap else np.zeros(0, np.int64)
+        cmap = np.concatenate(cmap) if cmap else np.zeros(0, np.int64)
+        parts.append((nb.pixel, pmap, pmap))
+        rhs[pmap] += nb.rhs_pixel
+        diagonal[pmap] += nb.pixel.diagonal()
+        if nc and nb.groups.size:
+            Gg = np.zeros((nb.groups.shape[0], nc))
+            Gg[:, cmap] = nb.groups
+            groups.append(Gg)
+            g = nb.groups.shape[0]
+            cparts.append((nb.coupling_t, np.arange(g0, g0 + g), pmap))
+            g0 += g
+            centre[np.ix_(cmap, cmap)] += nb.centre
+            rhs[n + cmap] += nb.rhs_centre
+        n_rows += nb.n_rows
+    pixel = _merge_rows(parts, n, n)
+    del parts
+    pixel.sum_duplicates()  # sorted rows: a product with it runs about twice as fast
+    coupling_t = _merge_rows(cparts, g0, n) if cparts else sp.csr_matrix((0, n))
+    G = np.concatenate(groups) if groups else np.zeros((0, nc))
+    diagonal[n:] = np.diag(centre)
+    return NormalSystem(layout, pixel, coupling_t, G, centre, rhs, diagonal, n_rows)
+
+
+def _pcg_jacobi(matvec, dinv, r, target, maxiter):
+    """Jacobi-preconditioned CG for ``N dx = r`` from ``dx = 0`` until ``||r - N dx|| <= target``.
+
+    In-place vector updates (a product with ``N`` is most of the cost).
+    Returns ``dx`` and the number of iterations.
+    """
+    r = r.copy()
+    dx = np.zeros_like(r)
+    z = dinv * r
+    p = z.copy()
+    rz = float(r @ z)
+    it = 0
+    while it < maxiter and float(np.linalg.norm(r)) > target and rz > 0:
+        q = matvec(p)
+        pq = float(p @ q)
+        if not pq > 0:
+            break
+        alpha = rz / pq
+        dx += alpha * p
+        r -= alpha * q
+        it += 1
+        np.multiply(dinv, r, out=z)
+        rz_new = float(r @ z)
+        p *= rz_new / rz
+        p += z
+        rz = rz_new
+    return dx, it
+
+
+def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True):
+    """:func:`solve` on a :class:`NormalSystem` (no rows needed), thesis 3.5.4.
+
+    Same stopping measure ``||N x - A^T b|| / ||A^T b||`` (3.25), warm start,
+    empty unknowns (zero diagonal) kept at ``x0``. Methods ``"cg_jacobi"``
+    (default) and ``"cg_amg"`` / ``"splu"`` (on the explicit ``N``,
+    :meth:`NormalSystem.to_csr`); ``"lsmr"`` needs the rows (use :func:`solve`).
+
+    Returns
+    -------
+    x : (n_unknowns,) ndarray
+    info : dict
+        As :func:`solve`.
+    """
+    method = _as_method(method)
+    if not 0 < tol < 1:
+        raise ValueError(f"tol must be in (0, 1), got {tol!r}")
+    if method is SolverMethod.LSMR:
+        raise ValueError("method 'lsmr' works on the rows A, not the normal equations: use solve(A, b)")
+    if not _available(method):
+        raise ValueError(f"method {method.value!r} is not available: install its package "
+                         f"(pip install 'depfusion[solvers]' for pyamg)")
+    n = system.shape[0]
+    x0 = np.zeros(n) if x0 is None else np.asarray(x0, dtype=np.float64).reshape(-1).copy()
+    if x0.shape[0] != n:
+        raise ValueError(f"x0 must have {n} entries (unknowns), got {x0.shape[0]}")
+    if maxiter is None:
+        maxiter = max(1000, n // 100)
+    t0 = time.perf_counter()
+    nb = float(np.linalg.norm(system.rhs)) or 1.0
+    r0 = system.rhs - system.matvec(x0)
+    init_rel = float(np.linalg.norm(r0)) / nb
+    diag = system.diagonal
+    empty = diag == 0
+    iterations = 0
+    if init_rel <= tol:
+        x = x0
+    elif method is SolverMethod.SPLU:
+        N = system.to_csr()
+        shift = 1e-10 * float(diag[~empty].mean()) if (~empty).any() else 1.0
+        N = N + sp.diags(empty.astype(np.float64))
+        lu = spla.splu((N + shift * sp.eye(n, format="csr")).tocsc(), permc_spec="COLAMD")
+        r0[empty] = 0.0
+        x = x0 + lu.solve(r0)
+        iterations = 1
+        r = system.rhs - system.matvec(x)
+        r[empty] = 0.0
+        if np.linalg.norm(r) / nb > tol:
+            x = x + lu.solve(r)
+            iterations = 2
+    elif method is SolverMethod.CG_JACOBI:
+        dinv = np.where(empty, 0.0, 1.0 / np.where(empty, 1.0, diag))  # empty unknowns: dx = 0
+        r0[empty] = 0.0
+        dx, iterations = _pcg_jacobi(system.matvec, dinv, r0, tol * nb, maxiter)
+        x = x0 + dx
+    else:
+        op = spla.LinearOperator((n, n), matvec=system.matvec, dtype=np.float64)
+        import pyamg
+
+        N = system.to_csr() + sp.diags(empty.astype(np.float64))
+        ml = pyamg.smoothed_aggregation_solver(N, symmetry="symmetric", max_coarse=500)
+        M = ml.aspreconditioner(cycle="V")
+        del N
+        count = [0]
+
+        def cb(_):
+            count[0] += 1
+
+        r0[empty] = 0.0
+        dx, _ = spla.cg(op, r0, x0=np.zeros(n), rtol=tol * nb / max(float(np.linalg.norm(r0)), 1e-300),
+                        atol=0.0, maxiter=maxiter, M=M, callback=cb)
+        x = x0 + dx
+        iterations = count[0]
+    _, rel = system.residual(x)
+    seconds = time.perf_counter() - t0
+    info = {
+        "method": method.value,
+        "iterations": int(iterations),
+        "relative_residual": rel,
+        "initial_relative_residual": init_rel,
+        "seconds": seconds,
+        "converged": bool(rel <= tol),
+    }
+    log.info("depth solve %s (normal blocks): %d iterations, relative residual %.3g (%.2f s)",
+             method.value, iterations, rel, seconds)
+    if check and not info["converged"]:
+        warnings.warn(
+            f"depth solve ({method.value}) did not reach relative residual {tol:g}: "
+            f"{rel:.3g} after {iterations} iterations. Increase maxiter, use method='splu' "
+            f"(a direct factorisation), or check the system for unknowns without data "
+            f"(regions of interpolated pixels far from any correspondence).",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return x, info
+
+
+def normal_residual_map(system, x):
+    """:func:`residual_map` from a :class:`NormalSystem`: ``|N x - A^T b| / Lambda_rel`` per pixel (3.25).
+
+    Returns
+    -------
+    maps : list of (H, W) float32
+    relative_residual : float
+    """
+    r, rel = system.residual(np.asarray(x, dtype=np.float64))
+    scaled = np.abs(r) / rel if rel > 0 else np.zeros_like(r)
+    return system.layout.to_maps(scaled), rel
 
 
 def solve(A, b, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True):
