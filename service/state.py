@@ -13,6 +13,12 @@ Per iteration ``k`` (``state/itNNN/...``):
 ``<cam>/residual``                  float32 (y, x), eq. (3.25)
 ``<cam>/order``                     int8 (y, x), surface model order used (3.5.3)
 ``<cam>/contrast``                  float32 (y, x), only in it000 (3.3.4)
+``<cam>/depth_interpolated``        float32 (y, x), after median interpolation (3.9)
+``<cam>/visibility_discontinuity``  uint8 (y, x), visibility after 3.4 (v = 0 where d = 1)
+``<cam>/depth_error``               float32 (y, x), normalised local depth error (3.11)
+``<cam>/colour_error``              float32 (y, x), image colour error (3.23)
+``<cam>/depth_error_residual``      float32 (y, x), 8-neighbour depth error (3.24)
+``<cam>/histogram_match``           float32 (y, x), invisible-histogram match (3.27)-(3.28)
 ``centres``                         float64 (camera, xyz), all cameras
 ``pairs/<a>-<b>/X``                 float64 (match, xyz), repaired points
 ``pairs/<a>-<b>/visible``           bool (match, side), data visibility per side

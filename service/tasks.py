@@ -3,8 +3,8 @@ writes its results, commits its step and returns a small receipt.
 
 A task's step name is its dask key (``visibility-it002-cam03``). Running a
 task again rewrites its arrays and commits again, so retries are harmless.
-Only receipts (and, for the depth solve, the sparse equation blocks) travel
-through the scheduler.
+Only receipts (and, for the depth solve, the sparse normal-equation blocks)
+travel through the scheduler.
 """
 
 from __future__ import annotations
@@ -149,6 +149,7 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         write_state(store, iteration, camera, "depth_interpolated", depth, step=step),
         write_state(store, iteration, camera, "visibility_discontinuity", visibility, step=step),
         write_state(store, iteration, camera, "discontinuity", discontinuity.astype(np.uint8), step=step),
+        write_state(store, iteration, camera, "depth_error", np.asarray(normalised, np.float32), step=step),  # Fig. 3.5
     ]
     receipt = {
         "camera": camera,
@@ -183,8 +184,10 @@ def _owned_pairs(plan: Plan, camera: str):
 def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     """Equation blocks of one main camera, thesis 3.5.1-3.5.3: the surface model
     rows with order fallback (2.31), (2.37), (2.41) and the projective rows
-    (2.49) / (3.14) of the pairs it owns. Returns the blocks (for the solve) and
-    writes the model-order map."""
+    (2.49) / (3.14) and data rows (2.50) of the pairs it owns, reduced here (in
+    parallel over cameras) to their normal-equation block ``A^T A``, ``A^T b``
+    (3.19) over the cameras they touch. Returns that block (for the solve; with
+    ``solver_method="lsmr"`` the rows too) and writes the model-order map."""
     t0 = time.perf_counter()
     o = plan.options
     store = open_store(plan.store, "r+")
@@ -201,6 +204,7 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         min_contrast=o.min_contrast,
     )
     blocks = [surface]
+    visibilities = {camera: visibility}
     n_corr = 0
     for pair in _owned_pairs(plan, camera):
         i, j, swapped = _oriented(plan, pair)
@@ -210,6 +214,8 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         pj, _ = init_k.project_points(cj.K, cj.R, cj.C, X, cj.width, cj.height)
         j_main = plan.is_main(j)
         vis_j = read_state(store, iteration, j, "visibility_discontinuity") if j_main else None
+        if j_main:
+            visibilities[j] = vis_j
         xi = geometry.project(ci.K, ci.R, ci.C, X)[0]
         xj = geometry.project(cj.K, cj.R, cj.C, X)[0]
         block = ds.projective_equations(
@@ -221,22 +227,34 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         blocks.append(ds.data_equations(ci, X, pi, visibility, subpixel=xi, sigma_lambda=o.sigma_lambda))  # (2.50)
         if j_main:
             blocks.append(ds.data_equations(cj, X, pj, vis_j, subpixel=xj, sigma_lambda=o.sigma_lambda))
+    t_rows = time.perf_counter()
+    touched = [c for c in plan.main if c in visibilities]  # system order
+    local = ds.UnknownLayout.from_visibility(
+        touched, [visibilities[c] for c in touched], np.stack([cams[c].C for c in touched]),
+        estimate_centres=o.estimate_centres,
+    )
+    normal = ds.normal_block(blocks, local)  # this camera's share of (3.18)-(3.19)
     arrays = [write_state(store, iteration, camera, "order", order.astype(np.int8), step=step)]
     receipt = {
         "camera": camera,
         "surface_rows": surface.n_rows,
         "correspondences_used": n_corr,
+        "rows_seconds": t_rows - t0,
+        "normal_nonzeros": int(normal.pixel.nnz),
         "seconds": time.perf_counter() - t0,
     }
     store.commit(step, receipt, arrays=arrays)
-    return {"receipt": receipt, "blocks": blocks}
+    out = {"receipt": receipt, "normal": normal}
+    if o.solver_method == "lsmr":  # LSMR works on the rows themselves
+        out["blocks"] = blocks
+    return out
 
 
 def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     """The coupled depth system over all main cameras, thesis 3.5.4-3.5.5: one
-    reduction that assembles the blocks (3.15), solves the least squares (3.19)
-    warm-started from the interpolated depths, and writes the depths, the
-    residual (3.25) and the updated centres (3.20)."""
+    reduction that sums the cameras' normal-equation blocks and the centre prior
+    (3.15), (3.19), solves them warm-started from the interpolated depths, and
+    writes the depths, the residual (3.25) and the updated centres (3.20)."""
     t0 = time.perf_counter()
     o = plan.options
     store = open_store(plan.store, "r+")
@@ -248,16 +266,34 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     layout = ds.UnknownLayout.from_visibility(
         main, visibilities, np.stack([cams[c].C for c in main]), estimate_centres=o.estimate_centres
     )
-    blocks = [b for e in equations for b in e["blocks"]]
-    blocks.append(ds.centre_prior(layout, blocks, centre_prior_weight=o.centre_prior_weight, sigma_lambda=o.sigma_lambda))
-    t_build = time.perf_counter()
-    A, b = ds.assemble(blocks, layout)  # eq. (3.15)
+    del visibilities
+    counts = {}
+    for e in equations:
+        for c, n in e["normal"].centre_rows.items():
+            counts[c] = counts.get(c, 0) + n
+    prior = ds.centre_prior(layout, [ds.CentreRowCounts(counts)], centre_prior_weight=o.centre_prior_weight,
+                            sigma_lambda=o.sigma_lambda)
     x0 = ds.initial_vector(layout, depths0)
-    maxiter = o.solver_max_iterations_per_camera * len(main)
+    del depths0
+    maxiter = max(o.solver_max_iterations_per_camera * len(main), 1000)
     method = None if o.solver_method == "default" else o.solver_method
-    x, info = ds.solve(A, b, x0, method=method, tol=o.solver_tolerance, maxiter=max(maxiter, 1000))  # (3.18)-(3.19)
+    if method == "lsmr":  # on the rows (3.15)
+        blocks = [b for e in equations for b in e["blocks"]] + [prior]
+        A, b = ds.assemble(blocks, layout)
+        del blocks
+        t_build = time.perf_counter()
+        x, info = ds.solve(A, b, x0, method=method, tol=o.solver_tolerance, maxiter=maxiter)
+        residuals, _ = ds.residual_map(A, x, b, layout)  # eq. (3.25)
+        n_rows, nnz = int(A.shape[0]), int(A.nnz)
+        del A, b
+    else:
+        system = ds.normal_system([e["normal"] for e in equations], layout, rows=[prior])  # (3.19)
+        t_build = time.perf_counter()
+        x, info = ds.solve_normal(system, x0, method=method, tol=o.solver_tolerance, maxiter=maxiter)
+        residuals, _ = ds.normal_residual_map(system, x)  # eq. (3.25)
+        n_rows, nnz = system.n_rows, system.nnz
+        del system
     solution = ds.unpack(x, layout, cameras=[cams[c] for c in main])
-    residuals, _ = ds.residual_map(A, x, b, layout)  # eq. (3.25)
     centres = np.stack([cams[c].C for c in plan.camera_ids])
     for k, c in enumerate(main):
         centres[plan.camera_number(c)] = solution.centres[k]
@@ -268,8 +304,8 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     arrays.append(write_state(store, iteration, None, "centres", centres, step=step))
     receipt = {
         "unknowns": int(layout.n_unknowns),
-        "equations": int(A.shape[0]),
-        "nonzeros": int(A.nnz),
+        "equations": n_rows,
+        "nonzeros": nnz,
         "solver": info,
         "centre_shift": {c: float(solution.centre_shift[k]) for k, c in enumerate(main)},
         "build_seconds": t_build - t0,
@@ -374,7 +410,13 @@ def visibility_task(plan: Plan, iteration: int, camera: str, solve_receipt: dict
         maxflow_smoothness=o.maxflow_smoothness,
         discontinuity=discontinuity,
     )  # 3.6.4
-    arrays = [write_state(store, iteration, camera, "visibility", visibility, step=step)]
+    arrays = [
+        write_state(store, iteration, camera, "visibility", visibility, step=step),
+        # what the max-flow saw, for `depfusion report` (Figs. 3.10, 3.12, 3.13)
+        write_state(store, iteration, camera, "colour_error", np.asarray(colour_error, np.float32), step=step),
+        write_state(store, iteration, camera, "depth_error_residual", np.asarray(depth_error, np.float32), step=step),
+        write_state(store, iteration, camera, "histogram_match", np.asarray(histogram, np.float32), step=step),
+    ]
     receipt = {
         "camera": camera,
         "labels": label_counts(visibility),
