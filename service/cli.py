@@ -101,6 +101,7 @@ def cmd_synth(args) -> int:
         args.out,
         seed=args.seed,
         perturb_centres=args.perturb_centres,
+        perturb_cameras=args.perturb_cameras,
         width=args.width,
         height=args.height,
         num_cameras=args.num_cameras,
@@ -245,6 +246,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         metavar="FRACTION",
         help="move the written camera centres by this fraction of the mean depth, after matching",
+    )
+    p.add_argument(
+        "--perturb-cameras",
+        type=_camera_list,
+        default=None,
+        metavar="A,B",
+        help="perturb only these cameras' centres (default: all)",
     )
     p.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
     p.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")

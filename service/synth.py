@@ -136,7 +136,7 @@ def _check_args(name, seed, perturb_centres, width, height, num_cameras, samples
 
 
 def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=480, num_cameras=6,
-                   match=True, overwrite=False, samples=2, threads=2) -> Scene:
+                   match=True, overwrite=False, samples=2, threads=2, perturb_cameras=None) -> Scene:
     """Render the synthetic scene ``name`` with exact ground truth into the folder ``out``.
 
     Steps: build the analytic scene; render every camera (2x2 supersampled,
@@ -160,6 +160,11 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
     overwrite : bool, replace a non-empty ``out``.
     samples : int, supersampling per pixel side.
     threads : int, threads rendering cameras in parallel.
+    perturb_cameras : sequence of camera ids, optional
+        Perturb only these centres (default: all). With the others exact, the
+        supporting cameras fix the gauge and the raw centre error is a fair
+        measure of 3.5.5; the random vectors are drawn for every camera in
+        order either way, so a camera's perturbation does not depend on this.
 
     Returns
     -------
@@ -167,10 +172,14 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
     """
     _check_args(name, seed, perturb_centres, width, height, num_cameras, samples, threads)
     out = Path(out)
+    ids = [f"cam{i:02d}" for i in range(num_cameras)]
+    if perturb_cameras is not None:
+        unknown = sorted(set(perturb_cameras) - set(ids))
+        if unknown:
+            raise SynthError(f"synth: perturb_cameras = {list(perturb_cameras)!r}: unknown camera(s) {', '.join(unknown)}")
     spec = scene_spec(name, seed=seed)
     rig = rd.arc_cameras(spec.target, spec.distance, spec.elevation_deg, num_cameras, width=width, height=height,
                          baseline_angle_deg=spec.baseline_angle_deg)
-    ids = [f"cam{i:02d}" for i in range(num_cameras)]
     t0 = time.perf_counter()
 
     def one(i):
@@ -225,6 +234,8 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
             for cam in written.cameras:
                 v = rng.normal(size=3)
                 v *= perturb_centres * mean_depth / np.linalg.norm(v)
+                if perturb_cameras is not None and cam.id not in perturb_cameras:
+                    v[:] = 0.0
                 moved.append(Camera(cam.id, cam.image, cam.width, cam.height, cam.K, cam.R, cam.C + v))
             write_scene(Scene(tmp, tuple(moved), written.pairs, written.main_cameras, written.bounds, written.extra), tmp)
     return load_scene(out)

@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from storage.store import open_store
+from workers import centres as centres_k
 from workers import depth_system as ds
 from workers import geometry
 from workers import discontinuity as disc_k
@@ -245,8 +246,9 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     main = list(plan.main)
     visibilities = [read_state(store, iteration, c, "visibility_discontinuity") for c in main]
     depths0 = [read_state(store, iteration, c, "depth_interpolated") for c in main]
+    in_system = o.estimate_centres and o.centre_update == "system"
     layout = ds.UnknownLayout.from_visibility(
-        main, visibilities, np.stack([cams[c].C for c in main]), estimate_centres=o.estimate_centres
+        main, visibilities, np.stack([cams[c].C for c in main]), estimate_centres=in_system
     )
     blocks = [b for e in equations for b in e["blocks"]]
     blocks.append(ds.centre_prior(layout, blocks, centre_prior_weight=o.centre_prior_weight, sigma_lambda=o.sigma_lambda))
@@ -259,6 +261,13 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     solution = ds.unpack(x, layout, cameras=[cams[c] for c in main])
     residuals, _ = ds.residual_map(A, x, b, layout)  # eq. (3.25)
     centres = np.stack([cams[c].C for c in plan.camera_ids])
+    resection = {}
+    if o.estimate_centres and o.centre_update == "resection":
+        new, resection = _resect_centres(store, plan, cams, dict(zip(main, solution.depths)),
+                                         dict(zip(main, visibilities)))
+        for k, c in enumerate(main):
+            solution.centres[k] = cams[c].C + o.centre_step * (new[c] - cams[c].C)
+        solution.centre_shift[:] = np.linalg.norm(solution.centres - layout.centres, axis=1)
     for k, c in enumerate(main):
         centres[plan.camera_number(c)] = solution.centres[k]
     arrays = []
@@ -272,11 +281,50 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
         "nonzeros": int(A.nnz),
         "solver": info,
         "centre_shift": {c: float(solution.centre_shift[k]) for k, c in enumerate(main)},
+        "resection": resection,
         "build_seconds": t_build - t0,
         "seconds": time.perf_counter() - t0,
     }
     store.commit(step, receipt, arrays=arrays)
     return receipt
+
+
+def _resect_centres(store, plan: Plan, cams, depths, visibilities):
+    """Each main centre from the lines its matches put it on (3.5.5, workers/centres.py).
+
+    For a match of a pair (i, j) with measured pixels x_i, x_j and the fused
+    depths (data pixels only, v = 2) with the centres fixed:
+
+    * i's own surface point ``C_i + o`` (``o = lambda_i R_i^T K_i^-1 x_i``)
+      must lie on j's ray through x_j: ``C_i`` on the line through
+      ``C_j - o`` along that ray (every partner; the only one for a
+      supporting j);
+    * when j is main, j's surface point at x_j must lie on i's ray through
+      x_i: ``C_i`` on the line through that point along i's ray (resection).
+    """
+    new, info = {}, {}
+    zero = np.zeros(3)
+    for i in plan.main:
+        ci = cams[i]
+        Z, U = [], []
+        for pair, side, j in plan.pairs_of(i):
+            _, xa, xb, _ = store.read_pair(pair.name)
+            xi, xj = (xa, xb) if side == 0 else (xb, xa)
+            cj = cams[j]
+            o = centres_k.surface_points(ci.K, ci.R, zero, depths[i], visibilities[i] == 2, xi)
+            Z.append(np.asarray(cj.C, np.float64) - o)
+            U.append(centres_k.rays(cj.K, cj.R, xj))
+            if plan.is_main(j):
+                Z.append(centres_k.surface_points(cj.K, cj.R, cj.C, depths[j], visibilities[j] == 2, xj))
+                U.append(centres_k.rays(ci.K, ci.R, xi))
+        try:
+            C, r = centres_k.centre_from_lines(np.concatenate(Z), np.concatenate(U), C0=ci.C)
+        except ValueError as exc:  # too few points: keep the centre
+            log.warning("centre of %s not resected: %s", i, exc)
+            C, r = np.asarray(ci.C, np.float64), {}
+        new[i] = C
+        info[i] = r
+    return new, info
 
 
 def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
@@ -290,6 +338,16 @@ def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
     before = cameras_at(store, iteration - 1)
     after_ = cameras_at(store, iteration)
     X, visible = pair_points(store, iteration - 1, pair_name)
+    retriangulated = 0
+    if plan.options.centre_update == "resection" and any(
+        np.any(before[c].C != after_[c].C) for c in (i, j)
+    ):  # the centres moved (3.5.5): unrepaired points follow their measurements
+        (a, _), xa, xb, _ = store.read_pair(pair_name)
+        xi, xj = (xa, xb) if a == i else (xb, xa)
+        P = {k: {c: geometry.projection_matrix(cs[c].K, cs[c].R, cs[c].C) for c in (i, j)}
+             for k, cs in (("b", before), ("a", after_))}
+        X, changed = centres_k.retriangulate(X, P["b"][i], P["b"][j], P["a"][i], P["a"][j], xi, xj)
+        retriangulated = int(np.count_nonzero(changed))
     pix = {}
     for c in (i, j):
         cam = before[c]
@@ -326,6 +384,7 @@ def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
         "correspondences": int(len(result.X)),
         "repaired": int(result.n_repaired),
         "split": int(result.n_split),
+        "retriangulated": retriangulated,
         "seconds": time.perf_counter() - t0,
     }
     store.commit(step, receipt, arrays=arrays)

@@ -49,6 +49,10 @@ class FusionOptions:
     centre_prior_weight: float = 1.0  # ours: gauge, weak prior tying each main centre to its input,
     # relative to a projective equation (0 fixes nothing; supporting cameras are always fixed)
     estimate_centres: bool = True  # 3.5.5: re-estimate main camera centres with the depths
+    centre_update: str = "system"  # ours, 3.5.5: "system" (centres are unknowns of the depth system,
+    # as the thesis) or "resection" (depths with centres fixed, then each main centre resected from
+    # the surface seen by its partners, workers/centres.py; the unrepaired points re-triangulated)
+    centre_step: float = 1.0  # ours: fraction of the resected centre change applied per iteration
     solver_method: str = "default"  # ours, 3.5.4: "default" (the fastest measured) or a
     # workers.depth_system.SolverMethod value: "cg_amg", "cg_jacobi", "lsmr", "splu"
 
@@ -85,6 +89,8 @@ class FusionOptions:
             ("solver_tolerance", 0 < self.solver_tolerance < 1, "must be in (0, 1)"),
             ("solver_max_iterations_per_camera", self.solver_max_iterations_per_camera >= 1, "must be >= 1"),
             ("centre_prior_weight", self.centre_prior_weight >= 0, "must be >= 0"),
+            ("centre_update", self.centre_update in ("system", "resection"), "must be system or resection"),
+            ("centre_step", 0 < self.centre_step <= 1, "must be in (0, 1]"),
             ("solver_method", self.solver_method in ("default", "cg_amg", "cg_jacobi", "lsmr", "splu"),
              "must be default, cg_amg, cg_jacobi, lsmr or splu"),
             ("sigma_image_sq", self.sigma_image_sq > 0, "must be > 0"),
