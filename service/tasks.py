@@ -145,6 +145,7 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         normalised, visible, threshold=threshold, discontinuity_factor=o.discontinuity_factor
     )  # eq. (3.12)
     visibility[discontinuity] = 0  # 3.4.3: v = 0 where d = 1
+    visibility, near = disc_k.hide_near_discontinuity(visibility, discontinuity, radius_px=o.hide_near_discontinuity_px)
     depth[visibility == 0] = 0
     arrays = [
         write_state(store, iteration, camera, "depth_interpolated", depth, step=step),
@@ -156,6 +157,7 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         "interpolated": int(np.count_nonzero(wanted & ~failed)),
         "interpolation_failed": int(np.count_nonzero(failed)),
         "discontinuity_pixels": int(np.count_nonzero(discontinuity)),
+        "hidden_near_discontinuity": int(np.count_nonzero(near)),
         "threshold": used,
         "labels": label_counts(visibility),
         "seconds": time.perf_counter() - t0,

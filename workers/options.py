@@ -37,6 +37,8 @@ class FusionOptions:
     min_interpolation_neighbours: int = 3  # N_min of eq. (3.9) (thesis gives no value)
     max_interpolation_radius_px: int = 5  # r_max of eq. (3.9), pixels (thesis gives no value)
     sigma_lambda: float = 1.0  # sigma_lambda of eqs. (3.10), (2.44): "sigma_lambda = 1 is fixed", 3.4.3
+    hide_near_discontinuity_px: int = 0  # ours: v = 1 pixels within this many pixels of d = 1 are
+    # hidden after the discontinuity detection (workers.discontinuity.hide_near_discontinuity; 0: off)
     discontinuity_factor: float = 20.0  # K_D of 3.4.3: delta_0 = K_D * median error (no value given)
 
     # --- depth system, 3.5 ------------------------------------------------------------------
@@ -49,7 +51,7 @@ class FusionOptions:
     centre_prior_weight: float = 1.0  # ours: gauge, weak prior tying each main centre to its input,
     # relative to a projective equation (0 fixes nothing; supporting cameras are always fixed)
     estimate_centres: bool = True  # 3.5.5: re-estimate main camera centres with the depths
-    centre_update: str = "system"  # ours, 3.5.5: "system" (centres are unknowns of the depth system,
+    centre_update: str = "resection"  # ours, 3.5.5: "system" (centres are unknowns of the depth system,
     # as the thesis) or "resection" (depths with centres fixed, then each main centre resected from
     # the surface seen by its partners, workers/centres.py; the unrepaired points re-triangulated)
     centre_step: float = 1.0  # ours: fraction of the resected centre change applied per iteration
@@ -83,6 +85,7 @@ class FusionOptions:
             ("max_interpolation_radius_px", self.max_interpolation_radius_px >= 1, "must be >= 1"),
             ("sigma_lambda", self.sigma_lambda > 0, "must be > 0"),
             ("discontinuity_factor", self.discontinuity_factor > 0, "must be > 0"),
+            ("hide_near_discontinuity_px", self.hide_near_discontinuity_px >= 0, "must be >= 0"),
             ("surface_order", self.surface_order in (0, 1, 2), "must be 0, 1 or 2"),
             ("smoothing_sigma", self.smoothing_sigma > 0, "must be > 0"),
             ("min_contrast", 0 < self.min_contrast <= 1, "must be in (0, 1]"),

@@ -1,0 +1,126 @@
+"""Kernels of the centre update (workers/centres.py, 3.5.5) and of the edge handling
+(workers/discontinuity.hide_near_discontinuity, surface rows cut at d = 1)."""
+
+import numpy as np
+import pytest
+
+from workers import centres as ck
+from workers.depth_system import surface_equations
+from workers.discontinuity import hide_near_discontinuity
+from workers.geometry import project, projection_matrix, triangulate
+
+
+def _camera(C, yaw=0.0):
+    K = np.array([[300.0, 0, 80], [0, 300.0, 60], [0, 0, 1]])
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]])
+    return K, R, np.asarray(C, float)
+
+
+def _points(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-0.8, 0.8, n), rng.uniform(5, 7, n)])
+
+
+def test_resection_recovers_a_known_centre_from_exact_points():
+    K, R, C = _camera([0.3, -0.2, 0.1], yaw=0.05)
+    X = _points(200)
+    x, _ = project(K, R, C, X)
+    est, info = ck.resect_centre(K, R, x, X, C0=C + [0.05, -0.03, 0.02])
+    assert np.allclose(est, C, atol=1e-9)
+    assert info["points"] == 200 and info["median_angle"] < 1e-10
+
+
+def test_resection_trims_outliers():
+    K, R, C = _camera([0.0, 0.0, 0.0])
+    X = _points(300, seed=1)
+    x, _ = project(K, R, C, X)
+    rng = np.random.default_rng(2)
+    x = x + rng.normal(scale=0.05, size=x.shape)
+    bad = np.arange(0, 300, 10)  # 10% gross outliers, 20 px off
+    x[bad] += 20.0
+    est, info = ck.resect_centre(K, R, x, X, C0=C)
+    assert np.linalg.norm(est - C) < 2e-3  # 0.03% of the depth
+    assert info["points"] < 300 - 25
+    with pytest.raises(ValueError, match="X must have shape"):
+        ck.resect_centre(K, R, x, X[:10])
+
+
+def test_centre_from_lines_of_a_supporting_partner_and_own_depths():
+    """The line rows of service.tasks._resect_centres: own surface offsets o_k
+    through the partner's rays give back the true centre."""
+    Ki, Ri, Ci = _camera([0.0, 0.0, 0.0])
+    Kj, Rj, Cj = _camera([1.0, 0.1, 0.0], yaw=0.17)
+    X = _points(100, seed=3)
+    xj, _ = project(Kj, Rj, Cj, X)
+    o = X - Ci  # lambda_i R_i^T K_i^-1 x_i
+    est, _ = ck.centre_from_lines(Cj - o, ck.rays(Kj, Rj, xj), C0=Ci + 0.05)
+    assert np.allclose(est, Ci, atol=1e-9)
+
+
+def test_surface_points_back_project_a_plane_exactly():
+    K, R, C = _camera([0.2, 0.1, -0.3])
+    H, W = 120, 160
+    depth = np.full((H, W), 6.0)
+    valid = np.ones((H, W), bool)
+    valid[:, 100:] = False
+    px = np.array([[10.25, 20.5], [50.0, 60.0], [120.0, 30.0], [-3.0, 5.0]])
+    X = ck.surface_points(K, R, C, depth, valid, px)
+    x, z = project(K, R, C, X[:2])
+    assert np.allclose(x, px[:2]) and np.allclose(z, 6.0)
+    assert np.all(np.isnan(X[2:]))  # invalid pixel, outside the image
+
+
+def test_closest_points_on_rays_meet_at_the_point():
+    X = np.array([[0.1, 0.2, 5.0], [-0.4, 0.3, 6.0]])
+    C0, C1 = np.zeros(3), np.array([1.0, 0.0, 0.0])
+    a = (X - C0) / np.linalg.norm(X - C0, axis=1, keepdims=True)
+    b = (X - C1) / np.linalg.norm(X - C1, axis=1, keepdims=True)
+    assert np.allclose(ck.closest_points_on_rays(C0, a, C1, b), X)
+    assert np.all(np.isnan(ck.closest_points_on_rays(C0, a, C0 + [0, 0, 1e-3], a)))  # parallel
+
+
+def test_retriangulate_moves_only_unrepaired_points():
+    Ki, Ri, Ci = _camera([0.0, 0.0, 0.0])
+    Kj, Rj, Cj = _camera([1.0, 0.0, 0.0], yaw=0.17)
+    X_true = _points(50, seed=4)
+    xi, _ = project(Ki, Ri, Ci, X_true)
+    xj, _ = project(Kj, Rj, Cj, X_true)
+    Ci_wrong = Ci + [0.02, -0.01, 0.0]
+    Pb_i, Pj = projection_matrix(Ki, Ri, Ci_wrong), projection_matrix(Kj, Rj, Cj)
+    X = triangulate(Pb_i, Pj, xi, xj)  # triangulated with the wrong centre
+    X[:5] += 0.1  # "repaired" rows: not at their triangulation
+    X = np.vstack([X, [[0.0, 0.0, 5.0]]])  # a split row without a measurement
+    new, changed = ck.retriangulate(X, Pb_i, Pj, projection_matrix(Ki, Ri, Ci), Pj, xi, xj)
+    assert not changed[:5].any() and changed[5:50].all() and not changed[50]
+    assert np.allclose(new[5:50], X_true[5:], atol=1e-8)
+    assert np.array_equal(new[:5], X[:5]) and np.array_equal(new[50], X[50])
+
+
+def test_surface_rows_do_not_cross_a_discontinuity():
+    """A d = 1 column has v = 0 (3.4.3): no surface row ties the two sides."""
+    H, W = 6, 10
+    vis = np.full((H, W), 2, np.uint8)
+    vis[:, 4] = 0  # the discontinuity line
+    block, order = surface_equations(vis, np.ones((H, W)), surface_order=2)
+    cols = block.cols[block.vals != 0]
+    assert not np.any(cols % W == 4)  # no entry on the line
+    rows = [set(c % W for c, v in zip(r, w) if v != 0) for r, w in zip(block.cols, block.vals)]
+    assert not any(min(r) < 4 < max(r) for r in rows)  # and none spans it
+    assert order[0, 2] == 0 and order[0, 1] == 1 and order[0, 0] == 2  # fallback towards the line
+
+
+def test_hide_near_discontinuity_keeps_data():
+    vis = np.full((5, 7), 1, np.uint8)
+    vis[:, 0] = 2
+    vis[2, 2] = 2
+    disc = np.zeros((5, 7), bool)
+    disc[:, 3] = True
+    vis[disc] = 0
+    out, hidden = hide_near_discontinuity(vis, disc, radius_px=1)
+    assert np.array_equal(hidden, (vis == 1) & np.isin(np.arange(7), [2, 4])[None, :])
+    assert out[2, 2] == 2 and np.all(out[:, [2, 4]][hidden[:, [2, 4]]] == 0) and np.all(out[:, 5:] == 1)
+    same, none = hide_near_discontinuity(vis, disc, radius_px=0)
+    assert np.array_equal(same, vis) and not none.any()
+    with pytest.raises(ValueError, match="radius_px"):
+        hide_near_discontinuity(vis, disc, radius_px=-1)
