@@ -234,7 +234,7 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     touched = [c for c in plan.main if c in visibilities]  # system order
     local = ds.UnknownLayout.from_visibility(
         touched, [visibilities[c] for c in touched], np.stack([cams[c].C for c in touched]),
-        estimate_centres=o.estimate_centres,
+        estimate_centres=o.estimate_centres and o.centre_update == "system",  # else resected after the solve
     )
     normal = ds.normal_block(blocks, local)  # this camera's share of (3.18)-(3.19)
     arrays = [write_state(store, iteration, camera, "order", order.astype(np.int8), step=step)]
@@ -270,7 +270,6 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     layout = ds.UnknownLayout.from_visibility(
         main, visibilities, np.stack([cams[c].C for c in main]), estimate_centres=in_system
     )
-    del visibilities
     counts = {}
     for e in equations:
         for c, n in e["normal"].centre_rows.items():
