@@ -61,9 +61,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
-import resource
 import shutil
 import statistics
 import subprocess
@@ -163,6 +161,18 @@ def _maxrss_mb():
     return _r.getrusage(_r.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _warm():
+    """Import what the tasks import lazily (so the first timed task does not pay for it)."""
+    import importlib
+
+    for mod in ("service.tasks", "workers.depth_system", "scipy.sparse.linalg", "scipy.ndimage", "maxflow", "pyamg"):
+        try:
+            importlib.import_module(mod)
+        except ImportError:
+            pass
+    return True
+
+
 def _pid():
     import os as _os
 
@@ -187,7 +197,8 @@ class Runner:
             if name == "equations":  # blocks stay on the workers (the depth task gets the futures)
                 from distributed import wait
 
-                wait(futures)
+                with self.client.as_current():
+                    wait(futures)
                 results = futures
             else:
                 results = self.client.gather(futures)
@@ -255,7 +266,7 @@ def _cluster(n_workers, memory_limit):
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
     cluster = distributed.LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                       dashboard_address=None, memory_limit=memory_limit,
+                                       dashboard_address=":0", memory_limit=memory_limit,
                                        silence_logs=logging.ERROR)
     client = distributed.Client(cluster, set_as_default=False)
     client.wait_for_workers(n_workers)
@@ -307,13 +318,19 @@ def bench(args) -> int:
     for n in (1, 2):
         clusters[n] = _cluster(n, args.memory_limit)
     worker_pids = {n: list(c.run(_pid).values()) for n, (_, c) in clusters.items()}
+    _warm()
+    for _, c in clusters.values():
+        c.run(_warm)
     me = os.getpid()
+    sampler = Sampler(me)  # RSS of this process (client + scheduler) and the workers, per mode
+    sampler.start()
     runs = {"direct": [], "1w": [], "2w": []}
     loads = []
     try:
         for r in range(args.repeats):
             for mode in ("direct", "1w", "2w"):
                 load0 = os.getloadavg()[0]
+                sampler.mode = mode
                 if mode == "direct":
                     c0 = time.process_time()
                     rec = Runner(plan).run(args.iterations)
@@ -333,12 +350,12 @@ def bench(args) -> int:
                       f"{s['iterations_wall']:7.2f} s, process CPU {rec['all_cpu']:7.2f} s, load {rec['load'][0]:.1f}"
                       f"->{rec['load'][1]:.1f}  " + " ".join(f"{k}={v:.2f}" for k, v in s["stages"].items()),
                       flush=True)
-        worker_rss = {n: c.run(_maxrss_mb) for n, (_, c) in clusters.items()}
     finally:
+        sampler.stop_.set()
         for cl, c in clusters.values():
             c.close()
             cl.close()
-    driver_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    sampled = lambda mode, pid: sampler.peak.get((mode, pid), 0.0)  # noqa: E731
 
     med = lambda mode, key: statistics.median(r[key] for r in runs[mode])  # noqa: E731
     stage_keys = list(runs["direct"][0]["stages"])
@@ -367,17 +384,27 @@ def bench(args) -> int:
           f"2w {task_cpu_2w:.2f} s (CPU inflation {task_cpu_2w / task_cpu_1w:.2f}x)")
     print(f"balance_speedup_2w (task CPU / busier worker's CPU, per-camera stages) = {tot / busiest:.2f}")
     print(f"iterations 1..{args.iterations} wall: direct {td:.2f} s, dask 1w {t1i:.2f} s -> overhead_frac "
-          f"{overhead:+.3f}; initialise: direct {med('direct', 'per_camera_wall') - sum(statistics.median(r['stages'][k] for r in runs['direct']) for k in stage_keys if k.split('-')[0] in PER_CAMERA and not k.startswith('initialise')):.2f} s")
+          f"{overhead:+.3f}; initialise: direct {statistics.median(r['stages']['initialise-it000'] for r in runs['direct']):.2f} s")
     print(f"process CPU (driver+scheduler+workers) of a whole run: direct {cpu_d:.2f} s, 1w {cpu_1:.2f} s -> "
           f"cpu_overhead_frac {(cpu_1 - cpu_d) / cpu_d:+.3f}")
     depth_peaks = {m: max(t["peak_mb"] or 0 for r in runs[m] for k, ts in r["tasks"].items()
                           if k.startswith("depth") for t in ts) for m in ("1w", "2w")}
     task_peaks = {m: max(t["peak_mb"] or 0 for r in runs[m] for k, ts in r["tasks"].items()
                          if not k.startswith("depth") for t in ts) for m in ("1w", "2w")}
-    print(f"peak RSS: driver (scheduler + client + direct runs) {driver_rss:.0f} MB; workers 1w "
-          f"{', '.join(f'{v:.0f}' for v in worker_rss[1].values())} MB, 2w "
-          f"{', '.join(f'{v:.0f}' for v in worker_rss[2].values())} MB; depth reduction task peak "
-          f"{depth_peaks['1w']:.0f} MB (1w) {depth_peaks['2w']:.0f} MB (2w); largest other task peak "
+    task_peak = {}  # per worker pid: the largest task peak (VmHWM, reset before each task)
+    for m in ("1w", "2w"):
+        for r in runs[m]:
+            for k, ts in r["tasks"].items():
+                for t in ts:
+                    task_peak[t["pid"]] = max(task_peak.get(t["pid"], 0.0), t["peak_mb"] or 0.0)
+    w1 = ", ".join(f"{sampled('1w', p):.0f}" for p in worker_pids[1])
+    w2 = ", ".join(f"{sampled('2w', p):.0f}" for p in worker_pids[2])
+    print(f"peak RSS (sampled every 0.25 s): driver = client + scheduler during 1w runs {sampled('1w', me):.0f} MB, "
+          f"2w runs {sampled('2w', me):.0f} MB, direct runs (all tasks in it) {sampled('direct', me):.0f} MB; "
+          f"workers 1w {w1} MB, 2w {w2} MB")
+    print(f"peak RSS per worker from its tasks' VmHWM: 1w {', '.join(f'{task_peak.get(p, 0):.0f}' for p in worker_pids[1])}"
+          f" MB, 2w {', '.join(f'{task_peak.get(p, 0):.0f}' for p in worker_pids[2])} MB; depth reduction task "
+          f"{depth_peaks['1w']:.0f} MB (1w) {depth_peaks['2w']:.0f} MB (2w); largest other task "
           f"{task_peaks['1w']:.0f} MB (1w) {task_peaks['2w']:.0f} MB (2w)")
     print(f"depth system: {runs['direct'][0]['depth']}")
     print(f"load average (1 min) during the runs: min {min(loads):.1f} median {statistics.median(loads):.1f} "
@@ -398,6 +425,7 @@ class Sampler(threading.Thread):
         self.pid, self.period = pid, period
         self.peak, self.names, self.stop_ = {}, {}, threading.Event()
         self.total_peak = 0.0
+        self.mode = None  # when set, peaks are kept per (mode, pid)
 
     def run(self):
         import psutil
@@ -423,14 +451,13 @@ class Sampler(threading.Thread):
                 except (psutil.NoSuchProcess, psutil.AccessDenied):
                     continue
                 total += rss
-                self.peak[p.pid] = max(self.peak.get(p.pid, 0.0), rss)
+                key = p.pid if self.mode is None else (self.mode, p.pid)
+                self.peak[key] = max(self.peak.get(key, 0.0), rss)
             self.total_peak = max(self.total_peak, total)
             self.stop_.wait(self.period)
 
 
 def large(args) -> int:
-    import numpy as np
-
     from storage.store import open_store
 
     t0 = time.perf_counter()
