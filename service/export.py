@@ -116,6 +116,8 @@ def _redundancy(store, plan: Plan, iteration, cams, states):
             data, alpha=o.alpha, beta=o.beta, data_blur_sigma_px=o.data_blur_sigma_px, maxflow_smoothness=o.maxflow_smoothness
         )  # 3.8.1 step 4: max-flow with the new data visibility
         out[c] = np.where(visibility >= 1, rerun, 0).astype(np.uint8)
+        if o.redundancy_overlap_px > 0:  # ours: keep a seam of overlap with the cameras that took over
+            out[c] = mesh_k.keep_overlap(visibility, out[c], radius_px=o.redundancy_overlap_px)
     return out
 
 
@@ -144,15 +146,46 @@ class FusedMesh:
     faces_before: int  # triangles before simplification
 
 
-def fused_mesh(store_path, *, redundancy_removal: bool = True, cameras=None, simplify: float | None = None) -> FusedMesh:
-    """Build (without writing) the mesh ``export_mesh`` writes; the arguments are ``export_mesh``'s."""
+def _data_depth(store, plan: Plan, iteration, camera, cams):
+    """Per-pixel mean depth (eq. (3.8)) of all correspondences of ``camera``'s pairs as of ``iteration``
+    (repaired and re-triangulated points), whether or not the fusion still flags them as data: the
+    repair (3.5.6) drops the flag where the pixel was hidden, which is where the fill is wanted."""
+    from .tasks import _camera_correspondences
+
+    cam = cams[camera]
+    idx, depth, _ = _camera_correspondences(store, plan, iteration, camera, cams)
+    return init_k.mean_depth(idx, depth, (cam.height, cam.width))
+
+
+def camera_vertices(store, plan: Plan, iteration, cams, camera, state, visibility):
+    """Vertex depths and mask of one main camera: the thesis' surface pixels (3.8.2) plus the
+    data fill and replacement of ``FusionOptions.export_data_fill`` / ``export_data_tolerance``
+    (``workers.mesh.data_fill``). Returns depth, mask, filled, replaced (H, W)."""
+    o = plan.options
+    depth, vis_final, discontinuity = state
+    mask = mesh_k.surface_mask(depth, visibility >= 1, discontinuity=discontinuity)
+    if not (o.export_data_fill or o.export_data_tolerance > 0):
+        none = np.zeros(mask.shape, bool)
+        return np.asarray(depth, np.float64), mask, none, none
+    data = _data_depth(store, plan, iteration, camera, cams)
+    # not the pixels redundancy removal (3.8.1) took away: another camera represents them
+    fill = ~((vis_final >= 1) & (visibility == 0)) if o.export_data_fill else None
+    return mesh_k.data_fill(depth, mask, data, fill=fill, replace_tolerance=o.export_data_tolerance)
+
+
+def fused_mesh(store_path, *, redundancy_removal: bool = True, cameras=None, simplify: float | None = None,
+               options: dict | None = None) -> FusedMesh:
+    """Build (without writing) the mesh ``export_mesh`` writes; the arguments are ``export_mesh``'s.
+
+    ``options``: FusionOptions fields (e.g. ``{"export_data_fill": False}``) that override the
+    fusion's recorded ones for the export."""
     simplify = check_simplify(simplify)
     store = open_store(store_path, "r")
     record = _fusion_record(store)
     iteration = int(record["iterations"])
     from workers.options import FusionOptions
 
-    options = FusionOptions.from_dict(record["options"], source=f"{store.path}/commits/fusion")
+    options = FusionOptions.from_dict({**record["options"], **(options or {})}, source=f"{store.path}/commits/fusion")
     main = tuple(record["main_cameras"])
     pairs = tuple(PairRef(n, store.pair_cameras(n)) for n in store.pair_names())
     plan = Plan(str(store.path), tuple(store.camera_ids), main, pairs, options)
@@ -166,10 +199,10 @@ def fused_mesh(store_path, *, redundancy_removal: bool = True, cameras=None, sim
     parts = []
     faces_before = 0
     for c in wanted:
-        depth, _, discontinuity = states[c]
         cam = cams[c]
+        depth, mask, _, _ = camera_vertices(store, plan, iteration, cams, c, states[c], visibility[c])
         vertices, faces, colours = mesh_k.camera_mesh(
-            cam.K, cam.R, cam.C, depth, visibility[c] >= 1, store.read_image(c), discontinuity=discontinuity
+            cam.K, cam.R, cam.C, depth, mask, store.read_image(c), max_depth_jump=options.export_max_depth_jump
         )
         faces_before += len(faces)
         if simplify is not None and simplify < 1.0 and len(faces):

@@ -282,3 +282,59 @@ def test_redundancy_argument_errors_name_the_argument():
         )
     with pytest.raises(ValueError, match="visible"):
         mesh.triangulate_grid(depth, np.ones((3, 3), bool))
+
+
+# --- data fill (ours, after 3.8.2) and overlap seams (ours, after 3.8.1) -------------------
+def test_data_fill_adds_hidden_data_pixels_and_replaces_far_off_vertices():
+    depth = np.full((3, 4), 10.0)
+    depth[1, 1] = 0.0  # hidden (e.g. a discontinuity line pixel): no fused depth
+    mask = depth > 0
+    data = np.zeros((3, 4))
+    data[1, 1] = 10.02  # hidden pixel with correspondences -> filled
+    data[0, 0] = 10.2  # vertex 2% off its data -> replaced at tolerance 1%
+    data[0, 1] = 10.05  # 0.5% off -> kept at tolerance 1%
+    data[2, 3] = 11.0  # would be replaced, but fill only, tolerance 0 -> kept
+    fill = np.ones((3, 4), bool)
+    out, m, filled, replaced = mesh.data_fill(depth, mask, data, fill=fill, replace_tolerance=0.01)
+    assert m.all()
+    assert np.argwhere(filled).tolist() == [[1, 1]] and out[1, 1] == pytest.approx(10.02)
+    assert sorted(np.argwhere(replaced).tolist()) == [[0, 0], [2, 3]]
+    assert out[0, 0] == pytest.approx(10.2) and out[0, 1] == 10.0 and out[2, 3] == pytest.approx(11.0)
+    assert depth[1, 1] == 0.0  # input untouched
+    # without fill and with tolerance 0: the thesis' vertices exactly
+    out, m, filled, replaced = mesh.data_fill(depth, mask, data, fill=None, replace_tolerance=0)
+    assert np.array_equal(m, mask) and not filled.any() and not replaced.any() and np.array_equal(out, depth)
+    # fill restricted: a pixel outside ``fill`` stays out
+    out, m, filled, _ = mesh.data_fill(depth, mask, data, fill=np.zeros((3, 4), bool))
+    assert not m[1, 1] and not filled.any()
+
+
+def test_data_fill_argument_errors_name_the_argument():
+    d = np.ones((2, 2))
+    with pytest.raises(ValueError, match="mask"):
+        mesh.data_fill(d, np.ones((3, 2), bool), d)
+    with pytest.raises(ValueError, match="data_depth"):
+        mesh.data_fill(d, d > 0, np.ones(4))
+    with pytest.raises(ValueError, match="replace_tolerance"):
+        mesh.data_fill(d, d > 0, d, replace_tolerance=-1)
+
+
+def test_keep_overlap_restores_a_seam_next_to_the_kept_surface():
+    before = np.array([[2, 2, 1, 2, 2, 0]] * 2, np.uint8)
+    after = np.array([[2, 2, 0, 0, 0, 0]] * 2, np.uint8)  # columns 2.. given to another camera
+    out = mesh.keep_overlap(before, after, radius_px=2)
+    # columns 2, 3 are within 2 px of the kept columns 0, 1 and get their old label; 4 is too far; 5 was hidden
+    assert out[0].tolist() == [2, 2, 1, 2, 0, 0] and np.array_equal(out[0], out[1])
+    assert np.array_equal(mesh.keep_overlap(before, after, radius_px=0), after)
+    with pytest.raises(ValueError, match="radius_px"):
+        mesh.keep_overlap(before, after, radius_px=-1)
+    with pytest.raises(ValueError, match="after"):
+        mesh.keep_overlap(before, after[:, :3])
+
+
+def test_max_depth_jump_drops_only_the_triangles_across_the_jump():
+    depth = np.array([[10.0, 10.0, 12.0], [10.0, 10.0, 12.0]])  # a 20% jump between columns 1 and 2
+    faces = mesh.triangulate_grid(depth, depth > 0)
+    assert len(faces) == 4
+    kept = mesh.triangulate_grid(depth, depth > 0, max_depth_jump=0.02)
+    assert len(kept) == 2 and set(np.unique(kept)) == {0, 1, 3, 4}

@@ -48,7 +48,9 @@ __all__ = [
     "grid_size",
     "redundancy_ratio",
     "remove_redundancy",
+    "keep_overlap",
     "surface_mask",
+    "data_fill",
     "back_project_depth_map",
     "triangulate_grid",
     "colours_from_image",
@@ -261,6 +263,43 @@ def remove_redundancy(
     return out
 
 
+def keep_overlap(before, after, *, radius_px=2):
+    """Visibility after redundancy removal with a seam of overlap kept (ours, after 3.8.1).
+
+    Pixels visible before the removal (``before >= 1``) but not after it,
+    within ``radius_px`` (chessboard distance) of a pixel still visible after
+    it, get their label of ``before`` back, so that the parts of neighbouring
+    cameras overlap by a few pixels instead of leaving gaps at the seams the
+    max-flow re-run (3.8.1 step 4) draws.
+
+    Parameters
+    ----------
+    before, after : (H, W) array_like of uint8
+        Visibility before redundancy removal and after it (with the max-flow re-run).
+    radius_px : int
+        Width of the kept seam in pixels; 0 returns ``after`` unchanged.
+
+    Returns
+    -------
+    visibility : (H, W) ndarray of uint8
+    """
+    from scipy import ndimage
+
+    before = _as_image_array(before, "before")
+    after = np.asarray(after)
+    _same_shape(after, before.shape, "after")
+    if isinstance(radius_px, bool) or int(radius_px) != radius_px or radius_px < 0:
+        raise ValueError(f"radius_px must be an integer >= 0, got {radius_px!r}")
+    out = np.array(after, dtype=np.uint8, copy=True)
+    if radius_px == 0:
+        return out
+    kept = after >= 1
+    near = ndimage.maximum_filter(kept, size=2 * int(radius_px) + 1, mode="constant", cval=False)
+    back = near & ~kept & (before >= 1)
+    out[back] = np.asarray(before, dtype=np.uint8)[back]
+    return out
+
+
 def surface_mask(depth, visible, *, discontinuity=None):
     """Pixels that become mesh vertices: visible, not on a discontinuity, finite depth > 0.
 
@@ -286,6 +325,69 @@ def surface_mask(depth, visible, *, discontinuity=None):
         _same_shape(discontinuity, depth.shape, "discontinuity")
         mask &= ~discontinuity.astype(bool)
     return mask
+
+
+def data_fill(depth, mask, data_depth, *, fill=None, replace_tolerance=0.0):
+    """Vertex depths of the export with the data depths put back (ours, after 3.8.2).
+
+    The fused depth map leaves out pixels the data supports: pixels on a
+    discontinuity line (3.4.3) and pixels the visibility max-flow (3.6.4)
+    hid, and at depth edges the surface model smooths the fused depth away
+    from the data. With ``data_depth``, the per-pixel mean depth of the
+    correspondences that project into a pixel (eq. (3.8) applied to the
+    final correspondences; 0 where none):
+
+    * ``fill``: pixels in ``fill`` that are not in ``mask`` and have a data
+      depth become vertices with that depth;
+    * ``replace_tolerance`` > 0: vertices in ``mask`` whose fused depth
+      differs from their data depth by more than ``replace_tolerance`` times
+      the data depth take the data depth.
+
+    Parameters
+    ----------
+    depth : (H, W) array_like
+        Fused depths ``lambda``.
+    mask : (H, W) array_like of bool
+        Vertices of the thesis' export (:func:`surface_mask`).
+    data_depth : (H, W) array_like
+        Data depths, 0 (or not finite) where a pixel has no correspondence.
+    fill : (H, W) array_like of bool, optional
+        Pixels that may be filled (default none).
+    replace_tolerance : float
+        Relative tolerance of the replacement; 0 disables it.
+
+    Returns
+    -------
+    depth : (H, W) ndarray of float64
+        Vertex depths (a new array).
+    mask : (H, W) ndarray of bool
+        Vertices.
+    filled, replaced : (H, W) ndarray of bool
+        Pixels added, and vertices whose depth was replaced.
+    """
+    depth = _as_image_array(depth, "depth")
+    mask = np.asarray(mask, dtype=bool)
+    _same_shape(mask, depth.shape, "mask")
+    data = np.asarray(data_depth, dtype=np.float64)
+    _same_shape(data, depth.shape, "data_depth")
+    if not (np.isfinite(replace_tolerance) and replace_tolerance >= 0):
+        raise ValueError(f"replace_tolerance must be a number >= 0, got {replace_tolerance!r}")
+    with np.errstate(invalid="ignore"):
+        has = np.isfinite(data) & (data > 0)
+    out = np.array(depth, dtype=np.float64, copy=True)
+    if fill is None:
+        filled = np.zeros(depth.shape, bool)
+    else:
+        fill = np.asarray(fill, dtype=bool)
+        _same_shape(fill, depth.shape, "fill")
+        filled = fill & ~mask & has
+    replaced = np.zeros(depth.shape, bool)
+    if replace_tolerance > 0:
+        with np.errstate(invalid="ignore"):
+            replaced = mask & has & ~(np.abs(out - data) <= replace_tolerance * data)
+    take = filled | replaced
+    out[take] = data[take]
+    return out, mask | filled, filled, replaced
 
 
 def back_project_depth_map(K, R, C, depth, visible):

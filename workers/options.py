@@ -68,6 +68,15 @@ class FusionOptions:
     # --- visualisation, 3.8 -----------------------------------------------------------------
     redundancy_low: float = 0.9  # 3.8.1: r < 0.9 -> data removed
     redundancy_high: float = 1.1  # 3.8.1: r in [0.9, 1.1] -> lower camera number loses
+    redundancy_overlap_px: int = 2  # ours, 3.8.1: pixels removed by redundancy removal within this many
+    # pixels of the kept surface stay (a seam of overlap between cameras; workers.mesh.keep_overlap; 0: off)
+    export_data_fill: bool = True  # ours, after 3.8.2: hidden pixels with correspondences (discontinuity
+    # lines, max-flow v = 0; not those removed by 3.8.1) become vertices at their data depth (eq. (3.8)
+    # of the final correspondences; workers.mesh.data_fill); False: the thesis' export
+    export_data_tolerance: float = 0.005  # ours, after 3.8.2: a vertex whose fused depth is off its data
+    # depth by more than this share of it takes the data depth (0: off)
+    export_max_depth_jump: float = 0.02  # ours, 3.8.3: no triangle whose relative depth range
+    # (max - min) / min exceeds this (workers.mesh.triangulate_grid; 0: off, the thesis' rule only)
 
     def check(self) -> "FusionOptions":
         """Raise ``ValueError`` naming the first field out of range; return self."""
@@ -102,6 +111,9 @@ class FusionOptions:
             ("histogram_threshold", 0 <= self.histogram_threshold < 1, "must be in [0, 1)"),
             ("redundancy_low", 0 < self.redundancy_low <= 1, "must be in (0, 1]"),
             ("redundancy_high", self.redundancy_high >= self.redundancy_low, "must be >= redundancy_low"),
+            ("redundancy_overlap_px", self.redundancy_overlap_px >= 0, "must be >= 0"),
+            ("export_data_tolerance", 0 <= self.export_data_tolerance < 1, "must be in [0, 1)"),
+            ("export_max_depth_jump", 0 <= self.export_max_depth_jump, "must be >= 0"),
         ]
         for name, ok, why in checks:
             if not ok:
