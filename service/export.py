@@ -3,7 +3,10 @@
 Per main camera: redundancy removal (3.8.1, eqs. (3.29)-(3.30), then a
 max-flow re-run on the remaining data visibility), back-projection (2.5),
 uniform grid triangulation (Figure 3.15, no triangles across
-discontinuities), texturing from the camera of origin (3.8.4); optionally a quadric
+discontinuities), texturing from the camera of origin (3.8.4); with our
+additions (FusionOptions, section 3.8, docs/fusion.md): a 2 px overlap seam
+after redundancy removal, hidden data pixels filled and far-off vertices
+replaced at their data depth, no triangles across relative depth jumps; optionally a quadric
 decimation per camera (``simplify``, the thesis' future work "output mesh
 optimisation", ``workers.simplify``); then a binary PLY, a VRML 2.0 file
 (3.8.5), a glTF 2.0 binary (GLB) or an OBJ with vertex colours
