@@ -32,17 +32,20 @@ import cProfile
 import io
 import json
 import math
+import os
 import pstats
 import resource
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 
 BASE_W, BASE_H = 1100, 850
 STAGES = ("discontinuity", "equations", "depth", "solve", "repair", "visibility", "wall")
+CPU_STAGES = ("discontinuity", "equations", "depth", "repair", "visibility")
 
 
 def size_of(scale: float) -> tuple[int, int]:
@@ -116,10 +119,38 @@ def child(args, scale) -> dict:
 
         setattr(fusion_mod, fn_name, profiled)
 
+    # CPU seconds per stage and iteration: thread CPU of each task (tasks of one stage may run at once under
+    # the threads scheduler), process CPU for the depth reduction (it runs alone; its products use a thread pool)
+    cpu = {}
+    lock = threading.Lock()
+
+    def timed(stage, original):
+        clock = time.process_time if stage == "depth" else time.thread_time
+
+        def run(plan, *a, **kw):
+            k = 0 if stage == "initialise" else int(a[0])
+            c0 = clock()
+            try:
+                return original(plan, *a, **kw)
+            finally:
+                with lock:
+                    d = cpu.setdefault(k, {})
+                    d[stage] = d.get(stage, 0.0) + clock() - c0
+
+        return run
+
+    if args.scheduler != "processes":  # (wrappers would run, and count, in the worker processes)
+        for stage in ("initialise", "discontinuity", "equations", "depth", "repair", "visibility"):
+            setattr(fusion_mod, f"{stage}_task", timed(stage, getattr(fusion_mod, f"{stage}_task")))
+
     entries = []
+    process_cpu = [time.process_time()]
+    load = [os.getloadavg()[0]]
 
     def progress(entry):
         entries.append(entry)
+        process_cpu.append(time.process_time())
+        load.append(os.getloadavg()[0])
         print(json.dumps({"iteration": entry["iteration"], "seconds": entry["seconds"]}), file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
@@ -137,7 +168,9 @@ def child(args, scale) -> dict:
         sec["equations"] = sum(store.committed(f"equations-it{k:03d}-{c}")["metadata"]["seconds"] for c in result.main)
         depth_rec = store.committed(f"depth-it{k:03d}")["metadata"]
         sec["solve"] = float(depth_rec["solver"].get("seconds", float("nan")))
-        its.append({"iteration": k, "seconds": sec, "unknowns": e["unknowns"], "correspondences": e["correspondences"],
+        n = len(its) + 1
+        its.append({"iteration": k, "seconds": sec, "cpu": cpu.get(k, {}),
+                    "process_cpu": process_cpu[n + 1] - process_cpu[n], "load": load[n + 1], "unknowns": e["unknowns"], "correspondences": e["correspondences"],
                     "visible": e["labels"][1] + e["labels"][2], "labels": e["labels"],
                     "equations": depth_rec["equations"], "nonzeros": depth_rec["nonzeros"],
                     "solver": {k2: e["solver"].get(k2) for k2 in ("method", "iterations", "converged")}})
@@ -146,6 +179,7 @@ def child(args, scale) -> dict:
         "scale": scale, "width": info["width"], "height": info["height"], "main": list(result.main),
         "pixels": len(result.main) * info["width"] * info["height"], "matches": sum(info["matches"].values()),
         "init_visible": e0["labels"][1] + e0["labels"][2], "init_seconds": e0["seconds"]["initialise"],
+        "init_cpu": cpu.get(0, {}).get("initialise", float("nan")), "load_start": load[0],
         "iterations": its, "total_seconds": total, "peak_rss_mb": rss + rss_children,
         "rss_self_mb": rss, "rss_children_mb": rss_children, "scheduler": str(args.scheduler), "profiles": profiles,
     }
@@ -157,7 +191,7 @@ def child(args, scale) -> dict:
 def fmt_table(results) -> list[str]:
     lines = []
     hdr = (f"{'scale':>5} {'WxH':>9} {'pixels':>8} {'visible':>8} {'corresp':>8} {'unknowns':>8} {'init_s':>7} "
-           f"{'it':>2} " + " ".join(f"{s[:6]:>7}" for s in STAGES) + f" {'rss_MB':>7}")
+           f"{'it':>2} " + " ".join(f"{s[:6]:>7}" for s in STAGES) + f" {'rss_MB':>7} {'load':>5}")
     lines.append(hdr)
     for r in results:
         for it in r["iterations"]:
@@ -166,7 +200,16 @@ def fmt_table(results) -> list[str]:
                 f"{r['scale']:>5g} {r['width']:>4}x{r['height']:<4} {r['pixels'] / 1e6:>7.2f}M "
                 f"{it['visible'] / 1e6:>7.2f}M {it['correspondences'] / 1e6:>7.2f}M {it['unknowns'] / 1e6:>7.2f}M "
                 f"{r['init_seconds']:>7.1f} {it['iteration']:>2} "
-                + " ".join(f"{s.get(k, 0.0):>7.1f}" for k in STAGES) + f" {r['peak_rss_mb']:>7.0f}")
+                + " ".join(f"{s.get(k, 0.0):>7.1f}" for k in STAGES) + f" {r['peak_rss_mb']:>7.0f} {it['load']:>5.1f}")
+    lines.append("CPU seconds (process_time; stages: task thread CPU, depth: process CPU incl. its thread pool)")
+    lines.append(f"{'scale':>5} {'it':>2} {'init':>6} " + " ".join(f"{s[:6]:>7}" for s in CPU_STAGES)
+                 + f" {'iter':>7} {'load':>5}")
+    for r in results:
+        for it in r["iterations"]:
+            c = it.get("cpu", {})
+            lines.append(f"{r['scale']:>5g} {it['iteration']:>2} {r.get('init_cpu', float('nan')):>6.1f} "
+                         + " ".join(f"{c.get(k, 0.0):>7.1f}" for k in CPU_STAGES)
+                         + f" {it.get('process_cpu', float('nan')):>7.1f} {it['load']:>5.1f}")
     return lines
 
 
@@ -236,7 +279,10 @@ def main(argv=None):
         print(line)
     full = next((r for r in results if r["scale"] == 1.0), None)
     if full is not None:
-        print(f"iteration_s={full['iterations'][0]['seconds']['wall']:.3f} peak_rss_mb={full['peak_rss_mb']:.1f}")
+        it1 = full["iterations"][0]
+        print(f"# scale 1 iteration 1: process CPU {it1.get('process_cpu', float('nan')):.1f} s, "
+              f"load average {it1['load']:.1f} (wall times grow with the load of this shared machine)")
+        print(f"iteration_s={it1['seconds']['wall']:.3f} peak_rss_mb={full['peak_rss_mb']:.1f}")
     return 0
 
 

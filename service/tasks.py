@@ -290,7 +290,10 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
         n_rows, nnz = int(A.shape[0]), int(A.nnz)
         del A, b
     else:
-        system = ds.normal_system([e["normal"] for e in equations], layout, rows=[prior])  # (3.19)
+        import os
+
+        threads = min(2, os.cpu_count() or 1)  # the reduction runs alone: its products use two threads
+        system = ds.normal_system([e["normal"] for e in equations], layout, rows=[prior], threads=threads)  # (3.19)
         t_build = time.perf_counter()
         x, info = ds.solve_normal(system, x0, method=method, tol=o.solver_tolerance, maxiter=maxiter)
         residuals, _ = ds.normal_residual_map(system, x)  # eq. (3.25)

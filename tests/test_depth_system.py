@@ -297,7 +297,7 @@ def test_empty_columns_keep_x0():
                            np.array([2.0]), ("a",), "test")
     M, b = ds.assemble([blk, pin], layout)
     x0 = np.array([0.0, 0, 0, 7.0])
-    for method in ("cg_jacobi", "lsmr", "splu"):
+    for method in ("cg_jacobi", "cg_sgs", "lsmr", "splu"):
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             x, info = ds.solve(M, b, x0, method=method)
@@ -429,7 +429,7 @@ def test_solve_normal_matches_solve_on_rows():
     system = ds.normal_system(nbs, layout, rows=[ds.centre_prior(layout, [ds.CentreRowCounts(counts)])])
     x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
     x_rows, info_rows = ds.solve(A, b, x0, method="cg_jacobi", tol=1e-6, maxiter=20000)
-    x, info = ds.solve_normal(system, x0, tol=1e-6, maxiter=20000)
+    x, info = ds.solve_normal(system, x0, method="cg_jacobi", tol=1e-6, maxiter=20000)
     assert info["converged"] and info["relative_residual"] <= 1e-6
     _, rel = ds.normal_residual(A, x, b)  # the tolerance holds for the rows too
     assert rel <= 1.01e-6
@@ -469,8 +469,83 @@ def test_solve_normal_empty_unknowns_keep_x0():
                            np.array([2.0]), ("a",), "test")
     system = ds.normal_system([ds.normal_block([blk, pin], layout)], layout)
     x0 = np.array([0.0, 0, 0, 7.0])
-    for method in ("cg_jacobi", "splu"):
+    for method in ("cg_jacobi", "cg_sgs", "splu"):
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             x, info = ds.solve_normal(system, x0, method=method)
         assert np.allclose(x[:3], 2.0) and x[3] == 7.0
+
+
+def test_threaded_products_are_the_single_thread_ones(monkeypatch):
+    cams, vis, groups, layout = three_camera_blocks()
+    nbs = normal_blocks_of(cams, vis, groups, layout)
+    one = ds.normal_system(nbs, layout)
+    monkeypatch.setattr(ds, "MIN_THREADED_NNZ", 1)  # the test system is small
+    for threads in (2, 3):
+        many = ds.normal_system(nbs, layout, threads=threads)
+        assert len(many._bands) == threads  # row bands of about equal entries, covering all rows
+        assert [b[0] for b in many._bands][0] == 0 and many._bands[-1][1] == layout.n_pixels
+        assert all(b0[1] == b1[0] for b0, b1 in zip(many._bands[:-1], many._bands[1:]))
+        nnz = [B.nnz for _, _, B in many._bands]
+        assert sum(nnz) == many.pixel.nnz and max(nnz) - min(nnz) < 0.1 * many.pixel.nnz
+        v = np.random.default_rng(threads).normal(size=layout.n_unknowns)
+        assert np.array_equal(many.matvec(v), one.matvec(v))  # same sums per row: bit-identical
+        x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
+        x1, i1 = ds.solve_normal(one, x0, maxiter=20000)
+        x2, i2 = ds.solve_normal(many, x0, maxiter=20000)
+        assert i1["converged"] and i1["iterations"] == i2["iterations"] and np.array_equal(x1, x2)
+    assert many.nnz == many.pixel.nnz + many.coupling_t.nnz + many.groups.size + many.centre.size
+    assert np.array_equal((many.coupling @ np.ones(many.groups.shape[0])), many.coupling_t.T @ np.ones(many.groups.shape[0]))
+
+
+@pytest.mark.parametrize("estimate_centres", [False, True])
+@pytest.mark.parametrize("method", ["cg_sgs", "cg_jacobi", "cg_amg"])
+def test_solve_normal_methods_reach_tolerance_and_splu_depths(method, estimate_centres):
+    """Each iterative method stops at ||N x - A^T b|| <= tol ||A^T b|| and is then within the
+    error that residual allows of the direct solution: ||x - x_lu|| <= ||r|| / lambda_min(N)."""
+    cams, vis, groups, layout = three_camera_blocks(estimate_centres)
+    nbs = normal_blocks_of(cams, vis, groups, layout)
+    counts = {}
+    for nb in nbs:
+        for cam, n in nb.centre_rows.items():
+            counts[cam] = counts.get(cam, 0) + n
+    system = ds.normal_system(nbs, layout, rows=[ds.centre_prior(layout, [ds.CentreRowCounts(counts)])])
+    x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
+    x_lu, info_lu = ds.solve_normal(system, x0, method="splu", tol=1e-12)
+    x, info = ds.solve_normal(system, x0, method=method, tol=1e-6, maxiter=20000)
+    assert info["method"] == method and info["converged"] and info["relative_residual"] <= 1e-6
+    r, rel = system.residual(x)
+    assert rel == info["relative_residual"]
+    N = system.to_csr()
+    lam_min = ds.spla.eigsh(N, k=1, sigma=0, which="LM", return_eigenvectors=False)[0]
+    assert lam_min > 0
+    bound = np.linalg.norm(r) / lam_min  # + the direct solve's own (1e-12) error
+    assert np.linalg.norm(x - x_lu) <= 1.01 * bound + 1e-6 * np.linalg.norm(x_lu)
+    n = layout.n_pixels
+    assert np.abs(x - x_lu)[:n].max() < 1e-3 * np.abs(x_lu[:n]).max()
+
+
+def test_cg_sgs_is_the_default_and_cheaper_in_iterations():
+    cams, vis, groups, layout = three_camera_blocks(False)  # centres constant: Eisenstat's SSOR-CG on P
+    system = ds.normal_system(normal_blocks_of(cams, vis, groups, layout), layout)
+    x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
+    assert ds.default_method() is ds.SolverMethod.CG_SGS  # pyamg is installed in the test environment
+    x, info = ds.solve_normal(system, x0, tol=1e-8, maxiter=20000)
+    xj, info_j = ds.solve_normal(system, x0, method="cg_jacobi", tol=1e-8, maxiter=20000)
+    assert info["method"] == "cg_sgs" and info["converged"] and info_j["converged"]
+    assert info["iterations"] < info_j["iterations"]
+
+
+def test_sgs_triangular_solves_are_exact():
+    rng = np.random.default_rng(5)
+    B = ds.sp.random(60, 60, density=0.1, random_state=rng, format="csr")
+    M = (B @ B.T + ds.sp.eye(60)).tocsr()
+    M.sort_indices()
+    fwd, bwd, lower, d = ds._triangular_solvers(ds._gs_csr(M))
+    Md = M.toarray()
+    assert np.array_equal(lower.toarray(), np.tril(Md))
+    v = rng.normal(size=60)
+    assert np.allclose(np.tril(Md) @ fwd(v), v)
+    assert np.allclose(np.triu(Md) @ bwd(v), v)
+    dx, it = ds._pcg_sgs(M, v, 1e-10 * np.linalg.norm(v), 500)
+    assert np.linalg.norm(M @ dx - v) <= 1e-10 * np.linalg.norm(v) and it < 60

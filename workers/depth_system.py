@@ -864,13 +864,14 @@ class SolverMethod(enum.Enum):
 
     CG_AMG = "cg_amg"  # CG on A^T A, pyamg smoothed-aggregation preconditioner
     CG_JACOBI = "cg_jacobi"  # CG on A^T A, diagonal preconditioner
+    CG_SGS = "cg_sgs"  # CG on A^T A, symmetric Gauss-Seidel preconditioner (pyamg's kernel), Eisenstat's trick
     LSMR = "lsmr"  # LSMR on A, column-scaled
     SPLU = "splu"  # SuperLU of A^T A (COLAMD ordering); slow, small systems only
 
 
 def _available(method):
     try:
-        if method is SolverMethod.CG_AMG:
+        if method in (SolverMethod.CG_AMG, SolverMethod.CG_SGS):
             import pyamg  # noqa: F401
     except ImportError:
         return False
@@ -878,14 +879,18 @@ def _available(method):
 
 
 def default_method() -> "SolverMethod":
-    """The fastest method in benchmarks/solver.py: CG with a Jacobi preconditioner.
+    """The fastest measured method: ``"cg_sgs"`` when pyamg is installed, else ``"cg_jacobi"``.
 
-    At thesis scale (1.5M unknowns) warm-started CG-Jacobi reaches 1e-6 in
-    tens of iterations; CHOLMOD (measured, then dropped), SuperLU and the pyamg
-    setup are one to two orders of magnitude slower and use more memory (fill-in of the coupled
-    four-camera graph).
+    With the centres constant in the depth solve (``centre_update="resection"``)
+    warm-started CG-Jacobi needs 300 to 430 iterations to reach 1e-6 (the
+    ``||A^T b||`` of the criterion no longer has the large centre part); CG with
+    a symmetric Gauss-Seidel preconditioner (Eisenstat's trick, :func:`_pcg_sgs`)
+    needs 120 iterations of about the cost of one product each, 2.5 to 5x less CPU
+    (docs/fusion.md, "Speed at thesis scale"). CHOLMOD (measured, then
+    dropped), SuperLU and the pyamg smoothed-aggregation setup are slower and use
+    more memory (fill-in of the coupled four-camera graph).
     """
-    return SolverMethod.CG_JACOBI
+    return SolverMethod.CG_SGS if _available(SolverMethod.CG_SGS) else SolverMethod.CG_JACOBI
 
 
 def _as_method(method):
@@ -1121,6 +1126,44 @@ def _merge_rows(parts, n_rows, n_cols):
     return out
 
 
+_EXECUTORS = {}
+
+
+def _executor(threads):
+    """A shared thread pool of ``threads`` workers (created on first use)."""
+    import os
+
+    key = (os.getpid(), threads)  # a forked child does not inherit the pool's threads
+    ex = _EXECUTORS.get(key)
+    if ex is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        ex = _EXECUTORS[key] = ThreadPoolExecutor(threads, thread_name_prefix="depfusion-matvec")
+    return ex
+
+
+#: Fewer stored entries than this: one thread (a thread hand-off costs more than the product).
+MIN_THREADED_NNZ = 1_000_000
+
+
+def _row_bands(M, threads):
+    """``threads`` row bands of CSR ``M`` with about equal entries: ``[(r0, r1, M[r0:r1])]`` (views, no copy)."""
+    n = M.shape[0]
+    if threads <= 1 or n < 2 * threads or M.nnz < MIN_THREADED_NNZ:
+        return [(0, n, M)]
+    cuts = np.searchsorted(M.indptr, np.linspace(0, M.nnz, threads + 1)[1:-1])
+    edges = [0] + [int(c) for c in cuts] + [n]
+    bands = []
+    for r0, r1 in zip(edges[:-1], edges[1:]):
+        if r1 <= r0:
+            continue
+        a, b = int(M.indptr[r0]), int(M.indptr[r1])
+        B = sp.csr_matrix((M.data[a:b], M.indices[a:b], M.indptr[r0:r1 + 1] - a), shape=(r1 - r0, M.shape[1]),
+                          copy=False)
+        bands.append((r0, r1, B))
+    return bands
+
+
 class NormalSystem:
     """The normal equations ``N x = A^T b`` (3.19) of the whole system, summed from blocks.
 
@@ -1142,34 +1185,47 @@ class NormalSystem:
         Equations summed.
     """
 
-    def __init__(self, layout, pixel, coupling_t, groups, centre, rhs, diagonal, n_rows):
+    def __init__(self, layout, pixel, coupling_t, groups, centre, rhs, diagonal, n_rows, *, threads=1):
         self.layout = layout
         self.pixel = pixel
         self.coupling_t = coupling_t
-        self.coupling = coupling_t.T.tocsr()
         self.groups = groups
         self.centre = centre
         self.rhs = rhs
         self.diagonal = diagonal
         self.n_rows = int(n_rows)
         self.shape = (layout.n_unknowns, layout.n_unknowns)
+        self.threads = max(1, int(threads))
+        self._bands = _row_bands(pixel, self.threads)
+
+    @property
+    def coupling(self):
+        """``U`` (n_pixels, g): a transposed view of ``coupling_t`` (not stored twice)."""
+        return self.coupling_t.T
 
     @property
     def nnz(self) -> int:
-        """Stored entries (P, U, U^T, G, C)."""
-        return int(self.pixel.nnz + 2 * self.coupling_t.nnz + self.groups.size + self.centre.size)
+        """Stored entries (P, U, G, C)."""
+        return int(self.pixel.nnz + self.coupling_t.nnz + self.groups.size + self.centre.size)
 
     def matvec(self, x):
-        """``N @ x`` for (n_unknowns,) ``x``."""
+        """``N @ x`` for (n_unknowns,) ``x``; ``P @ x`` split over ``threads`` row bands."""
         x = np.asarray(x, dtype=np.float64).reshape(-1)
         n = self.layout.n_pixels
         y = np.empty(self.shape[0])
-        y[:n] = self.pixel @ x[:n]
+        xp = x[:n]
+        if len(self._bands) > 1:  # scipy's CSR product releases the GIL
+            def band(k):
+                r0, r1, M = self._bands[k]
+                y[r0:r1] = M @ xp
+            list(_executor(len(self._bands)).map(band, range(len(self._bands))))
+        else:
+            y[:n] = self.pixel @ xp
         if self.shape[0] > n:
             xc = x[n:]
             if self.groups.shape[0]:
-                y[:n] += self.coupling @ (self.groups @ xc)
-                y[n:] = self.groups.T @ (self.coupling_t @ x[:n])
+                y[:n] += self.coupling_t.T @ (self.groups @ xc)
+                y[n:] = self.groups.T @ (self.coupling_t @ xp)
             else:
                 y[n:] = 0.0
             y[n:] += self.centre @ xc
@@ -1194,7 +1250,7 @@ class NormalSystem:
         return N
 
 
-def normal_system(normal_blocks, layout, *, rows=()):
+def normal_system(normal_blocks, layout, *, rows=(), threads=1):
     """Sum :class:`NormalBlock` s (and extra equation rows) into the :class:`NormalSystem`.
 
     Parameters
@@ -1206,6 +1262,9 @@ def normal_system(normal_blocks, layout, *, rows=()):
         Layout of the whole system.
     rows : sequence of EquationBlock, optional
         Further rows (e.g. the :func:`centre_prior`), offset into ``layout``.
+    threads : int, optional
+        Threads of a product with the system (:meth:`NormalSystem.matvec`;
+        the same sums per row, so the same results as one thread).
 
     Returns
     -------
@@ -1253,7 +1312,7 @@ def normal_system(normal_blocks, layout, *, rows=()):
     coupling_t = _merge_rows(cparts, g0, n) if cparts else sp.csr_matrix((0, n))
     G = np.concatenate(groups) if groups else np.zeros((0, nc))
     diagonal[n:] = np.diag(centre)
-    return NormalSystem(layout, pixel, coupling_t, G, centre, rhs, diagonal, n_rows)
+    return NormalSystem(layout, pixel, coupling_t, G, centre, rhs, diagonal, n_rows, threads=threads)
 
 
 def _pcg_jacobi(matvec, dinv, r, target, maxiter):
@@ -1285,13 +1344,170 @@ def _pcg_jacobi(matvec, dinv, r, target, maxiter):
     return dx, it
 
 
+def _gs_csr(M):
+    """``M`` as CSR with sorted int32 indices (what pyamg's C++ Gauss-Seidel kernel takes)."""
+    M = sp.csr_matrix(M)
+    M.sum_duplicates()
+    M.sort_indices()
+    if M.indices.dtype != np.int32 or M.indptr.dtype != np.int32:
+        if M.nnz >= 2**31 - 1:
+            raise ValueError(f"method 'cg_sgs': the matrix has {M.nnz} entries, more than int32 indices hold")
+        M = sp.csr_matrix((M.data, M.indices.astype(np.int32), M.indptr.astype(np.int32)), shape=M.shape)
+    return M
+
+
+def _lower_triangle(M):
+    """Lower triangle with the diagonal, ``D + L``, of sorted CSR ``M`` (int32 indices), built directly."""
+    n = M.shape[0]
+    row = np.repeat(np.arange(n, dtype=M.indices.dtype), np.diff(M.indptr))
+    keep = M.indices <= row
+    del row
+    kept = np.zeros(M.nnz + 1, M.indptr.dtype)
+    np.cumsum(keep, out=kept[1:])
+    indptr = kept[M.indptr]  # entries kept before each row start
+    del kept
+    return sp.csr_matrix((M.data[keep], M.indices[keep], indptr), shape=M.shape, copy=False)
+
+
+def _triangular_solvers(M):
+    """``v -> (D + L)^-1 v`` and ``v -> (D + L^T)^-1 v`` for symmetric CSR ``M = L + D + L^T``.
+
+    One Gauss-Seidel sweep from zero is an exact triangular solve (pyamg's
+    ``amg_core.gauss_seidel``; scipy's ``spsolve_triangular`` is about 20x
+    slower): the forward one on a copy of the lower triangle (half of ``M``),
+    the backward one on ``M`` itself, whose entries left of the diagonal
+    multiply the still-zero unknowns (no second copy). Rows without a
+    diagonal entry (empty unknowns) give 0.
+
+    Returns ``fwd``, ``bwd``, the lower triangle and the diagonal.
+    """
+    from pyamg import amg_core
+
+    n = M.shape[0]
+    d = M.diagonal()
+    lower = _lower_triangle(M)
+
+    def fwd(v):
+        z = np.zeros(n)
+        amg_core.gauss_seidel(lower.indptr, lower.indices, lower.data, z, np.ascontiguousarray(v, np.float64),
+                              0, n, 1)
+        return z
+
+    def bwd(v):
+        z = np.zeros(n)
+        amg_core.gauss_seidel(M.indptr, M.indices, M.data, z, np.ascontiguousarray(v, np.float64), n - 1, -1, -1)
+        return z
+
+    return fwd, bwd, lower, d
+
+
+def _pcg_sgs(M, r, target, maxiter, *, matvec=None, check_every=4):
+    """CG for ``M dx = r`` preconditioned by symmetric Gauss-Seidel, until ``||r - M dx|| <= target``.
+
+    ``M = L + D + L^T`` explicit CSR, symmetric positive definite with a
+    positive diagonal. The preconditioner is SSOR with ``omega = 1``,
+    ``(D + L) D^-1 (D + L^T)``; Eisenstat's trick runs CG on
+    ``B = (D + L)^-1 M (D + L^T)^-1`` (preconditioner ``D``), whose product
+    ``B p = t + (D + L)^-1 (p - D t)``, ``t = (D + L^T)^-1 p`` takes two
+    triangular solves, one pass over ``M`` in all, instead of a product and
+    two Gauss-Seidel sweeps. The residual of the original system is
+    ``(D + L) r_B``: checked every ``check_every`` iterations, and CG restarts
+    from the true residual if rounding let the two drift apart.
+
+    Unknowns whose row of ``M`` is empty must have ``r = 0``; they stay 0.
+    ``matvec`` (default ``M @``) is the product used for the true residual.
+
+    Returns ``dx`` and the number of iterations.
+    """
+    M = _gs_csr(M)
+    if matvec is None:
+        matvec = M.__matmul__
+    fwd, bwd, lower, d = _triangular_solvers(M)
+    dx = np.zeros_like(r)
+    res = r.copy()
+    it = 0
+    for _restart in range(4):
+        rb = fwd(res)
+        y = np.zeros_like(r)
+        z = d * rb
+        p = z.copy()
+        rz = float(rb @ z)
+        done = False
+        while it < maxiter and rz > 0:
+            t = bwd(p)
+            q = t + fwd(p - d * t)
+            pq = float(p @ q)
+            if not pq > 0:
+                done = True
+                break
+            alpha = rz / pq
+            y += alpha * p
+            rb -= alpha * q
+            it += 1
+            if it % check_every == 0 and float(np.linalg.norm(lower @ rb)) <= target:
+                break
+            np.multiply(d, rb, out=z)
+            rz_new = float(rb @ z)
+            p *= rz_new / rz
+            p += z
+            rz = rz_new
+        dx += bwd(y)
+        res = r - matvec(dx)
+        if done or it >= maxiter or float(np.linalg.norm(res)) <= target:
+            break
+    return dx, it
+
+
+def _pcg_block_sgs(matvec, P, dinv, r, target, maxiter):
+    """CG for ``N dx = r`` preconditioned by symmetric Gauss-Seidel on the pixel block ``P``
+    (the first ``P.shape[0]`` unknowns) and Jacobi (``dinv``) on the rest (the centres)."""
+    from pyamg import amg_core
+
+    P = _gs_csr(P)
+    n = P.shape[0]
+
+    def prec(v):
+        z = dinv * v
+        zp = np.zeros(n)
+        b = np.ascontiguousarray(v[:n])
+        amg_core.gauss_seidel(P.indptr, P.indices, P.data, zp, b, 0, n, 1)
+        amg_core.gauss_seidel(P.indptr, P.indices, P.data, zp, b, n - 1, -1, -1)
+        z[:n] = zp
+        return z
+
+    r = r.copy()
+    dx = np.zeros_like(r)
+    z = prec(r)
+    p = z.copy()
+    rz = float(r @ z)
+    it = 0
+    while it < maxiter and float(np.linalg.norm(r)) > target and rz > 0:
+        q = matvec(p)
+        pq = float(p @ q)
+        if not pq > 0:
+            break
+        alpha = rz / pq
+        dx += alpha * p
+        r -= alpha * q
+        it += 1
+        z = prec(r)
+        rz_new = float(r @ z)
+        p *= rz_new / rz
+        p += z
+        rz = rz_new
+    return dx, it
+
+
 def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True):
     """:func:`solve` on a :class:`NormalSystem` (no rows needed), thesis 3.5.4.
 
     Same stopping measure ``||N x - A^T b|| / ||A^T b||`` (3.25), warm start,
-    empty unknowns (zero diagonal) kept at ``x0``. Methods ``"cg_jacobi"``
-    (default) and ``"cg_amg"`` / ``"splu"`` (on the explicit ``N``,
-    :meth:`NormalSystem.to_csr`); ``"lsmr"`` needs the rows (use :func:`solve`).
+    empty unknowns (zero diagonal) kept at ``x0``. Methods ``"cg_sgs"``
+    (default with pyamg: without centre unknowns Eisenstat's SSOR-CG on ``P``,
+    :func:`_pcg_sgs`; with them symmetric Gauss-Seidel on ``P`` and Jacobi on
+    the centres), ``"cg_jacobi"`` (default without pyamg) and ``"cg_amg"`` /
+    ``"splu"`` (on the explicit ``N``, :meth:`NormalSystem.to_csr`); ``"lsmr"``
+    needs the rows (use :func:`solve`).
 
     Returns
     -------
@@ -1306,7 +1522,7 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
         raise ValueError("method 'lsmr' works on the rows A, not the normal equations: use solve(A, b)")
     if not _available(method):
         raise ValueError(f"method {method.value!r} is not available: install its package "
-                         f"(pip install 'depfusion[solvers]' for pyamg)")
+                         f"(pyamg is a dependency of depfusion: pip install 'pyamg>=5,<6')")
     n = system.shape[0]
     x0 = np.zeros(n) if x0 is None else np.asarray(x0, dtype=np.float64).reshape(-1).copy()
     if x0.shape[0] != n:
@@ -1339,6 +1555,15 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
         dinv = np.where(empty, 0.0, 1.0 / np.where(empty, 1.0, diag))  # empty unknowns: dx = 0
         r0[empty] = 0.0
         dx, iterations = _pcg_jacobi(system.matvec, dinv, r0, tol * nb, maxiter)
+        x = x0 + dx
+    elif method is SolverMethod.CG_SGS:
+        r0[empty] = 0.0
+        if n == system.layout.n_pixels:  # centres constant (centre_update="resection"): N = P
+            dx, iterations = _pcg_sgs(system.pixel, r0, tol * nb, maxiter, matvec=system.matvec)
+        else:
+            dinv = np.where(empty, 0.0, 1.0 / np.where(empty, 1.0, diag))
+            dx, iterations = _pcg_block_sgs(system.matvec, system.pixel, dinv, r0, tol * nb, maxiter)
+        dx[empty] = 0.0
         x = x0 + dx
     else:
         op = spla.LinearOperator((n, n), matvec=system.matvec, dtype=np.float64)
@@ -1416,7 +1641,7 @@ def solve(A, b, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True):
     x0 : (n,) array, optional
         Warm start (zeros if None).
     method : SolverMethod or str or None, optional
-        ``"cg_amg"``, ``"cg_jacobi"``, ``"lsmr"``, ``"splu"``;
+        ``"cg_amg"``, ``"cg_jacobi"``, ``"cg_sgs"``, ``"lsmr"``, ``"splu"``;
         None picks :func:`default_method`.
     tol : float, optional
         Target relative residual.
@@ -1439,7 +1664,7 @@ def solve(A, b, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True):
         raise ValueError(f"tol must be in (0, 1), got {tol!r}")
     if not _available(method):
         raise ValueError(f"method {method.value!r} is not available: install its package "
-                         f"(pip install 'depfusion[solvers]' for pyamg)")
+                         f"(pyamg is a dependency of depfusion: pip install 'pyamg>=5,<6')")
     A = sp.csr_matrix(A)
     n = A.shape[1]
     b = np.asarray(b, dtype=np.float64).reshape(-1)
@@ -1494,6 +1719,12 @@ def solve(A, b, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True):
             if np.linalg.norm(r) / nb > tol:  # one step of iterative refinement
                 x = x + fsolve(r)
                 iterations = 2
+        elif method is SolverMethod.CG_SGS:
+            r0s = r0.copy()
+            r0s[empty] = 0.0
+            dx, iterations = _pcg_sgs(N, r0s, tol * nb, maxiter)
+            dx[empty] = 0.0
+            x = x0 + dx
         else:
             if method is SolverMethod.CG_JACOBI:
                 dinv = 1.0 / np.where(empty, 1.0, diag)

@@ -55,8 +55,9 @@ class FusionOptions:
     # as the thesis) or "resection" (depths with centres fixed, then each main centre resected from
     # the surface seen by its partners, workers/centres.py; the unrepaired points re-triangulated)
     centre_step: float = 1.0  # ours: fraction of the resected centre change applied per iteration
-    solver_method: str = "default"  # ours, 3.5.4: "default" (the fastest measured) or a
-    # workers.depth_system.SolverMethod value: "cg_amg", "cg_jacobi", "lsmr", "splu"
+    solver_method: str = "default"  # ours, 3.5.4: "default" (the fastest measured: "cg_sgs" with pyamg,
+    # else "cg_jacobi") or a workers.depth_system.SolverMethod value: "cg_sgs" (CG, symmetric
+    # Gauss-Seidel preconditioner), "cg_jacobi" (CG, diagonal), "cg_amg", "lsmr", "splu"
 
     # --- visibility, 3.6 --------------------------------------------------------------------
     sigma_image_sq: float = 0.16  # sigma_I^2 of eq. (3.23), 3.6.1 (colours in [0, 1])
@@ -103,8 +104,8 @@ class FusionOptions:
             ("centre_prior_weight", self.centre_prior_weight >= 0, "must be >= 0"),
             ("centre_update", self.centre_update in ("system", "resection"), "must be system or resection"),
             ("centre_step", 0 < self.centre_step <= 1, "must be in (0, 1]"),
-            ("solver_method", self.solver_method in ("default", "cg_amg", "cg_jacobi", "lsmr", "splu"),
-             "must be default, cg_amg, cg_jacobi, lsmr or splu"),
+            ("solver_method", self.solver_method in ("default", "cg_amg", "cg_jacobi", "cg_sgs", "lsmr", "splu"),
+             "must be default, cg_amg, cg_jacobi, cg_sgs, lsmr or splu"),
             ("sigma_image_sq", self.sigma_image_sq > 0, "must be > 0"),
             ("sigma_lambda0_sq", self.sigma_lambda0_sq > 0, "must be > 0"),
             ("histogram_bin_width", self.histogram_bin_width in (1, 2, 4, 8, 16, 32), "must divide 256: 1, 2, 4, ..., 32"),
