@@ -25,6 +25,8 @@ demo: $(STAMP)
 	$(BIN)/depfusion run $(DEMO)/templeRing.zarr --out $(DEMO)/fused.zarr --iterations 5
 	$(BIN)/depfusion export $(DEMO)/fused.zarr --format ply -o $(DEMO)/templeRing.ply
 	$(BIN)/depfusion export $(DEMO)/fused.zarr --format wrl -o $(DEMO)/templeRing.wrl
+	$(BIN)/depfusion export $(DEMO)/fused.zarr --format glb --y-up -o $(DEMO)/templeRing.glb
+	$(BIN)/depfusion report $(DEMO)/fused.zarr -o $(DEMO)/report
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
