@@ -656,8 +656,18 @@ def open_store(path, mode: str = "r", *, storage_options: dict | None = None) ->
     meta_file = path / "zarr.json"
     if not meta_file.is_file():
         raise StoreError(f"{path}: (zarr.json) = missing: not a zarr v3 store, so not a depfusion store")
+    info = _store_info(meta_file, meta_file.read_bytes())
     try:
-        meta = json.loads(meta_file.read_text())
+        group = zarr.open_group(path, mode=mode)
+    except (zarr.errors.BaseZarrError, OSError, ValueError) as exc:
+        raise StoreError(f"{path}: (store) = {str(path)!r}: cannot open as zarr group: {exc}") from None
+    return Store(path, group, info, mode)
+
+
+def _store_info(meta_file, raw) -> dict:
+    """The depfusion attributes of a store's root ``zarr.json`` (its bytes ``raw``), checked."""
+    try:
+        meta = json.loads(raw)
     except (ValueError, UnicodeDecodeError) as exc:
         raise StoreError(f"{meta_file}: (file) = {str(meta_file)!r}: not valid JSON: {exc}") from None
     if not isinstance(meta, dict) or meta.get("node_type") != "group":
@@ -670,11 +680,7 @@ def open_store(path, mode: str = "r", *, storage_options: dict | None = None) ->
             "(make one with `depfusion ingest SCENE --out OUT.zarr`)"
         )
     _check_info(meta_file, info)
-    try:
-        group = zarr.open_group(path, mode=mode)
-    except (zarr.errors.BaseZarrError, OSError, ValueError) as exc:
-        raise StoreError(f"{path}: (store) = {str(path)!r}: cannot open as zarr group: {exc}") from None
-    return Store(path, group, info, mode)
+    return info
 
 
 def _check_info(meta_file, info) -> None:
@@ -701,20 +707,7 @@ def _open_zarr_store(location, mode: str, storage_options=None) -> Store:
         raise StoreError(f"{meta_file}: (file) = {meta_file!r}: cannot read: {exc}") from None
     if raw is None:
         raise StoreError(f"{name}: (zarr.json) = missing: not a zarr v3 store, so not a depfusion store")
-    try:
-        meta = json.loads(raw)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise StoreError(f"{meta_file}: (file) = {meta_file!r}: not valid JSON: {exc}") from None
-    if not isinstance(meta, dict) or meta.get("node_type") != "group":
-        kind = meta.get("node_type") if isinstance(meta, dict) else type(meta).__name__
-        raise StoreError(f"{meta_file}: node_type = {kind!r}: a depfusion store is a zarr v3 group")
-    info = meta.get("attributes", {}).get(ATTRS_KEY)
-    if not isinstance(info, dict):
-        raise StoreError(
-            f"{meta_file}: attributes.{ATTRS_KEY} = {info!r}: not a depfusion store "
-            "(make one with `depfusion ingest SCENE --out OUT.zarr`)"
-        )
-    _check_info(meta_file, info)
+    info = _store_info(meta_file, raw)
     try:
         group = zarr.open_group(zs, mode=mode)
     except (zarr.errors.BaseZarrError, OSError, ValueError) as exc:

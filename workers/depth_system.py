@@ -1315,15 +1315,16 @@ def normal_system(normal_blocks, layout, *, rows=(), threads=1):
     return NormalSystem(layout, pixel, coupling_t, G, centre, rhs, diagonal, n_rows, threads=threads)
 
 
-def _pcg_jacobi(matvec, dinv, r, target, maxiter):
-    """Jacobi-preconditioned CG for ``N dx = r`` from ``dx = 0`` until ``||r - N dx|| <= target``.
+def _pcg(matvec, prec, r, target, maxiter):
+    """Preconditioned CG for ``N dx = r`` from ``dx = 0`` until ``||r - N dx|| <= target``.
 
-    In-place vector updates (a product with ``N`` is most of the cost).
-    Returns ``dx`` and the number of iterations.
+    ``prec(v, out)`` applies the preconditioner, writing into ``out`` and
+    returning it. In-place vector updates (a product with ``N`` is most of the
+    cost). Returns ``dx`` and the number of iterations.
     """
     r = r.copy()
     dx = np.zeros_like(r)
-    z = dinv * r
+    z = prec(r, np.empty_like(r))
     p = z.copy()
     rz = float(r @ z)
     it = 0
@@ -1336,12 +1337,17 @@ def _pcg_jacobi(matvec, dinv, r, target, maxiter):
         dx += alpha * p
         r -= alpha * q
         it += 1
-        np.multiply(dinv, r, out=z)
+        z = prec(r, z)
         rz_new = float(r @ z)
         p *= rz_new / rz
         p += z
         rz = rz_new
     return dx, it
+
+
+def _pcg_jacobi(matvec, dinv, r, target, maxiter):
+    """Jacobi-preconditioned CG (:func:`_pcg` with ``z = dinv * r``)."""
+    return _pcg(matvec, lambda v, out: np.multiply(dinv, v, out=out), r, target, maxiter)
 
 
 def _gs_csr(M):
@@ -1466,36 +1472,16 @@ def _pcg_block_sgs(matvec, P, dinv, r, target, maxiter):
     P = _gs_csr(P)
     n = P.shape[0]
 
-    def prec(v):
-        z = dinv * v
+    def prec(v, out):
+        np.multiply(dinv, v, out=out)
         zp = np.zeros(n)
         b = np.ascontiguousarray(v[:n])
         amg_core.gauss_seidel(P.indptr, P.indices, P.data, zp, b, 0, n, 1)
         amg_core.gauss_seidel(P.indptr, P.indices, P.data, zp, b, n - 1, -1, -1)
-        z[:n] = zp
-        return z
+        out[:n] = zp
+        return out
 
-    r = r.copy()
-    dx = np.zeros_like(r)
-    z = prec(r)
-    p = z.copy()
-    rz = float(r @ z)
-    it = 0
-    while it < maxiter and float(np.linalg.norm(r)) > target and rz > 0:
-        q = matvec(p)
-        pq = float(p @ q)
-        if not pq > 0:
-            break
-        alpha = rz / pq
-        dx += alpha * p
-        r -= alpha * q
-        it += 1
-        z = prec(r)
-        rz_new = float(r @ z)
-        p *= rz_new / rz
-        p += z
-        rz = rz_new
-    return dx, it
+    return _pcg(matvec, prec, r, target, maxiter)
 
 
 def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True):
