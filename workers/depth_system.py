@@ -1315,6 +1315,30 @@ def normal_system(normal_blocks, layout, *, rows=(), threads=1):
     return NormalSystem(layout, pixel, coupling_t, G, centre, rhs, diagonal, n_rows, threads=threads)
 
 
+def _solve_info(method, iterations, rel, init_rel, seconds, tol) -> dict:
+    """The solver's receipt: method, iterations, relative residuals, seconds, converged."""
+    return {
+        "method": method.value,
+        "iterations": int(iterations),
+        "relative_residual": rel,
+        "initial_relative_residual": init_rel,
+        "seconds": seconds,
+        "converged": bool(rel <= tol),
+    }
+
+
+def _warn_not_converged(info, tol) -> None:
+    """Warn, with the remedies, that the solve stopped above the tolerance."""
+    warnings.warn(
+        f"depth solve ({info['method']}) did not reach relative residual {tol:g}: "
+        f"{info['relative_residual']:.3g} after {info['iterations']} iterations. Increase maxiter, use "
+        f"method='splu' (a direct factorisation), or check the system for unknowns without data "
+        f"(regions of interpolated pixels far from any correspondence).",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+
+
 def _pcg(matvec, prec, r, target, maxiter):
     """Preconditioned CG for ``N dx = r`` from ``dx = 0`` until ``||r - N dx|| <= target``.
 
@@ -1571,25 +1595,11 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
         iterations = count[0]
     _, rel = system.residual(x)
     seconds = time.perf_counter() - t0
-    info = {
-        "method": method.value,
-        "iterations": int(iterations),
-        "relative_residual": rel,
-        "initial_relative_residual": init_rel,
-        "seconds": seconds,
-        "converged": bool(rel <= tol),
-    }
+    info = _solve_info(method, iterations, rel, init_rel, seconds, tol)
     log.info("depth solve %s (normal blocks): %d iterations, relative residual %.3g (%.2f s)",
              method.value, iterations, rel, seconds)
     if check and not info["converged"]:
-        warnings.warn(
-            f"depth solve ({method.value}) did not reach relative residual {tol:g}: "
-            f"{rel:.3g} after {iterations} iterations. Increase maxiter, use method='splu' "
-            f"(a direct factorisation), or check the system for unknowns without data "
-            f"(regions of interpolated pixels far from any correspondence).",
-            RuntimeWarning,
-            stacklevel=2,
-        )
+        _warn_not_converged(info, tol)
     return x, info
 
 
@@ -1732,24 +1742,10 @@ def solve(A, b, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True):
             iterations = count[0]
     _, rel = normal_residual(A, x, b, Atb=Atb)
     seconds = time.perf_counter() - t0
-    info = {
-        "method": method.value,
-        "iterations": int(iterations),
-        "relative_residual": rel,
-        "initial_relative_residual": init_rel,
-        "seconds": seconds,
-        "converged": bool(rel <= tol),
-    }
+    info = _solve_info(method, iterations, rel, init_rel, seconds, tol)
     log.info("depth solve %s: %d iterations, relative residual %.3g (%.2f s)", method.value, iterations, rel, seconds)
     if check and not info["converged"]:
-        warnings.warn(
-            f"depth solve ({method.value}) did not reach relative residual {tol:g}: "
-            f"{rel:.3g} after {iterations} iterations. Increase maxiter, use method='splu' "
-            f"(a direct factorisation), or check the system for unknowns without data "
-            f"(regions of interpolated pixels far from any correspondence).",
-            RuntimeWarning,
-            stacklevel=2,
-        )
+        _warn_not_converged(info, tol)
     return x, info
 
 
