@@ -264,10 +264,15 @@ def _cluster(n_workers, memory_limit):
 
     import distributed
 
+    import dask
+
+    from service.cluster import LOCAL_WORKER_CONFIG
+
     logging.getLogger("distributed").setLevel(logging.ERROR)
-    cluster = distributed.LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                       dashboard_address=":0", memory_limit=memory_limit,
-                                       silence_logs=logging.ERROR)
+    with dask.config.set(LOCAL_WORKER_CONFIG):  # the workers `depfusion run` starts
+        cluster = distributed.LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                           dashboard_address=":0", memory_limit=memory_limit,
+                                           silence_logs=logging.ERROR)
     client = distributed.Client(cluster, set_as_default=False)
     client.wait_for_workers(n_workers)
     return cluster, client

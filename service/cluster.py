@@ -26,6 +26,13 @@ __all__ = ["ClusterSpec", "ClusterError", "connect", "LOCAL_SCHEDULERS", "probe_
 LOCAL_SCHEDULERS = ("threads", "processes", "sync")
 DASHBOARD = "127.0.0.1:8787"  # taken -> distributed picks a free port and says so
 
+#: dask config for the local cluster's worker processes. distributed's nanny sets
+#: MALLOC_TRIM_THRESHOLD_=65536 so freed memory returns to the OS; with glibc that
+#: also pins the mmap threshold, so every camera-sized numpy array is a fresh mmap
+#: that page-faults in (an allocation-heavy numpy loop ran 24% slower with it here).
+#: Our tasks allocate such arrays all the time, so local workers run without it.
+LOCAL_WORKER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+
 
 class ClusterError(InputError):
     """A scheduler that cannot be used (unreachable, no workers, workers that cannot run depfusion)."""
@@ -137,16 +144,19 @@ def connect(spec: ClusterSpec, *, location: str | None = None):
         if security is not None:
             kwargs.update(security=security, protocol="tls://")
         n = spec.workers or os.cpu_count() or 1
-        cluster = distributed.LocalCluster(
-            n_workers=n,
-            threads_per_worker=spec.threads_per_worker or 1,
-            processes=True,
-            host="127.0.0.1",
-            dashboard_address=DASHBOARD,
-            memory_limit=spec.memory_limit if spec.memory_limit is not None else "auto",
-            silence_logs=logging.ERROR,
-            **kwargs,
-        )
+        import dask
+
+        with dask.config.set(LOCAL_WORKER_CONFIG):  # read when the nannies start, inside the constructor
+            cluster = distributed.LocalCluster(
+                n_workers=n,
+                threads_per_worker=spec.threads_per_worker or 1,
+                processes=True,
+                host="127.0.0.1",
+                dashboard_address=DASHBOARD,
+                memory_limit=spec.memory_limit if spec.memory_limit is not None else "auto",
+                silence_logs=logging.ERROR,
+                **kwargs,
+            )
         try:
             client = distributed.Client(cluster, security=security, set_as_default=False)
             try:
