@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from workers.mesh import check_mesh
+
 from .errors import InputError
 from .images import atomic_write_bytes
 
@@ -73,22 +75,8 @@ class MeshPart:
     colours: np.ndarray
 
     def __post_init__(self):
-        v = np.asarray(self.vertices, dtype=np.float64)
-        f = np.asarray(self.faces)
-        c = np.asarray(self.colours)
         where = f"MeshPart {self.camera_id!r}"
-        if v.ndim != 2 or v.shape[1] != 3:
-            raise ValueError(f"{where}: vertices must have shape (M, 3), got {v.shape}")
-        if not np.all(np.isfinite(v)):
-            raise ValueError(f"{where}: vertices must be finite")
-        if f.size == 0:
-            f = np.empty((0, 3), dtype=np.int64)
-        if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
-            raise ValueError(f"{where}: faces must be (F, 3) integers, got {f.shape} {f.dtype}")
-        if f.size and (f.min() < 0 or f.max() >= len(v)):
-            raise ValueError(f"{where}: faces must index [0, {len(v)}), got [{f.min()}, {f.max()}]")
-        if c.shape != v.shape or c.dtype != np.uint8:
-            raise ValueError(f"{where}: colours must be ({len(v)}, 3) uint8, got {c.shape} {c.dtype}")
+        v, f, c = check_mesh(self.vertices, self.faces, self.colours, where=where)
         if not (isinstance(self.camera_number, (int, np.integer)) and 0 <= self.camera_number <= 0xFFFF):
             raise ValueError(f"{where}: camera_number must be an integer in [0, 65535], got {self.camera_number!r}")
         if not isinstance(self.camera_id, str) or not self.camera_id:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .mesh import check_mesh
+
 __all__ = [
     "depth_quality",
     "triangle_areas",
@@ -68,20 +70,6 @@ def depth_quality(depth, visible, gt_depth, *, within=0.01, floater=0.05):
 # surface quality against a ground-truth mesh (Tanks-and-Temples style scores)
 
 
-def _as_mesh(vertices, faces):
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"vertices must have shape (V, 3), got {v.shape}")
-    if f.size == 0:
-        f = np.empty((0, 3), dtype=np.int64)
-    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
-        raise ValueError(f"faces must be (F, 3) integers, got {f.shape} {f.dtype}")
-    if f.size and (f.min() < 0 or f.max() >= len(v)):
-        raise ValueError(f"faces must index [0, {len(v)}), got [{f.min()}, {f.max()}]")
-    return v, f.astype(np.int64, copy=False)
-
-
 def triangle_areas(vertices, faces):
     """Area of every triangle.
 
@@ -94,7 +82,7 @@ def triangle_areas(vertices, faces):
     -------
     areas : (F,) ndarray
     """
-    v, f = _as_mesh(vertices, faces)
+    v, f = check_mesh(vertices, faces, finite=False)
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
 
@@ -127,7 +115,7 @@ def sample_surface(vertices, faces, *, spacing, seed=0, return_faces=False):
     """
     if not (np.isfinite(spacing) and spacing > 0):
         raise ValueError(f"spacing must be a positive number, got {spacing!r}")
-    v, f = _as_mesh(vertices, faces)
+    v, f = check_mesh(vertices, faces, finite=False)
     area = triangle_areas(v, f)
     rng = np.random.default_rng(seed)
     expected = np.cumsum(area / float(spacing) ** 2)
@@ -302,7 +290,7 @@ def surface_distances(points, reference_points, *, reference_faces=None, vertice
     if exact:
         if vertices is None or faces is None:
             raise ValueError("reference_faces needs vertices and faces")
-        v, f = _as_mesh(vertices, faces)
+        v, f = check_mesh(vertices, faces, finite=False)
         rf = np.asarray(reference_faces, dtype=np.int64)
         if rf.shape != (len(ref),):
             raise ValueError(f"reference_faces must have shape ({len(ref)},), got {rf.shape}")
@@ -524,7 +512,7 @@ def rasterize_depth(vertices, faces, K, R, C, width, height, *, max_pairs=4_000_
     """
     from .geometry import project
 
-    v, f = _as_mesh(vertices, faces)
+    v, f = check_mesh(vertices, faces, finite=False)
     W, H = int(width), int(height)
     if W < 1 or H < 1:
         raise ValueError(f"width and height must be >= 1, got {width!r}, {height!r}")

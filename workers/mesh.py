@@ -79,6 +79,36 @@ def _same_shape(array, shape, name):
         raise ValueError(f"{name} must have the depth map's shape {shape}, got {array.shape}")
 
 
+def check_mesh(vertices, faces, colours=None, *, where="", finite=True):
+    """Validated triangle mesh arrays: ``(V, F)`` or ``(V, F, C)``.
+
+    ``vertices`` (M, 3) finite float64, ``faces`` (F, 3) int64 indexing them
+    (an empty array becomes (0, 3)), ``colours`` (M, 3) uint8 when given;
+    ``finite=False`` lets non-finite vertices through.
+    ``ValueError`` naming the argument (prefixed by ``where``) otherwise.
+    """
+    pre = f"{where}: " if where else ""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"{pre}vertices must have shape (M, 3), got {v.shape}")
+    if finite and not np.all(np.isfinite(v)):
+        raise ValueError(f"{pre}vertices must be finite")
+    if f.size == 0:
+        f = np.empty((0, 3), dtype=np.int64)
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"{pre}faces must be (F, 3) integers, got {f.shape} {f.dtype}")
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        raise ValueError(f"{pre}faces must index [0, {len(v)}), got [{f.min()}, {f.max()}]")
+    f = f.astype(np.int64, copy=False)
+    if colours is None:
+        return v, f
+    c = np.asarray(colours)
+    if c.shape != v.shape or c.dtype != np.uint8:
+        raise ValueError(f"{pre}colours must be ({len(v)}, 3) uint8, got {c.shape} {c.dtype}")
+    return v, f, c
+
+
 def focal_length(K):
     """Focal length ``f`` in pixels of a camera: the mean of ``K[0,0]`` and ``K[1,1]``.
 

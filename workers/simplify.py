@@ -25,28 +25,13 @@ import threading
 
 import numpy as np
 
+from .mesh import check_mesh
+
 log = logging.getLogger(__name__)
 
 __all__ = ["simplify_mesh"]
 
 _LOCK = threading.Lock()
-
-
-def _check(vertices, faces, colours):
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    c = np.asarray(colours)
-    if v.ndim != 2 or v.shape[1] != 3 or not np.all(np.isfinite(v)):
-        raise ValueError(f"vertices must be a finite (M, 3) array, got shape {v.shape}")
-    if f.size == 0:
-        f = np.empty((0, 3), dtype=np.int64)
-    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
-        raise ValueError(f"faces must be (F, 3) integers, got {f.shape} {f.dtype}")
-    if f.size and (f.min() < 0 or f.max() >= len(v)):
-        raise ValueError(f"faces must index [0, {len(v)}), got [{f.min()}, {f.max()}]")
-    if c.shape != v.shape or c.dtype != np.uint8:
-        raise ValueError(f"colours must be ({len(v)}, 3) uint8, got {c.shape} {c.dtype}")
-    return v, f.astype(np.int64, copy=False), c
 
 
 def _mean_colours(colours, mapping, n_out, vertices_out, vertices_in):
@@ -105,7 +90,7 @@ def simplify_mesh(vertices, faces, colours, *, ratio=0.5, aggressiveness=7.0, pr
     faces : (F', 3) ndarray, int64
     colours : (M', 3) ndarray, uint8
     """
-    v, f, c = _check(vertices, faces, colours)
+    v, f, c = check_mesh(vertices, faces, colours)
     if not (np.isfinite(ratio) and 0.0 < ratio <= 1.0):
         raise ValueError(f"ratio must be in (0, 1], got {ratio!r}")
     if not (np.isfinite(aggressiveness) and aggressiveness >= 0):
