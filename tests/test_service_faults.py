@@ -15,20 +15,14 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 
 from service import jobs
 from service.cli import main
-from service.fusion import run_fusion
-from service.state import read_state
-from service.synth import make_synthetic
 from storage import jobstate
-from storage.store import copy_store, ingest, open_store
-from workers.options import FusionOptions
+from storage.store import copy_store, open_store
 
-ITERATIONS = 2
-OPTIONS = FusionOptions(num_iterations=ITERATIONS, min_iterations=ITERATIONS)
+from tests.fusion_runs import ITERATIONS, assert_same_maps, final_maps, ingested, reference  # noqa: F401
 TIMEOUT = 90  # seconds for any one wait
 
 
@@ -86,20 +80,6 @@ def workers_up(address, n):
         return {w["name"]: (addr, w.get("pid")) for addr, w in client.scheduler_info(n_workers=-1)["workers"].items()}
 
 
-def final_maps(location):
-    s = open_store(location)
-    cams = s.committed("fusion")["metadata"]["main_cameras"]
-    return {c: (read_state(s, ITERATIONS, c, "depth"), read_state(s, ITERATIONS, c, "visibility_discontinuity"))
-            for c in cams}
-
-
-def assert_same_maps(got, want):
-    assert got.keys() == want.keys()
-    for c in want:
-        np.testing.assert_allclose(got[c][0], want[c][0], rtol=1e-5, atol=0, err_msg=c)
-        np.testing.assert_array_equal(got[c][1], want[c][1], err_msg=c)
-
-
 def assert_clean(location):
     s = open_store(location)
     assert [f"iteration-it{k:03d}" for k in range(ITERATIONS + 1)] == [n for n in s.steps() if n.startswith("iteration-")]
@@ -113,20 +93,6 @@ def in_iteration(location, k, min_done=1):
     rec = jobstate.read_job(open_store(location)) or {}
     done = sum(d for d, _ in (rec.get("progress") or {}).values())
     return rec.get("iteration") == k and k not in (rec.get("committed_iterations") or []) and done >= min_done
-
-
-@pytest.fixture(scope="module")
-def ingested(tmp_path_factory):
-    root = tmp_path_factory.mktemp("faults")
-    scene = make_synthetic("castle", root / "castle", width=160, height=120, num_cameras=4)
-    return ingest(scene.root, root / "ingested.zarr")
-
-
-@pytest.fixture(scope="module")
-def reference(ingested, tmp_path_factory):
-    out = copy_store(ingested, tmp_path_factory.mktemp("ref") / "ref.zarr")
-    run_fusion(out, OPTIONS, scheduler="sync")
-    return final_maps(out)
 
 
 @pytest.fixture

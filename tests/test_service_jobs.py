@@ -10,49 +10,18 @@ import sys
 import threading
 import time
 
-import numpy as np
 import pytest
 from dask.utils import key_split
 
 from service import jobs
 from service.cli import main
 from service.fusion import FusionMonitor, STAGES, run_fusion
-from service.state import read_state, step_name
-from service.synth import make_synthetic
+from service.state import step_name
 from storage import jobstate
-from storage.store import copy_store, ingest, open_store
+from storage.store import copy_store, open_store
 from workers.options import FusionOptions
 
-OPTIONS = FusionOptions(num_iterations=2, min_iterations=2)
-LAST = 2
-
-
-def final_maps(location, iteration=LAST):
-    s = open_store(location)
-    main_cams = s.committed("fusion")["metadata"]["main_cameras"]
-    return {c: (read_state(s, iteration, c, "depth"), read_state(s, iteration, c, "visibility_discontinuity"))
-            for c in main_cams}
-
-
-def assert_same_maps(got, want):
-    assert got.keys() == want.keys()
-    for c in want:
-        np.testing.assert_allclose(got[c][0], want[c][0], rtol=1e-5, atol=0, err_msg=c)  # solver tolerance 1e-6
-        np.testing.assert_array_equal(got[c][1], want[c][1], err_msg=c)
-
-
-@pytest.fixture(scope="module")
-def ingested(tmp_path_factory):
-    root = tmp_path_factory.mktemp("jobs")
-    scene = make_synthetic("castle", root / "castle", width=160, height=120, num_cameras=4)
-    return ingest(scene.root, root / "ingested.zarr")
-
-
-@pytest.fixture(scope="module")
-def reference(ingested, tmp_path_factory):
-    out = copy_store(ingested, tmp_path_factory.mktemp("ref") / "ref.zarr")
-    run_fusion(out, OPTIONS, scheduler="sync")
-    return final_maps(out)
+from tests.fusion_runs import OPTIONS, assert_same_maps, final_maps, ingested, reference  # noqa: F401
 
 
 @pytest.fixture
