@@ -11,8 +11,23 @@ from storage import images
 from storage.scene import Camera, Pair, Scene, write_matches, write_scene
 from workers import geometry
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-MIDDLEBURY = SHARED / "data" / "middlebury"
+def _middlebury() -> Path:
+    """The workplace's Middlebury data (tests may read it, the product never does).
+
+    ``$DEPFUSION_MIDDLEBURY`` when set; else ``shared/data/middlebury`` beside the
+    repository (how CI lays it out); else the workplace's ``/work/shared`` (a clone
+    made elsewhere on this machine, e.g. in /tmp).
+    """
+    import os
+
+    if os.environ.get("DEPFUSION_MIDDLEBURY"):
+        return Path(os.environ["DEPFUSION_MIDDLEBURY"])
+    beside = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "middlebury"
+    workplace = Path("/work/shared/data/middlebury")
+    return beside if beside.is_dir() or not workplace.is_dir() else workplace
+
+
+MIDDLEBURY = _middlebury()
 
 
 def look_at(C, target, up=(0.0, -1.0, 0.0)):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import logging
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ from storage.middlebury import ImportOutputError, MiddleburyError, import_middle
 from storage.scene import load_scene
 from workers.geometry import project
 
-MIDDLEBURY = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "middlebury"
+from tests.conftest import MIDDLEBURY
 
 K = np.array([[100.0, 0.0, 15.5], [0.0, 102.0, 11.0], [0.0, 0.0, 1.0]])
 

@@ -24,7 +24,9 @@ from storage.scene import Camera, Pair, Scene, load_scene, read_matches, write_m
 from workers import geometry
 from workers.silhouette import silhouette_mask
 
-TEMPLE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "middlebury" / "templeRing"
+from tests.conftest import MIDDLEBURY
+
+TEMPLE = MIDDLEBURY / "templeRing"
 VIEWS = list(range(13, 32))
 BOUNDS = np.array([[-0.023121, -0.038009, -0.091940], [0.078626, 0.121636, -0.017395]])  # README
 TEST_PAIRS = [(13, 14), (20, 21), (27, 28)]
