@@ -234,7 +234,7 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     touched = [c for c in plan.main if c in visibilities]  # system order
     local = ds.UnknownLayout.from_visibility(
         touched, [visibilities[c] for c in touched], np.stack([cams[c].C for c in touched]),
-        estimate_centres=o.estimate_centres and o.centre_update == "system",  # else resected after the solve
+        estimate_centres=o.centres_in_system,  # else resected after the solve
     )
     normal = ds.normal_block(blocks, local)  # this camera's share of (3.18)-(3.19)
     arrays = [write_state(store, iteration, camera, "order", order.astype(np.int8), step=step)]
@@ -266,9 +266,8 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     main = list(plan.main)
     visibilities = [read_state(store, iteration, c, "visibility_discontinuity") for c in main]
     depths0 = [read_state(store, iteration, c, "depth_interpolated") for c in main]
-    in_system = o.estimate_centres and o.centre_update == "system"
     layout = ds.UnknownLayout.from_visibility(
-        main, visibilities, np.stack([cams[c].C for c in main]), estimate_centres=in_system
+        main, visibilities, np.stack([cams[c].C for c in main]), estimate_centres=o.centres_in_system
     )
     counts = {}
     for e in equations:
@@ -302,7 +301,7 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     solution = ds.unpack(x, layout, cameras=[cams[c] for c in main])
     centres = np.stack([cams[c].C for c in plan.camera_ids])
     resection = {}
-    if o.estimate_centres and o.centre_update == "resection":
+    if o.centres_resected:
         new, resection = _resect_centres(store, plan, cams, dict(zip(main, solution.depths)),
                                          dict(zip(main, visibilities)))
         for k, c in enumerate(main):
@@ -379,7 +378,7 @@ def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
     after_ = cameras_at(store, iteration)
     X, visible = pair_points(store, iteration - 1, pair_name)
     retriangulated = 0
-    if plan.options.centre_update == "resection" and any(
+    if plan.options.centres_resected and any(
         np.any(before[c].C != after_[c].C) for c in (i, j)
     ):  # the centres moved (3.5.5): unrepaired points follow their measurements
         (a, _), xa, xb, _ = store.read_pair(pair_name)

@@ -79,6 +79,16 @@ class FusionOptions:
     export_max_depth_jump: float = 0.02  # ours, 3.8.3: no triangle whose relative depth range
     # (max - min) / min exceeds this (workers.mesh.triangulate_grid; 0: off, the thesis' rule only)
 
+    @property
+    def centres_in_system(self) -> bool:
+        """Centres are unknowns of the depth system (3.5.5 as printed)."""
+        return self.estimate_centres and self.centre_update == "system"
+
+    @property
+    def centres_resected(self) -> bool:
+        """Centres are constants in the solve and resected after it (ours, 3.5.5)."""
+        return self.estimate_centres and self.centre_update == "resection"
+
     def check(self) -> "FusionOptions":
         """Raise ``ValueError`` naming the first field out of range; return self."""
         checks = [
