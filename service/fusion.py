@@ -123,26 +123,37 @@ def _sum_labels(label_lists) -> list[int]:
 def has_converged(history: list[dict], options: FusionOptions) -> bool:
     """The termination criterion of 5.2 (an open problem there) on the iteration logs.
 
-    Converged when, in the last iteration, the changed visibility labels and
-    the repaired correspondences are both a small fraction of the visible
-    pixels and of the correspondences (``max_changed_fraction``), or both
-    counts "stop changing": each is within ``convergence_tolerance`` of the
-    previous iteration's count.
+    Two quantities must have settled in the last iteration: the visibility
+    labels and the repaired correspondences (the thesis' suggestion, "when the
+    number of repaired correspondences does not change over a number of
+    iterations"). Each has settled when it is a small fraction
+    (``max_changed_fraction``) of the visible pixels / the correspondences, or
+    when its count "stopped changing": within ``convergence_tolerance`` of the
+    count of one of the ``convergence_lag`` previous iterations. The changed
+    labels are the pixels whose label differs from the nearest of the last
+    ``convergence_lag`` visibility maps (``changed_since``; logs without it
+    use ``changed_labels``), so a label map that alternates between two states
+    (period 2, with the default lag) counts as settled, and so do repair
+    counts that alternate.
     """
     if len(history) < 3:  # iteration 0 plus two iterations at least
         return False
-    last, before = history[-1], history[-2]
+    last = history[-1]
+    lag = options.convergence_lag
+    earlier = [e for e in history[-1 - lag:-1] if "changed_labels" in e and "repaired" in e]
     visible = max(1, sum(last["labels"][1:]))
     small = options.max_changed_fraction
-    if last["changed_labels"] / visible < small and last["repaired"] / max(1, last["correspondences"]) < small:
-        return True
     tol = options.convergence_tolerance
+    since = list(last.get("changed_since") or [])[:lag]
+    labels_changed = min(since) if since else last["changed_labels"]
 
     def steady(key):
-        a, b = last[key], before[key]
-        return abs(a - b) <= tol * max(a, b, 1)
+        a = last[key]
+        return any(abs(a - e[key]) <= tol * max(a, e[key], 1) for e in earlier)
 
-    return steady("changed_labels") and steady("repaired")
+    labels = labels_changed / visible < small or steady("changed_labels")
+    repairs = last["repaired"] / max(1, last["correspondences"]) < small or steady("repaired")
+    return labels and repairs
 
 
 def _iteration_graph(plan: Plan, k: int, thresholds: dict, final: bool):
@@ -386,6 +397,8 @@ def run_fusion(
         split = sum(r["split"] for r in out["repair"])
         labels_now = {r["camera"]: r["labels"] for r in (out["visibility"] or out["discontinuity"])}
         changed = sum(r.get("changed", 0) for r in out["visibility"])
+        since = [r.get("changed_since", []) for r in out["visibility"]]
+        changed_since = [sum(c[j] for c in since) for j in range(min(map(len, since)))] if since else []
         stages = {
             "discontinuity": _stage_record(out["discontinuity"], counts=("interpolated", "interpolation_failed", "discontinuity_pixels")),
             "equations": _stage_record(eq_receipts, counts=("surface_rows", "correspondences_used")),
@@ -403,6 +416,7 @@ def run_fusion(
             "labels": _sum_labels(list(labels_now.values())),
             "labels_per_camera": labels_now,
             "changed_labels": changed,
+            "changed_since": changed_since,
             "repaired": repaired,
             "split": split,
             "correspondences": n_corr,

@@ -144,8 +144,22 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
     discontinuity, used = disc_k.detect_discontinuities(
         normalised, visible, threshold=threshold, discontinuity_factor=o.discontinuity_factor
     )  # eq. (3.12)
+    kept = np.zeros(discontinuity.shape, bool)
+    if 0 < o.keep_discontinuity_from <= iteration - 1:  # the lines do not vanish (ours, 3.4.3, 5.2)
+        previous_d = read_state(store, iteration - 1, camera, "discontinuity").astype(bool)
+        discontinuity, kept = disc_k.keep_discontinuity(discontinuity, previous_d)
     visibility[discontinuity] = 0  # 3.4.3: v = 0 where d = 1
     visibility, near = disc_k.hide_near_discontinuity(visibility, discontinuity, radius_px=o.hide_near_discontinuity_px)
+    far_side = np.zeros(visibility.shape, bool)
+    if o.far_side_colour_px > 0:  # the matcher's fattening (ours, after 3.6.1)
+        cams = cameras_at(store, iteration - 1)
+        cam = cams[camera]
+        others = [(oc.K, oc.R, oc.C, store.read_image(j)) for j, oc in cams.items() if j != camera]
+        far_side = vis_k.far_side_colour_test(
+            depth, visibility >= 1, store.read_image(camera), (cam.K, cam.R, cam.C), others,
+            window_px=o.far_side_colour_px, colour_ratio=o.far_side_colour_ratio, colour_floor=o.far_side_colour_floor,
+        )
+        visibility[far_side] = 0
     depth[visibility == 0] = 0
     arrays = [
         write_state(store, iteration, camera, "depth_interpolated", depth, step=step),
@@ -159,6 +173,8 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         "interpolation_failed": int(np.count_nonzero(failed)),
         "discontinuity_pixels": int(np.count_nonzero(discontinuity)),
         "hidden_near_discontinuity": int(np.count_nonzero(near)),
+        "discontinuity_kept": int(np.count_nonzero(kept)),
+        "far_side_hidden": int(np.count_nonzero(far_side)),
         "threshold": used,
         "labels": label_counts(visibility),
         "seconds": time.perf_counter() - t0,
@@ -483,6 +499,9 @@ def visibility_task(plan: Plan, iteration: int, camera: str, solve_receipt: dict
         "camera": camera,
         "labels": label_counts(visibility),
         "changed": int(np.count_nonzero(visibility != previous)),
+        # against the visibility maps of the last iterations, newest first (the test of 5.2, service.fusion)
+        "changed_since": [int(np.count_nonzero(visibility != read_state(store, k, camera, "visibility")))
+                          for k in range(iteration - 1, max(iteration - 1 - o.convergence_lag, -1), -1)],
         "data_hidden": int(np.count_nonzero((data_vis == 2) & (visibility < 2))),
         "seconds": time.perf_counter() - t0,
     }

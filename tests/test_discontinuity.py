@@ -10,6 +10,7 @@ from workers.discontinuity import (
     bwmorph_thin,
     detect_discontinuities,
     interpolate_depths,
+    keep_discontinuity,
     local_depth_error,
 )
 
@@ -174,3 +175,34 @@ def test_detection_ignores_invisible_and_zero_error():
     assert not d.any()
     with pytest.raises(ValueError, match="threshold"):
         detect_discontinuities(norm, vis, threshold=-1.0)
+
+
+def _step_line():
+    """Two planes with a step at column 5 (depth 1 left, 2 right): the detected line."""
+    depth = np.ones((12, 12), np.float32)
+    depth[:, 5:] = 2.0
+    visible = np.ones_like(depth, bool)
+    _, norm = local_depth_error(depth, visible)
+    d, thr = detect_discontinuities(norm, visible, threshold=0.1)
+    return depth, d, thr
+
+
+def test_a_hidden_line_vanishes_and_keep_discontinuity_keeps_it():
+    depth, d1, thr = _step_line()
+    assert d1.any()
+    # iteration k + 1: the line is hidden (v = 0, 3.4.3); nothing across it is visible, so it is not found
+    visible = ~d1
+    _, norm = local_depth_error(np.where(visible, depth, 0), visible)
+    d2, _ = detect_discontinuities(norm, visible, threshold=thr)
+    assert not (d2 & d1).any()
+    kept, old = keep_discontinuity(d2, d1)
+    assert np.array_equal(kept, d1 | d2) and np.array_equal(old, d1 & ~d2)
+    again, old2 = keep_discontinuity(d1, d1)  # a line found again is not "kept"
+    assert np.array_equal(again, d1) and not old2.any()
+
+
+def test_keep_discontinuity_checks_shapes():
+    with pytest.raises(ValueError, match="previous_discontinuity"):
+        keep_discontinuity(np.zeros((3, 3), bool), np.zeros((3, 4), bool))
+    with pytest.raises(ValueError, match="discontinuity"):
+        keep_discontinuity(np.zeros(3, bool), np.zeros(3, bool))

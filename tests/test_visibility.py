@@ -7,6 +7,7 @@ from workers.initialise import data_penalty
 from workers.visibility import (
     depth_error_8,
     estimate_visibility,
+    far_side_colour_test,
     gather_colours,
     image_colour_error,
     invisible_histogram,
@@ -189,3 +190,57 @@ def test_colour_error_hides_data_and_holes_are_filled():
         estimate_visibility(data, cerr, cerr, -cerr - 1, cerr)
     with pytest.raises(ValueError, match="data_vis"):
         estimate_visibility(np.ones(shape, np.uint8), cerr, cerr, cerr, cerr)
+
+
+def _two_planes(rng):
+    """Fronto-parallel cameras (f = 100, principal point (40, 10), 80 x 20) at
+    x = 0, +0.5, -0.5: a background plane z = 10 (disparity 5 px) and a
+    foreground plane z = 5 for world x < 0 (disparity 10 px), each with a
+    random colour per pixel-sized cell, so projections at the true depths
+    land exactly on pixel centres of the same colour."""
+    f, cx, cy, w, h = 100.0, 40.0, 10.0, 80, 20
+    K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+    bg = rng.integers(0, 256, (400, h, 3), dtype=np.uint8)  # cell n = round(10 x)
+    fg = rng.integers(0, 256, (400, h, 3), dtype=np.uint8)  # cell m = round(20 x)
+    u = np.arange(w)
+
+    def render(cx_cam):
+        x_fg = cx_cam + (u - cx) * 5 / f
+        front = x_fg < -1e-9
+        img = np.where(front[None, :, None], fg[np.round(20 * x_fg).astype(int) + 200][:, np.arange(h)].transpose(1, 0, 2),
+                       bg[np.round(10 * (cx_cam + (u - cx) * 10 / f)).astype(int) + 200][:, np.arange(h)].transpose(1, 0, 2))
+        depth = np.where(front, 5.0, 10.0)[None, :].repeat(h, 0)
+        return np.ascontiguousarray(img), depth
+
+    cams = {c: (K, np.eye(3), np.array([c, 0.0, 0.0])) for c in (0.0, 0.5, -0.5)}
+    return cams, {c: render(c) for c in cams}
+
+
+def test_far_side_colour_test_flags_the_fattened_foreground_only():
+    rng = np.random.default_rng(3)
+    cams, views = _two_planes(rng)
+    image, truth = views[0.0]
+    depth = truth.copy()
+    depth[:, 40:42] = 5.0  # the foreground fattened by 2 px into the background (its edge is at u = 40)
+    others = [cams[c] + (views[c][0],) for c in (0.5, -0.5)]
+    flagged = far_side_colour_test(depth, np.ones(depth.shape, bool), image, cams[0.0], others, window_px=3)
+    assert flagged[:, 40:42].all()  # the far side (z = 10) matches their colour exactly
+    assert not flagged[:, :40].any() and not flagged[:, 42:].any()  # true depths: own error 0
+    # the true map has nothing to flag; a looser ratio does not change that
+    assert not far_side_colour_test(truth, np.ones(truth.shape, bool), image, cams[0.0], others, colour_ratio=1.0).any()
+    # hidden pixels are neither tested nor a far side
+    vis = np.ones(depth.shape, bool)
+    vis[:, 42:] = False
+    assert not far_side_colour_test(depth, vis, image, cams[0.0], others).any()
+
+
+def test_far_side_colour_test_checks_arguments():
+    cams, views = _two_planes(np.random.default_rng(0))
+    image, depth = views[0.0]
+    vis = np.ones(depth.shape, bool)
+    with pytest.raises(ValueError, match="window_px"):
+        far_side_colour_test(depth, vis, image, cams[0.0], [], window_px=0)
+    with pytest.raises(ValueError, match="colour_ratio"):
+        far_side_colour_test(depth, vis, image, cams[0.0], [], colour_ratio=0)
+    with pytest.raises(ValueError, match="visible"):
+        far_side_colour_test(depth, vis[:, :5], image, cams[0.0], [])

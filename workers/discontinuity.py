@@ -16,6 +16,7 @@ from scipy import ndimage
 
 __all__ = [
     "hide_near_discontinuity",
+    "keep_discontinuity",
     "interpolate_depths",
     "local_depth_error",
     "detect_discontinuities",
@@ -447,3 +448,42 @@ def hide_near_discontinuity(visibility, discontinuity, *, radius_px=1):
     hidden = near & (out == 1)
     out[hidden] = 0
     return out, hidden
+
+
+
+def keep_discontinuity(discontinuity, previous_discontinuity):
+    """Discontinuity lines that persist over the iterations (ours, 3.4.3, 5.2).
+
+    The visibility step keeps ``v = 0`` on ``d = 1`` (3.4.3), and the next
+    detection sees only visible pixels (eq. (3.10) sums over visible
+    neighbours), so a line hidden in iteration k cannot be found again in
+    k + 1: it vanishes (cf. 5.2, "vanishing discontinuity"), the max-flow
+    (3.6.4, blind to depth in its first pass) makes its pixels visible again,
+    and iteration k + 2 finds it anew. The labels then oscillate with period
+    two and the convergence test of 5.2 never fires. Keeping the previous
+    line (``d_k = D*_k or d_{k-1}``) stops that; in the iterations where the
+    line was found, the depth maps are the same as before.
+
+    Parameters
+    ----------
+    discontinuity : (H, W) bool array
+        ``D*`` of this iteration (:func:`detect_discontinuities`).
+    previous_discontinuity : (H, W) bool array
+        ``d = 1`` pixels of the previous iteration.
+
+    Returns
+    -------
+    discontinuity : (H, W) ndarray of bool
+        The union.
+    kept : (H, W) ndarray of bool
+        Previous line pixels that this iteration's detection did not find.
+    """
+    d = np.asarray(discontinuity)
+    previous = np.asarray(previous_discontinuity)
+    if d.ndim != 2:
+        raise ValueError(f"discontinuity must be a (H, W) array, got shape {d.shape}")
+    if previous.shape != d.shape:
+        raise ValueError(f"previous_discontinuity must have shape {d.shape}, got {previous.shape}")
+    d = d.astype(bool)
+    kept = previous.astype(bool) & ~d
+    return d | kept, kept

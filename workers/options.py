@@ -22,6 +22,8 @@ class FusionOptions:
     # the repaired correspondences, as fractions of visible pixels / correspondences, are both below this,
     convergence_tolerance: float = 0.05  # ours (5.2): ... or when both counts "stop changing": each
     # differs from the previous iteration's by less than this fraction
+    convergence_lag: int = 2  # ours (5.2): "previous" above is any of the last this many iterations, and
+    # the changed labels are counted against the nearest of their visibility maps (2: a 2-cycle settles)
 
     # --- camera selection, 3.2 --------------------------------------------------------------
     min_pairs_per_main_camera: int = 2  # 3.2: a main camera is in at least two disparity maps
@@ -37,6 +39,16 @@ class FusionOptions:
     min_interpolation_neighbours: int = 3  # N_min of eq. (3.9) (thesis gives no value)
     max_interpolation_radius_px: int = 5  # r_max of eq. (3.9), pixels (thesis gives no value)
     sigma_lambda: float = 1.0  # sigma_lambda of eqs. (3.10), (2.44): "sigma_lambda = 1 is fixed", 3.4.3
+    keep_discontinuity_from: int = 3  # ours (3.4.3, 5.2 "vanishing discontinuity"): d = 1 pixels found
+    # in this iteration or later stay d = 1 (workers.discontinuity.keep_discontinuity); 0: off, a hidden
+    # line is not found in the next iteration and its pixels toggle with period 2. Not 1: the first
+    # lines come from the per-pixel mean depths (3.8) and would stay with their errors
+    far_side_colour_px: int = 3  # ours (after 3.4.3, 3.6.1): after the discontinuity detection, hide (v = 0)
+    # visible pixels with a deeper visible pixel (> 3%) within this many pixels whose depth explains their
+    # colour in the other cameras better (workers.visibility.far_side_colour_test: the matcher fattens the
+    # foreground into the background; 0: off)
+    far_side_colour_ratio: float = 0.5  # ours: ... "better" = far side's colour error below this times own
+    far_side_colour_floor: float = 0.005  # ours: ... and own squared colour error (RGB in [0, 1]) above this
     hide_near_discontinuity_px: int = 0  # ours: v = 1 pixels within this many pixels of d = 1 are
     # hidden after the discontinuity detection (workers.discontinuity.hide_near_discontinuity; 0: off)
     discontinuity_factor: float = 20.0  # K_D of 3.4.3: delta_0 = K_D * median error (no value given)
@@ -96,6 +108,7 @@ class FusionOptions:
             ("min_iterations", self.min_iterations >= 1, "must be >= 1"),
             ("max_changed_fraction", 0 <= self.max_changed_fraction < 1, "must be in [0, 1)"),
             ("convergence_tolerance", 0 <= self.convergence_tolerance < 1, "must be in [0, 1)"),
+            ("convergence_lag", self.convergence_lag >= 1, "must be >= 1"),
             ("min_pairs_per_main_camera", self.min_pairs_per_main_camera >= 1, "must be >= 1"),
             ("alpha", 0 <= self.alpha <= 1, "must be in [0, 1]"),
             ("beta", -1 < self.beta < 1, "must be in (-1, 1)"),
@@ -105,7 +118,11 @@ class FusionOptions:
             ("max_interpolation_radius_px", self.max_interpolation_radius_px >= 1, "must be >= 1"),
             ("sigma_lambda", self.sigma_lambda > 0, "must be > 0"),
             ("discontinuity_factor", self.discontinuity_factor > 0, "must be > 0"),
+            ("keep_discontinuity_from", self.keep_discontinuity_from >= 0, "must be >= 0"),
             ("hide_near_discontinuity_px", self.hide_near_discontinuity_px >= 0, "must be >= 0"),
+            ("far_side_colour_px", self.far_side_colour_px >= 0, "must be >= 0"),
+            ("far_side_colour_ratio", 0 < self.far_side_colour_ratio <= 1, "must be in (0, 1]"),
+            ("far_side_colour_floor", self.far_side_colour_floor >= 0, "must be >= 0"),
             ("surface_order", self.surface_order in (0, 1, 2), "must be 0, 1 or 2"),
             ("smoothing_sigma", self.smoothing_sigma > 0, "must be > 0"),
             ("min_contrast", 0 < self.min_contrast <= 1, "must be in (0, 1]"),

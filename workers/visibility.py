@@ -23,6 +23,7 @@ __all__ = [
     "depth_error_8",
     "invisible_histogram",
     "estimate_visibility",
+    "far_side_colour_test",
 ]
 
 
@@ -372,3 +373,120 @@ def estimate_visibility(
     if discontinuity is not None:
         v[_map(discontinuity, shape, "discontinuity", bool)] = 0
     return v
+
+
+def _reprojection_error(K, R, C, image, pixels, depth, others):
+    """Smallest squared colour difference (colours in [0, 1]) of the points at
+    ``depth`` behind ``pixels`` (N, 2) to the other cameras' images, sampled
+    bilinearly; inf where no other camera sees the point."""
+    K, R, C = (np.asarray(a, dtype=np.float64) for a in (K, R, C))
+    rays = np.linalg.solve(K, np.vstack([pixels.T, np.ones(len(pixels))])).T @ R  # eq. (2.5)
+    X = C.reshape(1, 3) + depth[:, None] * rays
+    own = image[pixels[:, 1].astype(np.int64), pixels[:, 0].astype(np.int64)].astype(np.float64) / 255.0
+    best = np.full(len(pixels), np.inf)
+    for Kj, Rj, Cj, image_j in others:
+        Kj, Rj, Cj = (np.asarray(a, dtype=np.float64) for a in (Kj, Rj, Cj))
+        hj, wj = image_j.shape[:2]
+        c = (X - Cj.reshape(1, 3)) @ Rj.T @ Kj.T  # eqs. (3.1)-(3.3)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = c[:, 0] / c[:, 2]
+            y = c[:, 1] / c[:, 2]
+        ok = (c[:, 2] > 0) & np.isfinite(x) & np.isfinite(y) & (x >= 0) & (x <= wj - 1) & (y >= 0) & (y <= hj - 1)
+        err = np.full(len(pixels), np.inf)
+        if ok.any():
+            x0 = np.minimum(np.floor(x[ok]).astype(np.int64), wj - 2) if wj > 1 else np.zeros(ok.sum(), np.int64)
+            y0 = np.minimum(np.floor(y[ok]).astype(np.int64), hj - 2) if hj > 1 else np.zeros(ok.sum(), np.int64)
+            fx = (x[ok] - x0)[:, None]
+            fy = (y[ok] - y0)[:, None]
+            x1 = np.minimum(x0 + 1, wj - 1)
+            y1 = np.minimum(y0 + 1, hj - 1)
+            im = image_j.astype(np.float64) / 255.0
+            sample = ((1 - fy) * ((1 - fx) * im[y0, x0] + fx * im[y0, x1])
+                      + fy * ((1 - fx) * im[y1, x0] + fx * im[y1, x1]))  # bilinear
+            err[ok] = np.sum((sample - own[ok]) ** 2, axis=1)
+        np.minimum(best, err, out=best)
+    return best
+
+
+def far_side_colour_test(depth, visible, image, camera, others, *, window_px=3, depth_jump=0.03,
+                         colour_ratio=0.5, colour_floor=0.005):
+    """Pixels whose colour the far side of a nearby depth jump explains better (ours, after 3.6.1).
+
+    The matcher fattens a foreground by a few pixels into the background
+    (both pairs of a camera alike), so these pixels carry the foreground's
+    depth with the background's colour. For every visible pixel ``p`` with a
+    visible pixel deeper by more than ``depth_jump`` (relative) within
+    ``window_px`` (Chebyshev), the colour error of eq. (3.23) is evaluated for
+    two hypotheses: the point at ``p``'s depth, and at the largest depth in
+    that window (the far side), each projected into the other cameras
+    (eqs. (3.1)-(3.3), colours sampled bilinearly; the smallest squared
+    difference over the cameras, so an occlusion in one of them does not
+    count). ``p`` is flagged when the far side's error is below
+    ``colour_ratio`` times its own and its own exceeds ``colour_floor``.
+    Bilinear rather than nearest-pixel sampling keeps the error of correct
+    depths low on fine texture (the 160 x 120 castle of tests/test_fusion.py
+    lost 1.1 points of coverage with nearest pixels, 0.6 with bilinear).
+
+    Parameters
+    ----------
+    depth : (H, W) array_like of float
+        z-depths ``lambda`` of this camera.
+    visible : (H, W) array_like of bool
+        ``v >= 1`` with a depth.
+    image : (H, W, 3) ndarray of uint8
+        This camera's image.
+    camera : tuple (K, R, C)
+        This camera, ``P = K R [I | -C]``.
+    others : sequence of tuples (K, R, C, image)
+        The other cameras and their (h, w, 3) uint8 images.
+    window_px : int
+        Half-width of the window searched for the far side, >= 1.
+    depth_jump : float
+        Relative depth difference that makes a neighbour "far", > 0.
+    colour_ratio : float
+        In (0, 1]: how much better the far side must explain the colour.
+    colour_floor : float
+        >= 0: pixels whose own squared colour error (sum over RGB in [0, 1])
+        is at most this are never flagged.
+
+    Returns
+    -------
+    flagged : (H, W) ndarray of bool
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be a (H, W) array, got shape {depth.shape}")
+    shape = depth.shape
+    visible = _map(visible, shape, "visible", bool)
+    image = _image(image, "image")
+    if image.shape[:2] != shape:
+        raise ValueError(f"image must have shape {shape + (3,)}, got {image.shape}")
+    if len(camera) != 3:
+        raise ValueError("camera must be a tuple (K, R, C)")
+    others = list(others)
+    for k, o in enumerate(others):
+        if len(o) != 4:
+            raise ValueError(f"others[{k}] must be a tuple (K, R, C, image)")
+        _image(o[3], f"others[{k}] image")
+    if int(window_px) != window_px or window_px < 1:
+        raise ValueError(f"window_px must be an integer >= 1, got {window_px}")
+    if not depth_jump > 0:
+        raise ValueError(f"depth_jump must be > 0, got {depth_jump}")
+    if not 0 < colour_ratio <= 1:
+        raise ValueError(f"colour_ratio must be in (0, 1], got {colour_ratio}")
+    if not colour_floor >= 0:
+        raise ValueError(f"colour_floor must be >= 0, got {colour_floor}")
+    ok = visible & (depth > 0) & np.isfinite(depth)
+    far = ndimage.maximum_filter(np.where(ok, depth, 0.0), size=2 * int(window_px) + 1, mode="constant")
+    band = ok & (far > depth * (1.0 + depth_jump))
+    flagged = np.zeros(shape, bool)
+    if not band.any() or not others:
+        return flagged
+    yy, xx = np.nonzero(band)
+    pixels = np.stack([xx, yy], axis=1).astype(np.float64)
+    K, R, C = camera
+    own = _reprojection_error(K, R, C, image, pixels, depth[yy, xx], others)
+    alt = _reprojection_error(K, R, C, image, pixels, far[yy, xx], others)
+    hit = np.isfinite(own) & (own > colour_floor) & (alt < colour_ratio * own)
+    flagged[yy[hit], xx[hit]] = True
+    return flagged
