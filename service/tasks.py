@@ -183,6 +183,35 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
     return receipt
 
 
+def _project_rounded(cam, X):
+    """Sub-pixel projections (M, 2) of ``X`` into ``cam`` and their rounded pixels (M,), one pass.
+
+    The same numbers as ``geometry.project`` and ``initialise.project_points``
+    (eqs. (3.1)-(3.3): pixel ``floor(x + 0.5)``, -1 behind the camera, not
+    finite or outside), computed element-wise: a multithreaded BLAS spends 10
+    to 25 times the CPU on these tall, 3-wide products, and the two functions
+    would project every point twice.
+    """
+    K = np.asarray(cam.K, dtype=np.float64)
+    R = np.asarray(cam.R, dtype=np.float64)
+    C = np.asarray(cam.C, dtype=np.float64).reshape(3)
+    X = np.asarray(X, dtype=np.float64)
+    d = [X[:, k] - C[k] for k in range(3)]
+    c = [d[0] * R[k, 0] + d[1] * R[k, 1] + d[2] * R[k, 2] for k in range(3)]  # camera frame
+    depth = c[2]
+    xy = np.empty((X.shape[0], 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(2):
+            np.divide(c[0] * K[k, 0] + c[1] * K[k, 1] + c[2] * K[k, 2], depth, out=xy[:, k])
+        col = np.floor(xy[:, 0] + 0.5)
+        row = np.floor(xy[:, 1] + 0.5)
+        W, H = int(cam.width), int(cam.height)
+        ok = np.isfinite(col) & np.isfinite(row) & (depth > 0) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    index = np.full(depth.shape, -1, dtype=np.int64)
+    index[ok] = row[ok].astype(np.int64) * W + col[ok].astype(np.int64)
+    return xy, index
+
+
 def _oriented(plan: Plan, pair):
     """(i, j) of a pair with ``i`` a main camera, and whether the sides were swapped."""
     a, b = pair.cameras
@@ -229,14 +258,12 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         i, j, swapped = _oriented(plan, pair)
         X, _ = pair_points(store, iteration - 1, pair.name)
         ci, cj = cams[i], cams[j]
-        pi, _ = init_k.project_points(ci.K, ci.R, ci.C, X, ci.width, ci.height)  # eq. (3.13)
-        pj, _ = init_k.project_points(cj.K, cj.R, cj.C, X, cj.width, cj.height)
+        xi, pi = _project_rounded(ci, X)  # eq. (3.13)
+        xj, pj = _project_rounded(cj, X)
         j_main = plan.is_main(j)
         vis_j = read_state(store, iteration, j, "visibility_discontinuity") if j_main else None
         if j_main:
             visibilities[j] = vis_j
-        xi = geometry.project(ci.K, ci.R, ci.C, X)[0]
-        xj = geometry.project(cj.K, cj.R, cj.C, X)[0]
         block = ds.projective_equations(
             ci, cj, X, pi, pj, visibility, vis_j, j_is_main=j_main, sigma_lambda=o.sigma_lambda,
             subpixel_i=xi, subpixel_j=xj,
@@ -406,7 +433,7 @@ def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
     pix = {}
     for c in (i, j):
         cam = before[c]
-        pix[c], _ = init_k.project_points(cam.K, cam.R, cam.C, X, cam.width, cam.height)
+        _, pix[c] = _project_rounded(cam, X)  # = init_k.project_points, without BLAS
     vis_i = read_state(store, iteration, i, "visibility_discontinuity")
     depth_i = read_state(store, iteration, i, "depth")
     j_main = plan.is_main(j)

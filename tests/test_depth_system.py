@@ -144,7 +144,8 @@ def test_plane_exact_correspondences_give_exact_depths():
         assert np.abs(d[v] - Z).max() / Z < 1e-6
         assert np.all(d[~v] == 0) and d.dtype == np.float32
     assert sol.centre_shift.max() < 1e-6 * Z
-    assert np.allclose(sol.P[1], B.P)
+    # relative to the scale of P (entries of ~0 would otherwise be held to atol 1e-8, below the rounding)
+    assert np.allclose(sol.P[1], B.P, rtol=1e-7, atol=1e-9 * np.abs(B.P).max())
 
 
 def test_main_main_rows_in_both_directions_triangulate():
@@ -536,16 +537,47 @@ def test_cg_sgs_is_the_default_and_cheaper_in_iterations():
     assert info["iterations"] < info_j["iterations"]
 
 
-def test_sgs_triangular_solves_are_exact():
+def test_sgs_cg_solves_a_random_spd_system():
+    """(The triangular solves themselves: tests/test_triangular.py.)"""
     rng = np.random.default_rng(5)
     B = ds.sp.random(60, 60, density=0.1, random_state=rng, format="csr")
     M = (B @ B.T + ds.sp.eye(60)).tocsr()
     M.sort_indices()
-    fwd, bwd, lower, d = ds._triangular_solvers(ds._gs_csr(M))
-    Md = M.toarray()
-    assert np.array_equal(lower.toarray(), np.tril(Md))
     v = rng.normal(size=60)
-    assert np.allclose(np.tril(Md) @ fwd(v), v)
-    assert np.allclose(np.triu(Md) @ bwd(v), v)
     dx, it = ds._pcg_sgs(M, v, 1e-10 * np.linalg.norm(v), 500)
     assert np.linalg.norm(M @ dx - v) <= 1e-10 * np.linalg.norm(v) and it < 60
+
+
+def test_normal_system_sums_blocks_on_non_adjacent_cameras():
+    """A block on cameras 0 and 2 (columns not contiguous in the system) adds like the others."""
+    cams, vis, groups, layout = three_camera_blocks(False)
+    c0, c2 = cams[0], cams[2]
+    q = np.flatnonzero(vis[c0.id].ravel() == 2)
+    rng = np.random.default_rng(3)
+    X = back_project(c0.K, c0.R, c0.C, np.c_[q % 40, q // 40] + rng.uniform(-0.4, 0.4, (q.size, 2)), np.full(q.size, 5.0))
+    pi, pj = pixel_index(c0, X), pixel_index(c2, X)
+    xi, xj = project(c0.K, c0.R, c0.C, X)[0], project(c2.K, c2.R, c2.C, X)[0]
+    extra = ds.projective_equations(c0, c2, X, pi, pj, vis[c0.id], vis[c2.id], j_is_main=True,
+                                    subpixel_i=xi, subpixel_j=xj)
+    groups = groups + [(c0, [extra])]
+    all_blocks = [blk for _, blocks in groups for blk in blocks]
+    A, b = ds.assemble(all_blocks, layout)
+    nbs = normal_blocks_of(cams, vis, groups, layout)
+    assert nbs[-1].cameras == (c0.id, c2.id)
+    system = ds.normal_system(nbs, layout)
+    N = (A.T @ A).toarray()
+    assert np.allclose(system.pixel.toarray(), N, rtol=0, atol=1e-12 * np.abs(N).max())
+    assert system.pixel.has_sorted_indices
+    assert np.allclose(system.rhs, A.T @ b, rtol=0, atol=1e-12 * np.abs(A.T @ b).max())
+
+
+def test_normal_block_rejects_invisible_pixels_with_constant_centres():
+    cams, vis, groups, layout = three_camera_blocks(False)
+    c, blocks = groups[0]
+    hidden = {k: v.copy() for k, v in vis.items()}
+    hidden[cams[1].id][:] = 0  # camera 1 pixels referred to by the projective rows are no unknowns
+    sub = [cams[0].id, cams[1].id]
+    local = ds.UnknownLayout.from_visibility(sub, [hidden[i] for i in sub], [cams[0].C, cams[1].C],
+                                             estimate_centres=False)
+    with pytest.raises(ValueError, match=f"invisible pixels of camera {cams[1].id!r}"):
+        ds.normal_block(blocks, local)

@@ -36,6 +36,12 @@ def _pixels(pixels, name="pixels"):
     return x
 
 
+def _homogeneous_times(x, M):
+    """``[x, 1] @ M`` for (N, 2) ``x`` and (3, 3) ``M``, element-wise (a multithreaded BLAS
+    spends 10 to 25 times the CPU on such tall, 3-wide products)."""
+    return np.stack([x[:, 0] * M[0, k] + x[:, 1] * M[1, k] + M[2, k] for k in range(3)], axis=1)
+
+
 def rays(K, R, pixels):
     """Unit ray directions ``R^T K^-1 (u, v, 1)^T`` of pixels, eq. (2.5).
 
@@ -50,9 +56,8 @@ def rays(K, R, pixels):
     d : (N, 3) ndarray, unit length, pointing in front of the camera.
     """
     x = _pixels(pixels)
-    h = np.column_stack([x, np.ones(len(x))])
-    d = h @ np.linalg.inv(np.asarray(K, dtype=np.float64)).T @ np.asarray(R, dtype=np.float64)
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
+    d = _homogeneous_times(x, np.linalg.inv(np.asarray(K, dtype=np.float64)).T @ np.asarray(R, dtype=np.float64))
+    return d / np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2 + d[:, 2] ** 2)[:, None]
 
 
 def closest_points_on_rays(C_fixed, d_fixed, C_other, d_other):
@@ -133,19 +138,21 @@ def centre_from_lines(points, directions, *, C0=None, trim=3.0, iterations=3):
     Z, u = Z[ok], u[ok]
     if len(Z) < 3:
         raise ValueError(f"a centre needs at least 3 finite points, got {len(Z)}")
-    P = np.eye(3)[None] - u[:, :, None] * u[:, None, :]  # (N, 3, 3) projectors orthogonal to the lines
+    # projectors orthogonal to the lines, P_k = I - u_k u_k^T, applied without forming the (N, 3, 3) stack
+    uZ = np.einsum("ni,ni->n", u, Z)
     C = None if C0 is None else np.asarray(C0, dtype=np.float64).reshape(3)
     use = np.ones(len(Z), bool)
     cond, med = float("inf"), float("nan")
     for _ in range(int(iterations)):
         w = np.ones(len(Z)) if C is None else 1.0 / np.maximum(np.sum((Z - C) ** 2, axis=1), 1e-300)
         w = np.where(use, w, 0.0)
-        A = np.einsum("n,nij->ij", w, P)
-        b = np.einsum("n,nij,nj->i", w, P, Z)
+        A = w.sum() * np.eye(3) - np.einsum("n,ni,nj->ij", w, u, u)
+        b = np.einsum("n,ni->i", w, Z) - np.einsum("n,n,ni->i", w, uZ, u)
         cond = float(np.linalg.cond(A))
         C = np.linalg.solve(A, b)
         r = Z - C
-        dist = np.linalg.norm(np.einsum("nij,nj->ni", P, r), axis=1)
+        ur = np.einsum("ni,ni->n", u, r)
+        dist = np.linalg.norm(r - ur[:, None] * u, axis=1)  # ||P_k r_k||
         angle = dist / np.maximum(np.linalg.norm(r, axis=1), 1e-300)
         med = float(np.median(angle[use]))
         use = angle <= trim * max(med, 1e-12)
@@ -269,6 +276,5 @@ def surface_points(K, R, C, depth, valid, pixels):
         ok &= valid[jj, ii] & (depth[jj, ii] > 0)
         acc += w * depth[jj, ii]
     lam[ok] = acc[ok]
-    h = np.column_stack([x, np.ones(len(x))])
-    ray = h @ np.linalg.inv(np.asarray(K, dtype=np.float64)).T @ np.asarray(R, dtype=np.float64)  # z-component 1
+    ray = _homogeneous_times(x, np.linalg.inv(np.asarray(K, dtype=np.float64)).T @ np.asarray(R, dtype=np.float64))
     return np.asarray(C, dtype=np.float64).reshape(1, 3) + lam[:, None] * ray

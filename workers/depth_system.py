@@ -401,6 +401,18 @@ def _pixel_centres(pixel, width):
     return (pixel % width).astype(np.float64), (pixel // width).astype(np.float64)
 
 
+def _depth_along(X, C, r):
+    """``(X - C) . r`` per row of (M, 3) ``X``: z-depths for ``r = R(3)``.
+
+    Element-wise rather than a BLAS matrix-vector product: a multithreaded
+    BLAS spends 10 to 25 times the CPU on such tall, 3-wide products
+    (measured with OpenBLAS on 2 busy cores).
+    """
+    C = np.asarray(C, dtype=np.float64).reshape(3)
+    r = np.asarray(r, dtype=np.float64).reshape(3)
+    return (X[:, 0] - C[0]) * r[0] + (X[:, 1] - C[1]) * r[1] + (X[:, 2] - C[2]) * r[2]
+
+
 def _check_points(X, sigma_lambda):
     """``X`` as (M, 3) float64 and ``M``; ``sigma_lambda`` checked positive."""
     if not sigma_lambda > 0:
@@ -620,7 +632,7 @@ def projective_equations(
     else:
         cols, cams, vals, rhs = rows(pi, None, cam_i, cam_j, Rj3, Cj, 0, None, False, sub.get("subpixel_i"), None,
                                      visibility_i, None)
-        lam_j = (X[keep] - Cj) @ Rj3  # known z-depth of X in j, moved right (3.14)
+        lam_j = _depth_along(X[keep], Cj, Rj3)  # known z-depth of X in j, moved right (3.14)
         rhs = rhs + lam_j * inv
     return EquationBlock(cols, cams, vals, rhs, cameras, "projective")
 
@@ -665,7 +677,7 @@ def data_equations(cam, X, pixel_index, visibility, *, subpixel=None, sigma_lamb
         raise ValueError(f"visibility must have shape {(H, W)} of camera {cam.id!r}, got {visibility.shape}")
     keep = p >= 0
     keep[keep] &= visibility.reshape(-1)[p[keep]] == 2
-    depth = (X[keep] - np.asarray(cam.C, dtype=np.float64).reshape(3)) @ np.asarray(cam.R, dtype=np.float64)[2]
+    depth = _depth_along(X[keep], cam.C, np.asarray(cam.R, dtype=np.float64)[2])
     keep_idx = np.flatnonzero(keep)
     good = depth > 0
     keep_idx, depth = keep_idx[good], depth[good]
@@ -1036,6 +1048,80 @@ def _centre_groups(dense, *, max_groups=256):
     return None, None
 
 
+def _pixel_rows(blocks, layout):
+    """CSR of the pixel entries of ``blocks`` in ``layout`` with the centres constant, and the right side.
+
+    The fast path of :func:`normal_block` when ``layout.estimate_centres`` is
+    False: the same rows as :func:`assemble` (same checks), the constant
+    centre entries moved to the right side, but built without a pass over
+    single entries: every block keeps its dense ``(n_rows, k)`` layout with
+    the centre columns cut off (padding entries of lower-order surface rows
+    stay as explicit zeros; they add nothing to a product). Returns None when
+    a block mixes centre and pixel entries in one column (then the general
+    path is used).
+    """
+    parts = []
+    for blk in blocks:
+        cols, cams, vals = blk.cols, blk.cams, blk.vals
+        is_c = cols < 0
+        centre_col = is_c.any(axis=0)
+        if not np.array_equal(is_c, np.broadcast_to(centre_col, is_c.shape)):
+            return None
+        parts.append((blk, centre_col))
+    n_rows = sum(blk.n_rows for blk in blocks)
+    nnz = sum(blk.n_rows * int(np.count_nonzero(~cc)) for blk, cc in parts)
+    idx_dtype = np.int32 if max(layout.n_unknowns, nnz) < 2**31 - 1 else np.int64
+    indices = np.empty(nnz, idx_dtype)
+    data = np.empty(nnz, np.float64)
+    indptr = np.empty(n_rows + 1, np.int64)
+    indptr[0] = 0
+    b = np.empty(n_rows, np.float64)
+    r0 = e0 = 0
+    for blk, centre_col in parts:
+        n = blk.n_rows
+        lo_s, hi_s = int(blk.cams.min()), int(blk.cams.max())  # (np.unique of all entries is slower)
+        slots = np.arange(lo_s, hi_s + 1) if hi_s - lo_s < 2 else np.flatnonzero(
+            np.bincount(blk.cams.reshape(-1) - lo_s)) + lo_s
+        if slots.size and (slots[0] < 0 or slots[-1] >= len(blk.cameras)):
+            raise ValueError(f"assemble: block {blk.kind!r} has entries with a camera slot out of range")
+        maps, offsets, cidx = [], np.zeros(len(blk.cameras), np.int64), np.zeros(len(blk.cameras), np.int64)
+        size = 0
+        for slot in slots:
+            cam = blk.cameras[int(slot)]
+            if cam not in layout.camera_ids:
+                raise ValueError(f"assemble: block {blk.kind!r} has entries on camera {cam!r}, not a main camera")
+            ci = layout.camera_index(cam)
+            offsets[slot], cidx[slot] = size, ci
+            maps.append(layout.index_maps[ci])
+            size += layout.index_maps[ci].size
+        bigmap = maps[0] if len(maps) == 1 else np.concatenate(maps)
+        pc = blk.cols[:, ~centre_col]
+        pcam = blk.cams[:, ~centre_col]
+        k = pc.shape[1]
+        if len(maps) == 1:
+            flat = pc.reshape(-1)
+        else:
+            flat = (offsets[pcam] + pc).reshape(-1)
+        g = bigmap[flat]
+        if g.size and g.min() < 0:
+            cam = blk.cameras[int(pcam.reshape(-1)[int(np.argmin(g))])]
+            raise ValueError(f"assemble: block {blk.kind!r} refers to invisible pixels of camera {cam!r}")
+        indices[e0 : e0 + g.size] = g
+        data[e0 : e0 + g.size] = blk.vals[:, ~centre_col].reshape(-1)
+        rhs = blk.rhs
+        if centre_col.any():  # constant centres: move to the right side
+            cc = blk.cols[:, centre_col]
+            cv = layout.centres[cidx[blk.cams[:, centre_col]], -1 - cc]
+            rhs = rhs - (blk.vals[:, centre_col] * cv).sum(axis=1)
+        b[r0 : r0 + n] = rhs
+        indptr[r0 + 1 : r0 + n + 1] = e0 + k * np.arange(1, n + 1)
+        r0 += n
+        e0 += g.size
+    if idx_dtype == np.int32:
+        indptr = indptr.astype(np.int32)
+    return sp.csr_matrix((data, indices, indptr), shape=(n_rows, layout.n_pixels)), b
+
+
 def normal_block(blocks, layout):
     """Normal-equation block :class:`NormalBlock` of equation blocks, thesis (3.18)-(3.19).
 
@@ -1062,14 +1148,29 @@ def normal_block(blocks, layout):
         if blk.kind == "projective":
             for cam, k in blk.centre_row_counts().items():
                 counts[cam] = counts.get(cam, 0) + k
+    n = layout.n_pixels
+    fast = None if layout.estimate_centres else _pixel_rows(blocks, layout)
+    pixel_counts = tuple(int(layout.pixel_offsets[k + 1] - layout.pixel_offsets[k]) for k in range(layout.n_cameras))
+    if fast is not None:  # centres constant: no centre columns at all
+        Ap, b = fast
+        n_rows = Ap.shape[0]
+        At = Ap.T.tocsr()
+        del fast
+        pixel = At @ Ap  # scipy's product drops exact zeros
+        del Ap
+        rhs_pixel = At @ b
+        del At
+        pixel.sort_indices()  # canonical: normal_system adds the blocks by sorted merges
+        return NormalBlock(layout.camera_ids, pixel_counts, pixel, sp.csr_matrix((0, n)), np.zeros((0, 0)),
+                           np.zeros((0, 0)), rhs_pixel, np.zeros(0), counts, n_rows)
     A, b = assemble(blocks, layout)
     n_rows = A.shape[0]
-    n = layout.n_pixels
     Ap, rows_c, dense = _split_columns(A, n)
     del A
     At = Ap.T.tocsr()
     pixel = (At @ Ap).tocsr()
     pixel.eliminate_zeros()
+    pixel.sort_indices()
     rhs_pixel = At @ b
     del At
     G, inv = _centre_groups(dense)
@@ -1085,7 +1186,6 @@ def normal_block(blocks, layout):
     coupling_t.eliminate_zeros()
     centre = dense.T @ dense
     rhs_centre = dense.T @ b[rows_c]
-    pixel_counts = tuple(int(layout.pixel_offsets[k + 1] - layout.pixel_offsets[k]) for k in range(layout.n_cameras))
     if not layout.estimate_centres:
         G = np.zeros((0, 0))
         coupling_t = sp.csr_matrix((0, n))
@@ -1126,6 +1226,83 @@ def _merge_rows(parts, n_rows, n_cols):
     return out
 
 
+def _csr_view(data, indices, indptr, shape, *, sorted_indices=False):
+    """CSR matrix on the given arrays, without copying them.
+
+    scipy's constructor copies index and data arrays that are views of less
+    than half of a larger array (``prune``); row bands of one big matrix are.
+    """
+    M = sp.csr_matrix(shape, dtype=data.dtype)
+    M.data, M.indices, M.indptr = data, indices, indptr
+    if sorted_indices:
+        M.has_sorted_indices = True
+    return M
+
+
+def _canonical(M):
+    """``M`` as CSR with sorted indices and no duplicates (a copy only when it is not)."""
+    M = sp.csr_matrix(M)
+    if not M.has_canonical_format:
+        M = M.copy()
+        M.sum_duplicates()
+    return M
+
+
+def _sum_bands(parts, offsets, n_cols):
+    """Sum of canonical CSR blocks embedded by monotone row/column maps, one camera band at a time.
+
+    ``parts``: ``(M, [(camera k, local row offset), ...], col_map)`` where
+    camera ``k``'s rows ``offsets[k]:offsets[k + 1]`` of the sum are rows
+    ``lo : lo + n_k`` of ``M`` and ``col_map`` (increasing) maps ``M``'s
+    columns. Each band of the result is the sorted merge (scipy's canonical
+    CSR addition) of the blocks' row slices; the bands are copied into one
+    preallocated CSR, so at most one band's sum is held besides the result.
+    Returns the canonical (sorted, no duplicates) CSR sum.
+    """
+    n_cam = len(offsets) - 1
+    n_rows = int(offsets[-1])
+    bound = sum(int(M.nnz) for M, _, _ in parts)  # nnz of the sum <= this
+    idx_dtype = np.int32 if max(bound, n_cols) < 2**31 - 1 else np.int64
+    # allocated at the bound, written band by band: pages past the final nnz are never touched (no RSS)
+    data = np.empty(bound, np.float64)
+    indices = np.empty(bound, idx_dtype)
+    indptr = np.empty(n_rows + 1, idx_dtype)
+    indptr[0] = 0
+    e0 = 0
+    for k in range(n_cam):
+        r0, r1 = int(offsets[k]), int(offsets[k + 1])
+        n_k = r1 - r0
+        acc = None
+        for M, rows, cmap in parts:
+            for kk, lo in rows:
+                if kk != k:
+                    continue
+                a, b = int(M.indptr[lo]), int(M.indptr[lo + n_k])
+                shift = int(cmap[0]) if cmap.size else 0
+                if cmap.size and int(cmap[-1]) - shift == cmap.size - 1:  # contiguous columns: an offset
+                    ind = M.indices[a:b].astype(cmap.dtype)
+                    if shift:
+                        ind += shift
+                else:
+                    ind = cmap[M.indices[a:b]]
+                ptr = np.asarray(M.indptr[lo : lo + n_k + 1] - a, dtype=ind.dtype)
+                S = _csr_view(M.data[a:b], ind, ptr, (n_k, n_cols), sorted_indices=True)
+                acc = S if acc is None else acc + S
+                del S, ind
+        if acc is None:
+            indptr[r0 + 1 : r1 + 1] = e0
+            continue
+        data[e0 : e0 + acc.nnz] = acc.data
+        indices[e0 : e0 + acc.nnz] = acc.indices
+        indptr[r0 + 1 : r1 + 1] = acc.indptr[1:] + e0
+        e0 += acc.nnz
+        del acc
+    data, indices = data[:e0], indices[:e0]
+    out = _csr_view(data, indices, indptr, (n_rows, n_cols), sorted_indices=True)
+    out.has_canonical_format = True
+    return out
+
+
 _EXECUTORS = {}
 
 
@@ -1158,8 +1335,8 @@ def _row_bands(M, threads):
         if r1 <= r0:
             continue
         a, b = int(M.indptr[r0]), int(M.indptr[r1])
-        B = sp.csr_matrix((M.data[a:b], M.indices[a:b], M.indptr[r0:r1 + 1] - a), shape=(r1 - r0, M.shape[1]),
-                          copy=False)
+        B = _csr_view(M.data[a:b], M.indices[a:b], M.indptr[r0:r1 + 1] - a, (r1 - r0, M.shape[1]),
+                      sorted_indices=bool(M.has_sorted_indices))  # views: no copy of P
         bands.append((r0, r1, B))
     return bands
 
@@ -1281,21 +1458,28 @@ def normal_system(normal_blocks, layout, *, rows=(), threads=1):
     parts, cparts, groups = [], [], []
     g0 = 0
     n_rows = 0
+    pdtype = np.int32 if n < 2**31 - 1 else np.int64
     for nb in nblocks:
-        pmap, cmap = [], []
+        pmap, cmap, rows = [], [], []
+        lo = 0
+        order = []
         for k, cam in enumerate(nb.cameras):
             ci = layout.camera_index(cam)
             o0, o1 = int(layout.pixel_offsets[ci]), int(layout.pixel_offsets[ci + 1])
             if o1 - o0 != nb.pixel_counts[k]:
                 raise ValueError(f"normal_system: block has {nb.pixel_counts[k]} pixels of camera {cam!r}, "
                                  f"the layout {o1 - o0} (built from other visibility maps?)")
-            pmap.append(np.arange(o0, o1, dtype=np.int64))
+            pmap.append(np.arange(o0, o1, dtype=pdtype))
             cmap.append(3 * ci + np.arange(3))
-        pmap = np.concatenate(pmap) if pmap else np.zeros(0, np.int64)
+            rows.append((ci, lo))
+            order.append(ci)
+            lo += o1 - o0
+        if order != sorted(order):
+            raise ValueError(f"normal_system: block cameras {nb.cameras!r} are not in system order")
+        pmap = np.concatenate(pmap) if pmap else np.zeros(0, pdtype)
         cmap = np.concatenate(cmap) if cmap else np.zeros(0, np.int64)
-        parts.append((nb.pixel, pmap, pmap))
+        parts.append((_canonical(nb.pixel), rows, pmap))
         rhs[pmap] += nb.rhs_pixel
-        diagonal[pmap] += nb.pixel.diagonal()
         if nc and nb.groups.size:
             Gg = np.zeros((nb.groups.shape[0], nc))
             Gg[:, cmap] = nb.groups
@@ -1306,9 +1490,9 @@ def normal_system(normal_blocks, layout, *, rows=(), threads=1):
             centre[np.ix_(cmap, cmap)] += nb.centre
             rhs[n + cmap] += nb.rhs_centre
         n_rows += nb.n_rows
-    pixel = _merge_rows(parts, n, n)
+    pixel = _sum_bands(parts, layout.pixel_offsets, n)  # sorted rows: a product runs about twice as fast
     del parts
-    pixel.sum_duplicates()  # sorted rows: a product with it runs about twice as fast
+    diagonal[:n] = pixel.diagonal()
     coupling_t = _merge_rows(cparts, g0, n) if cparts else sp.csr_matrix((0, n))
     G = np.concatenate(groups) if groups else np.zeros((0, nc))
     diagonal[n:] = np.diag(centre)
