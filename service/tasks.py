@@ -9,10 +9,12 @@ travel through the scheduler.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from storage.store import open_store
 from workers import centres as centres_k
@@ -37,6 +39,23 @@ __all__ = [
     "visibility_task",
     "label_counts",
 ]
+
+
+def _one_blas_thread(task):
+    """Run ``task`` with numpy's BLAS on one thread (threadpoolctl).
+
+    The kernels' BLAS calls are thin products such as ``(N, 3) @ (3, 3)``; a
+    multithreaded OpenBLAS busy-waits its threads in them and spent 10 to 25
+    times the CPU (the four equations tasks at scale 1: 16.7 s CPU, 9.8 s with
+    one thread), and the tasks already run one per core.
+    """
+
+    @functools.wraps(task)
+    def run(*args, **kwargs):
+        with threadpool_limits(1, user_api="blas"):
+            return task(*args, **kwargs)
+
+    return run
 
 
 def label_counts(visibility: np.ndarray) -> list[int]:
@@ -81,6 +100,7 @@ def _camera_correspondences(store, plan: Plan, iteration: int, camera: str, cams
     return out
 
 
+@_one_blas_thread
 def initialise_task(plan: Plan, camera: str) -> dict:
     """Initialisation of one main camera, thesis 3.3: data visibility (3.4),
     "blind" max-flow visibility (3.5)-(3.7), mean depths (3.8), contrast (3.3.4)."""
@@ -117,6 +137,7 @@ def initialise_task(plan: Plan, camera: str) -> dict:
     return receipt
 
 
+@_one_blas_thread
 def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float | None) -> dict:
     """Discontinuity estimation of one main camera, thesis 3.4: median
     interpolation of newly visible depths (3.9), local depth error (3.10)-(3.11),
@@ -229,6 +250,7 @@ def _owned_pairs(plan: Plan, camera: str):
             yield pair
 
 
+@_one_blas_thread
 def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     """Equation blocks of one main camera, thesis 3.5.1-3.5.3: the surface model
     rows with order fallback (2.31), (2.37), (2.41) and the projective rows
@@ -296,6 +318,7 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     return out
 
 
+@_one_blas_thread
 def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     """The coupled depth system over all main cameras, thesis 3.5.4-3.5.5: one
     reduction that sums the cameras' normal-equation blocks and the centre prior
@@ -337,7 +360,9 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
         threads = min(2, os.cpu_count() or 1)  # the reduction runs alone: its products use two threads
         system = ds.normal_system([e["normal"] for e in equations], layout, rows=[prior], threads=threads)  # (3.19)
         t_build = time.perf_counter()
-        x, info = ds.solve_normal(system, x0, method=method, tol=o.solver_tolerance, maxiter=maxiter)
+        interpolated = np.concatenate([layout.index_maps[k][v.ravel() == 1] for k, v in enumerate(visibilities)])
+        x, info = ds.solve_normal(system, x0, method=method, tol=o.solver_tolerance, maxiter=maxiter,
+                                  interpolated=interpolated)  # v = 1: no data rows, solved as one block
         residuals, _ = ds.normal_residual_map(system, x)  # eq. (3.25)
         n_rows, nnz = system.n_rows, system.nnz
         del system
@@ -409,6 +434,7 @@ def _resect_centres(store, plan: Plan, cams, depths, visibilities):
     return new, info
 
 
+@_one_blas_thread
 def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
     """Repair of one pair's correspondences, thesis 3.5.6, with the data
     visibility moving with the matches (3.5.5)."""
@@ -473,6 +499,7 @@ def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
     return receipt
 
 
+@_one_blas_thread
 def visibility_task(plan: Plan, iteration: int, camera: str, solve_receipt: dict, *after) -> dict:
     """Visibility estimation of one main camera, thesis 3.6: image colour error
     (3.23), depth error with residual sigma (3.24)-(3.26), invisible colour

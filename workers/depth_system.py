@@ -876,29 +876,32 @@ class SolverMethod(enum.Enum):
 
     CG_AMG = "cg_amg"  # CG on A^T A, pyamg smoothed-aggregation preconditioner
     CG_JACOBI = "cg_jacobi"  # CG on A^T A, diagonal preconditioner
-    CG_SGS = "cg_sgs"  # CG on A^T A, symmetric Gauss-Seidel preconditioner (pyamg's kernel), Eisenstat's trick
+    CG_SGS = "cg_sgs"  # CG on A^T A, block symmetric Gauss-Seidel preconditioner (numba kernels), Eisenstat's trick
     LSMR = "lsmr"  # LSMR on A, column-scaled
     SPLU = "splu"  # SuperLU of A^T A (COLAMD ordering); slow, small systems only
 
 
 def _available(method):
     try:
-        if method in (SolverMethod.CG_AMG, SolverMethod.CG_SGS):
+        if method is SolverMethod.CG_AMG:
             import pyamg  # noqa: F401
+        if method is SolverMethod.CG_SGS:
+            import numba  # noqa: F401
     except ImportError:
         return False
     return True
 
 
 def default_method() -> "SolverMethod":
-    """The fastest measured method: ``"cg_sgs"`` when pyamg is installed, else ``"cg_jacobi"``.
+    """The fastest measured method: ``"cg_sgs"`` when numba is installed, else ``"cg_jacobi"``.
 
     With the centres constant in the depth solve (``centre_update="resection"``)
     warm-started CG-Jacobi needs 300 to 430 iterations to reach 1e-6 (the
     ``||A^T b||`` of the criterion no longer has the large centre part); CG with
     a symmetric Gauss-Seidel preconditioner (Eisenstat's trick, :func:`_pcg_sgs`)
-    needs 120 iterations of about the cost of one product each, 2.5 to 5x less CPU
-    (docs/fusion.md, "Speed at thesis scale"). CHOLMOD (measured, then
+    needs 120 iterations of about the cost of one product each, 2.5 to 5x less CPU,
+    and its triangular solves run in parallel blocks (docs/fusion.md, "Speed at
+    thesis scale"). CHOLMOD (measured, then
     dropped), SuperLU and the pyamg smoothed-aggregation setup are slower and use
     more memory (fill-in of the coupled four-camera graph).
     """
@@ -1570,105 +1573,79 @@ def _gs_csr(M):
     return M
 
 
-def _lower_triangle(M):
-    """Lower triangle with the diagonal, ``D + L``, of sorted CSR ``M`` (int32 indices), built directly."""
-    n = M.shape[0]
-    row = np.repeat(np.arange(n, dtype=M.indices.dtype), np.diff(M.indptr))
-    keep = M.indices <= row
-    del row
-    kept = np.zeros(M.nnz + 1, M.indptr.dtype)
-    np.cumsum(keep, out=kept[1:])
-    indptr = kept[M.indptr]  # entries kept before each row start
-    del kept
-    return sp.csr_matrix((M.data[keep], M.indices[keep], indptr), shape=M.shape, copy=False)
+def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, check_every=4):
+    """CG for ``M dx = r`` preconditioned by block symmetric Gauss-Seidel, until ``||r - M dx|| <= target``.
 
-
-def _triangular_solvers(M):
-    """``v -> (D + L)^-1 v`` and ``v -> (D + L^T)^-1 v`` for symmetric CSR ``M = L + D + L^T``.
-
-    One Gauss-Seidel sweep from zero is an exact triangular solve (pyamg's
-    ``amg_core.gauss_seidel``; scipy's ``spsolve_triangular`` is about 20x
-    slower): the forward one on a copy of the lower triangle (half of ``M``),
-    the backward one on ``M`` itself, whose entries left of the diagonal
-    multiply the still-zero unknowns (no second copy). Rows without a
-    diagonal entry (empty unknowns) give 0.
-
-    Returns ``fwd``, ``bwd``, the lower triangle and the diagonal.
-    """
-    from pyamg import amg_core
-
-    n = M.shape[0]
-    d = M.diagonal()
-    lower = _lower_triangle(M)
-
-    def fwd(v):
-        z = np.zeros(n)
-        amg_core.gauss_seidel(lower.indptr, lower.indices, lower.data, z, np.ascontiguousarray(v, np.float64),
-                              0, n, 1)
-        return z
-
-    def bwd(v):
-        z = np.zeros(n)
-        amg_core.gauss_seidel(M.indptr, M.indices, M.data, z, np.ascontiguousarray(v, np.float64), n - 1, -1, -1)
-        return z
-
-    return fwd, bwd, lower, d
-
-
-def _pcg_sgs(M, r, target, maxiter, *, matvec=None, check_every=4):
-    """CG for ``M dx = r`` preconditioned by symmetric Gauss-Seidel, until ``||r - M dx|| <= target``.
-
-    ``M = L + D + L^T`` explicit CSR, symmetric positive definite with a
-    positive diagonal. The preconditioner is SSOR with ``omega = 1``,
-    ``(D + L) D^-1 (D + L^T)``; Eisenstat's trick runs CG on
-    ``B = (D + L)^-1 M (D + L^T)^-1`` (preconditioner ``D``), whose product
-    ``B p = t + (D + L)^-1 (p - D t)``, ``t = (D + L^T)^-1 p`` takes two
+    ``M = L + D + U + O`` symmetric positive (semi-)definite CSR
+    (:class:`workers.triangular.BlockTriangles`): ``blocks`` contiguous
+    blocks of unknowns, swept in parallel threads (``O``, their couplings,
+    is left to CG; one block: ``O = 0``), and the unknowns ``exact`` as one
+    more block, ordered last and solved by a sparse factorisation (``D`` is
+    ``M``'s diagonal elsewhere). The preconditioner is block SSOR with
+    ``omega = 1``, ``(D + L) D^-1 (D + U)``; Eisenstat's trick runs CG on
+    ``B = (D + L)^-1 M (D + U)^-1`` (preconditioner ``D``), whose product
+    ``B p = t + (D + L)^-1 (p - D t + O t)``, ``t = (D + U)^-1 p``, takes two
     triangular solves, one pass over ``M`` in all, instead of a product and
     two Gauss-Seidel sweeps. The residual of the original system is
     ``(D + L) r_B``: checked every ``check_every`` iterations, and CG restarts
     from the true residual if rounding let the two drift apart.
+
+    Why the exact block: in the depth system (3.19) the interpolated pixels
+    (v = 1) have only surface-model rows (a sixth-order operator for order 2),
+    and in the depth solves of the castle 99.9% of the error left after 30 to
+    100 SSOR-CG iterations sat in them (2% of the unknowns); solving them as
+    one block cut the iterations 1.4x (iteration 1) to 2.9x (iteration 2).
 
     Unknowns whose row of ``M`` is empty must have ``r = 0``; they stay 0.
     ``matvec`` (default ``M @``) is the product used for the true residual.
 
     Returns ``dx`` and the number of iterations.
     """
-    M = _gs_csr(M)
+    from workers.triangular import BlockTriangles
+
     if matvec is None:
         matvec = M.__matmul__
-    fwd, bwd, lower, d = _triangular_solvers(M)
+    tri = BlockTriangles(M, blocks=blocks, exact=exact)
+    n = r.shape[0]
+    t, s, check, ot, dt = (np.empty(n) for _ in range(5))
     dx = np.zeros_like(r)
     res = r.copy()
     it = 0
-    for _restart in range(4):
-        rb = fwd(res)
-        y = np.zeros_like(r)
-        z = d * rb
-        p = z.copy()
-        rz = float(rb @ z)
-        done = False
-        while it < maxiter and rz > 0:
-            t = bwd(p)
-            q = t + fwd(p - d * t)
-            pq = float(p @ q)
-            if not pq > 0:
-                done = True
+    try:
+        for _restart in range(4):
+            rb = tri.lower_solve(res)
+            y = np.zeros_like(r)
+            z = tri.diagonal_product(rb)
+            p = z.copy()
+            rz = float(rb @ z)
+            done = False
+            while it < maxiter and rz > 0:
+                tri.upper_solve(p, t)
+                w = p - tri.diagonal_product(t, dt, splitting=True)
+                if tri.coupled:
+                    w += tri.coupling_product(t, ot)
+                q = t + tri.lower_solve(w, s)
+                pq = float(p @ q)
+                if not pq > 0:
+                    done = True
+                    break
+                alpha = rz / pq
+                y += alpha * p
+                rb -= alpha * q
+                it += 1
+                if it % check_every == 0 and float(np.linalg.norm(tri.lower_product(rb, check))) <= target:
+                    break
+                tri.diagonal_product(rb, z)
+                rz_new = float(rb @ z)
+                p *= rz_new / rz
+                p += z
+                rz = rz_new
+            dx += tri.upper_solve(y)
+            res = r - matvec(dx)
+            if done or it >= maxiter or float(np.linalg.norm(res)) <= target:
                 break
-            alpha = rz / pq
-            y += alpha * p
-            rb -= alpha * q
-            it += 1
-            if it % check_every == 0 and float(np.linalg.norm(lower @ rb)) <= target:
-                break
-            np.multiply(d, rb, out=z)
-            rz_new = float(rb @ z)
-            p *= rz_new / rz
-            p += z
-            rz = rz_new
-        dx += bwd(y)
-        res = r - matvec(dx)
-        if done or it >= maxiter or float(np.linalg.norm(res)) <= target:
-            break
+    finally:
+        tri.close()
     return dx, it
 
 
@@ -1692,16 +1669,30 @@ def _pcg_block_sgs(matvec, P, dinv, r, target, maxiter):
     return _pcg(matvec, prec, r, target, maxiter)
 
 
-def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True):
+def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True, interpolated=None):
     """:func:`solve` on a :class:`NormalSystem` (no rows needed), thesis 3.5.4.
 
     Same stopping measure ``||N x - A^T b|| / ||A^T b||`` (3.25), warm start,
     empty unknowns (zero diagonal) kept at ``x0``. Methods ``"cg_sgs"``
-    (default with pyamg: without centre unknowns Eisenstat's SSOR-CG on ``P``,
-    :func:`_pcg_sgs`; with them symmetric Gauss-Seidel on ``P`` and Jacobi on
-    the centres), ``"cg_jacobi"`` (default without pyamg) and ``"cg_amg"`` /
+    (default with numba: without centre unknowns Eisenstat's SSOR-CG on ``P``
+    in ``system.threads`` parallel blocks and the ``interpolated`` unknowns
+    as one factorised block, :func:`_pcg_sgs`; with them
+    symmetric Gauss-Seidel on ``P`` (pyamg's kernel) and Jacobi on the
+    centres), ``"cg_jacobi"`` (default without numba) and ``"cg_amg"`` /
     ``"splu"`` (on the explicit ``N``, :meth:`NormalSystem.to_csr`); ``"lsmr"``
     needs the rows (use :func:`solve`).
+
+    Parameters
+    ----------
+    system : NormalSystem
+    x0 : (n_unknowns,) array_like, optional
+        Warm start (default 0).
+    method, tol, maxiter, check
+        As :func:`solve`.
+    interpolated : (k,) int array, optional
+        Unknowns without data rows (the interpolated pixels, v = 1, whose
+        columns :meth:`UnknownLayout.pixel_column` gives); ``"cg_sgs"`` solves
+        them as one block (see :func:`_pcg_sgs`), the other methods ignore it.
 
     Returns
     -------
@@ -1716,7 +1707,7 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
         raise ValueError("method 'lsmr' works on the rows A, not the normal equations: use solve(A, b)")
     if not _available(method):
         raise ValueError(f"method {method.value!r} is not available: install its package "
-                         f"(pyamg is a dependency of depfusion: pip install 'pyamg>=5,<6')")
+                         f"(numba and pyamg are dependencies of depfusion: pip install 'numba>=0.60,<1' 'pyamg>=5,<6')")
     n = system.shape[0]
     x0 = np.zeros(n) if x0 is None else np.asarray(x0, dtype=np.float64).reshape(-1).copy()
     if x0.shape[0] != n:
@@ -1753,7 +1744,8 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
     elif method is SolverMethod.CG_SGS:
         r0[empty] = 0.0
         if n == system.layout.n_pixels:  # centres constant (centre_update="resection"): N = P
-            dx, iterations = _pcg_sgs(system.pixel, r0, tol * nb, maxiter, matvec=system.matvec)
+            dx, iterations = _pcg_sgs(system.pixel, r0, tol * nb, maxiter, matvec=system.matvec,
+                                      blocks=system.threads, exact=interpolated)
         else:
             dinv = np.where(empty, 0.0, 1.0 / np.where(empty, 1.0, diag))
             dx, iterations = _pcg_block_sgs(system.matvec, system.pixel, dinv, r0, tol * nb, maxiter)
@@ -1844,7 +1836,7 @@ def solve(A, b, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True):
         raise ValueError(f"tol must be in (0, 1), got {tol!r}")
     if not _available(method):
         raise ValueError(f"method {method.value!r} is not available: install its package "
-                         f"(pyamg is a dependency of depfusion: pip install 'pyamg>=5,<6')")
+                         f"(numba and pyamg are dependencies of depfusion: pip install 'numba>=0.60,<1' 'pyamg>=5,<6')")
     A = sp.csr_matrix(A)
     n = A.shape[1]
     b = np.asarray(b, dtype=np.float64).reshape(-1)
