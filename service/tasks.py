@@ -318,6 +318,21 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     return out
 
 
+def _take_normal_blocks(equations: list[dict]) -> list:
+    """The equations tasks' normal blocks, taken out of their results.
+
+    The scheduler holds those results until the depth task ends; taken out,
+    the blocks are freed once :func:`workers.depth_system.normal_system` has
+    summed them (about 1 GB fewer at scale 1 during the solve). A retry of a
+    depth task that failed after this point finds them gone and says so; the
+    job is then resumed (``depfusion resume``), which builds them again.
+    """
+    if any("normal" not in e for e in equations):
+        raise RuntimeError("depth task: an earlier, failed attempt of this task took the normal blocks "
+                           "(they are freed once summed); resume the job (depfusion resume) to build them again")
+    return [e.pop("normal") for e in equations]
+
+
 @_one_blas_thread
 def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     """The coupled depth system over all main cameras, thesis 3.5.4-3.5.5: one
@@ -335,9 +350,10 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     layout = ds.UnknownLayout.from_visibility(
         main, visibilities, np.stack([cams[c].C for c in main]), estimate_centres=o.centres_in_system
     )
+    normals = _take_normal_blocks(equations) if o.solver_method != "lsmr" else [e["normal"] for e in equations]
     counts = {}
-    for e in equations:
-        for c, n in e["normal"].centre_rows.items():
+    for rows_of in (nb.centre_rows for nb in normals):  # no name left bound to a block
+        for c, n in rows_of.items():
             counts[c] = counts.get(c, 0) + n
     prior = ds.centre_prior(layout, [ds.CentreRowCounts(counts)], centre_prior_weight=o.centre_prior_weight,
                             sigma_lambda=o.sigma_lambda)
@@ -358,7 +374,7 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
         import os
 
         threads = min(2, os.cpu_count() or 1)  # the reduction runs alone: its products use two threads
-        system = ds.normal_system([e["normal"] for e in equations], layout, rows=[prior], threads=threads)  # (3.19)
+        system = ds.normal_system(normals, layout, rows=[prior], threads=threads, consume=True)  # (3.19)
         t_build = time.perf_counter()
         interpolated = np.concatenate([layout.index_maps[k][v.ravel() == 1] for k, v in enumerate(visibilities)])
         x, info = ds.solve_normal(system, x0, method=method, tol=o.solver_tolerance, maxiter=maxiter,

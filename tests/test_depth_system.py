@@ -449,6 +449,22 @@ def test_solve_normal_matches_solve_on_rows():
         ds.solve_normal(system, x0, method="lsmr")
 
 
+@pytest.mark.parametrize("estimate_centres", [False, True])
+def test_normal_system_consume_frees_blocks_and_gives_the_same_system(estimate_centres):
+    import gc
+    import weakref
+
+    cams, vis, groups, layout = three_camera_blocks(estimate_centres)
+    keep = ds.normal_system(normal_blocks_of(cams, vis, groups, layout), layout)
+    nbs = normal_blocks_of(cams, vis, groups, layout)
+    refs = [weakref.ref(nb.pixel) for nb in nbs]
+    system = ds.normal_system(nbs, layout, consume=True)
+    gc.collect()
+    assert nbs == [] and all(r() is None for r in refs)  # emptied, and nothing else held the blocks
+    assert (system.pixel != keep.pixel).nnz == 0
+    assert np.array_equal(system.rhs, keep.rhs) and np.array_equal(system.diagonal, keep.diagonal)
+
+
 def test_normal_system_rejects_other_visibility():
     cams, vis, groups, layout = three_camera_blocks()
     nbs = normal_blocks_of(cams, vis, groups, layout)

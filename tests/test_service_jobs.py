@@ -179,3 +179,15 @@ def test_status_without_a_job(store, capsys):
     assert status["state"] == "none" and status["committed_iterations"] == [] and status["error"] is None
     assert main(["resume", str(store), "--scheduler", "sync"]) == 2
     assert "no job to resume" in capsys.readouterr().err
+
+
+def test_depth_task_takes_the_normal_blocks_once():
+    """The depth task takes the blocks out of the equations results (freed once summed);
+    a retry of a failed attempt says that the job must be resumed."""
+    from service.tasks import _take_normal_blocks
+
+    equations = [{"receipt": {"camera": "a"}, "normal": "block a"}, {"receipt": {"camera": "b"}, "normal": "block b"}]
+    assert _take_normal_blocks(equations) == ["block a", "block b"]
+    assert all("normal" not in e and "receipt" in e for e in equations)
+    with pytest.raises(RuntimeError, match="resume the job"):
+        _take_normal_blocks(equations)

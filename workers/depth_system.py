@@ -1251,7 +1251,7 @@ def _canonical(M):
     return M
 
 
-def _sum_bands(parts, offsets, n_cols):
+def _sum_bands(parts, offsets, n_cols, *, release=False):
     """Sum of canonical CSR blocks embedded by monotone row/column maps, one camera band at a time.
 
     ``parts``: ``(M, [(camera k, local row offset), ...], col_map)`` where
@@ -1260,9 +1260,12 @@ def _sum_bands(parts, offsets, n_cols):
     columns. Each band of the result is the sorted merge (scipy's canonical
     CSR addition) of the blocks' row slices; the bands are copied into one
     preallocated CSR, so at most one band's sum is held besides the result.
-    Returns the canonical (sorted, no duplicates) CSR sum.
+    With ``release`` the list ``parts`` is emptied, each part as soon as its
+    last band is summed (so that it can be freed). Returns the canonical
+    (sorted, no duplicates) CSR sum.
     """
     n_cam = len(offsets) - 1
+    last_band = [max((kk for kk, _ in rows), default=-1) for _, rows, _ in parts]
     n_rows = int(offsets[-1])
     bound = sum(int(M.nnz) for M, _, _ in parts)  # nnz of the sum <= this
     idx_dtype = np.int32 if max(bound, n_cols) < 2**31 - 1 else np.int64
@@ -1276,7 +1279,10 @@ def _sum_bands(parts, offsets, n_cols):
         r0, r1 = int(offsets[k]), int(offsets[k + 1])
         n_k = r1 - r0
         acc = None
-        for M, rows, cmap in parts:
+        for part in parts:
+            if part is None:
+                continue
+            M, rows, cmap = part
             for kk, lo in rows:
                 if kk != k:
                     continue
@@ -1300,6 +1306,11 @@ def _sum_bands(parts, offsets, n_cols):
         indptr[r0 + 1 : r1 + 1] = acc.indptr[1:] + e0
         e0 += acc.nnz
         del acc
+        if release:
+            M = None
+            for i, kk in enumerate(last_band):
+                if kk <= k:
+                    parts[i] = None
     data, indices = data[:e0], indices[:e0]
     out = _csr_view(data, indices, indptr, (n_rows, n_cols), sorted_indices=True)
     out.has_canonical_format = True
@@ -1430,7 +1441,7 @@ class NormalSystem:
         return N
 
 
-def normal_system(normal_blocks, layout, *, rows=(), threads=1):
+def normal_system(normal_blocks, layout, *, rows=(), threads=1, consume=False):
     """Sum :class:`NormalBlock` s (and extra equation rows) into the :class:`NormalSystem`.
 
     Parameters
@@ -1445,12 +1456,18 @@ def normal_system(normal_blocks, layout, *, rows=(), threads=1):
     threads : int, optional
         Threads of a product with the system (:meth:`NormalSystem.matvec`;
         the same sums per row, so the same results as one thread).
+    consume : bool, optional
+        ``normal_blocks`` is a list that may be emptied: each block is then
+        freed as soon as the last camera band it adds to is summed (held by
+        nobody else, the blocks and the sum are not all in memory at once).
 
     Returns
     -------
     NormalSystem
     """
     nblocks = list(normal_blocks)
+    if consume:
+        normal_blocks.clear()
     if any(blk.n_rows for blk in rows):
         nblocks.append(normal_block(rows, layout))
     n = layout.n_pixels
@@ -1493,7 +1510,10 @@ def normal_system(normal_blocks, layout, *, rows=(), threads=1):
             centre[np.ix_(cmap, cmap)] += nb.centre
             rhs[n + cmap] += nb.rhs_centre
         n_rows += nb.n_rows
-    pixel = _sum_bands(parts, layout.pixel_offsets, n)  # sorted rows: a product runs about twice as fast
+    nb = None
+    if consume:
+        nblocks.clear()
+    pixel = _sum_bands(parts, layout.pixel_offsets, n, release=consume)  # sorted: products run about 2x faster
     del parts
     diagonal[:n] = pixel.diagonal()
     coupling_t = _merge_rows(cparts, g0, n) if cparts else sp.csr_matrix((0, n))
@@ -1607,7 +1627,7 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, check_
         matvec = M.__matmul__
     tri = BlockTriangles(M, blocks=blocks, exact=exact)
     n = r.shape[0]
-    t, s, check, ot, dt = (np.empty(n) for _ in range(5))
+    t, w, q, work = (np.empty(n) for _ in range(4))  # the loop allocates nothing (scale 1: 18.6 MB a vector)
     dx = np.zeros_like(r)
     res = r.copy()
     it = 0
@@ -1621,19 +1641,21 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, check_
             done = False
             while it < maxiter and rz > 0:
                 tri.upper_solve(p, t)
-                w = p - tri.diagonal_product(t, dt, splitting=True)
+                np.subtract(p, tri.diagonal_product(t, work, splitting=True), out=w)
                 if tri.coupled:
-                    w += tri.coupling_product(t, ot)
-                q = t + tri.lower_solve(w, s)
+                    w += tri.coupling_product(t, work)
+                np.add(t, tri.lower_solve(w, q), out=q)
                 pq = float(p @ q)
                 if not pq > 0:
                     done = True
                     break
                 alpha = rz / pq
-                y += alpha * p
-                rb -= alpha * q
+                np.multiply(p, alpha, out=work)
+                y += work
+                np.multiply(q, alpha, out=work)
+                rb -= work
                 it += 1
-                if it % check_every == 0 and float(np.linalg.norm(tri.lower_product(rb, check))) <= target:
+                if it % check_every == 0 and float(np.linalg.norm(tri.lower_product(rb, work))) <= target:
                     break
                 tri.diagonal_product(rb, z)
                 rz_new = float(rb @ z)
