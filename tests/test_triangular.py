@@ -184,3 +184,16 @@ def test_exact_block_may_be_singular_on_its_own():
     np.testing.assert_allclose(dx[:96], x[:96], atol=1e-7)
     with pytest.raises(ValueError, match="exact must hold unknowns"):
         BlockTriangles(M, exact=[100])
+
+
+def test_single_precision_sweeps_still_reach_the_double_precision_tolerance():
+    M = _spd(1600, seed=14)
+    M.sum_duplicates()
+    r = M @ np.random.default_rng(15).standard_normal(1600)
+    target = 1e-9 * np.linalg.norm(r)
+    dx, it = ds._pcg_sgs(M, r, target, 5000, blocks=2, exact=[5, 6, 7], sweep_dtype=np.float32)
+    assert np.linalg.norm(r - M @ dx) <= target  # checked against the double-precision M
+    T = BlockTriangles(M, sweep_dtype=np.float32)
+    assert T.nbytes >= 4 * M.nnz and T._arrays[2].dtype == np.float32
+    with pytest.raises(ValueError, match="sweep_dtype"):
+        BlockTriangles(M, sweep_dtype=np.int32)

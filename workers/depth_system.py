@@ -1593,7 +1593,7 @@ def _gs_csr(M):
     return M
 
 
-def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, check_every=4):
+def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, sweep_dtype=np.float64, check_every=4):
     """CG for ``M dx = r`` preconditioned by block symmetric Gauss-Seidel, until ``||r - M dx|| <= target``.
 
     ``M = L + D + U + O`` symmetric positive (semi-)definite CSR
@@ -1616,6 +1616,12 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, check_
     100 SSOR-CG iterations sat in them (2% of the unknowns); solving them as
     one block cut the iterations 1.4x (iteration 1) to 2.9x (iteration 2).
 
+    With ``sweep_dtype=np.float32`` the sweeps read single-precision values
+    (they are bound by memory traffic: 8 instead of 12 bytes an entry, 15 to
+    25% faster at scale 0.25): CG then solves for that rounded matrix, and the
+    true residual, in double precision, decides (a restart corrects the
+    difference; on the castle's systems none was needed).
+
     Unknowns whose row of ``M`` is empty must have ``r = 0``; they stay 0.
     ``matvec`` (default ``M @``) is the product used for the true residual.
 
@@ -1625,7 +1631,7 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, check_
 
     if matvec is None:
         matvec = M.__matmul__
-    tri = BlockTriangles(M, blocks=blocks, exact=exact)
+    tri = BlockTriangles(M, blocks=blocks, exact=exact, sweep_dtype=sweep_dtype)
     n = r.shape[0]
     t, w, q, work = (np.empty(n) for _ in range(4))  # the loop allocates nothing (scale 1: 18.6 MB a vector)
     dx = np.zeros_like(r)
@@ -1767,7 +1773,7 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
         r0[empty] = 0.0
         if n == system.layout.n_pixels:  # centres constant (centre_update="resection"): N = P
             dx, iterations = _pcg_sgs(system.pixel, r0, tol * nb, maxiter, matvec=system.matvec,
-                                      blocks=system.threads, exact=interpolated)
+                                      blocks=system.threads, exact=interpolated, sweep_dtype=np.float32)
         else:
             dinv = np.where(empty, 0.0, 1.0 / np.where(empty, 1.0, diag))
             dx, iterations = _pcg_block_sgs(system.matvec, system.pixel, dinv, r0, tol * nb, maxiter)

@@ -124,6 +124,11 @@ class BlockTriangles:
         Unknowns of the exact block (rows without entries are left out).
     exact_shift : float, optional
         ``S = exact_shift * diag(M_EE)``.
+    sweep_dtype : numpy dtype, optional
+        Type of the entries the sweeps read: ``np.float32`` keeps a copy of
+        ``M``'s values in single precision (4 bytes an entry) for the
+        memory-bound sweeps, which then act on that rounded matrix (the exact
+        block stays in double precision); sums are in double precision.
 
     Attributes
     ----------
@@ -133,7 +138,7 @@ class BlockTriangles:
         The exact block's unknowns.
     """
 
-    def __init__(self, M, *, blocks=1, exact=None, exact_shift=1e-6):
+    def __init__(self, M, *, blocks=1, exact=None, exact_shift=1e-6, sweep_dtype=np.float64):
         if int(blocks) < 1:
             raise ValueError(f"blocks must be >= 1, got {blocks!r}")
         if not exact_shift >= 0:
@@ -147,8 +152,12 @@ class BlockTriangles:
             M.sum_duplicates()
         n = M.shape[0]
         self.n = n
-        self._arrays = (M.indptr, M.indices, M.data)
-        self._diagonal = M.diagonal()
+        sweep_dtype = np.dtype(sweep_dtype)
+        if sweep_dtype not in (np.float32, np.float64):
+            raise ValueError(f"sweep_dtype must be float32 or float64, got {sweep_dtype}")
+        values = M.data if sweep_dtype == M.data.dtype else M.data.astype(sweep_dtype)
+        self._matrix_values = M.data
+        self._arrays = (M.indptr, M.indices, values)
         blocks = max(1, min(int(blocks), n // 2 if n >= 2 else 1))
         cuts = np.searchsorted(M.indptr, np.linspace(0, M.nnz, blocks + 1)[1:-1]) if blocks > 1 else []
         edges = sorted({0, n, *(int(c) for c in cuts)})
@@ -160,6 +169,9 @@ class BlockTriangles:
             bad = _row_offsets(M.indptr, M.indices, r0, r1, self._start, self._diag, self._end)
             if bad >= 0:
                 raise ValueError(f"M: row {bad} has entries but no diagonal entry")
+        filled = np.diff(M.indptr) > 0
+        self._diagonal = np.zeros(n)
+        self._diagonal[filled] = values[self._diag[filled]]  # rounded as the sweeps read it
         self._skip = np.zeros(n, np.uint8)
         exact = np.zeros(0, np.int64) if exact is None else np.unique(np.asarray(exact, dtype=np.int64).reshape(-1))
         if exact.size and (exact[0] < 0 or exact[-1] >= n):
@@ -180,8 +192,10 @@ class BlockTriangles:
 
     @property
     def nbytes(self) -> int:
-        """Bytes kept besides ``M`` (offsets; the exact block's rows and factor)."""
+        """Bytes kept besides ``M`` (offsets, a single-precision copy; the exact block's rows and factor)."""
         b = self._start.nbytes + self._diag.nbytes + self._end.nbytes + self._skip.nbytes
+        if self._arrays[2] is not self._matrix_values:
+            b += self._arrays[2].nbytes
         if self.exact.size:
             for m in (self._exact_rows, self._exact_cols, self._exact_block):
                 b += m.data.nbytes + m.indices.nbytes + m.indptr.nbytes
