@@ -757,6 +757,15 @@ def centre_prior(layout, blocks, *, centre_prior_weight=1e-3, sigma_lambda=1.0):
 # --------------------------------------------------------------------------------------
 
 
+def _row_buffers(n_rows, nnz, n_cols):
+    """Empty CSR arrays for ``n_rows`` rows, ``nnz`` entries and ``n_cols`` columns (int32
+    indices when they fit), and the right side: ``indices, data, indptr, b``; ``indptr[0] = 0``."""
+    idx_dtype = np.int32 if max(n_cols, nnz) < 2**31 - 1 else np.int64
+    indptr = np.empty(n_rows + 1, np.int64)
+    indptr[0] = 0
+    return np.empty(nnz, idx_dtype), np.empty(nnz, np.float64), indptr, np.empty(n_rows, np.float64)
+
+
 def assemble(blocks, layout):
     """Offset the blocks into one sparse system ``A x = b``, eq. (3.15).
 
@@ -780,12 +789,7 @@ def assemble(blocks, layout):
     blocks = [blk for blk in blocks if blk.n_rows]
     n_rows = sum(blk.n_rows for blk in blocks)
     nnz = sum(blk.vals.size for blk in blocks)
-    idx_dtype = np.int32 if max(layout.n_unknowns, nnz) < 2**31 - 1 else np.int64
-    indices = np.empty(nnz, idx_dtype)
-    data = np.empty(nnz, np.float64)
-    indptr = np.empty(n_rows + 1, np.int64)
-    indptr[0] = 0
-    b = np.empty(n_rows, np.float64)
+    indices, data, indptr, b = _row_buffers(n_rows, nnz, layout.n_unknowns)
     r0 = e0 = 0
     for blk in blocks:
         n, k = blk.vals.shape
@@ -831,7 +835,7 @@ def assemble(blocks, layout):
         b[r0 : r0 + n] = rhs
         r0 += n
         e0 += cols.size
-    if idx_dtype == np.int32:
+    if indices.dtype == np.int32:
         indptr = indptr.astype(np.int32)
     A = sp.csr_matrix((data, indices, indptr), shape=(n_rows, layout.n_unknowns))
     A.eliminate_zeros()  # padding of lower-order surface rows, constant centres
@@ -1073,12 +1077,7 @@ def _pixel_rows(blocks, layout):
         parts.append((blk, centre_col))
     n_rows = sum(blk.n_rows for blk in blocks)
     nnz = sum(blk.n_rows * int(np.count_nonzero(~cc)) for blk, cc in parts)
-    idx_dtype = np.int32 if max(layout.n_unknowns, nnz) < 2**31 - 1 else np.int64
-    indices = np.empty(nnz, idx_dtype)
-    data = np.empty(nnz, np.float64)
-    indptr = np.empty(n_rows + 1, np.int64)
-    indptr[0] = 0
-    b = np.empty(n_rows, np.float64)
+    indices, data, indptr, b = _row_buffers(n_rows, nnz, layout.n_unknowns)
     r0 = e0 = 0
     for blk, centre_col in parts:
         n = blk.n_rows
@@ -1120,7 +1119,7 @@ def _pixel_rows(blocks, layout):
         indptr[r0 + 1 : r0 + n + 1] = e0 + k * np.arange(1, n + 1)
         r0 += n
         e0 += g.size
-    if idx_dtype == np.int32:
+    if indices.dtype == np.int32:
         indptr = indptr.astype(np.int32)
     return sp.csr_matrix((data, indices, indptr), shape=(n_rows, layout.n_pixels)), b
 
