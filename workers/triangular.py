@@ -182,7 +182,10 @@ class BlockTriangles:
 
             self._skip[self.exact] = 1
             self._exact_rows = M[self.exact]  # M_E,: (CSR)
-            self._exact_cols = self._exact_rows.T.tocsr()  # M_:,E
+            cols = self._exact_rows.T.tocsr()  # M_:,E, kept for the rows it touches only
+            self._touched = np.flatnonzero(np.diff(cols.indptr) > 0)
+            self._exact_cols = cols[self._touched]
+            self._work = np.empty(n)  # no temporary of n values per sweep (each one page-faults afresh)
             block = self._exact_rows[:, self.exact].tocsr()
             self._shift = exact_shift * block.diagonal()
             self._exact_block = (block + sp.diags(self._shift)).tocsr()
@@ -197,6 +200,7 @@ class BlockTriangles:
         if self._arrays[2] is not self._matrix_values:
             b += self._arrays[2].nbytes
         if self.exact.size:
+            b += self._work.nbytes + self._touched.nbytes
             for m in (self._exact_rows, self._exact_cols, self._exact_block):
                 b += m.data.nbytes + m.indices.nbytes + m.indptr.nbytes
             b += 12 * (self._lu.L.nnz + self._lu.U.nnz)
@@ -216,9 +220,9 @@ class BlockTriangles:
     def _without_exact(self, v):
         if not self.exact.size:
             return v
-        v = v.copy()
-        v[self.exact] = 0.0
-        return v
+        np.copyto(self._work, v)
+        self._work[self.exact] = 0.0
+        return self._work
 
     def upper_solve(self, v, out=None):
         """``(D + U)^-1 v`` (the exact block first, then the thread blocks backwards)."""
@@ -226,7 +230,9 @@ class BlockTriangles:
         out = np.empty(self.n) if out is None else out
         if self.exact.size:
             x_exact = self._lu.solve(v[self.exact])
-            v = v - self._exact_cols @ x_exact
+            np.copyto(self._work, v)
+            self._work[self._touched] -= self._exact_cols @ x_exact
+            v = self._work
         self._each(lambda r0, r1: _upper_solve(*self._arrays, self._diag, self._end, self._skip, r0, r1, v, out))
         if self.exact.size:
             out[self.exact] = x_exact
