@@ -138,22 +138,29 @@ def centre_from_lines(points, directions, *, C0=None, trim=3.0, iterations=3):
     Z, u = Z[ok], u[ok]
     if len(Z) < 3:
         raise ValueError(f"a centre needs at least 3 finite points, got {len(Z)}")
-    # projectors orthogonal to the lines, P_k = I - u_k u_k^T, applied without forming the (N, 3, 3) stack
+    # projectors orthogonal to the lines, P_k = I - u_k u_k^T, applied without forming the (N, 3, 3) stack;
+    # the sums over the lines as (3, N) @ (N, k) products (einsum with three operands was 3x slower)
     uZ = np.einsum("ni,ni->n", u, Z)
     C = None if C0 is None else np.asarray(C0, dtype=np.float64).reshape(3)
     use = np.ones(len(Z), bool)
     cond, med = float("inf"), float("nan")
     for _ in range(int(iterations)):
-        w = np.ones(len(Z)) if C is None else 1.0 / np.maximum(np.sum((Z - C) ** 2, axis=1), 1e-300)
-        w = np.where(use, w, 0.0)
-        A = w.sum() * np.eye(3) - np.einsum("n,ni,nj->ij", w, u, u)
-        b = np.einsum("n,ni->i", w, Z) - np.einsum("n,n,ni->i", w, uZ, u)
+        if C is None:
+            w = use.astype(np.float64)
+        else:
+            r = Z - C
+            rr = np.einsum("ni,ni->n", r, r)
+            w = np.where(use, 1.0 / np.maximum(rr, 1e-300), 0.0)
+        wu = u * w[:, None]
+        A = w.sum() * np.eye(3) - wu.T @ u
+        b = w @ Z - (wu * uZ[:, None]).sum(axis=0)
         cond = float(np.linalg.cond(A))
         C = np.linalg.solve(A, b)
         r = Z - C
         ur = np.einsum("ni,ni->n", u, r)
-        dist = np.linalg.norm(r - ur[:, None] * u, axis=1)  # ||P_k r_k||
-        angle = dist / np.maximum(np.linalg.norm(r, axis=1), 1e-300)
+        rr = np.einsum("ni,ni->n", r, r)
+        # ||P_k r_k||^2 = ||r_k||^2 - (u_k . r_k)^2 (u_k unit): the angle's sine
+        angle = np.sqrt(np.maximum(rr - ur * ur, 0.0) / np.maximum(rr, 1e-300))
         med = float(np.median(angle[use]))
         use = angle <= trim * max(med, 1e-12)
     return C, {"points": int(np.count_nonzero(use)), "median_angle": med, "condition": cond}
