@@ -158,9 +158,8 @@ def centre_from_lines(points, directions, *, C0=None, trim=3.0, iterations=3):
         C = np.linalg.solve(A, b)
         r = Z - C
         ur = np.einsum("ni,ni->n", u, r)
-        rr = np.einsum("ni,ni->n", r, r)
-        # ||P_k r_k||^2 = ||r_k||^2 - (u_k . r_k)^2 (u_k unit): the angle's sine
-        angle = np.sqrt(np.maximum(rr - ur * ur, 0.0) / np.maximum(rr, 1e-300))
+        perp = r - ur[:, None] * u  # P_k r_k (not from ||r||^2 - (u.r)^2: that cancels for small angles)
+        angle = np.sqrt(np.einsum("ni,ni->n", perp, perp) / np.maximum(np.einsum("ni,ni->n", r, r), 1e-300))
         med = float(np.median(angle[use]))
         use = angle <= trim * max(med, 1e-12)
     return C, {"points": int(np.count_nonzero(use)), "median_angle": med, "condition": cond}
