@@ -389,6 +389,17 @@ def normal_blocks_of(cams, vis, groups, layout):
     return out
 
 
+def system_with_prior(cams, vis, groups, layout):
+    """The normal blocks' system with the centre prior counted from their projective rows,
+    as the depth task sums it."""
+    nbs = normal_blocks_of(cams, vis, groups, layout)
+    counts = {}
+    for nb in nbs:
+        for cam, n in nb.centre_rows.items():
+            counts[cam] = counts.get(cam, 0) + n
+    return ds.normal_system(nbs, layout, rows=[ds.centre_prior(layout, [ds.CentreRowCounts(counts)])])
+
+
 @pytest.mark.parametrize("estimate_centres", [True, False])
 def test_normal_system_equals_normal_equations_of_the_rows(estimate_centres):
     cams, vis, groups, layout = three_camera_blocks(estimate_centres)
@@ -422,12 +433,7 @@ def test_solve_normal_matches_solve_on_rows():
     cams, vis, groups, layout = three_camera_blocks()
     all_blocks = [blk for _, blocks in groups for blk in blocks]
     A, b = ds.assemble(all_blocks + [ds.centre_prior(layout, all_blocks)], layout)
-    nbs = normal_blocks_of(cams, vis, groups, layout)
-    counts = {}
-    for nb in nbs:
-        for cam, n in nb.centre_rows.items():
-            counts[cam] = counts.get(cam, 0) + n
-    system = ds.normal_system(nbs, layout, rows=[ds.centre_prior(layout, [ds.CentreRowCounts(counts)])])
+    system = system_with_prior(cams, vis, groups, layout)
     x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
     x_rows, info_rows = ds.solve(A, b, x0, method="cg_jacobi", tol=1e-6, maxiter=20000)
     x, info = ds.solve_normal(system, x0, method="cg_jacobi", tol=1e-6, maxiter=20000)
@@ -521,12 +527,7 @@ def test_solve_normal_methods_reach_tolerance_and_splu_depths(method, estimate_c
     """Each iterative method stops at ||N x - A^T b|| <= tol ||A^T b|| and is then within the
     error that residual allows of the direct solution: ||x - x_lu|| <= ||r|| / lambda_min(N)."""
     cams, vis, groups, layout = three_camera_blocks(estimate_centres)
-    nbs = normal_blocks_of(cams, vis, groups, layout)
-    counts = {}
-    for nb in nbs:
-        for cam, n in nb.centre_rows.items():
-            counts[cam] = counts.get(cam, 0) + n
-    system = ds.normal_system(nbs, layout, rows=[ds.centre_prior(layout, [ds.CentreRowCounts(counts)])])
+    system = system_with_prior(cams, vis, groups, layout)
     x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
     x_lu, info_lu = ds.solve_normal(system, x0, method="splu", tol=1e-12)
     x, info = ds.solve_normal(system, x0, method=method, tol=1e-6, maxiter=20000)
