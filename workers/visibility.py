@@ -375,15 +375,12 @@ def estimate_visibility(
     return v
 
 
-def _reprojection_error(K, R, C, image, pixels, depth, others):
-    """Smallest squared colour difference (colours in [0, 1]) of the points at
-    ``depth`` behind ``pixels`` (N, 2) to the other cameras' images, sampled
-    bilinearly; inf where no other camera sees the point."""
-    K, R, C = (np.asarray(a, dtype=np.float64) for a in (K, R, C))
-    rays = np.linalg.solve(K, np.vstack([pixels.T, np.ones(len(pixels))])).T @ R  # eq. (2.5)
-    X = C.reshape(1, 3) + depth[:, None] * rays
-    own = image[pixels[:, 1].astype(np.int64), pixels[:, 0].astype(np.int64)].astype(np.float64) / 255.0
-    best = np.full(len(pixels), np.inf)
+def _reprojection_error(C, rays, own, depth, others):
+    """Smallest squared colour difference (colours in [0, 1]) of the points ``C + depth * rays``
+    (rays (N, 3), eq. (2.5); ``own`` (N, 3) their pixels' colours in [0, 1]) to the other
+    cameras' images, sampled bilinearly; inf where no other camera sees the point."""
+    X = np.asarray(C, dtype=np.float64).reshape(1, 3) + depth[:, None] * rays
+    best = np.full(len(rays), np.inf)
     for Kj, Rj, Cj, image_j in others:
         Kj, Rj, Cj = (np.asarray(a, dtype=np.float64) for a in (Kj, Rj, Cj))
         hj, wj = image_j.shape[:2]
@@ -392,7 +389,7 @@ def _reprojection_error(K, R, C, image, pixels, depth, others):
             x = c[:, 0] / c[:, 2]
             y = c[:, 1] / c[:, 2]
         ok = (c[:, 2] > 0) & np.isfinite(x) & np.isfinite(y) & (x >= 0) & (x <= wj - 1) & (y >= 0) & (y <= hj - 1)
-        err = np.full(len(pixels), np.inf)
+        err = np.full(len(rays), np.inf)
         if ok.any():
             x0 = np.minimum(np.floor(x[ok]).astype(np.int64), wj - 2) if wj > 1 else np.zeros(ok.sum(), np.int64)
             y0 = np.minimum(np.floor(y[ok]).astype(np.int64), hj - 2) if hj > 1 else np.zeros(ok.sum(), np.int64)
@@ -400,9 +397,9 @@ def _reprojection_error(K, R, C, image, pixels, depth, others):
             fy = (y[ok] - y0)[:, None]
             x1 = np.minimum(x0 + 1, wj - 1)
             y1 = np.minimum(y0 + 1, hj - 1)
-            im = image_j.astype(np.float64) / 255.0
+            im = image_j  # uint8: only the four samples per point are converted, not the image
             sample = ((1 - fy) * ((1 - fx) * im[y0, x0] + fx * im[y0, x1])
-                      + fy * ((1 - fx) * im[y1, x0] + fx * im[y1, x1]))  # bilinear
+                      + fy * ((1 - fx) * im[y1, x0] + fx * im[y1, x1])) / 255.0  # bilinear
             err[ok] = np.sum((sample - own[ok]) ** 2, axis=1)
         np.minimum(best, err, out=best)
     return best
@@ -484,9 +481,11 @@ def far_side_colour_test(depth, visible, image, camera, others, *, window_px=3, 
         return flagged
     yy, xx = np.nonzero(band)
     pixels = np.stack([xx, yy], axis=1).astype(np.float64)
-    K, R, C = camera
-    own = _reprojection_error(K, R, C, image, pixels, depth[yy, xx], others)
-    alt = _reprojection_error(K, R, C, image, pixels, far[yy, xx], others)
+    K, R, C = (np.asarray(a, dtype=np.float64) for a in camera)
+    rays = np.linalg.solve(K, np.vstack([pixels.T, np.ones(len(pixels))])).T @ R  # eq. (2.5), once for both
+    colour = image[yy, xx].astype(np.float64) / 255.0
+    own = _reprojection_error(C, rays, colour, depth[yy, xx], others)
+    alt = _reprojection_error(C, rays, colour, far[yy, xx], others)
     hit = np.isfinite(own) & (own > colour_floor) & (alt < colour_ratio * own)
     flagged[yy[hit], xx[hit]] = True
     return flagged
