@@ -11,7 +11,9 @@ sqrt(scale).
 Scenes and ingested stores are cached under ``--workdir`` (rendering and
 matching are not timed); each timed run fuses a fresh copy of the store in a
 child process of this script (``--child``), so the peak RSS
-(``getrusage(RUSAGE_SELF).ru_maxrss`` + ``RUSAGE_CHILDREN``) is per size.
+(``getrusage(RUSAGE_SELF).ru_maxrss`` + ``RUSAGE_CHILDREN``) is per size; with
+``--scheduler local`` (the LocalCluster of ``depfusion run``) it is at least
+the peak of the summed RSS of all the cluster's processes, sampled every 50 ms.
 Timed: the initialisation and each iteration (stage seconds from the
 iteration log; ``equations`` from the equations tasks' commits, which the log
 does not sum; ``solve`` = the CG/solver time inside ``depth``).
@@ -19,6 +21,7 @@ does not sum; ``solve`` = the CG/solver time inside ``depth``).
     .venv/bin/python benchmarks/iteration.py                         # 0.25 0.5 1 2, sync
     .venv/bin/python benchmarks/iteration.py --scales 1 --scheduler threads
     .venv/bin/python benchmarks/iteration.py --scales 1 --profile depth --iterations 1
+    .venv/bin/python benchmarks/iteration.py --scales 1 --scheduler local   # as depfusion run: LocalCluster
 
 The last line is ``iteration_s=<float> peak_rss_mb=<float>`` for scale 1:
 iteration_s is the wall time of iteration 1 (a complete iteration; with
@@ -88,6 +91,37 @@ def prepare(args, scale) -> dict:
     return info
 
 
+class _TreeMemory:
+    """Peak of the summed RSS of this process and all its descendants (the LocalCluster's workers),
+    sampled every 50 ms: getrusage gives only the largest single descendant."""
+
+    def __init__(self):
+        import psutil
+
+        self._me = psutil.Process()
+        self._peak = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        import psutil
+
+        while not self._stop.wait(0.05):
+            total = 0
+            for p in [self._me, *self._me.children(recursive=True)]:
+                try:
+                    total += p.memory_info().rss
+                except psutil.Error:  # a process that just ended
+                    pass
+            self._peak = max(self._peak, total / 2**20)
+
+    def stop(self) -> float:
+        self._stop.set()
+        self._thread.join()
+        return self._peak
+
+
 def child(args, scale) -> dict:
     """Fuse a fresh copy of the cached store; print one JSON line."""
     from service import fusion as fusion_mod
@@ -139,9 +173,9 @@ def child(args, scale) -> dict:
 
         return run
 
-    if args.scheduler != "processes":  # (wrappers would run, and count, in the worker processes)
-        for stage in ("initialise", "discontinuity", "equations", "depth", "repair", "visibility"):
-            setattr(fusion_mod, f"{stage}_task", timed(stage, getattr(fusion_mod, f"{stage}_task")))
+    if args.scheduler not in ("processes", "local"):  # (wrappers would run, and count, in the worker processes)
+        for name in ("initialise", "discontinuity", "equations", "depth", "repair", "visibility"):  # (not `stage`:
+            setattr(fusion_mod, f"{name}_task", timed(name, getattr(fusion_mod, f"{name}_task")))  # profiled uses it)
 
     entries = []
     process_cpu = [time.process_time()]
@@ -153,12 +187,21 @@ def child(args, scale) -> dict:
         load.append(os.getloadavg()[0])
         print(json.dumps({"iteration": entry["iteration"], "seconds": entry["seconds"]}), file=sys.stderr, flush=True)
 
+    tree = _TreeMemory() if args.scheduler == "local" else None
     t0 = time.perf_counter()
-    result = run_fusion(run_dir, FusionOptions(num_iterations=args.iterations), scheduler=args.scheduler,
-                        progress=progress)
+    if args.scheduler == "local":  # the product's default (depfusion run): a LocalCluster of 1-thread processes
+        from service.cluster import ClusterSpec, connect
+
+        with connect(ClusterSpec(), location=str(run_dir)) as (client, _):
+            result = run_fusion(run_dir, FusionOptions(num_iterations=args.iterations), scheduler=client,
+                                progress=progress)
+    else:
+        result = run_fusion(run_dir, FusionOptions(num_iterations=args.iterations), scheduler=args.scheduler,
+                            progress=progress)
     total = time.perf_counter() - t0
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     rss_children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+    tree_mb = tree.stop() if tree is not None else float("nan")
 
     store = open_store(run_dir)
     its = []
@@ -180,8 +223,9 @@ def child(args, scale) -> dict:
         "pixels": len(result.main) * info["width"] * info["height"], "matches": sum(info["matches"].values()),
         "init_visible": e0["labels"][1] + e0["labels"][2], "init_seconds": e0["seconds"]["initialise"],
         "init_cpu": cpu.get(0, {}).get("initialise", float("nan")), "load_start": load[0],
-        "iterations": its, "total_seconds": total, "peak_rss_mb": rss + rss_children,
-        "rss_self_mb": rss, "rss_children_mb": rss_children, "scheduler": str(args.scheduler), "profiles": profiles,
+        "iterations": its, "total_seconds": total,
+        "peak_rss_mb": rss + rss_children if tree is None else max(rss + rss_children, tree_mb),
+        "rss_self_mb": rss, "rss_children_mb": rss_children, "tree_peak_mb": tree_mb, "scheduler": str(args.scheduler), "profiles": profiles,
     }
     if not args.keep_runs:
         shutil.rmtree(run_dir, ignore_errors=True)
@@ -217,7 +261,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scales", type=float, nargs="+", default=[0.25, 0.5, 1.0, 2.0])
     ap.add_argument("--iterations", type=int, default=2)
-    ap.add_argument("--scheduler", default="sync", choices=("sync", "threads", "processes"))
+    ap.add_argument("--scheduler", default="sync", choices=("sync", "threads", "processes", "local"),
+                    help="dask's in-process schedulers, or local: the LocalCluster that depfusion run uses")
     ap.add_argument("--workdir", default="/tmp/depfusion-bench")
     ap.add_argument("--scene", default="castle", choices=("castle", "relief", "vase"))
     ap.add_argument("--cameras", type=int, default=6)
@@ -269,7 +314,9 @@ def main(argv=None):
             print(f"scale {scale:g}: main {res['main']}, matches {res['matches']}, init visible {res['init_visible']}, "
                   f"solver {[it['solver'] for it in its]}, equations {[it['equations'] for it in its]}, "
                   f"nnz {[it['nonzeros'] for it in its]}, total {res['total_seconds']:.1f} s, "
-                  f"rss self {res['rss_self_mb']:.0f} MB children {res['rss_children_mb']:.0f} MB", flush=True)
+                  f"rss self {res['rss_self_mb']:.0f} MB children {res['rss_children_mb']:.0f} MB"
+                  + (f" process tree {res['tree_peak_mb']:.0f} MB" if res.get("tree_peak_mb") == res.get("tree_peak_mb")
+                     else ""), flush=True)
             for stage, texts in res["profiles"].items():
                 for n, text in enumerate(texts, 1):
                     print(f"--- cProfile {stage} call {n} (scale {scale:g}) ---")

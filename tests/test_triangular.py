@@ -74,7 +74,7 @@ def test_the_matrix_is_not_copied():
     M = _spd(400, seed=8)
     M.sum_duplicates()
     T = BlockTriangles(M, blocks=2)
-    assert T._arrays[2] is M.data and T.nbytes == 3 * 8 * 400 + 400  # offsets, skip flags
+    assert T._arrays[2] is M.data and T.nbytes == 3 * M.indptr.itemsize * 400 + 2 * 400  # offsets, skip flags, row kinds
 
 
 @pytest.mark.parametrize("blocks", [1, 2, 4])
@@ -141,6 +141,40 @@ def test_exact_block_is_ordered_last_and_factorised(blocks):
     # the splitting M = (D + L) + (D + U) - (2 D - diag-block(M)) + O
     np.testing.assert_allclose(T.diagonal_product(v, splitting=True), (DL + DU - M.toarray() + O) @ v,
                                rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("blocks,exact", [(1, []), (2, []), (2, [3, 4, 5, 40, 41, 77, 120, 149])])
+def test_fused_cg_step_is_eisenstats_product_and_update(blocks, exact):
+    """cg_direction / cg_update against the dense pieces: p = z + beta p, q = B p with
+    B = (D + L)^-1 M (D + U)^-1 written as t + (D + L)^-1 (p - (2 D - diag-block(M)) t + O t)."""
+    M = _spd(150, seed=16, empty=(7,))
+    M.sum_duplicates()
+    T = BlockTriangles(M, blocks=blocks, exact=exact, exact_shift=1e-3)
+    label = np.zeros(150, int)
+    for k, (r0, r1) in enumerate(T.bounds):
+        label[r0:r1] = k
+    DL, DU, D, O = _ordered_reference(M, label, np.asarray(exact, int), 1e-3)
+    DL[7, 7] = DU[7, 7] = 1.0  # (the empty row, solved as 0)
+    rng = np.random.default_rng(17)
+    z, p0, y0, rb0 = (rng.standard_normal(150) for _ in range(4))
+    z[7] = p0[7] = 0.0  # an empty row: its direction stays 0
+    beta = 0.7
+    p, t, u, q = p0.copy(), np.empty(150), np.empty(150), np.empty(150)
+    pq = T.cg_direction(z, beta, p, t, u, q)
+    p_ref = z + beta * p0
+    t_ref = np.linalg.solve(DU, p_ref)
+    q_ref = np.linalg.solve(DL, M.toarray()) @ t_ref
+    np.testing.assert_allclose(p, p_ref, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(t, t_ref, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(q, q_ref, rtol=1e-9, atol=1e-11)
+    assert pq == pytest.approx(p_ref @ q_ref, rel=1e-10)
+    y, rb, z2 = y0.copy(), rb0.copy(), np.empty(150)
+    rz = T.cg_update(0.3, p, q, y, rb, z2)
+    np.testing.assert_allclose(y, y0 + 0.3 * p_ref, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(rb, rb0 - 0.3 * q, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(z2, D @ rb, rtol=1e-12, atol=1e-12)
+    assert rz == pytest.approx(rb @ D @ rb, rel=1e-12)
+    T.close()
 
 
 def test_exact_block_cuts_iterations_on_data_less_unknowns():

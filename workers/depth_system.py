@@ -1605,9 +1605,13 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, sweep_
     ``B = (D + L)^-1 M (D + U)^-1`` (preconditioner ``D``), whose product
     ``B p = t + (D + L)^-1 (p - D t + O t)``, ``t = (D + U)^-1 p``, takes two
     triangular solves, one pass over ``M`` in all, instead of a product and
-    two Gauss-Seidel sweeps. The residual of the original system is
-    ``(D + L) r_B``: checked every ``check_every`` iterations, and CG restarts
-    from the true residual if rounding let the two drift apart.
+    two Gauss-Seidel sweeps. Each iteration is two compiled passes over every
+    thread block's rows (:meth:`BlockTriangles.cg_direction`: the new direction
+    with the backward solve, then ``O t``, the forward solve and ``p . q``) and
+    one over the vectors (:meth:`BlockTriangles.cg_update`), all in the block
+    threads. The residual of the original system is ``(D + L) r_B``: checked
+    every ``check_every`` iterations, and CG restarts from the true residual if
+    rounding let the two drift apart.
 
     Why the exact block: in the depth system (3.19) the interpolated pixels
     (v = 1) have only surface-model rows (a sixth-order operator for order 2),
@@ -1632,7 +1636,7 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, sweep_
         matvec = M.__matmul__
     tri = BlockTriangles(M, blocks=blocks, exact=exact, sweep_dtype=sweep_dtype)
     n = r.shape[0]
-    t, w, q, work = (np.empty(n) for _ in range(4))  # the loop allocates nothing (scale 1: 18.6 MB a vector)
+    p, t, u, q, work = (np.empty(n) for _ in range(5))  # the loop allocates nothing (scale 1: 18.6 MB a vector)
     dx = np.zeros_like(r)
     res = r.copy()
     it = 0
@@ -1641,31 +1645,21 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, sweep_
             rb = tri.lower_solve(res)
             y = np.zeros_like(r)
             z = tri.diagonal_product(rb)
-            p = z.copy()
             rz = float(rb @ z)
+            beta = 0.0
+            p.fill(0.0)
             done = False
             while it < maxiter and rz > 0:
-                tri.upper_solve(p, t)
-                np.subtract(p, tri.diagonal_product(t, work, splitting=True), out=w)
-                if tri.coupled:
-                    w += tri.coupling_product(t, work)
-                np.add(t, tri.lower_solve(w, q), out=q)
-                pq = float(p @ q)
+                pq = tri.cg_direction(z, beta, p, t, u, q)  # p = z + beta p, q = B p
                 if not pq > 0:
                     done = True
                     break
                 alpha = rz / pq
-                np.multiply(p, alpha, out=work)
-                y += work
-                np.multiply(q, alpha, out=work)
-                rb -= work
+                rz_new = tri.cg_update(alpha, p, q, y, rb, z)  # y += alpha p, rb -= alpha q, z = D rb
                 it += 1
                 if it % check_every == 0 and float(np.linalg.norm(tri.lower_product(rb, work))) <= target:
                     break
-                tri.diagonal_product(rb, z)
-                rz_new = float(rb @ z)
-                p *= rz_new / rz
-                p += z
+                beta = rz_new / rz
                 rz = rz_new
             dx += tri.upper_solve(y)
             res = r - matvec(dx)

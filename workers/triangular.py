@@ -12,6 +12,9 @@ diagonal, block end) are all it stores; no triangle is copied. The kernels
 are compiled by numba and release the GIL, so the blocks run in parallel
 threads (block-Jacobi SSOR: the couplings between blocks, the entries
 outside those offsets, are left to CG). One block is the plain global SSOR.
+Besides the single solves and products, :meth:`BlockTriangles.cg_direction`
+and :meth:`BlockTriangles.cg_update` fuse a whole iteration of Eisenstat's
+SSOR-CG into three passes per block (the solve is bound by memory traffic).
 """
 
 from __future__ import annotations
@@ -98,6 +101,75 @@ def _coupling_product(indptr, indices, data, start, end, skip, r0, r1, x, out): 
         out[i] = s
 
 
+@numba.njit(nogil=True, cache=True)
+def _cg_upper(indptr, indices, data, diag, end, skip, r0, r1, z, beta, corr, p, t):  # pragma: no cover - compiled
+    """CG's new direction and ``t = (D + U)^-1 p`` on rows ``r0:r1``, in one backward pass.
+
+    ``p = z + beta p`` on the rows outside the exact block (``skip`` 1, whose
+    ``p`` the caller updates); the rows the exact block touches (``skip`` 2)
+    take ``corr``, its coupling, off. Exact and empty rows give ``t = 0``.
+    """
+    for i in range(r1 - 1, r0 - 1, -1):
+        flag = skip[i]
+        if flag == 1:
+            t[i] = 0.0
+            continue
+        pi = z[i] + beta * p[i]
+        p[i] = pi
+        if indptr[i] == indptr[i + 1]:
+            t[i] = 0.0
+            continue
+        s = pi - corr[i] if flag == 2 else pi
+        for k in range(diag[i] + 1, end[i]):
+            s -= data[k] * t[indices[k]]
+        t[i] = s / data[diag[i]]
+
+
+@numba.njit(nogil=True, cache=True)
+def _cg_lower(indptr, indices, data, start, diag, end, skip, r0, r1, p, t, u, q):  # pragma: no cover - compiled
+    """``q = t + (D + L)^-1 (p - D t + O t)`` on rows ``r0:r1`` in one forward pass; returns their ``p . q``.
+
+    ``u`` receives the triangular solve; exact (``skip`` 1) and empty rows
+    give ``u = 0`` and are left out of ``q`` and of the sum (``t`` must be 0
+    on the exact block here).
+    """
+    pq = 0.0
+    for i in range(r0, r1):
+        if skip[i] == 1 or indptr[i] == indptr[i + 1]:
+            u[i] = 0.0
+            q[i] = t[i]
+            continue
+        dk = diag[i]
+        s = p[i] - data[dk] * t[i]
+        for k in range(indptr[i], start[i]):
+            s += data[k] * t[indices[k]]
+        for k in range(end[i], indptr[i + 1]):
+            s += data[k] * t[indices[k]]
+        for k in range(start[i], dk):
+            s -= data[k] * u[indices[k]]
+        ui = s / data[dk]
+        u[i] = ui
+        qi = t[i] + ui
+        q[i] = qi
+        pq += p[i] * qi
+    return pq
+
+
+@numba.njit(nogil=True, cache=True)
+def _cg_update(skip, diagonal, r0, r1, alpha, p, q, y, rb, z):  # pragma: no cover - compiled
+    """``y += alpha p``, ``rb -= alpha q``, ``z = D rb`` (not on the exact block) on rows ``r0:r1``; returns their ``rb . z``."""
+    rz = 0.0
+    for i in range(r0, r1):
+        y[i] += alpha * p[i]
+        ri = rb[i] - alpha * q[i]
+        rb[i] = ri
+        if skip[i] != 1:
+            zi = diagonal[i] * ri
+            z[i] = zi
+            rz += ri * zi
+    return rz
+
+
 class BlockTriangles:
     """SSOR pieces ``M = L + D + U + O`` of a symmetric CSR matrix, in blocks (see the module).
 
@@ -162,9 +234,10 @@ class BlockTriangles:
         cuts = np.searchsorted(M.indptr, np.linspace(0, M.nnz, blocks + 1)[1:-1]) if blocks > 1 else []
         edges = sorted({0, n, *(int(c) for c in cuts)})
         self.bounds = list(zip(edges[:-1], edges[1:]))
-        self._start = np.empty(n, np.int64)
-        self._diag = np.empty(n, np.int64)
-        self._end = np.empty(n, np.int64)
+        offset = M.indptr.dtype  # int32 below 2^31 entries: the sweeps read fewer bytes
+        self._start = np.empty(n, offset)
+        self._diag = np.empty(n, offset)
+        self._end = np.empty(n, offset)
         for r0, r1 in self.bounds:
             bad = _row_offsets(M.indptr, M.indices, r0, r1, self._start, self._diag, self._end)
             if bad >= 0:
@@ -191,12 +264,16 @@ class BlockTriangles:
             self._exact_block = (block + sp.diags(self._shift)).tocsr()
             self._lu = spla.splu(self._exact_block.tocsc(), permc_spec="MMD_AT_PLUS_A",
                                  options={"SymmetricMode": True})
+        # the CG kernels' row kinds: 1 exact block, 2 coupled to it (its correction), 0 the others
+        self._flags = self._skip.copy()
+        if self.exact.size:
+            self._flags[self._touched[self._skip[self._touched] == 0]] = 2
         self._pool = ThreadPoolExecutor(len(self.bounds)) if len(self.bounds) > 1 else None
 
     @property
     def nbytes(self) -> int:
         """Bytes kept besides ``M`` (offsets, a single-precision copy; the exact block's rows and factor)."""
-        b = self._start.nbytes + self._diag.nbytes + self._end.nbytes + self._skip.nbytes
+        b = self._start.nbytes + self._diag.nbytes + self._end.nbytes + self._skip.nbytes + self._flags.nbytes
         if self._arrays[2] is not self._matrix_values:
             b += self._arrays[2].nbytes
         if self.exact.size:
@@ -216,6 +293,52 @@ class BlockTriangles:
             run(*self.bounds[0])
         else:
             list(self._pool.map(lambda b: run(*b), self.bounds))
+
+    def _map(self, run):
+        if self._pool is None:
+            return [run(*self.bounds[0])]
+        return list(self._pool.map(lambda b: run(*b), self.bounds))
+
+    def cg_direction(self, z, beta, p, t, u, q):
+        """The product step of Eisenstat's SSOR-CG, fused (see :func:`workers.depth_system._pcg_sgs`).
+
+        In place: ``p = z + beta p``, ``t = (D + U)^-1 p`` and
+        ``q = t + (D + L)^-1 (p - (2 D - diag-block(M)) t + O t)``, i.e. the
+        direction and its product with ``B = (D + L)^-1 M (D + U)^-1``; ``u``
+        is workspace. Each thread block takes two passes over its rows instead
+        of the separate solves, products and vector operations.
+
+        Returns ``p . q``.
+        """
+        exact = self.exact
+        corr = self._work if exact.size else z  # (read only on rows coupled to the exact block)
+        if exact.size:
+            p_exact = z[exact] + beta * p[exact]
+            p[exact] = p_exact
+            t_exact = self._lu.solve(p_exact)
+            corr[self._touched] = self._exact_cols @ t_exact
+        indptr, indices, data = self._arrays
+        self._each(lambda r0, r1: _cg_upper(indptr, indices, data, self._diag, self._end, self._flags, r0, r1,
+                                            z, beta, corr, p, t))
+        pq = sum(self._map(lambda r0, r1: _cg_lower(indptr, indices, data, self._start, self._diag, self._end,
+                                                    self._skip, r0, r1, p, t, u, q)))
+        if exact.size:  # t is 0 on the exact block until here; u is 0 there
+            w_exact = p_exact - (self._exact_block @ t_exact + self._shift * t_exact)
+            q_exact = t_exact + self._lu.solve(w_exact - self._exact_rows @ u)
+            t[exact] = t_exact
+            q[exact] = q_exact
+            pq += float(p_exact @ q_exact)
+        return float(pq)
+
+    def cg_update(self, alpha, p, q, y, rb, z):
+        """CG's update, fused: ``y += alpha p``, ``rb -= alpha q``, ``z = D rb``; returns ``rb . z``."""
+        rz = sum(self._map(lambda r0, r1: _cg_update(self._skip, self._diagonal, r0, r1, alpha, p, q, y, rb, z)))
+        if self.exact.size:
+            r_exact = rb[self.exact]
+            z_exact = self._exact_block @ r_exact
+            z[self.exact] = z_exact
+            rz += float(r_exact @ z_exact)
+        return float(rz)
 
     def _without_exact(self, v):
         if not self.exact.size:
