@@ -425,28 +425,49 @@ def _resect_centres(store, plan: Plan, cams, depths, visibilities):
     * when j is main, j's surface point at x_j must lie on i's ray through
       x_i: ``C_i`` on the line through that point along i's ray (resection).
     """
-    new, info = {}, {}
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
     zero = np.zeros(3)
+    matches = {}  # each pair's measured pixels, read once, here (the threads only compute)
     for i in plan.main:
+        for pair, _, _ in plan.pairs_of(i):
+            if pair.name not in matches:
+                matches[pair.name] = store.read_pair(pair.name)[1:3]
+    valid = {c: visibilities[c] == 2 for c in plan.main}
+
+    def resect(i):
         ci = cams[i]
-        Z, U = [], []
+        parts = []
         for pair, side, j in plan.pairs_of(i):
-            _, xa, xb, _ = store.read_pair(pair.name)
-            xi, xj = (xa, xb) if side == 0 else (xb, xa)
+            xa, xb = matches[pair.name]
+            parts.append((j, (xa, xb) if side == 0 else (xb, xa)))
+        n = sum(len(xi) * (2 if plan.is_main(j) else 1) for j, (xi, _) in parts)
+        Z, U = np.empty((n, 3)), np.empty((n, 3))  # the lines, written in place (no concatenation)
+        r0 = 0
+        for j, (xi, xj) in parts:
             cj = cams[j]
-            o = centres_k.surface_points(ci.K, ci.R, zero, depths[i], visibilities[i] == 2, xi)
-            Z.append(np.asarray(cj.C, np.float64) - o)
-            U.append(centres_k.rays(cj.K, cj.R, xj))
+            r1 = r0 + len(xi)
+            o = centres_k.surface_points(ci.K, ci.R, zero, depths[i], valid[i], xi, out=Z[r0:r1])
+            np.subtract(np.asarray(cj.C, np.float64), o, out=o)
+            centres_k.rays(cj.K, cj.R, xj, out=U[r0:r1])
+            r0 = r1
             if plan.is_main(j):
-                Z.append(centres_k.surface_points(cj.K, cj.R, cj.C, depths[j], visibilities[j] == 2, xj))
-                U.append(centres_k.rays(ci.K, ci.R, xi))
+                r1 = r0 + len(xi)
+                centres_k.surface_points(cj.K, cj.R, cj.C, depths[j], valid[j], xj, out=Z[r0:r1])
+                centres_k.rays(ci.K, ci.R, xi, out=U[r0:r1])
+                r0 = r1
         try:
-            C, r = centres_k.centre_from_lines(np.concatenate(Z), np.concatenate(U), C0=ci.C)
+            return centres_k.centre_from_lines(Z, U, C0=ci.C)
         except ValueError as exc:  # too few points: keep the centre
             log.warning("centre of %s not resected: %s", i, exc)
-            C, r = np.asarray(ci.C, np.float64), {}
-        new[i] = C
-        info[i] = r
+            return np.asarray(ci.C, np.float64), {}
+
+    # the kernels release the GIL: the cameras in parallel (the depth task runs alone)
+    with ThreadPoolExecutor(max(1, min(2, os.cpu_count() or 1, len(plan.main)))) as pool:
+        results = list(pool.map(resect, plan.main))
+    new = {i: C for i, (C, _) in zip(plan.main, results)}
+    info = {i: r for i, (_, r) in zip(plan.main, results)}
     return new, info
 
 

@@ -124,3 +124,61 @@ def test_hide_near_discontinuity_keeps_data():
     assert np.array_equal(same, vis) and not none.any()
     with pytest.raises(ValueError, match="radius_px"):
         hide_near_discontinuity(vis, disc, radius_px=-1)
+
+
+def test_retriangulate_compiled_matches_the_dlt_and_selects_unrepaired_rows():
+    K, Ri, Ci = _camera([0.0, 0.0, 0.0])
+    _, Rj, Cj = _camera([1.0, 0.1, 0.0], yaw=0.17)
+    X = _points(400, seed=5)
+    xi, xj = project(K, Ri, Ci, X)[0], project(K, Rj, Cj, X)[0]
+    xi = xi + np.random.default_rng(6).normal(scale=0.2, size=xi.shape)  # not exact: the DLT is a compromise
+    Pbi, Pbj = projection_matrix(K, Ri, Ci), projection_matrix(K, Rj, Cj)
+    Pai, Paj = projection_matrix(K, Ri, Ci + [1e-3, 0, 0]), projection_matrix(K, Rj, Cj + [0, 2e-3, 0])
+    old = np.vstack([triangulate(Pbi, Pbj, xi, xj), np.ones((7, 3))])  # 7 extra rows (split points): kept
+    old[::4] += 0.01  # repaired rows: kept
+    new, changed = ck.retriangulate(old, Pbi, Pbj, Pai, Paj, xi, xj)
+    want = np.zeros(len(old), bool)
+    want[:400] = True
+    want[:400:4] = False
+    assert np.array_equal(changed, want)
+    ref = triangulate(Pai, Paj, xi, xj)
+    assert np.allclose(new[:400][want[:400]], ref[want[:400]], rtol=1e-13, atol=1e-13)
+    assert np.array_equal(new[~want], old[~want])
+    with pytest.raises(ValueError, match="P_after_j"):
+        ck.retriangulate(old, Pbi, Pbj, Pai, Paj[:2], xi, xj)
+
+
+def test_rays_and_surface_points_write_into_out():
+    K, R, C = _camera([0.2, 0.1, -0.3], yaw=0.1)
+    px = np.array([[10.25, 20.5], [50.0, 60.0], [3.0, 4.0]])
+    depth = np.full((120, 160), 6.0, np.float32)
+    valid = np.ones((120, 160), bool)
+    out = np.empty((5, 3))
+    d = ck.rays(K, R, px, out=out[1:4])
+    assert d.base is out and np.allclose(np.linalg.norm(out[1:4], axis=1), 1.0)
+    X = ck.surface_points(K, R, C, depth, valid, px, out=out[2:5])
+    assert np.array_equal(out[2:5], ck.surface_points(K, R, C, depth.astype(np.float64), valid, px))
+    assert np.allclose(project(K, R, C, X)[0], px)
+    with pytest.raises(ValueError, match="out must be"):
+        ck.rays(K, R, px, out=np.empty((3, 3), np.float32))
+    with pytest.raises(ValueError, match="out must be"):
+        ck.surface_points(K, R, C, depth, valid, px, out=np.empty((2, 3)))
+
+
+def test_centre_from_lines_equals_the_weighted_normal_equations():
+    """The compiled sums against the 3 x 3 system written out with numpy (one reweighted pass, no trimming)."""
+    rng = np.random.default_rng(7)
+    C_true = np.array([0.3, -0.2, 0.1])
+    Z = rng.uniform(-1, 1, (3000, 3)) + [0, 0, 6]
+    u = (Z - C_true) + rng.normal(scale=1e-3, size=Z.shape)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    Z[5] = np.nan  # ignored
+    C0 = C_true + 0.01
+    est, info = ck.centre_from_lines(Z, u, C0=C0, iterations=1, trim=1e9)
+    ok = np.all(np.isfinite(Z), axis=1)
+    Zo, uo = Z[ok], u[ok]
+    w = 1.0 / np.sum((Zo - C0) ** 2, axis=1)
+    A = w.sum() * np.eye(3) - (uo * w[:, None]).T @ uo
+    b = w @ Zo - ((uo * w[:, None]) * np.sum(uo * Zo, axis=1)[:, None]).sum(axis=0)
+    assert np.allclose(est, np.linalg.solve(A, b), rtol=0, atol=1e-12)
+    assert info["points"] == 2999 and np.linalg.norm(est - C_true) < 1e-3

@@ -598,3 +598,70 @@ def test_normal_block_rejects_invisible_pixels_with_constant_centres():
                                              estimate_centres=False)
     with pytest.raises(ValueError, match=f"invisible pixels of camera {cams[1].id!r}"):
         ds.normal_block(blocks, local)
+
+
+# ---------------------------------------------------------------- compiled normal blocks (workers/normal_kernels.py)
+
+
+def _scipy_normal_block(blocks, layout, monkeypatch):
+    """normal_block through scipy (the compiled path switched off)."""
+    with monkeypatch.context() as m:
+        m.setattr(ds, "_pixel_gram", lambda *a: None)
+        return ds.normal_block(blocks, layout)
+
+
+def _same_csr(a, b):
+    return (a.shape == b.shape and np.array_equal(np.asarray(a.indptr, np.int64), np.asarray(b.indptr, np.int64))
+            and np.array_equal(a.indices, b.indices) and np.array_equal(a.data, b.data))
+
+
+def test_compiled_normal_block_is_bit_identical_to_scipy(monkeypatch):
+    """Surface rows (zero padding), projective rows main-main and supporting (bilinear, nearest-pixel
+    fallback rows with weights 1, 0, 0, 0) and data rows, constant centres: the same CSR, bit for bit."""
+    cams, vis, groups, layout = three_camera_blocks(False)
+    ids = [c.id for c in cams]
+    for c, blocks in groups:
+        sub = [i for i in ids if i in {cam for blk in blocks for cam in blk.cameras}]
+        local = ds.UnknownLayout.from_visibility(sub, [vis[i] for i in sub], [cams[ids.index(i)].C for i in sub],
+                                                 estimate_centres=False)
+        assert ds._pixel_gram([b for b in blocks if b.n_rows], local) is not None  # the compiled path is taken
+        new, old = ds.normal_block(blocks, local), _scipy_normal_block(blocks, local, monkeypatch)
+        assert _same_csr(new.pixel, old.pixel) and new.pixel.has_sorted_indices
+        assert np.array_equal(new.rhs_pixel, old.rhs_pixel)
+        assert new.n_rows == old.n_rows and new.centre_rows == old.centre_rows and new.pixel_counts == old.pixel_counts
+
+
+def test_compiled_normal_block_repeated_columns_in_a_row(monkeypatch):
+    """Rows that name one pixel several times with non-zero values (summed by scipy entry by entry,
+    in entry order), exact cancellation to 0 (dropped), and an empty row."""
+    vis = np.full((3, 4), 2, np.uint8)
+    vis[0, 0] = 0
+    layout = ds.UnknownLayout.from_visibility(["a"], [vis], np.zeros((1, 3)), estimate_centres=False)
+    cols = np.array([[1, 1, 5, 1], [2, 3, 2, 3], [6, 7, 6, 6], [11, 11, 11, 11]], np.int32)
+    vals = np.array([[0.3, 0.7, -1.1, 1e-17], [1.0, 1.0, -1.0, -1.0], [0.1, 0.2, 0.3, 0.0], [0.0, 0, 0, 0]])
+    blk = ds.EquationBlock(cols, np.zeros(cols.shape, np.int8), vals, np.array([1.0, -2.0, 0.5, 3.0]), ("a",),
+                           "surface")
+    new, old = ds.normal_block([blk], layout), _scipy_normal_block([blk], layout, monkeypatch)
+    assert _same_csr(new.pixel, old.pixel) and np.array_equal(new.rhs_pixel, old.rhs_pixel)
+    A = ds.assemble([blk], layout)[0].toarray()
+    assert np.allclose(new.pixel.toarray(), A.T @ A, rtol=0, atol=1e-15)
+
+
+def test_compiled_bilinear_matches_the_formula():
+    rng = np.random.default_rng(4)
+    W, H = 9, 7
+    vis = rng.integers(0, 3, (H, W)).astype(np.uint8)
+    xy = np.column_stack([rng.uniform(-1.5, W + 0.5, 500), rng.uniform(-1.5, H + 0.5, 500)])
+    xy[:20] = np.round(xy[:20])  # integer positions: weight 0 entries
+    p = (np.clip(np.floor(xy[:, 1] + 0.5), 0, H - 1) * W + np.clip(np.floor(xy[:, 0] + 0.5), 0, W - 1)).astype(np.int64)
+    index, weight = ds._bilinear(xy, p, vis, W, H)
+    x0, y0 = np.floor(xy[:, 0]).astype(np.int64), np.floor(xy[:, 1]).astype(np.int64)
+    fx, fy = xy[:, 0] - x0, xy[:, 1] - y0
+    ref_i = np.stack([y0 * W + x0, y0 * W + x0 + 1, (y0 + 1) * W + x0, (y0 + 1) * W + x0 + 1], axis=1)
+    ref_w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+    inside = (x0 >= 0) & (x0 + 1 < W) & (y0 >= 0) & (y0 + 1 < H)
+    ok = inside.copy()
+    ok[inside] = np.all(vis.ravel()[ref_i[inside]] >= 1, axis=1)
+    assert 50 < ok.sum() < 450  # both cases occur
+    assert np.array_equal(index[ok], ref_i[ok]) and np.array_equal(weight[ok], ref_w[ok])
+    assert np.all(index[~ok] == p[~ok, None]) and np.all(weight[~ok] == [1.0, 0.0, 0.0, 0.0])

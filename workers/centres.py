@@ -22,9 +22,8 @@ update of each main centre):
 
 from __future__ import annotations
 
+import numba
 import numpy as np
-
-from workers.geometry import triangulate
 
 __all__ = ["rays", "closest_points_on_rays", "centre_from_lines", "resect_centre", "retriangulate", "surface_points"]
 
@@ -36,13 +35,160 @@ def _pixels(pixels, name="pixels"):
     return x
 
 
-def _homogeneous_times(x, M):
-    """``[x, 1] @ M`` for (N, 2) ``x`` and (3, 3) ``M``, element-wise (a multithreaded BLAS
-    spends 10 to 25 times the CPU on such tall, 3-wide products)."""
-    return np.stack([x[:, 0] * M[0, k] + x[:, 1] * M[1, k] + M[2, k] for k in range(3)], axis=1)
+# compiled kernels (numba, GIL released: the resection runs the cameras in parallel threads); element by
+# element the same operations as the numpy expressions they replace, without their (N, 3) temporaries
+
+_SUM_BLOCK = 4096  # rows summed into a partial sum before it is added to the total (rounding ~ block + N / block)
 
 
-def rays(K, R, pixels):
+@numba.njit(nogil=True, cache=True)
+def _rays_kernel(x, M, out):  # pragma: no cover - compiled
+    for n in range(x.shape[0]):
+        d0 = x[n, 0] * M[0, 0] + x[n, 1] * M[1, 0] + M[2, 0]
+        d1 = x[n, 0] * M[0, 1] + x[n, 1] * M[1, 1] + M[2, 1]
+        d2 = x[n, 0] * M[0, 2] + x[n, 1] * M[1, 2] + M[2, 2]
+        s = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        out[n, 0] = d0 / s
+        out[n, 1] = d1 / s
+        out[n, 2] = d2 / s
+
+
+@numba.njit(nogil=True, cache=True)
+def _surface_points_kernel(x, depth, valid, M, C, out):  # pragma: no cover - compiled
+    H, W = depth.shape
+    for n in range(x.shape[0]):
+        xu, xv = x[n, 0], x[n, 1]
+        x0, y0 = np.floor(xu), np.floor(xv)
+        lam = np.nan
+        if np.isfinite(x0) and np.isfinite(y0) and x0 >= 0 and x0 + 1 < W and y0 >= 0 and y0 + 1 < H:
+            i0, j0 = int(x0), int(y0)
+            fx, fy = xu - i0, xv - j0
+            d00, d01 = np.float64(depth[j0, i0]), np.float64(depth[j0, i0 + 1])
+            d10, d11 = np.float64(depth[j0 + 1, i0]), np.float64(depth[j0 + 1, i0 + 1])
+            if (valid[j0, i0] and valid[j0, i0 + 1] and valid[j0 + 1, i0] and valid[j0 + 1, i0 + 1]
+                    and d00 > 0 and d01 > 0 and d10 > 0 and d11 > 0):
+                lam = (1 - fx) * (1 - fy) * d00
+                lam += fx * (1 - fy) * d01
+                lam += (1 - fx) * fy * d10
+                lam += fx * fy * d11
+        for k in range(3):
+            out[n, k] = C[k] + lam * (xu * M[0, k] + xv * M[1, k] + M[2, k])
+
+
+@numba.njit(nogil=True, cache=True)
+def _line_sums(Z, u, use, C, weighted):  # pragma: no cover - compiled
+    """``(sum w, sum w u u^T (6: 00 01 02 11 12 22), sum w Z (3), sum w (u.Z) u (3))`` over ``use`` rows."""
+    tot = np.zeros(13)
+    part = np.zeros(13)
+    n = Z.shape[0]
+    for b0 in range(0, n, _SUM_BLOCK):
+        part[:] = 0.0
+        for i in range(b0, min(b0 + _SUM_BLOCK, n)):
+            if not use[i]:
+                continue
+            if weighted:
+                r0, r1, r2 = Z[i, 0] - C[0], Z[i, 1] - C[1], Z[i, 2] - C[2]
+                w = 1.0 / max(r0 * r0 + r1 * r1 + r2 * r2, 1e-300)
+            else:
+                w = 1.0
+            u0, u1, u2 = u[i, 0], u[i, 1], u[i, 2]
+            wu0, wu1, wu2 = w * u0, w * u1, w * u2
+            uz = u0 * Z[i, 0] + u1 * Z[i, 1] + u2 * Z[i, 2]
+            part[0] += w
+            part[1] += wu0 * u0
+            part[2] += wu0 * u1
+            part[3] += wu0 * u2
+            part[4] += wu1 * u1
+            part[5] += wu1 * u2
+            part[6] += wu2 * u2
+            part[7] += w * Z[i, 0]
+            part[8] += w * Z[i, 1]
+            part[9] += w * Z[i, 2]
+            part[10] += wu0 * uz
+            part[11] += wu1 * uz
+            part[12] += wu2 * uz
+        tot += part
+    return tot
+
+
+@numba.njit(nogil=True, cache=True)
+def _line_angles(Z, u, ok, C, angle):  # pragma: no cover - compiled
+    """Angle (rad) seen from ``C`` between each line and its point; NaN where not ``ok``."""
+    for i in range(Z.shape[0]):
+        if not ok[i]:
+            angle[i] = np.nan
+            continue
+        r0, r1, r2 = Z[i, 0] - C[0], Z[i, 1] - C[1], Z[i, 2] - C[2]
+        ur = u[i, 0] * r0 + u[i, 1] * r1 + u[i, 2] * r2
+        p0, p1, p2 = r0 - ur * u[i, 0], r1 - ur * u[i, 1], r2 - ur * u[i, 2]
+        angle[i] = np.sqrt((p0 * p0 + p1 * p1 + p2 * p2) / max(r0 * r0 + r1 * r1 + r2 * r2, 1e-300))
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _unit_row(x, P, r):  # pragma: no cover - compiled
+    """Row ``x P[2] - P[r]`` of the DLT system, divided by its norm."""
+    a0, a1, a2, a3 = x * P[2, 0] - P[r, 0], x * P[2, 1] - P[r, 1], x * P[2, 2] - P[r, 2], x * P[2, 3] - P[r, 3]
+    s = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
+    return a0 / s, a1 / s, a2 / s, a3 / s
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _dlt(P1, P2, xa, ya, xb, yb):  # pragma: no cover - compiled
+    """:func:`workers.geometry.triangulate` of one match, the same operations (no arrays); returns x, y, z."""
+    p0, p1, p2, p3 = _unit_row(xa, P1, 0)
+    q0, q1, q2, q3 = _unit_row(ya, P1, 1)
+    s0, s1, s2, s3 = _unit_row(xb, P2, 0)
+    t0, t1, t2, t3 = _unit_row(yb, P2, 1)
+    m00 = p0 * p0 + q0 * q0 + s0 * s0 + t0 * t0
+    m01 = p0 * p1 + q0 * q1 + s0 * s1 + t0 * t1
+    m02 = p0 * p2 + q0 * q2 + s0 * s2 + t0 * t2
+    m10 = p1 * p0 + q1 * q0 + s1 * s0 + t1 * t0
+    m11 = p1 * p1 + q1 * q1 + s1 * s1 + t1 * t1
+    m12 = p1 * p2 + q1 * q2 + s1 * s2 + t1 * t2
+    m20 = p2 * p0 + q2 * q0 + s2 * s0 + t2 * t0
+    m21 = p2 * p1 + q2 * q1 + s2 * s1 + t2 * t1
+    m22 = p2 * p2 + q2 * q2 + s2 * s2 + t2 * t2
+    r0 = -(p0 * p3 + q0 * q3 + s0 * s3 + t0 * t3)
+    r1 = -(p1 * p3 + q1 * q3 + s1 * s3 + t1 * t3)
+    r2 = -(p2 * p3 + q2 * q3 + s2 * s3 + t2 * t3)
+    c00 = m11 * m22 - m12 * m21  # the cofactors as cross products of M's rows (M symmetric)
+    c01 = m12 * m20 - m10 * m22
+    c02 = m10 * m21 - m11 * m20
+    det = m00 * c00 + m01 * c01 + m02 * c02
+    c10 = m21 * m02 - m22 * m01
+    c11 = m22 * m00 - m20 * m02
+    c12 = m20 * m01 - m21 * m00
+    c20 = m01 * m12 - m02 * m11
+    c21 = m02 * m10 - m00 * m12
+    c22 = m00 * m11 - m01 * m10
+    return ((c00 * r0 + c10 * r1 + c20 * r2) / det, (c01 * r0 + c11 * r1 + c21 * r2) / det,
+            (c02 * r0 + c12 * r1 + c22 * r2) / det)
+
+
+@numba.njit(nogil=True, cache=True)
+def _retriangulate_kernel(X, Pbi, Pbj, Pai, Paj, xi, xj, rtol, out, changed):  # pragma: no cover - compiled
+    for n in range(xi.shape[0]):
+        o0, o1, o2 = _dlt(Pbi, Pbj, xi[n, 0], xi[n, 1], xj[n, 0], xj[n, 1])
+        e0, e1, e2 = X[n, 0] - o0, X[n, 1] - o1, X[n, 2] - o2
+        if not np.sqrt(e0 * e0 + e1 * e1 + e2 * e2) <= rtol * (1.0 + np.sqrt(o0 * o0 + o1 * o1 + o2 * o2)):
+            continue
+        q0, q1, q2 = _dlt(Pai, Paj, xi[n, 0], xi[n, 1], xj[n, 0], xj[n, 1])
+        if np.isfinite(q0) and np.isfinite(q1) and np.isfinite(q2):
+            out[n, 0], out[n, 1], out[n, 2] = q0, q1, q2
+            changed[n] = True
+
+
+def _out_array(out, n):
+    if out is None:
+        return np.empty((n, 3))
+    if not (isinstance(out, np.ndarray) and out.shape == (n, 3) and out.dtype == np.float64
+            and out.flags.c_contiguous and out.flags.writeable):
+        raise ValueError(f"out must be a writeable C-contiguous float64 array of shape ({n}, 3), got "
+                         f"{getattr(out, 'shape', None)} {getattr(out, 'dtype', type(out).__name__)}")
+    return out
+
+
+def rays(K, R, pixels, *, out=None):
     """Unit ray directions ``R^T K^-1 (u, v, 1)^T`` of pixels, eq. (2.5).
 
     Parameters
@@ -50,14 +196,18 @@ def rays(K, R, pixels):
     K, R : (3, 3) array_like
     pixels : (N, 2) array_like
         Pixel coordinates (x right, y down).
+    out : (N, 3) float64 C-contiguous ndarray, optional
+        Written and returned instead of a new array.
 
     Returns
     -------
     d : (N, 3) ndarray, unit length, pointing in front of the camera.
     """
     x = _pixels(pixels)
-    d = _homogeneous_times(x, np.linalg.inv(np.asarray(K, dtype=np.float64)).T @ np.asarray(R, dtype=np.float64))
-    return d / np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2 + d[:, 2] ** 2)[:, None]
+    d = _out_array(out, len(x))
+    M = np.linalg.inv(np.asarray(K, dtype=np.float64)).T @ np.asarray(R, dtype=np.float64)
+    _rays_kernel(x, M, d)
+    return d
 
 
 def closest_points_on_rays(C_fixed, d_fixed, C_other, d_other):
@@ -134,34 +284,27 @@ def centre_from_lines(points, directions, *, C0=None, trim=3.0, iterations=3):
         raise ValueError(f"trim must be > 1, got {trim!r}")
     if int(iterations) < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations!r}")
-    ok = np.all(np.isfinite(Z), axis=1) & np.all(np.isfinite(u), axis=1)
-    Z, u = Z[ok], u[ok]
-    if len(Z) < 3:
-        raise ValueError(f"a centre needs at least 3 finite points, got {len(Z)}")
-    # projectors orthogonal to the lines, P_k = I - u_k u_k^T, applied without forming the (N, 3, 3) stack;
-    # the sums over the lines as (3, N) @ (N, k) products (einsum with three operands was 3x slower)
-    uZ = np.einsum("ni,ni->n", u, Z)
+    Z, u = np.ascontiguousarray(Z), np.ascontiguousarray(u)
+    ok = np.isfinite(Z).all(axis=1) & np.isfinite(u).all(axis=1)
+    n_ok = int(np.count_nonzero(ok))
+    if n_ok < 3:
+        raise ValueError(f"a centre needs at least 3 finite points, got {n_ok}")
+    # projectors orthogonal to the lines, P_k = I - u_k u_k^T, applied without forming the (N, 3, 3) stack:
+    # the sums over the lines in one compiled pass (blocked partial sums), no (N, 3) temporaries
     C = None if C0 is None else np.asarray(C0, dtype=np.float64).reshape(3)
-    use = np.ones(len(Z), bool)
+    use = ok
+    angle = np.empty(len(Z))
     cond, med = float("inf"), float("nan")
     for _ in range(int(iterations)):
-        if C is None:
-            w = use.astype(np.float64)
-        else:
-            r = Z - C
-            rr = np.einsum("ni,ni->n", r, r)
-            w = np.where(use, 1.0 / np.maximum(rr, 1e-300), 0.0)
-        wu = u * w[:, None]
-        A = w.sum() * np.eye(3) - wu.T @ u
-        b = w @ Z - (wu * uZ[:, None]).sum(axis=0)
+        s = _line_sums(Z, u, use, np.zeros(3) if C is None else C, C is not None)
+        S = np.array([[s[1], s[2], s[3]], [s[2], s[4], s[5]], [s[3], s[5], s[6]]])
+        A = s[0] * np.eye(3) - S
+        b = s[7:10] - s[10:13]
         cond = float(np.linalg.cond(A))
         C = np.linalg.solve(A, b)
-        r = Z - C
-        ur = np.einsum("ni,ni->n", u, r)
-        perp = r - ur[:, None] * u  # P_k r_k (not from ||r||^2 - (u.r)^2: that cancels for small angles)
-        angle = np.sqrt(np.einsum("ni,ni->n", perp, perp) / np.maximum(np.einsum("ni,ni->n", r, r), 1e-300))
+        _line_angles(Z, u, ok, C, angle)  # ||P_k r_k|| / ||r_k|| (not from ||r||^2 - (u.r)^2: that cancels)
         med = float(np.median(angle[use]))
-        use = angle <= trim * max(med, 1e-12)
+        use = ok & (angle <= trim * max(med, 1e-12))
     return C, {"points": int(np.count_nonzero(use)), "median_angle": med, "condition": cond}
 
 
@@ -229,21 +372,21 @@ def retriangulate(X, P_before_i, P_before_j, P_after_i, P_after_j, xi, xj, *, rt
         raise ValueError(f"xi and xj must have one length <= len(X) = {len(X)}, got {len(xi)}, {len(xj)}")
     if not rtol > 0:
         raise ValueError(f"rtol must be > 0, got {rtol!r}")
-    old = triangulate(np.asarray(P_before_i, float), np.asarray(P_before_j, float), xi, xj)
-    with np.errstate(invalid="ignore"):
-        sel = np.linalg.norm(X[:n] - old, axis=1) <= rtol * (1.0 + np.linalg.norm(old, axis=1))
-    out = X.copy()
+    Ps = []
+    for name, P in (("P_before_i", P_before_i), ("P_before_j", P_before_j), ("P_after_i", P_after_i),
+                    ("P_after_j", P_after_j)):
+        P = np.ascontiguousarray(P, dtype=np.float64)
+        if P.shape != (3, 4):
+            raise ValueError(f"{name} must have shape (3, 4), got {P.shape}")
+        Ps.append(P)
+    out = np.array(X, dtype=np.float64, order="C")  # a copy
     changed = np.zeros(len(X), bool)
-    idx = np.flatnonzero(sel)
-    if idx.size:
-        new = triangulate(np.asarray(P_after_i, float), np.asarray(P_after_j, float), xi[idx], xj[idx])
-        good = np.all(np.isfinite(new), axis=1)
-        out[idx[good]] = new[good]
-        changed[idx[good]] = True
+    # both DLTs (workers.geometry.triangulate, the same operations) in one compiled pass per match
+    _retriangulate_kernel(out, *Ps, np.ascontiguousarray(xi), np.ascontiguousarray(xj), float(rtol), out, changed)
     return out, changed
 
 
-def surface_points(K, R, C, depth, valid, pixels):
+def surface_points(K, R, C, depth, valid, pixels, *, out=None):
     """3D points of a depth map at sub-pixel positions, ``X = C + lambda R^T K^-1 x`` (2.5).
 
     ``lambda`` is the bilinear interpolation of the 4 pixels around each
@@ -257,30 +400,22 @@ def surface_points(K, R, C, depth, valid, pixels):
     valid : (H, W) array_like of bool
         Pixels whose depth may be used (e.g. ``v = 2``).
     pixels : (N, 2) array_like
+    out : (N, 3) float64 C-contiguous ndarray, optional
+        Written and returned instead of a new array.
 
     Returns
     -------
     X : (N, 3) ndarray
     """
-    depth = np.asarray(depth, dtype=np.float64)
-    valid = np.asarray(valid, dtype=bool)
+    depth = np.asarray(depth)
+    if depth.dtype not in (np.float32, np.float64):
+        depth = depth.astype(np.float64)
+    depth = np.ascontiguousarray(depth)
+    valid = np.ascontiguousarray(valid, dtype=bool)
     if depth.ndim != 2 or valid.shape != depth.shape:
         raise ValueError(f"depth and valid must be (H, W) of one shape, got {depth.shape}, {valid.shape}")
     x = _pixels(pixels)
-    H, W = depth.shape
-    with np.errstate(invalid="ignore"):
-        x0 = np.floor(x[:, 0])
-        y0 = np.floor(x[:, 1])
-    ok = np.isfinite(x0) & np.isfinite(y0) & (x0 >= 0) & (x0 + 1 < W) & (y0 >= 0) & (y0 + 1 < H)
-    lam = np.full(len(x), np.nan)
-    i0 = np.where(ok, x0, 0).astype(np.int64)
-    j0 = np.where(ok, y0, 0).astype(np.int64)
-    fx, fy = x[:, 0] - i0, x[:, 1] - j0
-    acc = np.zeros(len(x))
-    for dj, di, w in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)), (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
-        jj, ii = j0 + dj, i0 + di
-        ok &= valid[jj, ii] & (depth[jj, ii] > 0)
-        acc += w * depth[jj, ii]
-    lam[ok] = acc[ok]
-    ray = _homogeneous_times(x, np.linalg.inv(np.asarray(K, dtype=np.float64)).T @ np.asarray(R, dtype=np.float64))
-    return np.asarray(C, dtype=np.float64).reshape(1, 3) + lam[:, None] * ray
+    out = _out_array(out, len(x))
+    M = np.linalg.inv(np.asarray(K, dtype=np.float64)).T @ np.asarray(R, dtype=np.float64)
+    _surface_points_kernel(x, depth, valid, M, np.asarray(C, dtype=np.float64).reshape(3), out)  # one pass
+    return out

@@ -430,6 +430,12 @@ def _bilinear(xy, p_round, visibility, width, height):
     (``v = 0``), the rounded pixel takes weight 1 (nearest neighbour).
     Returns ``index (n, 4)`` row-major pixels and ``weight (n, 4)``.
     """
+    try:
+        from workers.normal_kernels import bilinear  # compiled: the same numbers in one pass
+    except ImportError:
+        pass
+    else:
+        return bilinear(xy, p_round, visibility, width, height)
     x, y = xy[:, 0], xy[:, 1]
     x0 = np.floor(x).astype(np.int64)
     y0 = np.floor(y).astype(np.int64)
@@ -1124,6 +1130,90 @@ def _pixel_rows(blocks, layout):
     return sp.csr_matrix((data, indices, indptr), shape=(n_rows, layout.n_pixels)), b
 
 
+def _pixel_gram(blocks, layout):
+    """``A^T A`` (canonical CSR) and ``A^T b`` of the rows of :func:`_pixel_rows`, compiled.
+
+    The same checks and numbers as ``_pixel_rows`` followed by scipy's
+    ``A.T @ A`` (sorted) and ``A.T @ b``, bit-identical
+    (:mod:`workers.normal_kernels`): the entries mapped to layout columns in
+    one compiled pass per block, then one compiled product (transpose,
+    Gustavson's row-by-row product with the rows' columns sorted as they are
+    emitted, ``A^T b``) instead of scipy's CSR of ``A``, its transpose, the
+    product's size pass, the product and the sort (1.3 to 1.4 times faster at
+    scale 1, less memory). Returns ``(pixel, rhs_pixel, n_rows)``, or None
+    where ``_pixel_rows`` does (a block mixes centre and pixel entries in a
+    column), for no rows, or when numba is missing.
+    """
+    try:
+        from workers import normal_kernels as nk
+    except ImportError:  # numba missing: the scipy path
+        return None
+    parts = []
+    for blk in blocks:
+        is_c = blk.cols < 0
+        centre_col = is_c.any(axis=0)
+        if not np.array_equal(is_c, np.broadcast_to(centre_col, is_c.shape)):
+            return None
+        parts.append((blk, centre_col))
+    n_rows = sum(blk.n_rows for blk in blocks)
+    if n_rows == 0:
+        return None
+    n = layout.n_pixels
+    # the layout's cameras that the blocks touch, their index maps one after the other
+    used, prepared = [], []
+    for blk, centre_col in parts:
+        lo_s, hi_s = int(blk.cams.min()), int(blk.cams.max())
+        slots = np.arange(lo_s, hi_s + 1) if hi_s - lo_s < 2 else np.flatnonzero(
+            np.bincount(blk.cams.reshape(-1) - lo_s)) + lo_s
+        if slots.size and (slots[0] < 0 or slots[-1] >= len(blk.cameras)):
+            raise ValueError(f"assemble: block {blk.kind!r} has entries with a camera slot out of range")
+        cidx = np.zeros(len(blk.cameras), np.int64)
+        for slot in slots:
+            cam = blk.cameras[int(slot)]
+            if cam not in layout.camera_ids:
+                raise ValueError(f"assemble: block {blk.kind!r} has entries on camera {cam!r}, not a main camera")
+            cidx[slot] = layout.camera_index(cam)
+            if cidx[slot] not in used:
+                used.append(int(cidx[slot]))
+        rhs = blk.rhs
+        if centre_col.any():  # constant centres: move to the right side
+            cc = blk.cols[:, centre_col]
+            cv = layout.centres[cidx[blk.cams[:, centre_col]], -1 - cc]
+            rhs = rhs - (blk.vals[:, centre_col] * cv).sum(axis=1)
+        prepared.append((blk, np.flatnonzero(~centre_col), cidx, np.ascontiguousarray(rhs, np.float64)))
+    used.sort()
+    local = {c: k for k, c in enumerate(used)}
+    sizes = [layout.index_maps[c].size for c in used]
+    moff = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    maps = layout.index_maps[used[0]] if len(used) == 1 else np.concatenate([layout.index_maps[c] for c in used])
+
+    nnz = sum(blk.n_rows * pos.size for blk, pos, _, _ in prepared)
+    G = np.empty(nnz, maps.dtype)  # at the bound: the zero entries are left out (untouched pages: no memory)
+    V = np.empty(nnz, np.float64)
+    rowptr = np.empty(n_rows + 1, np.int64)
+    rowptr[0] = 0
+    b = np.empty(n_rows, np.float64)
+    r0 = e0 = 0
+    for blk, pos, cidx, rhs in prepared:
+        nr = blk.n_rows
+        lcs = np.array([local.get(int(c), 0) for c in cidx], np.int64)  # slot -> camera of maps
+        bad, e0 = nk.block_entries(blk.cols, blk.cams, blk.vals, pos, moff[lcs], np.asarray(sizes, np.int64)[lcs],
+                                   maps, G, V, e0, rowptr, r0)
+        if bad >= 0:
+            cam = blk.cameras[int(blk.cams.reshape(-1)[bad])]
+            raise ValueError(f"assemble: block {blk.kind!r} refers to invisible pixels of camera {cam!r}")
+        b[r0 : r0 + nr] = rhs
+        r0 += nr
+    res = nk.gram(rowptr, G[:e0], V[:e0], b, n)
+    del G, V, rowptr, b
+    indptr, indices, data, rhs_pixel = res
+    if indices.dtype == np.int32 and indptr[-1] < 2**31 - 1:
+        indptr = indptr.astype(np.int32)
+    pixel = _csr_view(data, indices, indptr, (n, n), sorted_indices=True)
+    pixel.has_canonical_format = True
+    return pixel, rhs_pixel, n_rows
+
+
 def normal_block(blocks, layout):
     """Normal-equation block :class:`NormalBlock` of equation blocks, thesis (3.18)-(3.19).
 
@@ -1151,8 +1241,13 @@ def normal_block(blocks, layout):
             for cam, k in blk.centre_row_counts().items():
                 counts[cam] = counts.get(cam, 0) + k
     n = layout.n_pixels
-    fast = None if layout.estimate_centres else _pixel_rows(blocks, layout)
     pixel_counts = tuple(int(layout.pixel_offsets[k + 1] - layout.pixel_offsets[k]) for k in range(layout.n_cameras))
+    gram = None if layout.estimate_centres else _pixel_gram(blocks, layout)
+    if gram is not None:  # centres constant, compiled: the same numbers as the scipy path below
+        pixel, rhs_pixel, n_rows = gram
+        return NormalBlock(layout.camera_ids, pixel_counts, pixel, sp.csr_matrix((0, n)), np.zeros((0, 0)),
+                           np.zeros((0, 0)), rhs_pixel, np.zeros(0), counts, n_rows)
+    fast = None if layout.estimate_centres else _pixel_rows(blocks, layout)
     if fast is not None:  # centres constant: no centre columns at all
         Ap, b = fast
         n_rows = Ap.shape[0]
