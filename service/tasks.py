@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import logging
 import time
+import weakref
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -63,41 +64,58 @@ def label_counts(visibility: np.ndarray) -> list[int]:
     return np.bincount(np.asarray(visibility, dtype=np.uint8).ravel(), minlength=3)[:3].tolist()
 
 
+_RUN_IMAGES: dict[int, dict[str, np.ndarray]] = {}
+
+
+def _run_image(plan: Plan, store, camera: str) -> np.ndarray:
+    """The image of ``camera``, read once per fusion run (read-only array).
+
+    The discontinuity tasks read every camera's image (the far-side colour
+    test) and the visibility tasks three; each read costs about 13 ms of zarr
+    work at 1100 x 850, under the GIL. The input images do not change during
+    a run, so they are kept for as long as the run's :class:`Plan` object
+    lives (keyed by its id, dropped by a finalizer when it is freed, so a later
+    run, even on a store re-ingested at the same path, reads them anew). With
+    the threads and sync schedulers all tasks of a run share the plan object;
+    with process or distributed workers each task has its own copy, and this
+    reads the image as before.
+    """
+    key = id(plan)
+    images = _RUN_IMAGES.get(key)
+    if images is None:
+        new = {}
+        images = _RUN_IMAGES.setdefault(key, new)
+        if images is new:  # the first task of this run (setdefault is atomic: two at once share one dict)
+            weakref.finalize(plan, _RUN_IMAGES.pop, key, None)
+    image = images.get(camera)
+    if image is None:
+        image = store.read_image(camera)
+        image.flags.writeable = False
+        images[camera] = image
+    return image
+
+
 def _project_pair(cam, X, width, height):
     return init_k.project_points(cam.K, cam.R, cam.C, X, width, height)
 
 
-def _camera_correspondences(store, plan: Plan, iteration: int, camera: str, cams, *, with_colours=False):
+def _camera_correspondences(store, plan: Plan, iteration: int, camera: str, cams):
     """Projections into ``camera`` of the correspondences of all its pairs.
 
-    Returns pixel index (N,), depth (N,), data-visible flag of this side (N,),
-    and with ``with_colours`` the colours at the other camera's projection
-    (N, 3) with -1 rows where that projection falls outside.
+    Returns pixel index (N,), depth (N,) and the data-visible flag of this
+    side (N,). (The visibility task's variant, with the other camera's
+    colours, is :func:`_visibility_correspondences`.)
     """
     cam = cams[camera]
-    idx_all, depth_all, flag_all, colour_all = [], [], [], []
-    for pair, side, other in plan.pairs_of(camera):
+    idx_all, depth_all, flag_all = [], [], []
+    for pair, side, _other in plan.pairs_of(camera):
         X, visible = pair_points(store, iteration, pair.name)
         idx, depth = _project_pair(cam, X, cam.width, cam.height)
-        flag = visible[:, side] & (idx >= 0)
-        if with_colours:
-            oc = cams[other]
-            idx_o, _ = _project_pair(oc, X, oc.width, oc.height)
-            other_ok = idx_o >= 0
-            if plan.is_main(other):
-                flag &= visible[:, 1 - side] & other_ok
-            colours = np.full((len(X), 3), -1, dtype=np.int16)
-            image_o = store.read_image(other)
-            colours[other_ok] = vis_k.gather_colours(image_o, idx_o[other_ok])
-            colour_all.append(colours)
         idx_all.append(idx)
         depth_all.append(depth)
-        flag_all.append(flag)
+        flag_all.append(visible[:, side] & (idx >= 0))
     cat = (lambda parts, dt: np.concatenate(parts) if parts else np.zeros(0, dt))
-    out = (cat(idx_all, np.int64), cat(depth_all, np.float64), cat(flag_all, bool))
-    if with_colours:
-        out += (np.concatenate(colour_all) if colour_all else np.zeros((0, 3), np.int16),)
-    return out
+    return cat(idx_all, np.int64), cat(depth_all, np.float64), cat(flag_all, bool)
 
 
 @_one_blas_thread
@@ -175,9 +193,9 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
     if o.far_side_colour_px > 0:  # the matcher's fattening (ours, after 3.6.1)
         cams = cameras_at(store, iteration - 1)
         cam = cams[camera]
-        others = [(oc.K, oc.R, oc.C, store.read_image(j)) for j, oc in cams.items() if j != camera]
+        others = [(oc.K, oc.R, oc.C, _run_image(plan, store, j)) for j, oc in cams.items() if j != camera]
         far_side = vis_k.far_side_colour_test(
-            depth, visibility >= 1, store.read_image(camera), (cam.K, cam.R, cam.C), others,
+            depth, visibility >= 1, _run_image(plan, store, camera), (cam.K, cam.R, cam.C), others,
             window_px=o.far_side_colour_px, colour_ratio=o.far_side_colour_ratio, colour_floor=o.far_side_colour_floor,
         )
         visibility[far_side] = 0
@@ -536,6 +554,41 @@ def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
     return receipt
 
 
+def _visibility_correspondences(store, plan: Plan, iteration: int, camera: str, cams):
+    """The correspondences of ``camera`` as the visibility task uses them (3.5.5, 3.6.1).
+
+    Returns the pixels (M,) of the data-visible ones (this side data-visible and
+    in the image; when the other camera is main, also data-visible and in the
+    image there), the pixels (L,) of those that are also in the other image and
+    their colours there (L, 3) uint8, all pairs concatenated in plan order. The
+    projections are compiled (:func:`workers.grid_kernels.project_index`, the
+    element-wise arithmetic of :func:`_project_rounded`; GIL released).
+    """
+    from workers.grid_kernels import project_index
+
+    def pixels(c, X):
+        K, R, C = (np.ascontiguousarray(a, dtype=np.float64) for a in (c.K, c.R, c.C))
+        return project_index(K, R, C.reshape(3), np.ascontiguousarray(X, dtype=np.float64), int(c.width), int(c.height))
+
+    cam = cams[camera]
+    data_all, idx_all, colour_all = [], [], []
+    for pair, side, other in plan.pairs_of(camera):
+        X, visible = pair_points(store, iteration, pair.name)
+        idx = pixels(cam, X)
+        oc = cams[other]
+        idx_o = pixels(oc, X)
+        other_ok = idx_o >= 0
+        flag = visible[:, side] & (idx >= 0)
+        if plan.is_main(other):
+            flag &= visible[:, 1 - side] & other_ok
+        coloured = flag & other_ok
+        data_all.append(idx[flag])
+        idx_all.append(idx[coloured])
+        colour_all.append(_run_image(plan, store, other).reshape(-1, 3)[idx_o[coloured]])
+    cat = (lambda parts, dt, tail=(): np.concatenate(parts) if parts else np.zeros((0,) + tail, dt))
+    return cat(data_all, np.int64), cat(idx_all, np.int64), cat(colour_all, np.uint8, (3,))
+
+
 @_one_blas_thread
 def visibility_task(plan: Plan, iteration: int, camera: str, solve_receipt: dict, *after) -> dict:
     """Visibility estimation of one main camera, thesis 3.6: image colour error
@@ -552,12 +605,11 @@ def visibility_task(plan: Plan, iteration: int, camera: str, solve_receipt: dict
     discontinuity = read_state(store, iteration, camera, "discontinuity").astype(bool)
     depth = read_state(store, iteration, camera, "depth")
     residual = read_state(store, iteration, camera, "residual")
-    image = store.read_image(camera)
-    idx, _, flag, colours = _camera_correspondences(store, plan, iteration, camera, cams, with_colours=True)
-    data_vis = init_k.data_visibility(idx[flag], shape)  # data visibility moved with the matches (3.5.5)
-    coloured = flag & (colours[:, 0] >= 0)
+    image = _run_image(plan, store, camera)
+    data_idx, colour_idx, colours = _visibility_correspondences(store, plan, iteration, camera, cams)
+    data_vis = init_k.data_visibility(data_idx, shape)  # data visibility moved with the matches (3.5.5)
     colour_error = vis_k.image_colour_error(
-        image, idx[coloured], colours[coloured].astype(np.uint8), sigma_image_sq=o.sigma_image_sq
+        image, colour_idx, colours, sigma_image_sq=o.sigma_image_sq
     )  # eq. (3.23)
     histogram = vis_k.invisible_histogram(
         image,

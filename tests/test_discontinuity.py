@@ -206,3 +206,83 @@ def test_keep_discontinuity_checks_shapes():
         keep_discontinuity(np.zeros((3, 3), bool), np.zeros((3, 4), bool))
     with pytest.raises(ValueError, match="discontinuity"):
         keep_discontinuity(np.zeros(3, bool), np.zeros(3, bool))
+
+
+# --- compiled kernels against the vectorised definitions they replaced -------------------------
+def _thin_reference(bw):
+    from workers.discontinuity import _THIN_LUT1, _THIN_LUT2, _codes
+
+    skel = bw.copy()
+    while True:
+        before = int(skel.sum())
+        for lut in (_THIN_LUT1, _THIN_LUT2):
+            skel[lut[_codes(skel)]] = False
+        if int(skel.sum()) == before:
+            return skel
+
+
+def _interpolate_reference(depth, known, wanted, n_min, r_max):
+    """Eq. (3.9) pixel by pixel on a small array (float32 median, mean of the middle two)."""
+    h, w = depth.shape
+    out = depth.astype(np.float32, copy=True)
+    failed = np.zeros((h, w), bool)
+    values = depth.astype(np.float32)
+    for y, x in zip(*np.nonzero(wanted)):
+        for r in range(1, r_max + 1):
+            win = (slice(max(y - r, 0), y + r + 1), slice(max(x - r, 0), x + r + 1))
+            v = np.sort(values[win][known[win]])
+            if v.size >= n_min:
+                out[y, x] = np.float32(0.5) * (v[(v.size - 1) // 2] + v[v.size // 2])
+                break
+        else:
+            failed[y, x] = True
+    return out, failed
+
+
+def _local_depth_error_reference(depth, visible, sigma):
+    lam = np.where(visible, depth, 0.0).astype(np.float64)
+    err = np.zeros(lam.shape)
+    for a, b in (((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
+                 ((slice(None), slice(None, -1)), (slice(None), slice(1, None)))):
+        sq = np.where(visible[a] & visible[b], (lam[a] - lam[b]) ** 2, 0.0)
+        err[a] += sq
+        err[b] += sq
+    err /= 2.0 * sigma**2
+    norm = np.zeros_like(err)
+    np.divide(err, lam, out=norm, where=visible & (lam > 0))
+    return err.astype(np.float32), norm.astype(np.float32)
+
+
+@pytest.mark.parametrize("shape", [(1, 6), (6, 1), (2, 2), (23, 31)])
+def test_compiled_morphology_equals_lookup_tables(shape):
+    from workers.discontinuity import _BRIDGE_LUT, _CLEAN_LUT, _DIAG_LUT, _codes
+
+    rng = np.random.default_rng(7)
+    for p in (0.1, 0.4, 0.7):
+        bw = rng.random(shape) < p
+        for fn, lut in ((bwmorph_clean, _CLEAN_LUT), (bwmorph_bridge, _BRIDGE_LUT), (bwmorph_diag, _DIAG_LUT)):
+            np.testing.assert_array_equal(fn(bw), lut[_codes(bw)])
+            np.testing.assert_array_equal(fn(bw.T), lut[_codes(bw.T)])  # a non C-ordered input
+        np.testing.assert_array_equal(bwmorph_thin(bw), _thin_reference(bw))
+        assert bwmorph_thin(bw, max_iterations=0).tolist() == bw.tolist()
+
+
+def test_compiled_interpolation_and_depth_error_equal_their_definitions():
+    rng = np.random.default_rng(8)
+    for shape in ((1, 7), (17, 13)):
+        depth = (rng.random(shape) * 5 + 1).astype(np.float32)
+        for p in (0.2, 0.6):
+            known = rng.random(shape) < p
+            wanted = ~known & (rng.random(shape) < 0.8)
+            for n_min, r_max in ((1, 1), (3, 2), (9, 3)):
+                out, failed = interpolate_depths(depth, known, wanted, min_interpolation_neighbours=n_min,
+                                                 max_interpolation_radius_px=r_max)
+                ref_out, ref_failed = _interpolate_reference(depth, known, wanted, n_min, r_max)
+                assert out.dtype == np.float32
+                np.testing.assert_array_equal(out, ref_out)  # bit-identical
+                np.testing.assert_array_equal(failed, ref_failed)
+            for sigma in (1.0, 0.3):
+                for got, ref in zip(local_depth_error(depth, known, sigma_lambda=sigma),
+                                    _local_depth_error_reference(depth, known, sigma)):
+                    assert got.dtype == np.float32
+                    np.testing.assert_array_equal(got, ref)

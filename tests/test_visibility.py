@@ -244,3 +244,95 @@ def test_far_side_colour_test_checks_arguments():
         far_side_colour_test(depth, vis, image, cams[0.0], [], colour_ratio=0)
     with pytest.raises(ValueError, match="visible"):
         far_side_colour_test(depth, vis[:, :5], image, cams[0.0], [])
+
+
+# --- compiled kernels against the vectorised definitions they replaced -------------------------
+def _depth_error_8_reference(depth, visible, sig, planar):
+    lam = np.where(visible, depth, 0.0).astype(np.float64)
+    h, w = lam.shape
+    pl, pv = np.pad(lam, 1), np.pad(visible, 1)
+    total, count = np.zeros((h, w)), np.zeros((h, w))
+    for dy, dx in [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]:
+        nb = pl[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+        nv = pv[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w] & visible
+        total += np.where(nv, (lam - nb) ** 2, 0.0)
+        count += nv
+    if planar:
+        ptotal, pcount = np.zeros((h, w)), np.zeros((h, w))
+        for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+            a = pl[1 - dy : 1 - dy + h, 1 - dx : 1 - dx + w]
+            b = pl[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+            both = pv[1 - dy : 1 - dy + h, 1 - dx : 1 - dx + w] & pv[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w] & visible
+            ptotal += np.where(both, (lam - 0.5 * (a + b)) ** 2, 0.0)
+            pcount += both
+        total, count = np.where(pcount > 0, ptotal, total), np.where(pcount > 0, pcount, count)
+    out = np.zeros((h, w))
+    np.divide(total, 2.0 * sig * count, out=out, where=count > 0)
+    return out.astype(np.float32)
+
+
+@pytest.mark.parametrize("shape", [(1, 5), (5, 1), (19, 23)])
+def test_compiled_penalties_equal_their_definitions(shape):
+    from scipy import ndimage
+
+    rng = np.random.default_rng(11)
+    h, w = shape
+    img = rng.integers(0, 256, shape + (3,), dtype=np.uint8)
+    img[: h // 2 + 1] //= 64  # few colours: equal shares, ties in the median
+    for p in (0.3, 0.8):
+        visible = rng.random(shape) < p
+        # eqs. (3.27)-(3.28): share of the invisible pixels in the bin, 3 x 3 median (reflect), threshold
+        for wbin, h0 in ((4, 0.02), (32, 0.2), (1, 0.0)):
+            nb = 256 // wbin
+            q = (img // wbin).astype(np.int64)
+            bins = (q[:, :, 0] * nb + q[:, :, 1]) * nb + q[:, :, 2]
+            hist = np.bincount(bins[~visible], minlength=nb**3) / np.count_nonzero(~visible)
+            ref = ndimage.median_filter(hist[bins], size=3, mode="reflect")
+            ref = np.where(ref >= h0, ref, 0.0).astype(np.float32)
+            np.testing.assert_array_equal(invisible_histogram(img, visible, histogram_bin_width=wbin,
+                                                              histogram_threshold=h0), ref)
+        # eq. (3.24)
+        depth = (rng.random(shape) * 4 + 1).astype(np.float32)
+        sig = (rng.random(shape) + 0.5).astype(np.float32)
+        for planar in (True, False):
+            np.testing.assert_array_equal(depth_error_8(depth, visible, sig, planar=planar),
+                                          _depth_error_8_reference(depth, visible, sig.astype(np.float64), planar))
+    # eq. (3.23): sums per pixel in the order of the correspondences (np.bincount)
+    idx = rng.integers(-1, h * w, 6 * h * w)
+    for cj in (rng.integers(0, 256, (idx.size, 3), dtype=np.uint8), rng.random((idx.size, 3))):
+        ok = idx >= 0
+        c = cj.astype(np.float64) / 255.0 if cj.dtype == np.uint8 else cj
+        sq = np.sum((img.reshape(-1, 3)[idx[ok]].astype(np.float64) / 255.0 - c[ok]) ** 2, axis=1)
+        s, n = np.bincount(idx[ok], weights=sq, minlength=h * w), np.bincount(idx[ok], minlength=h * w)
+        ref = np.clip(np.divide(s, n, out=np.zeros(h * w), where=n > 0) / (2 * 0.16), 0, 1)
+        np.testing.assert_array_equal(image_colour_error(img, idx, cj), ref.reshape(h, w).astype(np.float32))
+
+
+def test_compiled_projection_equals_project_points():
+    from workers.grid_kernels import project_index
+    from workers.initialise import project_points
+
+    rng = np.random.default_rng(12)
+    K = np.array([[500.0, 0.5, 160.0], [0.0, 510.0, 120.0], [0.0, 0.0, 1.0]])
+    a = 0.3
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    C = np.array([0.1, -0.2, -3.0])
+    X = rng.normal(size=(20000, 3))
+    X[:10] = C  # at the centre: depth 0
+    X[10:20] = C - 2 * R[2]  # behind the camera
+    X[20] = np.nan
+    got = project_index(K, R, C, X, 320, 240)
+    ref, _ = project_points(K, R, C, X, 320, 240)
+    np.testing.assert_array_equal(got, ref)
+    assert np.all(got[:21] == -1) and np.count_nonzero(got >= 0) > 1000
+
+
+def test_estimate_visibility_names_a_bad_map():
+    maps = [np.zeros((3, 3), np.float32) for _ in range(4)]
+    maps[2][1, 1] = -0.5
+    with pytest.raises(ValueError, match="depth_error"):
+        estimate_visibility(np.zeros((3, 3), bool), *maps)
+    maps[2][1, 1] = 0.0
+    maps[0][0, 0] = np.nan
+    with pytest.raises(ValueError, match="colour_error"):
+        estimate_visibility(np.zeros((3, 3), bool), *maps)

@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from workers import grid_kernels as _gk
+
 __all__ = [
     "hide_near_discontinuity",
     "keep_discontinuity",
@@ -137,7 +139,7 @@ def bwmorph_clean(bw):
     (H, W) ndarray of bool
     """
     bw = _as_bw(bw)
-    return _CLEAN_LUT[_codes(bw)]
+    return _gk.lut_apply(bw, _CLEAN_LUT)
 
 
 def bwmorph_bridge(bw):
@@ -152,7 +154,7 @@ def bwmorph_bridge(bw):
     (H, W) ndarray of bool
     """
     bw = _as_bw(bw)
-    return _BRIDGE_LUT[_codes(bw)]
+    return _gk.lut_apply(bw, _BRIDGE_LUT)
 
 
 def bwmorph_diag(bw):
@@ -168,7 +170,7 @@ def bwmorph_diag(bw):
     (H, W) ndarray of bool
     """
     bw = _as_bw(bw)
-    return _DIAG_LUT[_codes(bw)]
+    return _gk.lut_apply(bw, _DIAG_LUT)
 
 
 def bwmorph_thin(bw, *, max_iterations=None):
@@ -188,18 +190,12 @@ def bwmorph_thin(bw, *, max_iterations=None):
     -------
     (H, W) ndarray of bool
     """
-    skel = _as_bw(bw).copy()
+    skel = np.array(_as_bw(bw), dtype=bool, copy=True, order="C")
     if max_iterations is not None and max_iterations < 0:
         raise ValueError(f"max_iterations must be >= 0, got {max_iterations}")
-    done = 0
-    while max_iterations is None or done < max_iterations:
-        before = int(skel.sum())
-        for lut in (_THIN_LUT1, _THIN_LUT2):
-            skel[lut[_codes(skel)]] = False
-        done += 1
-        if int(skel.sum()) == before:
-            break
-    return skel
+    # compiled (workers.grid_kernels): each sub-iteration reads the codes before deleting, as
+    # ``skel[lut[_codes(skel)]] = False`` did; a pass that deletes nothing ends the loop
+    return _gk.thin_passes(skel, _THIN_LUT1, _THIN_LUT2, -1 if max_iterations is None else int(max_iterations))
 
 
 # ---------------------------------------------------------------------------------------
@@ -229,7 +225,8 @@ def interpolate_depths(
     of radius ``r = 1 .. r_max`` (Chebyshev distance, ``(2r + 1)^2`` pixels,
     including ``p`` itself if known) that holds at least ``N_min`` of them.
     An even count takes the mean of the two middle values (as MATLAB's
-    ``median``). Vectorised per radius over the still unresolved pixels.
+    ``median``, in float32). A compiled loop over the wanted pixels
+    (:func:`workers.grid_kernels.median_interpolate`, GIL released).
 
     Parameters
     ----------
@@ -244,7 +241,8 @@ def interpolate_depths(
     max_interpolation_radius_px : int
         ``r_max >= 1``.
     max_chunk_elements : int
-        Memory bound of one gathered block (pixels x window); not a thesis constant.
+        Unused since the compiled kernel (it bounded the gathered blocks of the
+        vectorised version); kept for callers that pass it.
 
     Returns
     -------
@@ -270,45 +268,12 @@ def interpolate_depths(
     values = np.where(known, depth, np.nan).astype(np.float32)
     if np.any(~np.isfinite(values[known])):
         raise ValueError("depth must be finite where known")
-    padded = np.pad(values, r_max, mode="constant", constant_values=np.nan)
-    count_known = known.astype(np.int32)
-
     out = depth.astype(np.float32, copy=True)
-    rows, cols = np.nonzero(wanted)
-    unresolved = np.ones(rows.shape, dtype=bool)
-    for r in range(1, r_max + 1):
-        if not unresolved.any():
-            break
-        # cheap pre-test: number of known pixels in the (2r+1)^2 window
-        win = 2 * r + 1
-        counts = ndimage.uniform_filter(
-            count_known.astype(np.float64), size=win, mode="constant", cval=0.0
-        ) * (win * win)
-        counts = np.rint(counts).astype(np.int64)
-        todo = np.nonzero(unresolved)[0]
-        todo = todo[counts[rows[todo], cols[todo]] >= n_min]
-        if todo.size == 0:
-            continue
-        dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
-        dy = dy.ravel()
-        dx = dx.ravel()
-        chunk = max(1, int(max_chunk_elements) // (win * win))
-        for start in range(0, todo.size, chunk):
-            sel = todo[start : start + chunk]
-            # gather the window of every selected pixel from the padded array
-            block = padded[(rows[sel] + r_max)[:, None] + dy, (cols[sel] + r_max)[:, None] + dx]
-            block.sort(axis=1)  # NaN (unknown) last
-            k = np.sum(~np.isnan(block), axis=1)
-            lo = (k - 1) // 2
-            hi = k // 2
-            med = 0.5 * (
-                np.take_along_axis(block, lo[:, None], axis=1)[:, 0]
-                + np.take_along_axis(block, hi[:, None], axis=1)[:, 0]
-            )  # eq. (3.9)
-            out[rows[sel], cols[sel]] = med
-            unresolved[sel] = False
     failed = np.zeros((h, w), dtype=bool)
-    failed[rows[unresolved], cols[unresolved]] = True
+    rows, cols = np.nonzero(wanted)
+    # compiled (workers.grid_kernels), per wanted pixel: the smallest radius with >= N_min known
+    # depths, their median in float32 (as the sorted window blocks of radius 1 .. r_max did)
+    _gk.median_interpolate(values, known, rows, cols, n_min, r_max, out, failed)  # eq. (3.9)
     return out, failed
 
 
@@ -340,21 +305,9 @@ def local_depth_error(depth, visible, *, sigma_lambda=1.0):
     lam = np.where(visible, depth, 0.0).astype(np.float64)
     if not np.all(np.isfinite(lam)):
         raise ValueError("depth must be finite where visible")
-    err = np.zeros(lam.shape)
-    # horizontal and vertical pairs, each counted at both ends
-    for axis in (0, 1):
-        a = [slice(None)] * 2
-        b = [slice(None)] * 2
-        a[axis] = slice(None, -1)
-        b[axis] = slice(1, None)
-        a, b = tuple(a), tuple(b)
-        both = visible[a] & visible[b]
-        sq = np.where(both, (lam[a] - lam[b]) ** 2, 0.0)
-        err[a] += sq
-        err[b] += sq
-    err /= 2.0 * sigma_lambda**2  # eq. (3.10)
-    norm = np.zeros_like(err)
-    np.divide(err, lam, out=norm, where=visible & (lam > 0))  # eq. (3.11)
+    # compiled (workers.grid_kernels): per pixel the sums of the vertical and horizontal pairs in the
+    # order of the vectorised version, divided by 2 sigma^2 (eq. (3.10)) and by the depth (eq. (3.11))
+    err, norm = _gk.local_depth_error_kernel(lam, visible, 2.0 * sigma_lambda**2)
     return err.astype(np.float32), norm.astype(np.float32)
 
 

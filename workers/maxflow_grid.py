@@ -71,21 +71,31 @@ def binary_maxflow(penalty, smoothness, *, mask=None):
         if keep.shape != penalty.shape:
             raise ValueError(f"mask must have shape {penalty.shape}, got {keep.shape}")
 
-    g = maxflow.Graph[float]()
+    h, w = penalty.shape
+    # room for every node and arc reserved up front: growing BK's arrays (copying and re-linking
+    # the arcs) took a third of the graph building; the graph itself is the same
+    g = maxflow.Graph[float](h * w, 2 * (h * (w - 1) + (h - 1) * w))
     ids = g.add_grid_nodes(penalty.shape)
     if smoothness > 0:
         # Potts term nu [L_p != L_q] on every 4-neighbour edge with both ends kept.
-        # The weight of the edge p -> right/down neighbour is taken at p.
-        right = np.zeros(penalty.shape)
-        right[:, :-1] = smoothness * (keep[:, :-1] & keep[:, 1:])
-        down = np.zeros(penalty.shape)
-        down[:-1, :] = smoothness * (keep[:-1, :] & keep[1:, :])
+        # The weight of the edge p -> right/down neighbour is taken at p (edges leaving the grid
+        # are not added, so without a mask the uniform weight is passed as a scalar).
+        if mask is None:
+            right = down = smoothness
+        else:
+            right = np.zeros(penalty.shape)
+            right[:, :-1] = smoothness * (keep[:, :-1] & keep[:, 1:])
+            down = np.zeros(penalty.shape)
+            down[:-1, :] = smoothness * (keep[:-1, :] & keep[1:, :])
         g.add_grid_edges(ids, weights=right, structure=_RIGHT, symmetric=True)
         g.add_grid_edges(ids, weights=down, structure=_DOWN, symmetric=True)
     # eq. (2.72): p in S (C = 1) cuts its sink t-link -> pays D'_p;
     #             p in T (C = 0) cuts its source t-link -> pays 1 - D'_p.
-    cap_sink = np.where(keep, penalty, 0.0)
-    cap_source = np.where(keep, 1.0 - penalty, 0.0)
+    if mask is None:
+        cap_sink, cap_source = penalty, 1.0 - penalty
+    else:
+        cap_sink = np.where(keep, penalty, 0.0)
+        cap_source = np.where(keep, 1.0 - penalty, 0.0)
     g.add_grid_tedges(ids, cap_source, cap_sink)
     g.maxflow()
     sink_side = g.get_grid_segments(ids)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from workers import grid_kernels as _gk
 from workers.initialise import check_pixel_index
 from workers.maxflow_grid import binary_maxflow
 
@@ -39,6 +40,12 @@ def _map(a, shape, name, dtype=np.float64):
     if a.shape != tuple(shape):
         raise ValueError(f"{name} must have shape {tuple(shape)}, got {a.shape}")
     return a.astype(dtype, copy=False)
+
+
+def _float_dtype(a):
+    """float32 and float64 maps are read as they are (the kernels widen element by element), others as float64."""
+    dt = np.asarray(a).dtype
+    return dt if dt in (np.float32, np.float64) else np.float64
 
 
 def gather_colours(image, pixel_index):
@@ -103,8 +110,9 @@ def image_colour_error(image_i, pixel_index_i, colours_j, *, sigma_image_sq=0.16
     colours_j = np.asarray(colours_j)
     if colours_j.shape != (idx.size, 3):
         raise ValueError(f"colours_j must have shape ({idx.size}, 3), got {colours_j.shape}")
-    if colours_j.dtype == np.uint8:
-        cj = colours_j.astype(np.float64) / 255.0
+    scale = colours_j.dtype == np.uint8
+    if scale:
+        cj = colours_j
     else:
         cj = colours_j.astype(np.float64)
         if cj.size and (not np.all(np.isfinite(cj)) or cj.min() < 0 or cj.max() > 1):
@@ -112,11 +120,11 @@ def image_colour_error(image_i, pixel_index_i, colours_j, *, sigma_image_sq=0.16
     if not sigma_image_sq > 0:
         raise ValueError(f"sigma_image_sq must be > 0, got {sigma_image_sq}")
     ok = idx >= 0
-    p = idx[ok]
-    ci = image_i.reshape(-1, 3)[p].astype(np.float64) / 255.0
-    sq = np.sum((ci - cj[ok]) ** 2, axis=1)
-    collector = np.bincount(p, weights=sq, minlength=h * w)
-    counter = np.bincount(p, minlength=h * w)
+    if not ok.all():
+        idx, cj = idx[ok], cj[ok]
+    # compiled (workers.grid_kernels): the squared differences summed per pixel in the order of
+    # the correspondences, as np.bincount(p, weights=...) over the (N, 3) float64 colours did
+    collector, counter = _gk.colour_error_sums(image_i.reshape(-1, 3), idx, cj, scale, h * w)
     mean = np.zeros(h * w)
     np.divide(collector, counter, out=mean, where=counter > 0)
     penalty = mean / (2.0 * sigma_image_sq)  # eq. (3.23)
@@ -179,9 +187,6 @@ def residual_sigma(residual, depth, visible, *, sigma_lambda0_sq=1e-4, max_ratio
     return sigma_sq.astype(np.float32)
 
 
-_NEIGHBOURS_8 = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
-
-
 def depth_error_8(depth, visible, residual_sigma_sq, *, planar=True):
     """Local depth error with residual ``D_Lambda_err``, eq. (3.24).
 
@@ -222,30 +227,8 @@ def depth_error_8(depth, visible, residual_sigma_sq, *, planar=True):
     lam = np.where(visible, depth, 0.0).astype(np.float64)
     if not np.all(np.isfinite(lam)):
         raise ValueError("depth must be finite where visible")
-    h, w = shape
-    pl = np.pad(lam, 1)
-    pv = np.pad(visible, 1)
-    total = np.zeros(shape)
-    count = np.zeros(shape)
-    for dy, dx in _NEIGHBOURS_8:
-        nb = pl[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
-        nv = pv[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w] & visible
-        total += np.where(nv, (lam - nb) ** 2, 0.0)
-        count += nv
-    if planar:
-        ptotal = np.zeros(shape)
-        pcount = np.zeros(shape)
-        for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
-            a = pl[1 - dy : 1 - dy + h, 1 - dx : 1 - dx + w]
-            b = pl[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
-            both = pv[1 - dy : 1 - dy + h, 1 - dx : 1 - dx + w] & pv[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w] & visible
-            ptotal += np.where(both, (lam - 0.5 * (a + b)) ** 2, 0.0)
-            pcount += both
-        use = pcount > 0
-        total = np.where(use, ptotal, total)
-        count = np.where(use, pcount, count)
-    out = np.zeros(shape)
-    np.divide(total, 2.0 * sig * count, out=out, where=count > 0)  # eq. (3.24)
+    # compiled (workers.grid_kernels): the sums of the vectorised version, pixel by pixel
+    out = _gk.depth_error_8_kernel(lam, visible, np.ascontiguousarray(sig), bool(planar))  # eq. (3.24)
     return out.astype(np.float32)
 
 
@@ -287,14 +270,10 @@ def invisible_histogram(image, visible, *, histogram_bin_width=4, histogram_thre
     n_inv = int(invisible.sum())
     if n_inv == 0:
         return np.zeros((h, w), dtype=np.float32)
-    nb = 256 // wbin
-    q = (image // wbin).astype(np.int64)
-    bins = (q[:, :, 0] * nb + q[:, :, 1]) * nb + q[:, :, 2]
-    hist = np.bincount(bins[invisible], minlength=nb**3) / n_inv  # share of invisible pixels
-    d = hist[bins]  # eq. (3.27)
-    d = ndimage.median_filter(d, size=3, mode="reflect")
-    d = np.where(d >= histogram_threshold, d, 0.0)  # eq. (3.28)
-    return d.astype(np.float32)
+    # compiled (workers.grid_kernels): the median filter picks one of the nine values and
+    # count -> count / n_inv is increasing, so the filtered integer counts divided afterwards are
+    # the filtered float64 shares (eq. (3.27), ndimage.median_filter(size=3, mode="reflect"))
+    return _gk.histogram_match(image, invisible, wbin, float(histogram_threshold))  # eq. (3.28)
 
 
 def estimate_visibility(
@@ -353,21 +332,17 @@ def estimate_visibility(
     else:
         raise ValueError("data_vis must be bool or integer with values 0/2")
     shape = data.shape
-    maps = {}
-    for name, m in (
-        ("colour_error", colour_error),
-        ("histogram_match", histogram_match),
-        ("depth_error", depth_error),
-        ("data_penalty", data_penalty),
-    ):
-        m = _map(m, shape, name)
-        if not np.all(np.isfinite(m)) or m.min() < 0:
+    names = ("colour_error", "histogram_match", "depth_error", "data_penalty")
+    maps = [np.ascontiguousarray(_map(m, shape, name, _float_dtype(m)))
+            for name, m in zip(names, (colour_error, histogram_match, depth_error, data_penalty))]
+    # compiled (workers.grid_kernels): both sums in float64 as (hist + colour) + data and depth + data,
+    # clipped, and the check of every map in one pass
+    image_pen, depth_pen, bad = _gk.penalty_sums(*maps)
+    for name, b in zip(names, bad):
+        if b:
             raise ValueError(f"{name} must be finite and >= 0")
-        maps[name] = m
-    image_pen = np.clip(maps["histogram_match"] + maps["colour_error"] + maps["data_penalty"], 0, 1)
     c_image = binary_maxflow(image_pen, maxflow_smoothness)  # step 1
     v = np.where(c_image, np.where(data, 2, 1), 0).astype(np.uint8)  # step 2
-    depth_pen = np.clip(maps["depth_error"] + maps["data_penalty"], 0, 1)
     c_depth = binary_maxflow(depth_pen, maxflow_smoothness)  # step 3
     v[~c_depth & (v == 2)] = 1  # step 4
     if discontinuity is not None:

@@ -1,0 +1,344 @@
+"""Compiled per-pixel kernels of the discontinuity (3.4) and visibility (3.6) stages.
+
+numba kernels that release the GIL (the two camera tasks of a stage run in
+threads at once). Each one computes exactly what the vectorised numpy code
+it replaced did, element by element in the same order, so the results are
+bit-identical; the public functions in :mod:`workers.discontinuity` and
+:mod:`workers.visibility` check the arguments and call these.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = [
+    "lut_apply",
+    "thin_passes",
+    "median_interpolate",
+    "colour_error_sums",
+    "median3x3_reflect",
+    "histogram_match",
+    "depth_error_8_kernel",
+    "project_index",
+    "local_depth_error_kernel",
+    "penalty_sums",
+]
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _code(bw, y, x, h, w):  # pragma: no cover - compiled
+    """3 x 3 neighbourhood code of workers.discontinuity (bit k: neighbour k, E NE N NW W SW S SE; bit 8: centre)."""
+    c = 256 if bw[y, x] else 0
+    up = y > 0
+    dn = y < h - 1
+    lf = x > 0
+    rt = x < w - 1
+    if rt and bw[y, x + 1]:
+        c |= 1
+    if up and rt and bw[y - 1, x + 1]:
+        c |= 2
+    if up and bw[y - 1, x]:
+        c |= 4
+    if up and lf and bw[y - 1, x - 1]:
+        c |= 8
+    if lf and bw[y, x - 1]:
+        c |= 16
+    if dn and lf and bw[y + 1, x - 1]:
+        c |= 32
+    if dn and bw[y + 1, x]:
+        c |= 64
+    if dn and rt and bw[y + 1, x + 1]:
+        c |= 128
+    return c
+
+
+@numba.njit(nogil=True, cache=True)
+def lut_apply(bw, lut):  # pragma: no cover - compiled
+    """``lut[code(bw)]`` of every pixel, zero outside (MATLAB's ``applylut``); (H, W) bool."""
+    h, w = bw.shape
+    pad = np.zeros((h + 2, w + 2), np.uint8)  # zero border: no bounds tests in the loop
+    for y in range(h):
+        for x in range(w):
+            pad[y + 1, x + 1] = bw[y, x]
+    out = np.empty((h, w), np.bool_)
+    for y in range(h):
+        up, mid, dn = pad[y], pad[y + 1], pad[y + 2]
+        for x in range(w):
+            c = (mid[x + 2] | (up[x + 2] << 1) | (up[x + 1] << 2) | (up[x] << 3) | (mid[x] << 4)
+                 | (dn[x] << 5) | (dn[x + 1] << 6) | (dn[x + 2] << 7) | (np.int64(mid[x + 1]) << 8))
+            out[y, x] = lut[c]
+    return out
+
+
+@numba.njit(nogil=True, cache=True)
+def thin_passes(skel, lut1, lut2, max_iterations):  # pragma: no cover - compiled
+    """Thinning passes in place (two parallel sub-iterations each); ``max_iterations < 0``: to convergence."""
+    h, w = skel.shape
+    ys = np.empty(h * w, np.int64)
+    xs = np.empty(h * w, np.int64)
+    done = 0
+    while max_iterations < 0 or done < max_iterations:
+        removed = 0
+        for sub in range(2):
+            lut = lut1 if sub == 0 else lut2
+            n = 0
+            for y in range(h):
+                for x in range(w):
+                    if skel[y, x] and lut[_code(skel, y, x, h, w)]:
+                        ys[n] = y
+                        xs[n] = x
+                        n += 1
+            for k in range(n):  # parallel deletion: codes taken before any pixel is deleted
+                skel[ys[k], xs[k]] = False
+            removed += n
+        done += 1
+        if removed == 0:
+            break
+    return skel
+
+
+@numba.njit(nogil=True, cache=True)
+def median_interpolate(values, known, rows, cols, n_min, r_max, out, failed):  # pragma: no cover - compiled
+    """Eq. (3.9) at the pixels ``rows, cols``: the median of the known ``values`` (float32) in the
+    smallest window of radius 1..r_max holding >= n_min of them (mean of the middle two when even,
+    in float32); sets ``out`` there, or ``failed`` when no radius has enough."""
+    h, w = values.shape
+    buf = np.empty((2 * r_max + 1) ** 2, np.float32)
+    half = np.float32(0.5)
+    for n in range(rows.shape[0]):
+        y, x = rows[n], cols[n]
+        resolved = False
+        for r in range(1, r_max + 1):
+            k = 0
+            for yy in range(max(y - r, 0), min(y + r, h - 1) + 1):
+                for xx in range(max(x - r, 0), min(x + r, w - 1) + 1):
+                    if known[yy, xx]:
+                        buf[k] = values[yy, xx]
+                        k += 1
+            if k >= n_min:
+                s = np.sort(buf[:k])
+                out[y, x] = half * (s[(k - 1) // 2] + s[k // 2])
+                resolved = True
+                break
+        if not resolved:
+            failed[y, x] = True
+
+
+@numba.njit(nogil=True, cache=True)
+def colour_error_sums(image_flat, p, cj, scale, n_pixels):  # pragma: no cover - compiled
+    """Per pixel the sum over correspondences ``p`` of ``||I_i(p)/255 - c_j||^2`` (float64, summed over
+    RGB in channel order, then over correspondences in their order, as np.bincount) and their count;
+    ``c_j = cj / 255`` with ``scale`` (uint8 colours), else ``cj``."""
+    collector = np.zeros(n_pixels)
+    counter = np.zeros(n_pixels, np.int64)
+    for n in range(p.shape[0]):
+        q = p[n]
+        if scale:
+            c0, c1, c2 = cj[n, 0] / 255.0, cj[n, 1] / 255.0, cj[n, 2] / 255.0
+        else:
+            c0, c1, c2 = np.float64(cj[n, 0]), np.float64(cj[n, 1]), np.float64(cj[n, 2])
+        d0 = image_flat[q, 0] / 255.0 - c0
+        d1 = image_flat[q, 1] / 255.0 - c1
+        d2 = image_flat[q, 2] / 255.0 - c2
+        collector[q] += d0 * d0 + d1 * d1 + d2 * d2
+        counter[q] += 1
+    return collector, counter
+
+
+@numba.njit(nogil=True, cache=True)
+def median3x3_reflect(a):  # pragma: no cover - compiled
+    """3 x 3 median filter with ``mode='reflect'`` (``d c b a | a b c d | d c b a``), as
+    ``scipy.ndimage.median_filter(a, size=3, mode='reflect')``: the fifth of the nine values
+    (a median-of-9 exchange network, Paeth 1990; an exact selection)."""
+    h, w = a.shape
+    out = np.empty_like(a)
+    for y in range(h):
+        y0 = y - 1 if y > 0 else 0
+        y2 = y + 1 if y < h - 1 else h - 1
+        for x in range(w):
+            x0 = x - 1 if x > 0 else 0
+            x2 = x + 1 if x < w - 1 else w - 1
+            p0, p1, p2 = a[y0, x0], a[y0, x], a[y0, x2]
+            p3, p4, p5 = a[y, x0], a[y, x], a[y, x2]
+            p6, p7, p8 = a[y2, x0], a[y2, x], a[y2, x2]
+            p1, p2 = min(p1, p2), max(p1, p2)
+            p4, p5 = min(p4, p5), max(p4, p5)
+            p7, p8 = min(p7, p8), max(p7, p8)
+            p0, p1 = min(p0, p1), max(p0, p1)
+            p3, p4 = min(p3, p4), max(p3, p4)
+            p6, p7 = min(p6, p7), max(p6, p7)
+            p1, p2 = min(p1, p2), max(p1, p2)
+            p4, p5 = min(p4, p5), max(p4, p5)
+            p7, p8 = min(p7, p8), max(p7, p8)
+            p3 = max(p0, p3)
+            p5 = min(p5, p8)
+            p4, p7 = min(p4, p7), max(p4, p7)
+            p6 = max(p3, p6)
+            p4 = max(p1, p4)
+            p2 = min(p2, p5)
+            p4 = min(p4, p7)
+            p4, p2 = min(p4, p2), max(p4, p2)
+            p4 = max(p6, p4)
+            out[y, x] = min(p4, p2)
+    return out
+
+
+@numba.njit(nogil=True, cache=True)
+def histogram_match(image, invisible, wbin, threshold):  # pragma: no cover - compiled
+    """Eqs. (3.27)-(3.28) (see :func:`workers.visibility.invisible_histogram`): the count of each
+    pixel's RGB bin over the invisible pixels, median filtered 3 x 3 (reflect), divided by the
+    number of invisible pixels (float64, so the share of the filtered count), 0 below ``threshold``."""
+    h, w = invisible.shape
+    nb = 256 // wbin
+    bins = np.empty((h, w), np.int64)
+    counts = np.zeros(nb * nb * nb, np.int64)
+    n_inv = 0
+    for y in range(h):
+        for x in range(w):
+            b = (np.int64(image[y, x, 0] // wbin) * nb + image[y, x, 1] // wbin) * nb + image[y, x, 2] // wbin
+            bins[y, x] = b
+            if invisible[y, x]:
+                counts[b] += 1
+                n_inv += 1
+    per_pixel = np.empty((h, w), np.int64)
+    for y in range(h):
+        for x in range(w):
+            per_pixel[y, x] = counts[bins[y, x]]
+    med = median3x3_reflect(per_pixel)
+    out = np.zeros((h, w), np.float32)
+    for y in range(h):
+        for x in range(w):
+            d = med[y, x] / n_inv
+            if d >= threshold:
+                out[y, x] = np.float32(d)
+    return out
+
+
+@numba.njit(nogil=True, cache=True)
+def depth_error_8_kernel(lam, visible, sig, planar):  # pragma: no cover - compiled
+    """Eq. (3.24) per visible pixel (see :func:`workers.visibility.depth_error_8`), float64.
+
+    The sums run over the neighbours in the order of the vectorised version (8-neighbourhood
+    NW N NE W E SW S SE; planar pairs E-W, S-N, SE-NW, SW-NE), so the values are the same."""
+    h, w = lam.shape
+    out = np.zeros((h, w))
+    ny = (-1, -1, -1, 0, 0, 1, 1, 1)
+    nx = (-1, 0, 1, -1, 1, -1, 0, 1)
+    py = (0, 1, 1, 1)
+    px = (1, 0, 1, -1)
+    for y in range(h):
+        for x in range(w):
+            if not visible[y, x]:
+                continue
+            c = lam[y, x]
+            total = 0.0
+            count = 0
+            for k in range(8):
+                yy, xx = y + ny[k], x + nx[k]
+                if 0 <= yy < h and 0 <= xx < w and visible[yy, xx]:
+                    d = c - lam[yy, xx]
+                    total += d * d
+                    count += 1
+            if planar:
+                ptotal = 0.0
+                pcount = 0
+                for k in range(4):
+                    ya, xa = y - py[k], x - px[k]
+                    yb, xb = y + py[k], x + px[k]
+                    if (0 <= ya < h and 0 <= xa < w and 0 <= yb < h and 0 <= xb < w
+                            and visible[ya, xa] and visible[yb, xb]):
+                        d = c - 0.5 * (lam[ya, xa] + lam[yb, xb])
+                        ptotal += d * d
+                        pcount += 1
+                if pcount > 0:
+                    total = ptotal
+                    count = pcount
+            if count > 0:
+                out[y, x] = total / (2.0 * sig[y, x] * count)
+    return out
+
+
+@numba.njit(nogil=True, cache=True)
+def project_index(K, R, C, X, width, height):  # pragma: no cover - compiled
+    """Row-major pixel of every point (eqs. (3.1)-(3.3): ``floor(x + 0.5)``, -1 behind the camera,
+    not finite or outside), with the element-wise arithmetic of ``service.tasks._project_rounded``."""
+    n = X.shape[0]
+    index = np.empty(n, np.int64)
+    for i in range(n):
+        d0 = X[i, 0] - C[0]
+        d1 = X[i, 1] - C[1]
+        d2 = X[i, 2] - C[2]
+        c0 = d0 * R[0, 0] + d1 * R[0, 1] + d2 * R[0, 2]
+        c1 = d0 * R[1, 0] + d1 * R[1, 1] + d2 * R[1, 2]
+        c2 = d0 * R[2, 0] + d1 * R[2, 1] + d2 * R[2, 2]
+        x = (c0 * K[0, 0] + c1 * K[0, 1] + c2 * K[0, 2]) / c2 if c2 != 0 else np.nan
+        y = (c0 * K[1, 0] + c1 * K[1, 1] + c2 * K[1, 2]) / c2 if c2 != 0 else np.nan
+        col = np.floor(x + 0.5)
+        row = np.floor(y + 0.5)
+        if np.isfinite(col) and np.isfinite(row) and c2 > 0 and col >= 0 and col < width and row >= 0 and row < height:
+            index[i] = np.int64(row) * width + np.int64(col)
+        else:
+            index[i] = -1
+    return index
+
+
+@numba.njit(nogil=True, cache=True)
+def local_depth_error_kernel(lam, visible, two_sigma_sq):  # pragma: no cover - compiled
+    """Eqs. (3.10)-(3.11) (see :func:`workers.discontinuity.local_depth_error`), float64: per pixel the
+    squared differences to its visible 4-neighbours added in the order of the vectorised version
+    (down, up, right, left), divided by ``2 sigma^2``, and that divided by the depth."""
+    h, w = lam.shape
+    err = np.zeros((h, w))
+    norm = np.zeros((h, w))
+    for y in range(h):
+        for x in range(w):
+            if not visible[y, x]:
+                continue
+            c = lam[y, x]
+            e = 0.0
+            if y + 1 < h and visible[y + 1, x]:
+                d = c - lam[y + 1, x]
+                e += d * d
+            if y > 0 and visible[y - 1, x]:
+                d = lam[y - 1, x] - c
+                e += d * d
+            if x + 1 < w and visible[y, x + 1]:
+                d = c - lam[y, x + 1]
+                e += d * d
+            if x > 0 and visible[y, x - 1]:
+                d = lam[y, x - 1] - c
+                e += d * d
+            e = e / two_sigma_sq
+            err[y, x] = e
+            if c > 0:
+                norm[y, x] = e / c
+    return err, norm
+
+
+@numba.njit(nogil=True, cache=True)
+def penalty_sums(colour, hist, depth_err, data_pen):  # pragma: no cover - compiled
+    """The summed penalties of the two max-flow passes of 3.6.4, float64, clipped to [0, 1]:
+    ``hist + colour + data`` and ``depth + data``; ``bad[k]`` is True when map k (in the argument
+    order) has a value that is not finite or negative (the penalties are then not to be used)."""
+    h, w = colour.shape
+    image_pen = np.empty((h, w))
+    depth_pen = np.empty((h, w))
+    bad = np.zeros(4, np.bool_)
+    for y in range(h):
+        for x in range(w):
+            c = np.float64(colour[y, x])
+            m = np.float64(hist[y, x])
+            e = np.float64(depth_err[y, x])
+            d = np.float64(data_pen[y, x])
+            if not (np.isfinite(c) and c >= 0):
+                bad[0] = True
+            if not (np.isfinite(m) and m >= 0):
+                bad[1] = True
+            if not (np.isfinite(e) and e >= 0):
+                bad[2] = True
+            if not (np.isfinite(d) and d >= 0):
+                bad[3] = True
+            image_pen[y, x] = min(max(m + c + d, 0.0), 1.0)
+            depth_pen[y, x] = min(max(e + d, 0.0), 1.0)
+    return image_pen, depth_pen, bad
