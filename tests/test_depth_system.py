@@ -4,6 +4,7 @@ import warnings
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from storage.scene import Camera
 from workers import depth_system as ds
@@ -665,3 +666,51 @@ def test_compiled_bilinear_matches_the_formula():
     assert 50 < ok.sum() < 450  # both cases occur
     assert np.array_equal(index[ok], ref_i[ok]) and np.array_equal(weight[ok], ref_w[ok])
     assert np.all(index[~ok] == p[~ok, None]) and np.all(weight[~ok] == [1.0, 0.0, 0.0, 0.0])
+
+
+
+@pytest.mark.parametrize("n_parts", [1, 2, 3])
+def test_merge_rows_is_scipys_chained_sum_bit_for_bit(n_parts):
+    """The depth task's band sum (workers.normal_kernels.merge_rows) against scipy's S_0 + S_1 + ...:
+    same columns, same bits, exact cancellations dropped (one part: its explicit zero kept)."""
+    from workers.normal_kernels import merge_rows
+
+    rng = np.random.default_rng(40 + n_parts)
+    n_rows, n_cols, lo = 60, 200, 5
+    mats, cmaps = [], []
+    for _ in range(n_parts):
+        M = sp.random(n_rows + 10, 120, density=0.08, random_state=rng, format="csr")
+        M.sum_duplicates()
+        mats.append(M)
+        cmaps.append(np.sort(rng.choice(n_cols, size=120, replace=False)))
+    mats[0].data[mats[0].indptr[lo + 2]] = 0.0  # an explicit zero in row 2 of the band
+    if n_parts >= 2:  # part 1 cancels part 0 exactly in some entry of the band
+        cancelled = False
+        for i in range(lo, lo + n_rows):
+            a0, a1 = mats[0], mats[1]
+            c0 = cmaps[0][a0.indices[a0.indptr[i] : a0.indptr[i + 1]]]
+            c1 = cmaps[1][a1.indices[a1.indptr[i] : a1.indptr[i + 1]]]
+            common = [c for c in np.intersect1d(c0, c1) if a0.data[a0.indptr[i] + np.flatnonzero(c0 == c)[0]] != 0]
+            if common:
+                k0 = a0.indptr[i] + np.flatnonzero(c0 == common[0])[0]
+                k1 = a1.indptr[i] + np.flatnonzero(c1 == common[0])[0]
+                a1.data[k1] = -a0.data[k0]
+                cancelled = True
+                break
+        assert cancelled
+    ref = None
+    for M, cmap in zip(mats, cmaps):
+        S = sp.csr_matrix((M.data, cmap[M.indices], M.indptr), shape=(n_rows + 10, n_cols))[lo : lo + n_rows]
+        ref = S if ref is None else ref + S
+    parts = [(M.data, M.indices, M.indptr[lo : lo + n_rows + 1], cmap) for M, cmap in zip(mats, cmaps)]
+    data = np.full(sum(M.nnz for M in mats) + 7, np.nan)
+    indices = np.full(data.size, -1, np.int32)
+    indptr = np.zeros(n_rows + 3, np.int32)
+    e = merge_rows(parts, n_rows, data, indices, indptr, 2, 7)
+    assert e - 7 == ref.nnz
+    np.testing.assert_array_equal(indptr[3:] - 7, ref.indptr[1:])
+    np.testing.assert_array_equal(indices[7:e], ref.indices)
+    assert np.array_equal(data[7:e].view(np.int64), ref.data.view(np.int64))  # bit for bit
+    assert ((data[7:e] == 0).sum() == 1) == (n_parts == 1)
+    with pytest.raises(ValueError, match="indptr"):
+        merge_rows([(mats[0].data, mats[0].indices, mats[0].indptr[:5], cmaps[0])], n_rows, data, indices, indptr, 0, 0)

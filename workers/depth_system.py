@@ -1345,15 +1345,42 @@ def _canonical(M):
     return M
 
 
+def _merge_band(band, n_k, n_cols, data, indices, indptr, r0, e0):
+    """Rows ``r0 : r0 + n_k`` of :func:`_sum_bands`' result: the sum of ``band``'s row slices, written at ``e0``.
+
+    Compiled (:func:`workers.normal_kernels.merge_rows`, no temporary sums) or,
+    without numba, scipy's chained CSR additions (the same numbers).
+    """
+    try:
+        from workers.normal_kernels import merge_rows
+    except ImportError:
+        merge_rows = None
+    if merge_rows is not None:
+        return merge_rows(band, n_k, data, indices, indptr, r0, e0)
+    acc = None
+    for d, ind, ptr, cmap in band:
+        a = int(ptr[0])
+        S = _csr_view(d[a : int(ptr[-1])], cmap[ind[a : int(ptr[-1])]], np.asarray(ptr - a, dtype=indices.dtype),
+                      (n_k, n_cols), sorted_indices=True)
+        acc = S if acc is None else acc + S
+    if acc is None:
+        indptr[r0 + 1 : r0 + n_k + 1] = e0
+        return e0
+    data[e0 : e0 + acc.nnz] = acc.data
+    indices[e0 : e0 + acc.nnz] = acc.indices
+    indptr[r0 + 1 : r0 + n_k + 1] = acc.indptr[1:] + e0
+    return e0 + acc.nnz
+
+
 def _sum_bands(parts, offsets, n_cols, *, release=False):
     """Sum of canonical CSR blocks embedded by monotone row/column maps, one camera band at a time.
 
     ``parts``: ``(M, [(camera k, local row offset), ...], col_map)`` where
     camera ``k``'s rows ``offsets[k]:offsets[k + 1]`` of the sum are rows
     ``lo : lo + n_k`` of ``M`` and ``col_map`` (increasing) maps ``M``'s
-    columns. Each band of the result is the sorted merge (scipy's canonical
-    CSR addition) of the blocks' row slices; the bands are copied into one
-    preallocated CSR, so at most one band's sum is held besides the result.
+    columns. Each band of the result is the sorted merge of the blocks' row
+    slices (as scipy's canonical CSR addition, :func:`_merge_band`), written
+    straight into one preallocated CSR.
     With ``release`` the list ``parts`` is emptied, each part as soon as its
     last band is summed (so that it can be freed). Returns the canonical
     (sorted, no duplicates) CSR sum.
@@ -1372,34 +1399,16 @@ def _sum_bands(parts, offsets, n_cols, *, release=False):
     for k in range(n_cam):
         r0, r1 = int(offsets[k]), int(offsets[k + 1])
         n_k = r1 - r0
-        acc = None
+        band = []
         for part in parts:
             if part is None:
                 continue
             M, rows, cmap = part
             for kk, lo in rows:
-                if kk != k:
-                    continue
-                a, b = int(M.indptr[lo]), int(M.indptr[lo + n_k])
-                shift = int(cmap[0]) if cmap.size else 0
-                if cmap.size and int(cmap[-1]) - shift == cmap.size - 1:  # contiguous columns: an offset
-                    ind = M.indices[a:b].astype(cmap.dtype)
-                    if shift:
-                        ind += shift
-                else:
-                    ind = cmap[M.indices[a:b]]
-                ptr = np.asarray(M.indptr[lo : lo + n_k + 1] - a, dtype=ind.dtype)
-                S = _csr_view(M.data[a:b], ind, ptr, (n_k, n_cols), sorted_indices=True)
-                acc = S if acc is None else acc + S
-                del S, ind
-        if acc is None:
-            indptr[r0 + 1 : r1 + 1] = e0
-            continue
-        data[e0 : e0 + acc.nnz] = acc.data
-        indices[e0 : e0 + acc.nnz] = acc.indices
-        indptr[r0 + 1 : r1 + 1] = acc.indptr[1:] + e0
-        e0 += acc.nnz
-        del acc
+                if kk == k:
+                    band.append((M.data, M.indices, M.indptr[lo : lo + n_k + 1], cmap))
+        e0 = _merge_band(band, n_k, n_cols, data, indices, indptr, r0, e0)
+        del band
         if release:
             M = None
             for i, kk in enumerate(last_band):
