@@ -1713,9 +1713,12 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, sweep_
     thread block's rows (:meth:`BlockTriangles.cg_direction`: the new direction
     with the backward solve, then ``O t``, the forward solve and ``p . q``) and
     one over the vectors (:meth:`BlockTriangles.cg_update`), all in the block
-    threads. The residual of the original system is ``(D + L) r_B``: checked
-    every ``check_every`` iterations, and CG restarts from the true residual if
-    rounding let the two drift apart.
+    threads. The residual of the original system is ``(D + L) r_B``, half a
+    pass to form: it is checked every ``check_every`` iterations once the
+    ratio ``||(D + L) r_B|| / ||r_B||_D`` of the last check (``||r_B||_D`` is
+    CG's own) predicts a residual within 4x the target, else every
+    ``8 check_every`` iterations; CG stops only on a checked residual, and
+    restarts from the true residual if rounding let the two drift apart.
 
     Why the exact block: in the depth system (3.19) the interpolated pixels
     (v = 1) have only surface-model rows (a sixth-order operator for order 2),
@@ -1753,6 +1756,7 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, sweep_
             beta = 0.0
             p.fill(0.0)
             done = False
+            ratio, checked = None, it  # ||r|| / ||r_B||_D at the last check: predicts when the next can succeed
             while it < maxiter and rz > 0:
                 pq = tri.cg_direction(z, beta, p, t, u, q)  # p = z + beta p, q = B p
                 if not pq > 0:
@@ -1761,8 +1765,12 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, sweep_
                 alpha = rz / pq
                 rz_new = tri.cg_update(alpha, p, q, y, rb, z)  # y += alpha p, rb -= alpha q, z = D rb
                 it += 1
-                if it % check_every == 0 and float(np.linalg.norm(tri.lower_product(rb, work))) <= target:
-                    break
+                if it % check_every == 0 and (ratio is None or it - checked >= 8 * check_every
+                                              or ratio * np.sqrt(max(rz_new, 0.0)) <= 4.0 * target):
+                    true = float(np.linalg.norm(tri.lower_product(rb, work)))  # ||(D + L) r_B||, half a pass
+                    if true <= target:
+                        break
+                    ratio, checked = true / max(np.sqrt(max(rz_new, 0.0)), 1e-300), it
                 beta = rz_new / rz
                 rz = rz_new
             dx += tri.upper_solve(y)
