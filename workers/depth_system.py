@@ -1338,7 +1338,8 @@ def _csr_view(data, indices, indptr, shape, *, sorted_indices=False):
 
 def _canonical(M):
     """``M`` as CSR with sorted indices and no duplicates (a copy only when it is not)."""
-    M = sp.csr_matrix(M)
+    if not (sp.issparse(M) and M.format == "csr"):  # (re-wrapping a CSR would prune, i.e. copy, its views)
+        M = sp.csr_matrix(M)
     if not M.has_canonical_format:
         M = M.copy()
         M.sum_duplicates()
