@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 import time
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -389,8 +391,6 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
         n_rows, nnz = int(A.shape[0]), int(A.nnz)
         del A, b
     else:
-        import os
-
         threads = min(2, os.cpu_count() or 1)  # the reduction runs alone: its products use two threads
         system = ds.normal_system(normals, layout, rows=[prior], threads=threads, consume=True)  # (3.19)
         t_build = time.perf_counter()
@@ -443,9 +443,6 @@ def _resect_centres(store, plan: Plan, cams, depths, visibilities):
     * when j is main, j's surface point at x_j must lie on i's ray through
       x_i: ``C_i`` on the line through that point along i's ray (resection).
     """
-    import os
-    from concurrent.futures import ThreadPoolExecutor
-
     zero = np.zeros(3)
     matches = {}  # each pair's measured pixels, read once, here (the threads only compute)
     for i in plan.main:
