@@ -216,7 +216,6 @@ def interpolate_depths(
     *,
     min_interpolation_neighbours=3,
     max_interpolation_radius_px=5,
-    max_chunk_elements=1 << 22,
 ):
     """Edge-preserving median interpolation of unknown depths, eq. (3.9).
 
@@ -240,9 +239,6 @@ def interpolate_depths(
         ``N_min >= 1``.
     max_interpolation_radius_px : int
         ``r_max >= 1``.
-    max_chunk_elements : int
-        Unused since the compiled kernel (it bounded the gathered blocks of the
-        vectorised version); kept for callers that pass it.
 
     Returns
     -------
