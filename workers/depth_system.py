@@ -1075,8 +1075,7 @@ def _pixel_rows(blocks, layout):
     """
     parts = []
     for blk in blocks:
-        cols, cams, vals = blk.cols, blk.cams, blk.vals
-        is_c = cols < 0
+        is_c = blk.cols < 0
         centre_col = is_c.any(axis=0)
         if not np.array_equal(is_c, np.broadcast_to(centre_col, is_c.shape)):
             return None
