@@ -1061,6 +1061,19 @@ def _centre_groups(dense, *, max_groups=256):
     return None, None
 
 
+def _centre_columns(blocks):
+    """``[(block, centre_col)]``: which of each block's columns hold centres, or None when a
+    column mixes centre and pixel entries (the paths with constant centres need whole columns)."""
+    parts = []
+    for blk in blocks:
+        is_c = blk.cols < 0
+        centre_col = is_c.any(axis=0)
+        if not np.array_equal(is_c, np.broadcast_to(centre_col, is_c.shape)):
+            return None
+        parts.append((blk, centre_col))
+    return parts
+
+
 def _pixel_rows(blocks, layout):
     """CSR of the pixel entries of ``blocks`` in ``layout`` with the centres constant, and the right side.
 
@@ -1073,13 +1086,9 @@ def _pixel_rows(blocks, layout):
     a block mixes centre and pixel entries in one column (then the general
     path is used).
     """
-    parts = []
-    for blk in blocks:
-        is_c = blk.cols < 0
-        centre_col = is_c.any(axis=0)
-        if not np.array_equal(is_c, np.broadcast_to(centre_col, is_c.shape)):
-            return None
-        parts.append((blk, centre_col))
+    parts = _centre_columns(blocks)
+    if parts is None:
+        return None
     n_rows = sum(blk.n_rows for blk in blocks)
     nnz = sum(blk.n_rows * int(np.count_nonzero(~cc)) for blk, cc in parts)
     indices, data, indptr, b = _row_buffers(n_rows, nnz, layout.n_unknowns)
@@ -1147,13 +1156,9 @@ def _pixel_gram(blocks, layout):
         from workers import normal_kernels as nk
     except ImportError:  # numba missing: the scipy path
         return None
-    parts = []
-    for blk in blocks:
-        is_c = blk.cols < 0
-        centre_col = is_c.any(axis=0)
-        if not np.array_equal(is_c, np.broadcast_to(centre_col, is_c.shape)):
-            return None
-        parts.append((blk, centre_col))
+    parts = _centre_columns(blocks)
+    if parts is None:
+        return None
     n_rows = sum(blk.n_rows for blk in blocks)
     if n_rows == 0:
         return None
