@@ -245,6 +245,9 @@ def fmt_table(results) -> list[str]:
                 f"{it['visible'] / 1e6:>7.2f}M {it['correspondences'] / 1e6:>7.2f}M {it['unknowns'] / 1e6:>7.2f}M "
                 f"{r['init_seconds']:>7.1f} {it['iteration']:>2} "
                 + " ".join(f"{s.get(k, 0.0):>7.1f}" for k in STAGES) + f" {r['peak_rss_mb']:>7.0f} {it['load']:>5.1f}")
+    if results and results[0].get("scheduler") in ("processes", "local"):
+        lines.append("(CPU seconds per stage are not measured here: the tasks run in worker processes)")
+        return lines
     lines.append("CPU seconds (process_time; stages: task thread CPU, depth: process CPU incl. its thread pool)")
     lines.append(f"{'scale':>5} {'it':>2} {'init':>6} " + " ".join(f"{s[:6]:>7}" for s in CPU_STAGES)
                  + f" {'iter':>7} {'load':>5}")
@@ -327,8 +330,10 @@ def main(argv=None):
     full = next((r for r in results if r["scale"] == 1.0), None)
     if full is not None:
         it1 = full["iterations"][0]
-        print(f"# scale 1 iteration 1: process CPU {it1.get('process_cpu', float('nan')):.1f} s, "
-              f"load average {it1['load']:.1f} (wall times grow with the load of this shared machine)")
+        cpu = ("" if args.scheduler in ("processes", "local")  # (this process only schedules then)
+               else f"process CPU {it1.get('process_cpu', float('nan')):.1f} s, ")
+        print(f"# scale 1 iteration 1: {cpu}load average {it1['load']:.1f} "
+              f"(wall times grow with the load of this shared machine)")
         print(f"iteration_s={it1['seconds']['wall']:.3f} peak_rss_mb={full['peak_rss_mb']:.1f}")
     return 0
 
