@@ -13,7 +13,6 @@ import functools
 import logging
 import os
 import time
-import weakref
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -64,37 +63,6 @@ def _one_blas_thread(task):
 def label_counts(visibility: np.ndarray) -> list[int]:
     """Pixels per visibility label 0, 1, 2."""
     return np.bincount(np.asarray(visibility, dtype=np.uint8).ravel(), minlength=3)[:3].tolist()
-
-
-_RUN_IMAGES: dict[int, dict[str, np.ndarray]] = {}
-
-
-def _run_image(plan: Plan, store, camera: str) -> np.ndarray:
-    """The image of ``camera``, read once per fusion run (read-only array).
-
-    The discontinuity tasks read every camera's image (the far-side colour
-    test) and the visibility tasks three; each read costs about 13 ms of zarr
-    work at 1100 x 850, under the GIL. The input images do not change during
-    a run, so they are kept for as long as the run's :class:`Plan` object
-    lives (keyed by its id, dropped by a finalizer when it is freed, so a later
-    run, even on a store re-ingested at the same path, reads them anew). With
-    the threads and sync schedulers all tasks of a run share the plan object;
-    with process or distributed workers each task has its own copy, and this
-    reads the image as before.
-    """
-    key = id(plan)
-    images = _RUN_IMAGES.get(key)
-    if images is None:
-        new = {}
-        images = _RUN_IMAGES.setdefault(key, new)
-        if images is new:  # the first task of this run (setdefault is atomic: two at once share one dict)
-            weakref.finalize(plan, _RUN_IMAGES.pop, key, None)
-    image = images.get(camera)
-    if image is None:
-        image = store.read_image(camera)
-        image.flags.writeable = False
-        images[camera] = image
-    return image
 
 
 def _project_pair(cam, X, width, height):
@@ -195,9 +163,9 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
     if o.far_side_colour_px > 0:  # the matcher's fattening (ours, after 3.6.1)
         cams = cameras_at(store, iteration - 1)
         cam = cams[camera]
-        others = [(oc.K, oc.R, oc.C, _run_image(plan, store, j)) for j, oc in cams.items() if j != camera]
+        others = [(oc.K, oc.R, oc.C, store.read_image(j)) for j, oc in cams.items() if j != camera]
         far_side = vis_k.far_side_colour_test(
-            depth, visibility >= 1, _run_image(plan, store, camera), (cam.K, cam.R, cam.C), others,
+            depth, visibility >= 1, store.read_image(camera), (cam.K, cam.R, cam.C), others,
             window_px=o.far_side_colour_px, colour_ratio=o.far_side_colour_ratio, colour_floor=o.far_side_colour_floor,
         )
         visibility[far_side] = 0
@@ -581,7 +549,7 @@ def _visibility_correspondences(store, plan: Plan, iteration: int, camera: str, 
         coloured = flag & other_ok
         data_all.append(idx[flag])
         idx_all.append(idx[coloured])
-        colour_all.append(_run_image(plan, store, other).reshape(-1, 3)[idx_o[coloured]])
+        colour_all.append(store.read_image(other).reshape(-1, 3)[idx_o[coloured]])
     cat = (lambda parts, dt, tail=(): np.concatenate(parts) if parts else np.zeros((0,) + tail, dt))
     return cat(data_all, np.int64), cat(idx_all, np.int64), cat(colour_all, np.uint8, (3,))
 
@@ -602,7 +570,7 @@ def visibility_task(plan: Plan, iteration: int, camera: str, solve_receipt: dict
     discontinuity = read_state(store, iteration, camera, "discontinuity").astype(bool)
     depth = read_state(store, iteration, camera, "depth")
     residual = read_state(store, iteration, camera, "residual")
-    image = _run_image(plan, store, camera)
+    image = store.read_image(camera)
     data_idx, colour_idx, colours = _visibility_correspondences(store, plan, iteration, camera, cams)
     data_vis = init_k.data_visibility(data_idx, shape)  # data visibility moved with the matches (3.5.5)
     colour_error = vis_k.image_colour_error(
