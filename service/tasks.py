@@ -197,27 +197,17 @@ def _project_rounded(cam, X):
 
     The same numbers as ``geometry.project`` and ``initialise.project_points``
     (eqs. (3.1)-(3.3): pixel ``floor(x + 0.5)``, -1 behind the camera, not
-    finite or outside), computed element-wise: a multithreaded BLAS spends 10
-    to 25 times the CPU on these tall, 3-wide products, and the two functions
-    would project every point twice.
+    finite or outside), compiled (:func:`workers.grid_kernels.project_points_rounded`,
+    GIL released; the two functions would project every point twice, through BLAS).
     """
-    K = np.asarray(cam.K, dtype=np.float64)
-    R = np.asarray(cam.R, dtype=np.float64)
-    C = np.asarray(cam.C, dtype=np.float64).reshape(3)
-    X = np.asarray(X, dtype=np.float64)
-    d = [X[:, k] - C[k] for k in range(3)]
-    c = [d[0] * R[k, 0] + d[1] * R[k, 1] + d[2] * R[k, 2] for k in range(3)]  # camera frame
-    depth = c[2]
+    from workers.grid_kernels import project_points_rounded
+
+    X = np.ascontiguousarray(X, dtype=np.float64)
     xy = np.empty((X.shape[0], 2))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for k in range(2):
-            np.divide(c[0] * K[k, 0] + c[1] * K[k, 1] + c[2] * K[k, 2], depth, out=xy[:, k])
-        col = np.floor(xy[:, 0] + 0.5)
-        row = np.floor(xy[:, 1] + 0.5)
-        W, H = int(cam.width), int(cam.height)
-        ok = np.isfinite(col) & np.isfinite(row) & (depth > 0) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
-    index = np.full(depth.shape, -1, dtype=np.int64)
-    index[ok] = row[ok].astype(np.int64) * W + col[ok].astype(np.int64)
+    index = np.empty(X.shape[0], np.int64)
+    project_points_rounded(np.ascontiguousarray(cam.K, dtype=np.float64), np.ascontiguousarray(cam.R, dtype=np.float64),
+                           np.ascontiguousarray(cam.C, dtype=np.float64).reshape(3), X, int(cam.width),
+                           int(cam.height), xy, index)
     return xy, index
 
 
@@ -525,23 +515,15 @@ def _visibility_correspondences(store, plan: Plan, iteration: int, camera: str, 
     Returns the pixels (M,) of the data-visible ones (this side data-visible and
     in the image; when the other camera is main, also data-visible and in the
     image there), the pixels (L,) of those that are also in the other image and
-    their colours there (L, 3) uint8, all pairs concatenated in plan order. The
-    projections are compiled (:func:`workers.grid_kernels.project_index`, the
-    element-wise arithmetic of :func:`_project_rounded`; GIL released).
+    their colours there (L, 3) uint8, all pairs concatenated in plan order.
     """
-    from workers.grid_kernels import project_index
-
-    def pixels(c, X):
-        K, R, C = (np.ascontiguousarray(a, dtype=np.float64) for a in (c.K, c.R, c.C))
-        return project_index(K, R, C.reshape(3), np.ascontiguousarray(X, dtype=np.float64), int(c.width), int(c.height))
-
     cam = cams[camera]
     data_all, idx_all, colour_all = [], [], []
     for pair, side, other in plan.pairs_of(camera):
         X, visible = pair_points(store, iteration, pair.name)
-        idx = pixels(cam, X)
+        _, idx = _project_rounded(cam, X)
         oc = cams[other]
-        idx_o = pixels(oc, X)
+        _, idx_o = _project_rounded(oc, X)
         other_ok = idx_o >= 0
         flag = visible[:, side] & (idx >= 0)
         if plan.is_main(other):

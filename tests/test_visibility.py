@@ -309,7 +309,9 @@ def test_compiled_penalties_equal_their_definitions(shape):
 
 
 def test_compiled_projection_equals_project_points():
-    from workers.grid_kernels import project_index
+    from service.tasks import _project_rounded
+    from storage.scene import Camera
+    from workers.geometry import project
     from workers.initialise import project_points
 
     rng = np.random.default_rng(12)
@@ -321,10 +323,13 @@ def test_compiled_projection_equals_project_points():
     X[:10] = C  # at the centre: depth 0
     X[10:20] = C - 2 * R[2]  # behind the camera
     X[20] = np.nan
-    got = project_index(K, R, C, X, 320, 240)
+    cam = Camera("c", "c.png", 320, 240, K, R, C)
+    xy, got = _project_rounded(cam, X)
     ref, _ = project_points(K, R, C, X, 320, 240)
     np.testing.assert_array_equal(got, ref)
     assert np.all(got[:21] == -1) and np.count_nonzero(got >= 0) > 1000
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.testing.assert_allclose(xy[21:], project(K, R, C, X[21:])[0], rtol=1e-12, atol=1e-9)
 
 
 def test_estimate_visibility_names_a_bad_map():
