@@ -57,17 +57,10 @@ def _code(bw, y, x, h, w):  # pragma: no cover - compiled
 def lut_apply(bw, lut):  # pragma: no cover - compiled
     """``lut[code(bw)]`` of every pixel, zero outside (MATLAB's ``applylut``); (H, W) bool."""
     h, w = bw.shape
-    pad = np.zeros((h + 2, w + 2), np.uint8)  # zero border: no bounds tests in the loop
-    for y in range(h):
-        for x in range(w):
-            pad[y + 1, x + 1] = bw[y, x]
     out = np.empty((h, w), np.bool_)
     for y in range(h):
-        up, mid, dn = pad[y], pad[y + 1], pad[y + 2]
         for x in range(w):
-            c = (mid[x + 2] | (up[x + 2] << 1) | (up[x + 1] << 2) | (up[x] << 3) | (mid[x] << 4)
-                 | (dn[x] << 5) | (dn[x + 1] << 6) | (dn[x + 2] << 7) | (np.int64(mid[x + 1]) << 8))
-            out[y, x] = lut[c]
+            out[y, x] = lut[_code(bw, y, x, h, w)]
     return out
 
 
