@@ -1,12 +1,24 @@
 """Benchmark of whole fusion iterations (thesis ch. 3) at thesis scale (3.9.1).
 
-Case: a synthetic scene (:func:`service.synth.make_synthetic`, default
-``castle``) with 6 cameras on an arc at 1100 x 850 (scale 1); the automatic
-pairs are the 5 neighbours, so the 4 middle cameras (2 pairs each) are main
-and the 2 end cameras support them. The thesis' reference case (3.9.1) is
-4 main cameras at 1100 x 850, ~1.5M visible pixels and ~3M correspondences,
-about one hour per iteration. Scale = number of pixels: image side *
-sqrt(scale).
+Cases (``--case``; each scene option below overrides its preset, and the
+cache names hold every scene parameter):
+
+* ``thesis`` (default), the issue's size: the thesis' reference case (3.9.1)
+  is 4 main cameras at 1100 x 850, nc ~ 3e6 correspondences and nv ~ 1.5e6
+  visible pixels, about one hour per iteration. Here: the ``castle``
+  (:func:`service.synth.make_synthetic`) seen by 6 cameras on an arc with
+  focal length ``FOCAL_THESIS`` = 0.66 x width (``focal_factor``; the default
+  1.2 fills the frame with the ground box), pairs (i, i+1) and (i, i+2)
+  (``--pair-offsets 1,2``: 9 pairs, written as a ``--pairs`` file), main
+  cameras cam01..cam04 (``--main-cameras``). At scale 1: 1.51M initially
+  visible pixels (40% of 4 x 935k), 3.14M correspondences (matches: 332k to
+  371k per pair); at 0.25: 0.38M and 0.78M.
+* ``castle62``, the case of the earlier sessions (same cache names as then):
+  the castle, 6 cameras, default focal, automatic pairs (the 5 neighbours,
+  ``--pairs-per-camera 2``), automatic main cameras (the 4 middle ones, 2
+  pairs each); at scale 1 2.31M visible (62%) and 2.61M correspondences.
+
+Scale = number of pixels: image side * sqrt(scale), everything else fixed.
 
 Scenes and ingested stores are cached under ``--workdir`` (rendering and
 matching are not timed); each timed run fuses a fresh copy of the store in a
@@ -19,6 +31,7 @@ iteration log; ``equations`` from the equations tasks' commits, which the log
 does not sum; ``solve`` = the CG/solver time inside ``depth``).
 
     .venv/bin/python benchmarks/iteration.py                         # 0.25 0.5 1 2, sync
+    .venv/bin/python benchmarks/iteration.py --case castle62 --scales 1   # the earlier case
     .venv/bin/python benchmarks/iteration.py --scales 1 --scheduler threads
     .venv/bin/python benchmarks/iteration.py --scales 1 --profile depth --iterations 1
     .venv/bin/python benchmarks/iteration.py --scales 1 --scheduler local   # as depfusion run: LocalCluster
@@ -47,8 +60,48 @@ from pathlib import Path
 
 
 BASE_W, BASE_H = 1100, 850
+FOCAL_THESIS = 0.66  # focal length / width of the thesis-size case (see CASES)
 STAGES = ("discontinuity", "equations", "depth", "solve", "repair", "visibility", "wall")
 CPU_STAGES = ("discontinuity", "equations", "depth", "repair", "visibility")
+
+
+# --case presets; explicit --scene/--cameras/--pairs-per-camera/--pair-offsets/--focal-factor/--main-cameras
+# override them (an explicit --pairs-per-camera alone means automatic pairs)
+CASES = {
+    # the issue's size (3.9.1): a wider view (focal FOCAL_THESIS x width instead of 1.2: the castle fills less
+    # of the frame, more black background) and the pairs (i, i+1), (i, i+2) (9 pairs; the middle cameras are in
+    # 4), the 4 middle cameras main. (Automatic pairs do not give this set: 3 per camera gives 7 pairs, 4 adds
+    # the 30-degree pair cam01-cam04.)
+    "thesis": {"scene": "castle", "cameras": 6, "pairs_per_camera": 4, "pair_offsets": "1,2",
+               "focal_factor": FOCAL_THESIS, "main_cameras": "cam01,cam02,cam03,cam04"},
+    # the case of sessions 1-4: default focal (1.2 x width), automatic pairs, 2 per camera (the 5 neighbours),
+    # automatic main cameras (the 4 middle ones); about 62% of the main pixels visible
+    "castle62": {"scene": "castle", "cameras": 6, "pairs_per_camera": 2, "pair_offsets": "none",
+                 "focal_factor": None, "main_cameras": "auto"},
+}
+
+
+def apply_case(args) -> None:
+    """Fill the scene options the user did not give from ``CASES[args.case]``."""
+    if args.pairs_per_camera is not None and args.pair_offsets is None:
+        args.pair_offsets = "none"
+    for key, value in CASES[args.case].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    if args.main_cameras in ("", "auto"):
+        args.main_cameras = None
+    if args.pair_offsets in ("", "none"):
+        args.pair_offsets = None
+
+
+def pair_list(args) -> list[tuple[str, str]] | None:
+    """The explicit pairs (cam i, cam i + o) of ``--pair-offsets``, or None (automatic pairs)."""
+    if args.pair_offsets is None:
+        return None
+    offsets = sorted({int(o) for o in args.pair_offsets.split(",")})
+    if not offsets or offsets[0] < 1:
+        raise SystemExit(f"--pair-offsets = {args.pair_offsets!r}: must be positive integers, e.g. 1,2")
+    return [(f"cam{i:02d}", f"cam{i + o:02d}") for i in range(args.cameras) for o in offsets if i + o < args.cameras]
 
 
 def size_of(scale: float) -> tuple[int, int]:
@@ -58,7 +111,10 @@ def size_of(scale: float) -> tuple[int, int]:
 
 def case_name(args, scale) -> str:
     w, h = size_of(scale)
-    return f"{args.scene}_s{args.seed}_c{args.cameras}_p{args.pairs_per_camera}_{w}x{h}"
+    focal = "" if args.focal_factor is None else f"_f{args.focal_factor:g}"  # (none: the old castle62 names)
+    pairs = (f"p{args.pairs_per_camera}" if args.pair_offsets is None
+             else "o" + "-".join(str(o) for o in sorted({int(o) for o in args.pair_offsets.split(",")})))
+    return f"{args.scene}_s{args.seed}_c{args.cameras}_{pairs}{focal}_{w}x{h}"
 
 
 def prepare(args, scale) -> dict:
@@ -78,14 +134,20 @@ def prepare(args, scale) -> dict:
     t0 = time.perf_counter()
     if not (scene_dir / "scene.json").exists():
         make_synthetic(args.scene, scene_dir, width=w, height=h, num_cameras=args.cameras, seed=args.seed,
-                       match=args.pairs_per_camera == 2, overwrite=True)
-        if args.pairs_per_camera != 2:
+                       match=args.pairs_per_camera == 2 and args.pair_offsets is None, overwrite=True,
+                       focal_factor=args.focal_factor)
+        if args.pair_offsets is not None:
+            pairs_file = work / f"{name}.pairs.txt"
+            pairs_file.write_text("".join(f"{a} {b}\n" for a, b in pair_list(args)))
+            match_scene(scene_dir, pairs=pairs_file, dark_threshold=MATCH_DARK_THRESHOLD)
+        elif args.pairs_per_camera != 2:
             match_scene(scene_dir, max_pairs_per_camera=args.pairs_per_camera, dark_threshold=MATCH_DARK_THRESHOLD)
     t_scene = time.perf_counter() - t0
     scene = load_scene(scene_dir)
     matches = {f"{a}-{b}": int(len(read_matches(scene.root, p)[0])) for p in scene.pairs for a, b in [p.cameras]}
     ingest(scene_dir, store_dir, overwrite=True)
-    info = {"scale": scale, "width": w, "height": h, "matches": matches, "scene_seconds": t_scene,
+    info = {"scale": scale, "width": w, "height": h, "focal_factor": args.focal_factor, "matches": matches,
+            "scene_seconds": t_scene,
             "ingest_seconds": time.perf_counter() - t0 - t_scene}
     info_file.write_text(json.dumps(info))
     return info
@@ -187,6 +249,7 @@ def child(args, scale) -> dict:
         load.append(os.getloadavg()[0])
         print(json.dumps({"iteration": entry["iteration"], "seconds": entry["seconds"]}), file=sys.stderr, flush=True)
 
+    main = None if args.main_cameras is None else args.main_cameras.split(",")
     tree = _TreeMemory() if args.scheduler == "local" else None
     t0 = time.perf_counter()
     if args.scheduler == "local":  # the product's default (depfusion run): a LocalCluster of 1-thread processes
@@ -194,10 +257,10 @@ def child(args, scale) -> dict:
 
         with connect(ClusterSpec(), location=str(run_dir)) as (client, _):
             result = run_fusion(run_dir, FusionOptions(num_iterations=args.iterations), scheduler=client,
-                                progress=progress)
+                                progress=progress, main_cameras=main)
     else:
         result = run_fusion(run_dir, FusionOptions(num_iterations=args.iterations), scheduler=args.scheduler,
-                            progress=progress)
+                            progress=progress, main_cameras=main)
     total = time.perf_counter() - t0
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     rss_children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
@@ -267,9 +330,17 @@ def main(argv=None):
     ap.add_argument("--scheduler", default="sync", choices=("sync", "threads", "processes", "local"),
                     help="dask's in-process schedulers, or local: the LocalCluster that depfusion run uses")
     ap.add_argument("--workdir", default="/tmp/depfusion-bench")
-    ap.add_argument("--scene", default="castle", choices=("castle", "relief", "vase"))
-    ap.add_argument("--cameras", type=int, default=6)
-    ap.add_argument("--pairs-per-camera", type=int, default=2)
+    ap.add_argument("--case", default="thesis", choices=tuple(CASES),
+                    help="scene preset: thesis (the issue's size, default) or castle62 (the earlier case); "
+                         "the options below override it")
+    ap.add_argument("--scene", default=None, choices=("castle", "relief", "vase"))
+    ap.add_argument("--cameras", type=int, default=None)
+    ap.add_argument("--pairs-per-camera", type=int, default=None, help="automatic pairs, at most this many per camera")
+    ap.add_argument("--pair-offsets", default=None,
+                    help="explicit pairs (cam i, cam i+o) for these o, e.g. 1,2; none: automatic pairs")
+    ap.add_argument("--focal-factor", type=float, default=None,
+                    help="focal length / width (make_synthetic's focal_factor; the case's value, else 1.2)")
+    ap.add_argument("--main-cameras", default=None, help="a,b,c, or auto (the case's value, else automatic)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per size (child) before it is killed")
     ap.add_argument("--profile", choices=("discontinuity", "equations", "depth", "repair", "visibility"),
@@ -279,6 +350,7 @@ def main(argv=None):
     ap.add_argument("--child", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--prepare", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    apply_case(args)
 
     if args.child is not None:
         res = prepare(args, args.child) if args.prepare else child(args, args.child)
@@ -287,7 +359,11 @@ def main(argv=None):
 
     passthrough = ["--iterations", str(args.iterations), "--scheduler", args.scheduler, "--workdir", args.workdir,
                    "--scene", args.scene, "--cameras", str(args.cameras), "--pairs-per-camera",
-                   str(args.pairs_per_camera), "--seed", str(args.seed), "--profile-top", str(args.profile_top)]
+                   str(args.pairs_per_camera), "--seed", str(args.seed), "--profile-top", str(args.profile_top),
+                   "--case", args.case, "--main-cameras", args.main_cameras or "auto",
+                   "--pair-offsets", args.pair_offsets or "none"]
+    if args.focal_factor is not None:
+        passthrough += ["--focal-factor", repr(args.focal_factor)]
     if args.profile:
         passthrough += ["--profile", args.profile]
     if args.keep_runs:
@@ -324,7 +400,10 @@ def main(argv=None):
                 for n, text in enumerate(texts, 1):
                     print(f"--- cProfile {stage} call {n} (scale {scale:g}) ---")
                     print(text)
-    print(f"scheduler={args.scheduler} scene={args.scene} iterations={args.iterations}")
+    print(f"scheduler={args.scheduler} case={args.case} scene={args.scene} cameras={args.cameras} "
+          f"pairs={'offsets ' + args.pair_offsets if args.pair_offsets else f'auto, {args.pairs_per_camera} per camera'} "
+          f"focal_factor={args.focal_factor} "
+          f"main_cameras={args.main_cameras or 'auto'} seed={args.seed} iterations={args.iterations}")
     for line in fmt_table(results):
         print(line)
     full = next((r for r in results if r["scale"] == 1.0), None)

@@ -122,7 +122,7 @@ def scene_spec(name: str, *, seed: int = 0) -> SyntheticSpec:
     return _BUILDERS[name](int(seed))
 
 
-def _check_args(name, seed, perturb_centres, width, height, num_cameras, samples, threads):
+def _check_args(name, seed, perturb_centres, width, height, num_cameras, samples, threads, focal_factor=None):
     if name not in _BUILDERS:
         raise SynthError(f"synth: name = {name!r}: unknown scene, choose one of {', '.join(SCENES)}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -133,10 +133,13 @@ def _check_args(name, seed, perturb_centres, width, height, num_cameras, samples
                             ("samples", samples, 1), ("threads", threads, 1)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise SynthError(f"synth: {key} = {value!r}: must be an integer >= {low}")
+    if focal_factor is not None and (isinstance(focal_factor, bool) or not isinstance(focal_factor, (int, float, np.integer, np.floating))
+                                     or not np.isfinite(focal_factor) or not 0.1 <= focal_factor <= 10.0):
+        raise SynthError(f"synth: focal_factor = {focal_factor!r}: must be a number in [0.1, 10] (focal length / width)")
 
 
 def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=480, num_cameras=6,
-                   match=True, overwrite=False, samples=2, threads=2, perturb_cameras=None) -> Scene:
+                   match=True, overwrite=False, samples=2, threads=2, perturb_cameras=None, focal_factor=None) -> Scene:
     """Render the synthetic scene ``name`` with exact ground truth into the folder ``out``.
 
     Steps: build the analytic scene; render every camera (2x2 supersampled,
@@ -165,12 +168,16 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
         supporting cameras fix the gauge and the raw centre error is a fair
         measure of 3.5.5; the random vectors are drawn for every camera in
         order either way, so a camera's perturbation does not depend on this.
+    focal_factor : float in [0.1, 10], optional
+        Focal length in pixels / ``width`` (default ``None``: 1.2, the
+        default of :func:`workers.render.arc_cameras`). Smaller shows the
+        object smaller in the frame, with more black background.
 
     Returns
     -------
     Scene, as loaded back from ``out``.
     """
-    _check_args(name, seed, perturb_centres, width, height, num_cameras, samples, threads)
+    _check_args(name, seed, perturb_centres, width, height, num_cameras, samples, threads, focal_factor)
     out = Path(out)
     ids = [f"cam{i:02d}" for i in range(num_cameras)]
     if perturb_cameras is not None:
@@ -179,7 +186,8 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
             raise SynthError(f"synth: perturb_cameras = {list(perturb_cameras)!r}: unknown camera(s) {', '.join(unknown)}")
     spec = scene_spec(name, seed=seed)
     rig = rd.arc_cameras(spec.target, spec.distance, spec.elevation_deg, num_cameras, width=width, height=height,
-                         baseline_angle_deg=spec.baseline_angle_deg)
+                         baseline_angle_deg=spec.baseline_angle_deg,
+                         focal=None if focal_factor is None else float(focal_factor) * width)
     t0 = time.perf_counter()
 
     def one(i):

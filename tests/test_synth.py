@@ -318,6 +318,34 @@ def test_bad_arguments_name_the_value(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+def test_focal_factor_is_checked_and_names_the_value(tmp_path):
+    for bad in (0.0, -1.2, 0.05, 11.0, float("nan"), True, "0.7"):
+        with pytest.raises(SynthError, match=r"focal_factor = .*must be a number in \[0.1, 10\]"):
+            make_synthetic("castle", tmp_path / "f", width=64, height=48, num_cameras=2, match=False,
+                           focal_factor=bad)
+    assert not (tmp_path / "f").exists()
+
+
+def test_smaller_focal_factor_shrinks_the_object_in_the_frame(tmp_path):
+    w, h = 64, 48
+    kw = dict(width=w, height=h, num_cameras=2, match=False, threads=1)
+    default = make_synthetic("castle", tmp_path / "d", **kw)
+    same = make_synthetic("castle", tmp_path / "s", focal_factor=1.2, **kw)  # arc_cameras' default
+    wide = make_synthetic("castle", tmp_path / "w", focal_factor=0.6, **kw)
+    for cd, cs, cw in zip(default.cameras, same.cameras, wide.cameras):
+        assert cd.K[0, 0] == pytest.approx(1.2 * w) and cw.K[0, 0] == pytest.approx(0.6 * w)
+        np.testing.assert_array_equal(cd.K, cs.K)
+        np.testing.assert_array_equal(cd.C, cw.C)  # the same rig, only the focal length differs
+        np.testing.assert_array_equal(images.read_image(default.root / cd.image), images.read_image(same.root / cs.image))
+        nd = int(np.count_nonzero(read_gt_depth(default.root, cd.id) > 0))
+        nw = int(np.count_nonzero(read_gt_depth(wide.root, cw.id) > 0))
+        # at half the focal length every point projects to half its distance from the principal point: the
+        # castle and its ground box (cut by the default frame, ~70% of it) cover about half as many pixels
+        # (1107 of 2162 here), the rest is black background
+        assert 0 < nw < 0.6 * nd
+        assert nd > 0.5 * w * h
+
+
 def test_ply_round_trip(tmp_path):
     V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.5]])
     F = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
