@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -323,6 +324,31 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     step = step_name("depth", iteration)
     cams = cameras_at(store, iteration - 1)
     main = list(plan.main)
+    # off the critical path: the resection's matches are read (in float64) while the system is summed and
+    # solved; the depth and residual maps are written while the centres are resected
+    io = ThreadPoolExecutor(1, thread_name_prefix="depfusion-depth-io")
+    matches = io.submit(_read_matches, plan) if o.centres_resected else None
+    try:
+        return _depth_task(plan, iteration, equations, store, step, cams, main, io, matches, t0)
+    finally:
+        io.shutdown(wait=True)
+
+
+def _read_matches(plan: Plan) -> dict:
+    """Each pair's measured pixels of the main cameras' pairs, ``{pair: (xa, xb)}`` as float64 (N, 2)."""
+    store = open_store(plan.store, "r")
+    matches = {}
+    for i in plan.main:
+        for pair, _, _ in plan.pairs_of(i):
+            if pair.name not in matches:
+                xa, xb = store.read_pair(pair.name)[1:3]
+                matches[pair.name] = (np.ascontiguousarray(xa, np.float64), np.ascontiguousarray(xb, np.float64))
+    return matches
+
+
+def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches, t0):
+    """The body of :func:`depth_task`; ``io`` runs its writes, ``matches`` is the future of :func:`_read_matches`."""
+    o = plan.options
     visibilities = [read_state(store, iteration, c, "visibility_discontinuity") for c in main]
     depths0 = [read_state(store, iteration, c, "depth_interpolated") for c in main]
     layout = ds.UnknownLayout.from_visibility(
@@ -360,19 +386,25 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
         del system
     solution = ds.unpack(x, layout, cameras=[cams[c] for c in main])
     centres = np.stack([cams[c].C for c in plan.camera_ids])
+
+    def write_maps():
+        names = []
+        for k, c in enumerate(main):
+            names.append(write_state(store, iteration, c, "depth", solution.depths[k], step=step))
+            names.append(write_state(store, iteration, c, "residual", np.asarray(residuals[k], np.float32), step=step))
+        return names
+
+    written = io.submit(write_maps)  # (the resection only reads the depths)
     resection = {}
     if o.centres_resected:
         new, resection = _resect_centres(store, plan, cams, dict(zip(main, solution.depths)),
-                                         dict(zip(main, visibilities)))
+                                         dict(zip(main, visibilities)), matches=matches.result())
         for k, c in enumerate(main):
             solution.centres[k] = cams[c].C + o.centre_step * (new[c] - cams[c].C)
         solution.centre_shift[:] = np.linalg.norm(solution.centres - layout.centres, axis=1)
     for k, c in enumerate(main):
         centres[plan.camera_number(c)] = solution.centres[k]
-    arrays = []
-    for k, c in enumerate(main):
-        arrays.append(write_state(store, iteration, c, "depth", solution.depths[k], step=step))
-        arrays.append(write_state(store, iteration, c, "residual", np.asarray(residuals[k], np.float32), step=step))
+    arrays = written.result()
     arrays.append(write_state(store, iteration, None, "centres", centres, step=step))
     receipt = {
         "unknowns": int(layout.n_unknowns),
@@ -388,7 +420,7 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     return receipt
 
 
-def _resect_centres(store, plan: Plan, cams, depths, visibilities):
+def _resect_centres(store, plan: Plan, cams, depths, visibilities, *, matches=None):
     """Each main centre from the lines its matches put it on (3.5.5, workers/centres.py).
 
     For a match of a pair (i, j) with measured pixels x_i, x_j and the fused
@@ -402,12 +434,25 @@ def _resect_centres(store, plan: Plan, cams, depths, visibilities):
       x_i: ``C_i`` on the line through that point along i's ray (resection).
     """
     zero = np.zeros(3)
-    matches = {}  # each pair's measured pixels, read once, here (the threads only compute)
-    for i in plan.main:
-        for pair, _, _ in plan.pairs_of(i):
-            if pair.name not in matches:
-                matches[pair.name] = store.read_pair(pair.name)[1:3]
+    if matches is None:  # each pair's measured pixels, read once, here (the threads only compute)
+        matches = {}
+        for i in plan.main:
+            for pair, _, _ in plan.pairs_of(i):
+                if pair.name not in matches:
+                    matches[pair.name] = store.read_pair(pair.name)[1:3]
     valid = {c: visibilities[c] == 2 for c in plan.main}
+    buffers = threading.local()  # each thread's lines, reused for its next camera (fresh pages fault: ~1 ms/MB)
+
+    def lines(n):
+        ZU = getattr(buffers, "ZU", None)
+        if ZU is None:
+            ZU = buffers.ZU = np.empty((2, n_most, 3))
+        return ZU[0, :n], ZU[1, :n]
+
+    def size(i):
+        return sum(len(matches[pair.name][side]) * (2 if plan.is_main(j) else 1) for pair, side, j in plan.pairs_of(i))
+
+    n_most = max(size(i) for i in plan.main) if plan.main else 0
 
     def resect(i):
         ci = cams[i]
@@ -416,7 +461,7 @@ def _resect_centres(store, plan: Plan, cams, depths, visibilities):
             xa, xb = matches[pair.name]
             parts.append((j, (xa, xb) if side == 0 else (xb, xa)))
         n = sum(len(xi) * (2 if plan.is_main(j) else 1) for j, (xi, _) in parts)
-        Z, U = np.empty((n, 3)), np.empty((n, 3))  # the lines, written in place (no concatenation)
+        Z, U = lines(n)  # the lines, written in place (no concatenation)
         r0 = 0
         for j, (xi, xj) in parts:
             cj = cams[j]

@@ -182,3 +182,28 @@ def test_centre_from_lines_equals_the_weighted_normal_equations():
     b = w @ Zo - ((uo * w[:, None]) * np.sum(uo * Zo, axis=1)[:, None]).sum(axis=0)
     assert np.allclose(est, np.linalg.solve(A, b), rtol=0, atol=1e-12)
     assert info["points"] == 2999 and np.linalg.norm(est - C_true) < 1e-3
+
+
+def test_centre_from_lines_on_views_of_a_reused_buffer():
+    """The depth task's resection writes each camera's lines into the first rows of one (2, N, 3) buffer
+    per thread (tasks._resect_centres): fits on those views equal fits on fresh arrays, bit for bit,
+    whatever a previous, longer camera left in the rows beyond."""
+    rng = np.random.default_rng(7)
+    C = np.array([0.3, -0.2, -5.0])
+    Z = rng.normal(size=(400, 3)) + [0.0, 0.0, 2.0]
+    U = Z - C
+    U /= np.linalg.norm(U, axis=1, keepdims=True)
+    U[::7] += rng.normal(scale=0.05, size=U[::7].shape)  # outliers for the trimming
+    U /= np.linalg.norm(U, axis=1, keepdims=True)
+    buf = np.empty((2, 1000, 3))
+    buf[:] = rng.normal(size=buf.shape)  # stale rows of an earlier camera
+    zv, uv = buf[0, :400], buf[1, :400]
+    zv[:], uv[:] = Z, U
+    assert zv.flags.c_contiguous and uv.flags.c_contiguous
+    got, info_v = ck.centre_from_lines(zv, uv, C0=C + 0.01)
+    ref, info = ck.centre_from_lines(Z.copy(), U.copy(), C0=C + 0.01)
+    assert np.array_equal(got, ref) and info_v == info
+    assert np.linalg.norm(ref - C) < 1e-3
+    surface = ck.surface_points(np.eye(3), np.eye(3), np.zeros(3), np.full((4, 4), 2.0), np.ones((4, 4), bool),
+                                np.array([[1.5, 1.5], [0.2, 2.7]]), out=buf[0, :2])
+    assert surface.base is not None and np.allclose(buf[0, :2], [[3.0, 3.0, 2.0], [0.4, 5.4, 2.0]])

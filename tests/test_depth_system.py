@@ -714,3 +714,30 @@ def test_merge_rows_is_scipys_chained_sum_bit_for_bit(n_parts):
     assert ((data[7:e] == 0).sum() == 1) == (n_parts == 1)
     with pytest.raises(ValueError, match="indptr"):
         merge_rows([(mats[0].data, mats[0].indices, mats[0].indptr[:5], cmaps[0])], n_rows, data, indices, indptr, 0, 0)
+
+
+def test_normal_system_residual_is_reused_for_the_same_x():
+    """NormalSystem.residual keeps its last result: the same x gives the same r (a fresh copy) without a
+    product, another x a new residual."""
+    rng = np.random.default_rng(3)
+    n = 30
+    A = sp.random(n, n, density=0.2, random_state=rng, format="csr")
+    P = (A @ A.T + sp.eye(n)).tocsr()
+    P.sort_indices()
+    layout = ds.UnknownLayout.from_visibility(["c"], [np.full((5, 6), 2, np.uint8)], np.zeros((1, 3)),
+                                              estimate_centres=False)
+    system = ds.NormalSystem(layout, P, sp.csr_matrix((0, n)), np.zeros((0, 0)), np.zeros((0, 0)),
+                             rng.standard_normal(n), P.diagonal(), n)
+    x = rng.standard_normal(n)
+    r1, rel1 = system.residual(x)
+    np.testing.assert_allclose(r1, P @ x - system.rhs, rtol=1e-13, atol=1e-13)
+    calls = []
+    system.matvec = lambda v: calls.append(1) or P @ v  # noqa: E731 (count the products)
+    r1[:] = 0.0  # the caller's copy: the kept one is not touched
+    r2, rel2 = system.residual(x.copy())
+    assert not calls and rel2 == rel1
+    np.testing.assert_allclose(r2, P @ x - system.rhs, rtol=1e-13, atol=1e-13)
+    y = x + 1.0
+    r3, _ = system.residual(y)
+    assert calls == [1]
+    np.testing.assert_allclose(r3, P @ y - system.rhs, rtol=1e-13, atol=1e-13)

@@ -1496,6 +1496,7 @@ class NormalSystem:
         self.shape = (layout.n_unknowns, layout.n_unknowns)
         self.threads = max(1, int(threads))
         self._bands = _row_bands(pixel, self.threads)
+        self._last_residual = None  # (x copy, r, rel) of the last :meth:`residual`
 
     @property
     def coupling(self):
@@ -1533,10 +1534,20 @@ class NormalSystem:
     __matmul__ = matvec
 
     def residual(self, x):
-        """``A^T (A x - b) = N x - A^T b`` and ``||.|| / ||A^T b||`` (3.25)."""
+        """``A^T (A x - b) = N x - A^T b`` and ``||.|| / ||A^T b||`` (3.25).
+
+        The last result is kept (with a copy of ``x``): the solver's closing
+        residual and the residual map (:func:`normal_residual_map`) of the
+        same ``x`` cost one product, not two. Returns a new ``r`` each call.
+        """
+        x = np.asarray(x, dtype=np.float64).reshape(-1)
+        last = self._last_residual
+        if last is not None and last[0].shape == x.shape and np.array_equal(last[0], x):
+            return last[1].copy(), last[2]
         r = self.matvec(x) - self.rhs
         nb = float(np.linalg.norm(self.rhs))
         rel = float(np.linalg.norm(r)) / nb if nb > 0 else float(np.linalg.norm(r))
+        self._last_residual = (x.copy(), r.copy(), rel)
         return r, rel
 
     def to_csr(self):
