@@ -155,16 +155,30 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         normalised, visible, threshold=threshold, discontinuity_factor=o.discontinuity_factor
     )  # eq. (3.12)
     kept = np.zeros(discontinuity.shape, bool)
+    released = np.zeros(discontinuity.shape, bool)
+    cams = cameras_at(store, iteration - 1)
+    cam = cams[camera]
+    others = None
     if 0 < o.keep_discontinuity_from <= iteration - 1:  # the lines do not vanish (ours, 3.4.3, 5.2)
         previous_d = read_state(store, iteration - 1, camera, "discontinuity").astype(bool)
         discontinuity, kept = disc_k.keep_discontinuity(discontinuity, previous_d)
+        if o.release_line_depth_jump > 0 and kept.any():  # ... unless the depth no longer jumps there (ours)
+            smooth, estimate = disc_k.smooth_line_pixels(
+                discontinuity, kept, depth, visible, depth_jump=o.release_line_depth_jump)
+            others = [(oc.K, oc.R, oc.C, store.read_image(j)) for j, oc in cams.items() if j != camera]
+            released = vis_k.colour_consistent(
+                estimate, smooth, store.read_image(camera), (cam.K, cam.R, cam.C), others,
+                colour_floor=o.release_line_colour_floor, min_cameras=o.release_line_cameras)
+            discontinuity &= ~released
+            kept &= ~released
+            visibility[released] = 1  # re-admitted with the neighbours' median depth (3.9)
+            depth[released] = estimate[released]
     visibility[discontinuity] = 0  # 3.4.3: v = 0 where d = 1
     visibility, near = disc_k.hide_near_discontinuity(visibility, discontinuity, radius_px=o.hide_near_discontinuity_px)
     far_side = np.zeros(visibility.shape, bool)
     if o.far_side_colour_px > 0:  # the matcher's fattening (ours, after 3.6.1)
-        cams = cameras_at(store, iteration - 1)
-        cam = cams[camera]
-        others = [(oc.K, oc.R, oc.C, store.read_image(j)) for j, oc in cams.items() if j != camera]
+        if others is None:
+            others = [(oc.K, oc.R, oc.C, store.read_image(j)) for j, oc in cams.items() if j != camera]
         far_side = vis_k.far_side_colour_test(
             depth, visibility >= 1, store.read_image(camera), (cam.K, cam.R, cam.C), others,
             window_px=o.far_side_colour_px, colour_ratio=o.far_side_colour_ratio, colour_floor=o.far_side_colour_floor,
@@ -184,6 +198,7 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         "discontinuity_pixels": int(np.count_nonzero(discontinuity)),
         "hidden_near_discontinuity": int(np.count_nonzero(near)),
         "discontinuity_kept": int(np.count_nonzero(kept)),
+        "discontinuity_released": int(np.count_nonzero(released)),
         "far_side_hidden": int(np.count_nonzero(far_side)),
         "threshold": used,
         "labels": label_counts(visibility),

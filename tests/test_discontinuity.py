@@ -12,6 +12,7 @@ from workers.discontinuity import (
     interpolate_depths,
     keep_discontinuity,
     local_depth_error,
+    smooth_line_pixels,
 )
 
 
@@ -286,3 +287,51 @@ def test_compiled_interpolation_and_depth_error_equal_their_definitions():
                                     _local_depth_error_reference(depth, known, sigma)):
                     assert got.dtype == np.float32
                     np.testing.assert_array_equal(got, ref)
+
+
+# --- kept lines that no longer separate two depths (ours, 3.4.3) ---------------------------------
+def test_smooth_line_pixels_releases_only_lines_with_continuous_surroundings():
+    # a plane z = 10 + 0.01 x with a vertical line at x = 3 (kept from an earlier iteration) and a
+    # true step (z = 20 for x >= 7) with a line at x = 6 beside it
+    h, w = 6, 10
+    x = np.arange(w, dtype=float)[None, :].repeat(h, 0)
+    depth = np.where(x >= 7, 20.0, 10.0 + 0.01 * x)
+    line = np.zeros((h, w), bool)
+    line[:, 3] = True
+    line[:, 6] = True
+    visible = ~line
+    smooth, est = smooth_line_pixels(line, line, np.where(visible, depth, 0), visible, depth_jump=0.03)
+    # x = 3: neighbours 10.02 and 10.04 -> released, median of the (even count of) neighbours = 10.03
+    assert smooth[1:-1, 3].all() and not smooth[:, 6].any()  # x = 6: the step still jumps (10.05 vs 20)
+    np.testing.assert_allclose(est[1:-1, 3], 10.03, rtol=1e-6)
+    # image rows 0 and h-1: neighbours outside the image do not count as hidden, 5 visible -> released too
+    assert smooth[0, 3] and smooth[-1, 3]
+    np.testing.assert_array_equal(est[~smooth], np.where(visible, depth, 0)[~smooth].astype(np.float32))
+    # a hidden (v = 0) neighbour may hold the far side: not released
+    vis2 = visible.copy()
+    vis2[2, 4] = False
+    smooth2, _ = smooth_line_pixels(line, line, np.where(vis2, depth, 0), vis2, depth_jump=0.03)
+    assert not smooth2[1:4, 3].any() and smooth2[5, 3]
+    # radius_px = 2: the whole 5 x 5 window must be visible or line, and continuous
+    smooth3, _ = smooth_line_pixels(line, line, np.where(vis2, depth, 0), vis2, radius_px=2)
+    assert not smooth3[:5, 3].any() and smooth3[5, 3] and not smooth3[:, 6].any()
+    # only candidates are released; a tighter jump keeps the slope's line (range 0.02/10.02 = 0.2%)
+    only, _ = smooth_line_pixels(line, line & (np.arange(h)[:, None] < 2), np.where(visible, depth, 0), visible)
+    assert only[:2, 3].all() and not only[2:].any()
+    tight, _ = smooth_line_pixels(line, line, np.where(visible, depth, 0), visible, depth_jump=0.001)
+    assert not tight.any()
+
+
+def test_smooth_line_pixels_checks_arguments():
+    z = np.zeros((4, 4))
+    b = np.zeros((4, 4), bool)
+    with pytest.raises(ValueError, match="depth_jump"):
+        smooth_line_pixels(b, b, z, b, depth_jump=0)
+    with pytest.raises(ValueError, match="radius_px"):
+        smooth_line_pixels(b, b, z, b, radius_px=0)
+    with pytest.raises(ValueError, match="min_neighbours"):
+        smooth_line_pixels(b, b, z, b, min_neighbours=9)
+    with pytest.raises(ValueError, match="candidates"):
+        smooth_line_pixels(b, b[:3], z, b)
+    with pytest.raises(ValueError, match="visible"):
+        smooth_line_pixels(b, b, z, b[:, :3])

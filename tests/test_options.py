@@ -23,7 +23,8 @@ def test_thesis_defaults():
 @pytest.mark.parametrize(
     "field, value",
     [("surface_order", 3), ("alpha", 1.5), ("num_iterations", 0), ("histogram_bin_width", 3),
-     ("redundancy_high", 0.5), ("solver_tolerance", 0.0), ("solver_method", "qmr")],
+     ("redundancy_high", 0.5), ("solver_tolerance", 0.0), ("solver_method", "qmr"),
+     ("release_line_depth_jump", -0.01), ("release_line_colour_floor", -1.0), ("release_line_cameras", 0)],
 )
 def test_check_names_the_field(field, value):
     with pytest.raises(ValueError, match=rf"FusionOptions\.{field} = "):
@@ -44,3 +45,9 @@ def test_from_dict():
     with pytest.raises(ValueError, match=r"c.json: FusionOptions\.alpha = 2.0"):
         FusionOptions.from_dict({"alpha": 2}, source="c.json")
     assert FusionOptions.from_dict(FusionOptions().to_dict()) == FusionOptions()
+
+
+def test_line_release_defaults_and_off_switch():
+    o = FusionOptions()
+    assert (o.release_line_depth_jump, o.release_line_colour_floor, o.release_line_cameras) == (0.03, 0.002, 2)
+    assert FusionOptions.from_dict({"release_line_depth_jump": 0}).release_line_depth_jump == 0.0

@@ -5,6 +5,7 @@ import pytest
 
 from workers.initialise import data_penalty
 from workers.visibility import (
+    colour_consistent,
     depth_error_8,
     estimate_visibility,
     far_side_colour_test,
@@ -244,6 +245,46 @@ def test_far_side_colour_test_checks_arguments():
         far_side_colour_test(depth, vis, image, cams[0.0], [], colour_ratio=0)
     with pytest.raises(ValueError, match="visible"):
         far_side_colour_test(depth, vis[:, :5], image, cams[0.0], [])
+
+
+def test_colour_consistent_confirms_true_depths_only():
+    rng = np.random.default_rng(5)
+    cams, views = _two_planes(rng)
+    image, truth = views[0.0]
+    others = [cams[c] + (views[c][0],) for c in (0.5, -0.5)]
+    cand = np.zeros(truth.shape, bool)
+    cand[5:15, 10:70] = True
+    ok = colour_consistent(truth, cand, image, cams[0.0], others)
+    # true depths land on the same colour (error 0) in both cameras, except the background's 5 px
+    # beside the foreground's edge (u = 40), which one of the two cameras sees occluded
+    assert ok[5:15, 10:40].all() and ok[5:15, 45:70].all() and not ok[:, 40:45].any() and not ok[~cand].any()
+    assert colour_consistent(truth, cand, image, cams[0.0], others, min_cameras=1)[5:15, 10:70].all()
+    wrong = truth * 1.3  # off the surface: random colours elsewhere
+    bad = colour_consistent(wrong, cand, image, cams[0.0], others)
+    assert bad.mean() < 0.05
+    # min_cameras: with a camera that sees something else, the other one confirms alone (1) but not
+    # as one of two (2, the default); a single other camera is never enough for 2
+    blind = [others[0], others[1][:3] + (np.zeros_like(image),)]
+    alone = colour_consistent(truth, cand, image, cams[0.0], blind, min_cameras=1)
+    assert alone[5:15, 10:40].all() and alone[5:15, 45:70].all()
+    assert not colour_consistent(truth, cand, image, cams[0.0], blind).any()
+    assert not colour_consistent(truth, cand, image, cams[0.0], others[:1]).any()
+    assert not colour_consistent(truth, cand, image, cams[0.0], []).any()
+    assert not colour_consistent(np.zeros_like(truth), cand, image, cams[0.0], others).any()  # no depth
+
+
+def test_colour_consistent_checks_arguments():
+    cams, views = _two_planes(np.random.default_rng(0))
+    image, depth = views[0.0]
+    cand = np.ones(depth.shape, bool)
+    with pytest.raises(ValueError, match="colour_floor"):
+        colour_consistent(depth, cand, image, cams[0.0], [], colour_floor=-1)
+    with pytest.raises(ValueError, match="candidates"):
+        colour_consistent(depth, cand[:, :5], image, cams[0.0], [])
+    with pytest.raises(ValueError, match="min_cameras"):
+        colour_consistent(depth, cand, image, cams[0.0], [], min_cameras=0)
+    with pytest.raises(ValueError, match="others"):
+        colour_consistent(depth, cand, image, cams[0.0], [cams[0.5]])
 
 
 # --- compiled kernels against the vectorised definitions they replaced -------------------------

@@ -19,6 +19,7 @@ from workers import grid_kernels as _gk
 __all__ = [
     "hide_near_discontinuity",
     "keep_discontinuity",
+    "smooth_line_pixels",
     "interpolate_depths",
     "local_depth_error",
     "detect_discontinuities",
@@ -412,6 +413,8 @@ def keep_discontinuity(discontinuity, previous_discontinuity):
     two and the convergence test of 5.2 never fires. Keeping the previous
     line (``d_k = D*_k or d_{k-1}``) stops that; in the iterations where the
     line was found, the depth maps are the same as before.
+    The kept pixels where the depth no longer jumps are found by
+    :func:`smooth_line_pixels` (the caller re-admits those the images confirm).
 
     Parameters
     ----------
@@ -436,3 +439,85 @@ def keep_discontinuity(discontinuity, previous_discontinuity):
     d = d.astype(bool)
     kept = previous.astype(bool) & ~d
     return d | kept, kept
+
+
+
+_RING = np.ones((3, 3), dtype=bool)
+_RING[1, 1] = False
+
+
+def smooth_line_pixels(discontinuity, candidates, depth, visible, *, depth_jump=0.03, radius_px=1, min_neighbours=3):
+    """Line pixels across which the depth no longer jumps (ours, 3.4.3, 5.2).
+
+    A line kept from an earlier iteration (:func:`keep_discontinuity`) stays
+    even where the depths around it have since become continuous: the lines
+    of successive iterations lie side by side at one edge (the union grows
+    thicker) or remain where a neighbour's error has been repaired, and each
+    such pixel hides true surface for good. A ``candidates`` pixel qualifies
+    here when every pixel of its window (Chebyshev radius ``radius_px``) is a
+    line pixel or visible with a depth (so no hidden side can hold the jump),
+    at least ``min_neighbours`` of its 8 neighbours are visible, and the
+    visible depths of the window span at most ``depth_jump`` relative
+    (``max <= min * (1 + depth_jump)``). Its depth estimate is the median of
+    the visible 8 neighbours (eq. (3.9) with ``r_max = 1``). The caller
+    checks the estimate against the images before it re-admits the pixel
+    (:func:`workers.visibility.colour_consistent`).
+
+    Parameters
+    ----------
+    discontinuity : (H, W) array_like of bool
+        All line pixels of this iteration (found and kept).
+    candidates : (H, W) array_like of bool
+        Pixels that may be released (the kept ones).
+    depth : (H, W) array_like of float
+        Depths, read where ``visible``.
+    visible : (H, W) array_like of bool
+        Visible pixels (``v >= 1``).
+    depth_jump : float
+        Relative depth range still counted as continuous, > 0.
+    radius_px : int
+        Window radius, >= 1 (1: the 8 neighbours; measured on the 320 x 240
+        castle, 2 releases a tenth as many pixels).
+    min_neighbours : int
+        Visible neighbours required, 1 to 8.
+
+    Returns
+    -------
+    smooth : (H, W) ndarray of bool
+        Candidates across which the depth no longer jumps.
+    estimate : (H, W) ndarray of float32
+        ``depth`` with the median of the visible neighbours at ``smooth`` pixels.
+    """
+    depth, visible = _check_depth_mask(depth, visible, "depth", "visible")
+    line = np.asarray(discontinuity)
+    cand = np.asarray(candidates)
+    if line.shape != depth.shape:
+        raise ValueError(f"discontinuity must have shape {depth.shape}, got {line.shape}")
+    if cand.shape != depth.shape:
+        raise ValueError(f"candidates must have shape {depth.shape}, got {cand.shape}")
+    if not depth_jump > 0:
+        raise ValueError(f"depth_jump must be > 0, got {depth_jump}")
+    if isinstance(radius_px, bool) or int(radius_px) != radius_px or radius_px < 1:
+        raise ValueError(f"radius_px must be an integer >= 1, got {radius_px!r}")
+    if isinstance(min_neighbours, bool) or int(min_neighbours) != min_neighbours or not 1 <= min_neighbours <= 8:
+        raise ValueError(f"min_neighbours must be an integer in 1..8, got {min_neighbours!r}")
+    line = line.astype(bool)
+    cand = cand.astype(bool) & line
+    lam = depth.astype(np.float64)
+    known = visible & ~line & np.isfinite(lam) & (lam > 0)
+    if not cand.any() or not known.any():
+        return np.zeros(depth.shape, bool), depth.astype(np.float32, copy=True)
+    ring = np.ones((2 * int(radius_px) + 1,) * 2, dtype=bool)
+    ring[int(radius_px), int(radius_px)] = False
+    open_ = ndimage.maximum_filter(~(known | line), footprint=ring, mode="constant", cval=False)
+    count = ndimage.correlate(known.astype(np.int32), _RING.astype(np.int32), mode="constant", cval=0)
+    hi = ndimage.maximum_filter(np.where(known, lam, 0.0), footprint=ring, mode="constant", cval=0.0)
+    lo = ndimage.minimum_filter(np.where(known, lam, np.inf), footprint=ring, mode="constant", cval=np.inf)
+    with np.errstate(invalid="ignore"):
+        smooth = cand & ~open_ & (count >= int(min_neighbours)) & np.isfinite(lo) & (hi <= lo * (1.0 + depth_jump))
+    estimate, failed = interpolate_depths(np.where(known, lam, 0.0), known, smooth,
+                                          min_interpolation_neighbours=int(min_neighbours), max_interpolation_radius_px=1)
+    smooth &= ~failed
+    out = depth.astype(np.float32, copy=True)
+    out[smooth] = estimate[smooth]
+    return smooth, out

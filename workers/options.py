@@ -49,6 +49,13 @@ class FusionOptions:
     # foreground into the background; 0: off)
     far_side_colour_ratio: float = 0.5  # ours: ... "better" = far side's colour error below this times own
     far_side_colour_floor: float = 0.005  # ours: ... and own squared colour error (RGB in [0, 1]) above this
+    release_line_depth_jump: float = 0.03  # ours (3.4.3, 5.2): a kept line pixel (keep_discontinuity_from)
+    # whose 8 neighbours are all lines or visible, with depths within this relative range, no longer
+    # separates two depths (workers.discontinuity.smooth_line_pixels); it is re-admitted (v = 1, median depth
+    # of the neighbours) when that depth explains its colour in the other cameras (next fields); 0: off
+    release_line_colour_floor: float = 0.002  # ours (after 3.6.1): ... squared colour difference (RGB in
+    # [0, 1], bilinear; workers.visibility.colour_consistent) at most this ...
+    release_line_cameras: int = 2  # ours: ... in at least this many other cameras
     hide_near_discontinuity_px: int = 0  # ours: v = 1 pixels within this many pixels of d = 1 are
     # hidden after the discontinuity detection (workers.discontinuity.hide_near_discontinuity; 0: off)
     discontinuity_factor: float = 20.0  # K_D of 3.4.3: delta_0 = K_D * median error (no value given)
@@ -123,6 +130,9 @@ class FusionOptions:
             ("far_side_colour_px", self.far_side_colour_px >= 0, "must be >= 0"),
             ("far_side_colour_ratio", 0 < self.far_side_colour_ratio <= 1, "must be in (0, 1]"),
             ("far_side_colour_floor", self.far_side_colour_floor >= 0, "must be >= 0"),
+            ("release_line_depth_jump", self.release_line_depth_jump >= 0, "must be >= 0"),
+            ("release_line_colour_floor", self.release_line_colour_floor >= 0, "must be >= 0"),
+            ("release_line_cameras", self.release_line_cameras >= 1, "must be >= 1"),
             ("surface_order", self.surface_order in (0, 1, 2), "must be 0, 1 or 2"),
             ("smoothing_sigma", self.smoothing_sigma > 0, "must be > 0"),
             ("min_contrast", 0 < self.min_contrast <= 1, "must be in (0, 1]"),

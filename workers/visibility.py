@@ -25,6 +25,7 @@ __all__ = [
     "invisible_histogram",
     "estimate_visibility",
     "far_side_colour_test",
+    "colour_consistent",
 ]
 
 
@@ -464,3 +465,79 @@ def far_side_colour_test(depth, visible, image, camera, others, *, window_px=3, 
     hit = np.isfinite(own) & (own > colour_floor) & (alt < colour_ratio * own)
     flagged[yy[hit], xx[hit]] = True
     return flagged
+
+
+
+def colour_consistent(depth, candidates, image, camera, others, *, colour_floor=0.002, min_cameras=2):
+    """Pixels whose depth explains their colour in another camera (ours, after 3.6.1).
+
+    The colour error of eq. (3.23) for a single depth hypothesis: each
+    ``candidates`` pixel is back-projected at its ``depth`` (eq. (2.5)),
+    projected into the other cameras (eqs. (3.1)-(3.3)) and its colour
+    compared with the bilinear samples there; it must match in at least
+    ``min_cameras`` of them (so an occlusion in the others does not count,
+    while a wrong depth that meets a similar colour in one camera by chance
+    does not pass). Used to re-admit a pixel that the
+    fusion hid (a discontinuity line that no longer separates two depths,
+    :func:`workers.discontinuity.smooth_line_pixels`) only where the images
+    confirm the interpolated depth.
+
+    Parameters
+    ----------
+    depth : (H, W) array_like of float
+        Depth hypotheses (z-depth ``lambda``); read at ``candidates``.
+    candidates : (H, W) array_like of bool
+    image : (H, W, 3) ndarray of uint8
+        This camera's image.
+    camera : tuple (K, R, C)
+        This camera, ``P = K R [I | -C]``.
+    others : sequence of tuples (K, R, C, image)
+        The other cameras and their uint8 images.
+    colour_floor : float
+        >= 0: largest squared colour difference (sum over RGB in [0, 1]) that
+        counts as consistent.
+    min_cameras : int
+        >= 1: cameras that must confirm the depth (1: the best camera).
+
+    Returns
+    -------
+    consistent : (H, W) ndarray of bool
+        Candidates with a positive finite depth whose squared colour
+        difference is at most ``colour_floor`` in at least ``min_cameras``
+        of the other cameras.
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be a (H, W) array, got shape {depth.shape}")
+    shape = depth.shape
+    candidates = _map(candidates, shape, "candidates", bool)
+    image = _image(image, "image")
+    if image.shape[:2] != shape:
+        raise ValueError(f"image must have shape {shape + (3,)}, got {image.shape}")
+    if len(camera) != 3:
+        raise ValueError("camera must be a tuple (K, R, C)")
+    others = list(others)
+    for k, o in enumerate(others):
+        if len(o) != 4:
+            raise ValueError(f"others[{k}] must be a tuple (K, R, C, image)")
+        _image(o[3], f"others[{k}] image")
+    if not colour_floor >= 0:
+        raise ValueError(f"colour_floor must be >= 0, got {colour_floor}")
+    if isinstance(min_cameras, bool) or int(min_cameras) != min_cameras or min_cameras < 1:
+        raise ValueError(f"min_cameras must be an integer >= 1, got {min_cameras!r}")
+    out = np.zeros(shape, bool)
+    ok = candidates & np.isfinite(depth) & (depth > 0)
+    if not ok.any() or len(others) < min_cameras:
+        return out
+    yy, xx = np.nonzero(ok)
+    pixels = np.stack([xx, yy], axis=1).astype(np.float64)
+    K, R, C = (np.asarray(a, dtype=np.float64) for a in camera)
+    rays = np.linalg.solve(K, np.vstack([pixels.T, np.ones(len(pixels))])).T @ R  # eq. (2.5)
+    colour = image[yy, xx].astype(np.float64) / 255.0
+    lam = depth[yy, xx]
+    confirmed = np.zeros(len(yy), np.int64)
+    for other in others:  # one camera at a time: the count of cameras that match
+        confirmed += _reprojection_error(C, rays, colour, lam, [other]) <= colour_floor
+    hit = confirmed >= int(min_cameras)
+    out[yy[hit], xx[hit]] = True
+    return out
