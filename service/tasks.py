@@ -9,9 +9,11 @@ travel through the scheduler.
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import logging
 import os
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -55,10 +57,48 @@ def _one_blas_thread(task):
 
     @functools.wraps(task)
     def run(*args, **kwargs):
-        with threadpool_limits(1, user_api="blas"):
-            return task(*args, **kwargs)
+        try:
+            with threadpool_limits(1, user_api="blas"):
+                return task(*args, **kwargs)
+        finally:
+            _trim_in_worker()
 
     return run
+
+
+def _trim_in_worker() -> None:
+    """In a distributed worker process, hand the memory the task freed back to the OS (glibc ``malloc_trim``).
+
+    The local cluster's workers run without the nanny's
+    ``MALLOC_TRIM_THRESHOLD_`` (service/cluster.py: it pins the mmap threshold
+    and every camera-sized array page-faults in), so glibc keeps freed heap
+    pages: an idle worker held the memory of its last task (an equations
+    task, about 1 GB at thesis scale) while the other ran the depth task,
+    and the cluster's processes together peaked at 3.9 GB. One trim when a
+    task ends costs a few ms; the next task faults its pages in afresh. In
+    dask's in-process schedulers the process is shared by the running
+    tasks, and nothing is done.
+    """
+    distributed = sys.modules.get("distributed")
+    if distributed is None or _LIBC is None:
+        return
+    try:
+        distributed.get_worker()
+    except ValueError:  # not in a worker
+        return
+    _LIBC.malloc_trim(0)
+
+
+def _load_libc():
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.malloc_trim.argtypes = [ctypes.c_size_t]
+        return libc
+    except (OSError, AttributeError):  # not glibc
+        return None
+
+
+_LIBC = _load_libc()
 
 
 def label_counts(visibility: np.ndarray) -> list[int]:

@@ -181,3 +181,33 @@ def test_scheduler_restart_then_resume(ingested, reference, procs, tmp_path, cap
     assert main(["resume", str(store), "--scheduler", address2]) == 0
     assert_clean(store)
     assert_same_maps(final_maps(store), reference)
+
+
+def test_tasks_trim_freed_memory_only_in_distributed_workers(monkeypatch):
+    import distributed
+
+    from service import tasks
+
+    calls = []
+
+    class FakeLibc:
+        def malloc_trim(self, pad):
+            calls.append(pad)
+            return 1
+
+    monkeypatch.setattr(tasks, "_LIBC", FakeLibc())
+    task = tasks._one_blas_thread(lambda x: x + 1)
+    assert task(1) == 2 and calls == []  # in-process: the process is shared, nothing trimmed
+
+    def in_worker():
+        return object()
+
+    monkeypatch.setattr(distributed, "get_worker", in_worker)
+    assert task(2) == 3 and calls == [0]
+
+    def failing(x):
+        raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError, match="boom"):
+        tasks._one_blas_thread(failing)(0)
+    assert calls == [0, 0]  # trimmed after a failed task too
