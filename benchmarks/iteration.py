@@ -30,11 +30,11 @@ Timed: the initialisation and each iteration (stage seconds from the
 iteration log; ``equations`` from the equations tasks' commits, which the log
 does not sum; ``solve`` = the CG/solver time inside ``depth``).
 
-    .venv/bin/python benchmarks/iteration.py                         # 0.25 0.5 1 2, sync
+    .venv/bin/python benchmarks/iteration.py                         # 0.25 0.5 1 2, as depfusion run (local)
     .venv/bin/python benchmarks/iteration.py --case castle62 --scales 1   # the earlier case
     .venv/bin/python benchmarks/iteration.py --scales 1 --scheduler threads
-    .venv/bin/python benchmarks/iteration.py --scales 1 --profile depth --iterations 1
-    .venv/bin/python benchmarks/iteration.py --scales 1 --scheduler local   # as depfusion run: LocalCluster
+    .venv/bin/python benchmarks/iteration.py --scales 1 --scheduler threads --profile depth --iterations 1
+    .venv/bin/python benchmarks/iteration.py --scales 1 --scheduler sync    # one task at a time
 
 The last line is ``iteration_s=<float> peak_rss_mb=<float>`` for scale 1:
 iteration_s is the wall time of iteration 1 (a complete iteration; with
@@ -327,8 +327,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scales", type=float, nargs="+", default=[0.25, 0.5, 1.0, 2.0])
     ap.add_argument("--iterations", type=int, default=2)
-    ap.add_argument("--scheduler", default="sync", choices=("sync", "threads", "processes", "local"),
-                    help="dask's in-process schedulers, or local: the LocalCluster that depfusion run uses")
+    ap.add_argument("--scheduler", default="local", choices=("sync", "threads", "processes", "local"),
+                    help="local (default): the LocalCluster of 1-thread processes that depfusion run uses; "
+                         "or one of dask's in-process schedulers (threads: CPU seconds per stage are measured)")
     ap.add_argument("--workdir", default="/tmp/depfusion-bench")
     ap.add_argument("--case", default="thesis", choices=tuple(CASES),
                     help="scene preset: thesis (the issue's size, default) or castle62 (the earlier case); "
@@ -350,6 +351,9 @@ def main(argv=None):
     ap.add_argument("--child", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--prepare", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.profile and args.scheduler in ("local", "processes"):
+        ap.error(f"--profile {args.profile} profiles tasks in this process: use it with --scheduler threads or sync, "
+                 f"not {args.scheduler}")
     apply_case(args)
 
     if args.child is not None:
