@@ -25,7 +25,9 @@ matching are not timed); each timed run fuses a fresh copy of the store in a
 child process of this script (``--child``), so the peak RSS
 (``getrusage(RUSAGE_SELF).ru_maxrss`` + ``RUSAGE_CHILDREN``) is per size; with
 ``--scheduler local`` (the LocalCluster of ``depfusion run``) it is at least
-the peak of the summed RSS of all the cluster's processes, sampled every 50 ms.
+the peak of the summed RSS of all the cluster's processes, sampled every 50 ms
+(which counts the shared library pages once per process; the peak of their
+summed PSS, which counts them once, is printed beside it).
 Timed: the initialisation and each iteration (stage seconds from the
 iteration log; ``equations`` from the equations tasks' commits, which the log
 does not sum; ``solve`` = the CG/solver time inside ``depth``).
@@ -155,13 +157,16 @@ def prepare(args, scale) -> dict:
 
 class _TreeMemory:
     """Peak of the summed RSS of this process and all its descendants (the LocalCluster's workers),
-    sampled every 50 ms: getrusage gives only the largest single descendant."""
+    sampled every 50 ms: getrusage gives only the largest single descendant. The summed RSS counts
+    the pages the processes share (the libraries' code) once per process; ``pss_peak`` is the peak
+    of the summed proportional set size (``/proc/PID/smaps_rollup``), which counts them once."""
 
     def __init__(self):
         import psutil
 
         self._me = psutil.Process()
         self._peak = 0.0
+        self.pss_peak = float("nan")
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -171,12 +176,19 @@ class _TreeMemory:
 
         while not self._stop.wait(0.05):
             total = 0
+            pss = 0
             for p in [self._me, *self._me.children(recursive=True)]:
                 try:
                     total += p.memory_info().rss
+                    if pss is not None:
+                        pss += p.memory_full_info().pss
                 except psutil.Error:  # a process that just ended
                     pass
+                except AttributeError:  # no PSS on this platform
+                    pss = None
             self._peak = max(self._peak, total / 2**20)
+            if pss is not None:
+                self.pss_peak = pss / 2**20 if self.pss_peak != self.pss_peak else max(self.pss_peak, pss / 2**20)
 
     def stop(self) -> float:
         self._stop.set()
@@ -265,6 +277,7 @@ def child(args, scale) -> dict:
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     rss_children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
     tree_mb = tree.stop() if tree is not None else float("nan")
+    tree_pss_mb = tree.pss_peak if tree is not None else float("nan")
 
     store = open_store(run_dir)
     its = []
@@ -288,7 +301,8 @@ def child(args, scale) -> dict:
         "init_cpu": cpu.get(0, {}).get("initialise", float("nan")), "load_start": load[0],
         "iterations": its, "total_seconds": total,
         "peak_rss_mb": rss + rss_children if tree is None else max(rss + rss_children, tree_mb),
-        "rss_self_mb": rss, "rss_children_mb": rss_children, "tree_peak_mb": tree_mb, "scheduler": str(args.scheduler), "profiles": profiles,
+        "rss_self_mb": rss, "rss_children_mb": rss_children, "tree_peak_mb": tree_mb, "tree_pss_mb": tree_pss_mb,
+        "scheduler": str(args.scheduler), "profiles": profiles,
     }
     if not args.keep_runs:
         shutil.rmtree(run_dir, ignore_errors=True)
@@ -398,8 +412,8 @@ def main(argv=None):
                   f"solver {[it['solver'] for it in its]}, equations {[it['equations'] for it in its]}, "
                   f"nnz {[it['nonzeros'] for it in its]}, total {res['total_seconds']:.1f} s, "
                   f"rss self {res['rss_self_mb']:.0f} MB children {res['rss_children_mb']:.0f} MB"
-                  + (f" process tree {res['tree_peak_mb']:.0f} MB" if res.get("tree_peak_mb") == res.get("tree_peak_mb")
-                     else ""), flush=True)
+                  + (f" process tree {res['tree_peak_mb']:.0f} MB (summed PSS {res.get('tree_pss_mb', float('nan')):.0f} MB)"
+                     if res.get("tree_peak_mb") == res.get("tree_peak_mb") else ""), flush=True)
             for stage, texts in res["profiles"].items():
                 for n, text in enumerate(texts, 1):
                     print(f"--- cProfile {stage} call {n} (scale {scale:g}) ---")

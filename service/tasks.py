@@ -330,16 +330,19 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         if j_main:
             blocks.append(ds.data_equations(cj, X, pj, vis_j, subpixel=xj, sigma_lambda=o.sigma_lambda))
     t_rows = time.perf_counter()
+    surface_rows = surface.n_rows
+    surface = block = None  # the rows live in `blocks` only, which normal_block empties (unless LSMR needs them)
     touched = [c for c in plan.main if c in visibilities]  # system order
     local = ds.UnknownLayout.from_visibility(
         touched, [visibilities[c] for c in touched], np.stack([cams[c].C for c in touched]),
         estimate_centres=o.centres_in_system,  # else resected after the solve
     )
-    normal = ds.normal_block(blocks, local)  # this camera's share of (3.18)-(3.19)
+    lsmr = o.solver_method == "lsmr"  # LSMR works on the rows themselves
+    normal = ds.normal_block(blocks, local, consume=not lsmr)  # this camera's share of (3.18)-(3.19)
     arrays = [write_state(store, iteration, camera, "order", order.astype(np.int8), step=step)]
     receipt = {
         "camera": camera,
-        "surface_rows": surface.n_rows,
+        "surface_rows": surface_rows,
         "correspondences_used": n_corr,
         "rows_seconds": t_rows - t0,
         "normal_nonzeros": int(normal.pixel.nnz),
@@ -347,7 +350,7 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     }
     store.commit(step, receipt, arrays=arrays)
     out = {"receipt": receipt, "normal": normal}
-    if o.solver_method == "lsmr":  # LSMR works on the rows themselves
+    if lsmr:
         out["blocks"] = blocks
     return out
 

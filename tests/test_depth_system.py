@@ -607,7 +607,7 @@ def test_normal_block_rejects_invisible_pixels_with_constant_centres():
 def _scipy_normal_block(blocks, layout, monkeypatch):
     """normal_block through scipy (the compiled path switched off)."""
     with monkeypatch.context() as m:
-        m.setattr(ds, "_pixel_gram", lambda *a: None)
+        m.setattr(ds, "_pixel_gram", lambda *a, **k: None)
         return ds.normal_block(blocks, layout)
 
 
@@ -741,3 +741,36 @@ def test_normal_system_residual_is_reused_for_the_same_x():
     r3, _ = system.residual(y)
     assert calls == [1]
     np.testing.assert_allclose(r3, P @ y - system.rhs, rtol=1e-13, atol=1e-13)
+
+
+def test_normal_block_consume_empties_the_list_and_gives_the_same_block():
+    """consume=True: the rows are let go before the product (the caller's list is emptied), the block is
+    bit-identical to the one formed with the rows kept."""
+    import weakref
+
+    cams, vis, groups, layout = three_camera_blocks(False)
+    ids = [c.id for c in cams]
+    for c, blocks in groups:
+        sub = [i for i in ids if i in {cam for blk in blocks for cam in blk.cameras}]
+        local = ds.UnknownLayout.from_visibility(sub, [vis[i] for i in sub], [cams[ids.index(i)].C for i in sub],
+                                                 estimate_centres=False)
+        kept = ds.normal_block(list(blocks), local)
+        given = [ds.EquationBlock(b.cols.copy(), b.cams.copy(), b.vals.copy(), b.rhs.copy(), b.cameras, b.kind)
+                 for b in blocks]
+        alive = [weakref.ref(b.vals) for b in given if b.n_rows]
+        seen = {}
+        from workers import normal_kernels as nk
+
+        def spy(*a, **k):  # the rows' arrays are gone by the time the product runs
+            seen["alive"] = sum(r() is not None for r in alive)
+            return gram(*a, **k)
+
+        gram = nk.gram
+        nk.gram = spy
+        try:
+            consumed = ds.normal_block(given, local, consume=True)
+        finally:
+            nk.gram = gram
+        assert given == [] and seen["alive"] == 0
+        assert _same_csr(consumed.pixel, kept.pixel) and np.array_equal(consumed.rhs_pixel, kept.rhs_pixel)
+        assert consumed.n_rows == kept.n_rows

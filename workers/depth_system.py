@@ -1138,7 +1138,7 @@ def _pixel_rows(blocks, layout):
     return sp.csr_matrix((data, indices, indptr), shape=(n_rows, layout.n_pixels)), b
 
 
-def _pixel_gram(blocks, layout):
+def _pixel_gram(blocks, layout, *, source=None):
     """``A^T A`` (canonical CSR) and ``A^T b`` of the rows of :func:`_pixel_rows`, compiled.
 
     The same checks and numbers as ``_pixel_rows`` followed by scipy's
@@ -1208,6 +1208,12 @@ def _pixel_gram(blocks, layout):
             raise ValueError(f"assemble: block {blk.kind!r} refers to invisible pixels of camera {cam!r}")
         b[r0 : r0 + nr] = rhs
         r0 += nr
+    if source is not None:  # the rows are in G, V, b now: let the blocks go before the product
+        del blk, rhs
+        prepared.clear()
+        parts.clear()
+        blocks.clear()
+        source.clear()
     res = nk.gram(rowptr, G[:e0], V[:e0], b, n)
     del G, V, rowptr, b
     indptr, indices, data, rhs_pixel = res
@@ -1218,7 +1224,7 @@ def _pixel_gram(blocks, layout):
     return pixel, rhs_pixel, n_rows
 
 
-def normal_block(blocks, layout):
+def normal_block(blocks, layout, *, consume=False):
     """Normal-equation block :class:`NormalBlock` of equation blocks, thesis (3.18)-(3.19).
 
     Offsets ``blocks`` into ``layout`` (with :func:`assemble`, same checks and
@@ -1231,22 +1237,29 @@ def normal_block(blocks, layout):
 
     Parameters
     ----------
-    blocks : sequence of EquationBlock
+    blocks : list of EquationBlock
     layout : UnknownLayout
+    consume : bool, optional
+        Empty the list ``blocks`` as soon as the rows are copied into the
+        product's input (compiled path), so the blocks can be freed before
+        the product: an equations task at thesis scale holds 380 MB of rows.
+        The caller must hold no other reference to them for that to help.
 
     Returns
     -------
     NormalBlock
     """
+    source = blocks if consume else None
     blocks = [blk for blk in blocks if blk.n_rows]
     counts = {}
     for blk in blocks:
         if blk.kind == "projective":
             for cam, k in blk.centre_row_counts().items():
                 counts[cam] = counts.get(cam, 0) + k
+    blk = None  # (no reference left behind for consume)
     n = layout.n_pixels
     pixel_counts = tuple(int(layout.pixel_offsets[k + 1] - layout.pixel_offsets[k]) for k in range(layout.n_cameras))
-    gram = None if layout.estimate_centres else _pixel_gram(blocks, layout)
+    gram = None if layout.estimate_centres else _pixel_gram(blocks, layout, source=source)
     if gram is not None:  # centres constant, compiled: the same numbers as the scipy path below
         pixel, rhs_pixel, n_rows = gram
         return NormalBlock(layout.camera_ids, pixel_counts, pixel, sp.csr_matrix((0, n)), np.zeros((0, 0)),
