@@ -616,15 +616,21 @@ def _same_csr(a, b):
             and np.array_equal(a.indices, b.indices) and np.array_equal(a.data, b.data))
 
 
+def _camera_blocks_and_layouts():
+    """Per camera of :func:`three_camera_blocks` (constant centres): its equation blocks and the
+    sub-layout of the cameras they touch, as the equations task builds them."""
+    cams, vis, groups, _ = three_camera_blocks(False)
+    ids = [c.id for c in cams]
+    for _, blocks in groups:
+        sub = [i for i in ids if i in {cam for blk in blocks for cam in blk.cameras}]
+        yield blocks, ds.UnknownLayout.from_visibility(sub, [vis[i] for i in sub], [cams[ids.index(i)].C for i in sub],
+                                                       estimate_centres=False)
+
+
 def test_compiled_normal_block_is_bit_identical_to_scipy(monkeypatch):
     """Surface rows (zero padding), projective rows main-main and supporting (bilinear, nearest-pixel
     fallback rows with weights 1, 0, 0, 0) and data rows, constant centres: the same CSR, bit for bit."""
-    cams, vis, groups, layout = three_camera_blocks(False)
-    ids = [c.id for c in cams]
-    for c, blocks in groups:
-        sub = [i for i in ids if i in {cam for blk in blocks for cam in blk.cameras}]
-        local = ds.UnknownLayout.from_visibility(sub, [vis[i] for i in sub], [cams[ids.index(i)].C for i in sub],
-                                                 estimate_centres=False)
+    for blocks, local in _camera_blocks_and_layouts():
         assert ds._pixel_gram([b for b in blocks if b.n_rows], local) is not None  # the compiled path is taken
         new, old = ds.normal_block(blocks, local), _scipy_normal_block(blocks, local, monkeypatch)
         assert _same_csr(new.pixel, old.pixel) and new.pixel.has_sorted_indices
@@ -748,12 +754,7 @@ def test_normal_block_consume_empties_the_list_and_gives_the_same_block():
     bit-identical to the one formed with the rows kept."""
     import weakref
 
-    cams, vis, groups, layout = three_camera_blocks(False)
-    ids = [c.id for c in cams]
-    for c, blocks in groups:
-        sub = [i for i in ids if i in {cam for blk in blocks for cam in blk.cameras}]
-        local = ds.UnknownLayout.from_visibility(sub, [vis[i] for i in sub], [cams[ids.index(i)].C for i in sub],
-                                                 estimate_centres=False)
+    for blocks, local in _camera_blocks_and_layouts():
         kept = ds.normal_block(list(blocks), local)
         given = [ds.EquationBlock(b.cols.copy(), b.cams.copy(), b.vals.copy(), b.rhs.copy(), b.cameras, b.kind)
                  for b in blocks]

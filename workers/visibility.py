@@ -381,6 +381,25 @@ def _reprojection_error(C, rays, own, depth, others):
     return best
 
 
+def _colour_test_args(depth, mask, mask_name, image, camera, others):
+    """Checked arguments of the colour tests between depths: ``(depth, mask, image, others)``."""
+    depth = np.asarray(depth, dtype=np.float64)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be a (H, W) array, got shape {depth.shape}")
+    mask = _map(mask, depth.shape, mask_name, bool)
+    image = _image(image, "image")
+    if image.shape[:2] != depth.shape:
+        raise ValueError(f"image must have shape {depth.shape + (3,)}, got {image.shape}")
+    if len(camera) != 3:
+        raise ValueError("camera must be a tuple (K, R, C)")
+    others = list(others)
+    for k, o in enumerate(others):
+        if len(o) != 4:
+            raise ValueError(f"others[{k}] must be a tuple (K, R, C, image)")
+        _image(o[3], f"others[{k}] image")
+    return depth, mask, image, others
+
+
 def far_side_colour_test(depth, visible, image, camera, others, *, window_px=3, depth_jump=0.03,
                          colour_ratio=0.5, colour_floor=0.005):
     """Pixels whose colour the far side of a nearby depth jump explains better (ours, after 3.6.1).
@@ -426,21 +445,8 @@ def far_side_colour_test(depth, visible, image, camera, others, *, window_px=3, 
     -------
     flagged : (H, W) ndarray of bool
     """
-    depth = np.asarray(depth, dtype=np.float64)
-    if depth.ndim != 2:
-        raise ValueError(f"depth must be a (H, W) array, got shape {depth.shape}")
+    depth, visible, image, others = _colour_test_args(depth, visible, "visible", image, camera, others)
     shape = depth.shape
-    visible = _map(visible, shape, "visible", bool)
-    image = _image(image, "image")
-    if image.shape[:2] != shape:
-        raise ValueError(f"image must have shape {shape + (3,)}, got {image.shape}")
-    if len(camera) != 3:
-        raise ValueError("camera must be a tuple (K, R, C)")
-    others = list(others)
-    for k, o in enumerate(others):
-        if len(o) != 4:
-            raise ValueError(f"others[{k}] must be a tuple (K, R, C, image)")
-        _image(o[3], f"others[{k}] image")
     if int(window_px) != window_px or window_px < 1:
         raise ValueError(f"window_px must be an integer >= 1, got {window_px}")
     if not depth_jump > 0:
@@ -506,21 +512,8 @@ def colour_consistent(depth, candidates, image, camera, others, *, colour_floor=
         difference is at most ``colour_floor`` in at least ``min_cameras``
         of the other cameras.
     """
-    depth = np.asarray(depth, dtype=np.float64)
-    if depth.ndim != 2:
-        raise ValueError(f"depth must be a (H, W) array, got shape {depth.shape}")
+    depth, candidates, image, others = _colour_test_args(depth, candidates, "candidates", image, camera, others)
     shape = depth.shape
-    candidates = _map(candidates, shape, "candidates", bool)
-    image = _image(image, "image")
-    if image.shape[:2] != shape:
-        raise ValueError(f"image must have shape {shape + (3,)}, got {image.shape}")
-    if len(camera) != 3:
-        raise ValueError("camera must be a tuple (K, R, C)")
-    others = list(others)
-    for k, o in enumerate(others):
-        if len(o) != 4:
-            raise ValueError(f"others[{k}] must be a tuple (K, R, C, image)")
-        _image(o[3], f"others[{k}] image")
     if not colour_floor >= 0:
         raise ValueError(f"colour_floor must be >= 0, got {colour_floor}")
     if isinstance(min_cameras, bool) or int(min_cameras) != min_cameras or min_cameras < 1:
