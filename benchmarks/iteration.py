@@ -359,7 +359,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per size (child) before it is killed")
     ap.add_argument("--profile", choices=("discontinuity", "equations", "depth", "repair", "visibility"),
-                    help="cProfile this stage's tasks (sync scheduler) and print the top functions")
+                    help="cProfile this stage's tasks (with --scheduler threads or sync) and print the top functions")
     ap.add_argument("--profile-top", type=int, default=15)
     ap.add_argument("--keep-runs", action="store_true", help="keep the fused store copies")
     ap.add_argument("--child", type=float, help=argparse.SUPPRESS)
