@@ -455,8 +455,8 @@ def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches
     written = io.submit(write_maps)  # (the resection only reads the depths)
     resection = {}
     if o.centres_resected:
-        new, resection = _resect_centres(store, plan, cams, dict(zip(main, solution.depths)),
-                                         dict(zip(main, visibilities)), matches=matches.result())
+        new, resection = _resect_centres(plan, cams, dict(zip(main, solution.depths)),
+                                         dict(zip(main, visibilities)), matches.result())
         for k, c in enumerate(main):
             solution.centres[k] = cams[c].C + o.centre_step * (new[c] - cams[c].C)
         solution.centre_shift[:] = np.linalg.norm(solution.centres - layout.centres, axis=1)
@@ -478,7 +478,7 @@ def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches
     return receipt
 
 
-def _resect_centres(store, plan: Plan, cams, depths, visibilities, *, matches=None):
+def _resect_centres(plan: Plan, cams, depths, visibilities, matches):
     """Each main centre from the lines its matches put it on (3.5.5, workers/centres.py).
 
     For a match of a pair (i, j) with measured pixels x_i, x_j and the fused
@@ -490,14 +490,10 @@ def _resect_centres(store, plan: Plan, cams, depths, visibilities, *, matches=No
       supporting j);
     * when j is main, j's surface point at x_j must lie on i's ray through
       x_i: ``C_i`` on the line through that point along i's ray (resection).
+
+    ``matches`` is :func:`_read_matches`'s ``{pair: (x_a, x_b)}`` (read once; the threads only compute).
     """
     zero = np.zeros(3)
-    if matches is None:  # each pair's measured pixels, read once, here (the threads only compute)
-        matches = {}
-        for i in plan.main:
-            for pair, _, _ in plan.pairs_of(i):
-                if pair.name not in matches:
-                    matches[pair.name] = store.read_pair(pair.name)[1:3]
     valid = {c: visibilities[c] == 2 for c in plan.main}
     buffers = threading.local()  # each thread's lines, reused for its next camera (fresh pages fault: ~1 ms/MB)
 
@@ -518,8 +514,7 @@ def _resect_centres(store, plan: Plan, cams, depths, visibilities, *, matches=No
         for pair, side, j in plan.pairs_of(i):
             xa, xb = matches[pair.name]
             parts.append((j, (xa, xb) if side == 0 else (xb, xa)))
-        n = sum(len(xi) * (2 if plan.is_main(j) else 1) for j, (xi, _) in parts)
-        Z, U = lines(n)  # the lines, written in place (no concatenation)
+        Z, U = lines(size(i))  # the lines, written in place (no concatenation)
         r0 = 0
         for j, (xi, xj) in parts:
             cj = cams[j]

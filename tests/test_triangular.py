@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from workers import depth_system as ds
 from workers.triangular import BlockTriangles

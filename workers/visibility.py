@@ -381,6 +381,15 @@ def _reprojection_error(C, rays, own, depth, others):
     return best
 
 
+def _pixel_rays(camera, image, yy, xx):
+    """``(C, rays, colours)`` of the pixels ``(yy, xx)``: the centre, the rays ``R^T K^-1 (x, y, 1)``
+    (eq. (2.5): the point at depth ``lambda`` is ``C + lambda * ray``) and their colours in [0, 1]."""
+    K, R, C = (np.asarray(a, dtype=np.float64) for a in camera)
+    pixels = np.stack([xx, yy], axis=1).astype(np.float64)
+    rays = np.linalg.solve(K, np.vstack([pixels.T, np.ones(len(pixels))])).T @ R  # eq. (2.5)
+    return C, rays, image[yy, xx].astype(np.float64) / 255.0
+
+
 def _colour_test_args(depth, mask, mask_name, image, camera, others):
     """Checked arguments of the colour tests between depths: ``(depth, mask, image, others)``."""
     depth = np.asarray(depth, dtype=np.float64)
@@ -462,10 +471,7 @@ def far_side_colour_test(depth, visible, image, camera, others, *, window_px=3, 
     if not band.any() or not others:
         return flagged
     yy, xx = np.nonzero(band)
-    pixels = np.stack([xx, yy], axis=1).astype(np.float64)
-    K, R, C = (np.asarray(a, dtype=np.float64) for a in camera)
-    rays = np.linalg.solve(K, np.vstack([pixels.T, np.ones(len(pixels))])).T @ R  # eq. (2.5), once for both
-    colour = image[yy, xx].astype(np.float64) / 255.0
+    C, rays, colour = _pixel_rays(camera, image, yy, xx)  # once for both depths
     own = _reprojection_error(C, rays, colour, depth[yy, xx], others)
     alt = _reprojection_error(C, rays, colour, far[yy, xx], others)
     hit = np.isfinite(own) & (own > colour_floor) & (alt < colour_ratio * own)
@@ -523,10 +529,7 @@ def colour_consistent(depth, candidates, image, camera, others, *, colour_floor=
     if not ok.any() or len(others) < min_cameras:
         return out
     yy, xx = np.nonzero(ok)
-    pixels = np.stack([xx, yy], axis=1).astype(np.float64)
-    K, R, C = (np.asarray(a, dtype=np.float64) for a in camera)
-    rays = np.linalg.solve(K, np.vstack([pixels.T, np.ones(len(pixels))])).T @ R  # eq. (2.5)
-    colour = image[yy, xx].astype(np.float64) / 255.0
+    C, rays, colour = _pixel_rays(camera, image, yy, xx)
     lam = depth[yy, xx]
     confirmed = np.zeros(len(yy), np.int64)
     for other in others:  # one camera at a time: the count of cameras that match
