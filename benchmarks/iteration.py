@@ -54,6 +54,7 @@ import os
 import pstats
 import resource
 import shutil
+import statistics
 import subprocess
 import sys
 import threading
@@ -262,16 +263,17 @@ def child(args, scale) -> dict:
         print(json.dumps({"iteration": entry["iteration"], "seconds": entry["seconds"]}), file=sys.stderr, flush=True)
 
     main = None if args.main_cameras is None else args.main_cameras.split(",")
+    options = FusionOptions.from_assignments(args.set, num_iterations=args.iterations)
     tree = _TreeMemory() if args.scheduler == "local" else None
     t0 = time.perf_counter()
     if args.scheduler == "local":  # the product's default (depfusion run): a LocalCluster of 1-thread processes
         from service.cluster import ClusterSpec, connect
 
         with connect(ClusterSpec(), location=str(run_dir)) as (client, _):
-            result = run_fusion(run_dir, FusionOptions(num_iterations=args.iterations), scheduler=client,
+            result = run_fusion(run_dir, options, scheduler=client,
                                 progress=progress, main_cameras=main)
     else:
-        result = run_fusion(run_dir, FusionOptions(num_iterations=args.iterations), scheduler=args.scheduler,
+        result = run_fusion(run_dir, options, scheduler=args.scheduler,
                             progress=progress, main_cameras=main)
     total = time.perf_counter() - t0
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -289,7 +291,8 @@ def child(args, scale) -> dict:
         sec["solve"] = float(depth_rec["solver"].get("seconds", float("nan")))
         n = len(its) + 1
         its.append({"iteration": k, "seconds": sec, "cpu": cpu.get(k, {}),
-                    "process_cpu": process_cpu[n + 1] - process_cpu[n], "load": load[n + 1], "unknowns": e["unknowns"], "correspondences": e["correspondences"],
+                    "process_cpu": process_cpu[n + 1] - process_cpu[n], "load": load[n + 1], "unknowns": e["unknowns"], "fixed": e.get("fixed", 0),
+                    "correspondences": e["correspondences"],
                     "visible": e["labels"][1] + e["labels"][2], "labels": e["labels"],
                     "equations": depth_rec["equations"], "nonzeros": depth_rec["nonzeros"],
                     "solver": {k2: e["solver"].get(k2) for k2 in ("method", "iterations", "converged")}})
@@ -307,6 +310,19 @@ def child(args, scale) -> dict:
     if not args.keep_runs:
         shutil.rmtree(run_dir, ignore_errors=True)
     return out
+
+
+def selective_lines(results) -> list[str]:
+    """One line per size with iterations of the selective run (5.3): their median wall and unknowns."""
+    lines = []
+    for r in results:
+        its = [it for it in r["iterations"] if it.get("fixed", 0) > 0]
+        if its:
+            share = statistics.median([it["unknowns"] / (it["unknowns"] + it["fixed"]) for it in its])
+            lines.append(f"# scale {r['scale']:g} selective iterations (5.3) {[it['iteration'] for it in its]}: "
+                         f"median wall {statistics.median([it['seconds']['wall'] for it in its]):.1f} s, "
+                         f"unknowns {100 * share:.0f}% of the visible pixels (the final iteration is solved whole)")
+    return lines
 
 
 def fmt_table(results) -> list[str]:
@@ -362,6 +378,8 @@ def main(argv=None):
                     help="cProfile this stage's tasks (with --scheduler threads or sync) and print the top functions")
     ap.add_argument("--profile-top", type=int, default=15)
     ap.add_argument("--keep-runs", action="store_true", help="keep the fused store copies")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
+                    help="a FusionOptions field (repeatable), e.g. --set freeze_max_change=1e-4")
     ap.add_argument("--child", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--prepare", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -386,6 +404,8 @@ def main(argv=None):
         passthrough += ["--profile", args.profile]
     if args.keep_runs:
         passthrough += ["--keep-runs"]
+    for item in args.set:
+        passthrough += ["--set", item]
     results = []
     for scale in args.scales:
         for prep in (True, False):
@@ -431,6 +451,9 @@ def main(argv=None):
                else f"process CPU {it1.get('process_cpu', float('nan')):.1f} s, ")
         print(f"# scale 1 iteration 1: {cpu}load average {it1['load']:.1f} "
               f"(wall times grow with the load of this shared machine)")
+    for line in selective_lines(results):
+        print(line)
+    if full is not None:
         print(f"iteration_s={it1['seconds']['wall']:.3f} peak_rss_mb={full['peak_rss_mb']:.1f}")
     return 0
 

@@ -141,11 +141,7 @@ def main(argv=None):
     a = p.parse_args(argv)
     args_scheduler = a.scheduler
     logging.basicConfig(level=logging.WARNING)
-    values = {"num_iterations": a.iterations, "min_iterations": a.iterations}
-    for item in a.set:
-        k, _, v = item.partition("=")
-        values[k] = json.loads(v) if v[:1] in "-0123456789.tf[{\"n" else v
-    options = FusionOptions.from_dict(values, source="--set")
+    options = FusionOptions.from_assignments(a.set, num_iterations=a.iterations, min_iterations=a.iterations)
     Path(a.workdir).mkdir(parents=True, exist_ok=True)
     last = {}
     fused_median = {}

@@ -159,7 +159,7 @@ def has_converged(history: list[dict], options: FusionOptions) -> bool:
 def _iteration_graph(plan: Plan, k: int, thresholds: dict, final: bool):
     """Delayed tasks of iteration ``k`` keyed ``<stage>-itKKK[-<id>]``."""
     disc = {
-        c: delayed(discontinuity_task, pure=False)(plan, k, c, thresholds.get(c), dask_key_name=step_name("discontinuity", k, c))
+        c: delayed(discontinuity_task, pure=False)(plan, k, c, thresholds.get(c), final, dask_key_name=step_name("discontinuity", k, c))
         for c in plan.main
     }
     eqs = {}
@@ -403,6 +403,7 @@ def run_fusion(
             "discontinuity": _stage_record(out["discontinuity"], counts=("interpolated", "interpolation_failed", "discontinuity_pixels")),
             "equations": _stage_record(eq_receipts, counts=("surface_rows", "correspondences_used")),
             "depth": {"tasks": 1, "seconds": solve_r["seconds"], "unknowns": solve_r["unknowns"],
+                      "fixed": solve_r.get("fixed", 0),
                       "equations": solve_r["equations"], "nonzeros": solve_r["nonzeros"],
                       "solver_iterations": solve_r["solver"].get("iterations"),
                       "relative_residual": solve_r["solver"].get("relative_residual")},
@@ -422,6 +423,7 @@ def run_fusion(
             "correspondences": n_corr,
             "solver": solve_r["solver"],
             "unknowns": solve_r["unknowns"],
+            "fixed": solve_r.get("fixed", 0),
             "centre_shift": solve_r["centre_shift"],
             "seconds": stage_seconds,
             "stages": stages,

@@ -82,6 +82,8 @@ _DIMS = {2: ("y", "x")}
 def write_state(store: Store, iteration: int, camera: str | None, name: str, array, *, step: str) -> str:
     array = np.asarray(array)
     dims = _DIMS.get(array.ndim) if camera is not None else None
-    if dims is None:
+    if dims is None and array.ndim == 1:
+        dims = ("pixel",)  # a list of flat pixel indices
+    elif dims is None:
         dims = ("camera", "xyz") if name == "centres" else ("match", "xyz" if array.shape[-1] == 3 else "side")
     return store.write_array(state_path(iteration, name, camera), array, dims=dims, step=step)

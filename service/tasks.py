@@ -21,13 +21,14 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from storage.store import open_store
+from storage.store import open_store, state_path
 from workers import centres as centres_k
 from workers import depth_system as ds
 from workers import geometry
 from workers import discontinuity as disc_k
 from workers import initialise as init_k
 from workers import repair as repair_k
+from workers import selective as sel_k
 from workers import visibility as vis_k
 
 from .plan import Plan
@@ -167,16 +168,19 @@ def initialise_task(plan: Plan, camera: str) -> dict:
 
 
 @_one_blas_thread
-def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float | None) -> dict:
+def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float | None, final: bool = False) -> dict:
     """Discontinuity estimation of one main camera, thesis 3.4: median
     interpolation of newly visible depths (3.9), local depth error (3.10)-(3.11),
     thresholding (3.12) and bwmorph; ``v = 0`` on discontinuities and where the
-    interpolation failed. ``threshold`` is delta_0 of the first iteration (None then)."""
+    interpolation failed. ``threshold`` is delta_0 of the first iteration (None then).
+    With the selective run (5.3, ``freeze_max_change > 0``) it also writes the
+    pixels the depth system solves for (``active``) unless ``final``."""
     t0 = time.perf_counter()
     o = plan.options
     store = open_store(plan.store, "r+")
     step = step_name("discontinuity", iteration, camera)
-    depth = read_state(store, iteration - 1, camera, "depth").astype(np.float32)
+    solved = read_state(store, iteration - 1, camera, "depth")
+    depth = solved.astype(np.float32)
     visibility = read_state(store, iteration - 1, camera, "visibility").copy()
     visible = visibility >= 1
     known = visible & (depth > 0)
@@ -231,8 +235,15 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         write_state(store, iteration, camera, "discontinuity", discontinuity.astype(np.uint8), step=step),
         write_state(store, iteration, camera, "depth_error", np.asarray(normalised, np.float32), step=step),  # Fig. 3.5
     ]
+    frozen = 0
+    if o.freeze_max_change > 0 and iteration >= 3 and not final:
+        active = _active_pixels(store, plan, iteration, camera, solved, visibility, cams)
+        if active is not None:
+            frozen = int(np.count_nonzero((visibility >= 1) & ~active))
+            arrays.append(write_state(store, iteration, camera, "active", active.astype(np.uint8), step=step))
     receipt = {
         "camera": camera,
+        "frozen": frozen,
         "interpolated": int(np.count_nonzero(wanted & ~failed)),
         "interpolation_failed": int(np.count_nonzero(failed)),
         "discontinuity_pixels": int(np.count_nonzero(discontinuity)),
@@ -246,6 +257,38 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
     }
     store.commit(step, receipt, arrays=arrays)
     return receipt
+
+
+def _active_pixels(store, plan: Plan, iteration: int, camera: str, solved, visibility, cams):
+    """The selective run's unknowns of ``camera`` in iteration ``iteration`` (5.3), or None for all.
+
+    None (solve every visible pixel) when its centre or a main partner's moved
+    by more than ``freeze_max_change`` of this camera's median depth in the
+    last depth step (3.5.5): all its projective rows changed. Otherwise
+    :func:`workers.selective.active_pixels` of the last two solves' depths and
+    labels, with the pixels of every correspondence that moved, appeared or
+    changed its data visibility since the last solve (repair, 3.5.6) marked
+    changed, old and new position (the repair task's ``moved_<camera>`` lists).
+    """
+    o = plan.options
+    tol = o.freeze_max_change
+    before = cameras_at(store, iteration - 2)
+    scale = float(np.median(solved[solved > 0])) if (solved > 0).any() else 0.0
+    if not scale > 0:
+        return None
+    for c in [camera, *(j for j in plan.partners(camera) if plan.is_main(j))]:  # its rows' centres
+        if np.linalg.norm(np.asarray(cams[c].C) - np.asarray(before[c].C)) > tol * scale:
+            return None
+    moved = np.zeros(visibility.size, bool)
+    for pair, _, _ in plan.pairs_of(camera):
+        path = state_path(iteration - 1, f"pairs/{pair.name}/moved_{camera}")
+        if not store.exists(path):  # (the last repair ran without the selective run)
+            return None
+        moved[store.read_array(path)] = True
+    return sel_k.active_pixels(
+        solved, read_state(store, iteration - 2, camera, "depth"), visibility,
+        read_state(store, iteration - 1, camera, "visibility_discontinuity"), moved=moved.reshape(visibility.shape),
+        max_change=tol, margin_px=o.freeze_margin_px)
 
 
 def _project_rounded(cam, X):
@@ -299,6 +342,18 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     cams = cameras_at(store, iteration - 1)
     visibility = read_state(store, iteration, camera, "visibility_discontinuity")
     contrast = read_state(store, 0, camera, "contrast")
+    owned = [(pair, *_oriented(plan, pair)) for pair in _owned_pairs(plan, camera)]
+    visibilities = {camera: visibility}
+    for _, _, j, _ in owned:
+        if plan.is_main(j) and j not in visibilities:
+            visibilities[j] = read_state(store, iteration, j, "visibility_discontinuity")
+    touched = [c for c in plan.main if c in visibilities]  # system order
+    frozen = {r["camera"]: r.get("frozen", 0) for r in after if isinstance(r, dict) and "camera" in r}
+    unknowns = _selective_unknowns(store, iteration, touched, visibilities, frozen)
+    fixed = values = None
+    if unknowns is not visibilities:  # the selective run (5.3): fixed depths go to the right side
+        fixed, values = _fixed_depths(store, iteration, visibilities, unknowns)
+        interior = {c: sel_k.fixed_interior(f.reshape(visibilities[c].shape)).reshape(-1) for c, f in fixed.items()}
     surface, order = ds.surface_equations(
         visibility,
         contrast,
@@ -308,18 +363,20 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         min_contrast=o.min_contrast,
     )
     blocks = [surface]
-    visibilities = {camera: visibility}
     n_corr = 0
-    for pair in _owned_pairs(plan, camera):
-        i, j, swapped = _oriented(plan, pair)
+    for pair, i, j, swapped in owned:
         X, _ = pair_points(store, iteration - 1, pair.name)
         ci, cj = cams[i], cams[j]
         xi, pi = _project_rounded(ci, X)  # eq. (3.13)
         xj, pj = _project_rounded(cj, X)
         j_main = plan.is_main(j)
-        vis_j = read_state(store, iteration, j, "visibility_discontinuity") if j_main else None
-        if j_main:
-            visibilities[j] = vis_j
+        vis_j = visibilities[j] if j_main else None
+        if fixed is not None:  # (5.3) no rows for matches whose every entry would be a fixed depth
+            use = ~_all_fixed(interior.get(i), pi)
+            if j_main:
+                use |= ~_all_fixed(interior.get(j), pj)
+            if not use.all():
+                X, xi, pi, xj, pj = X[use], xi[use], pi[use], xj[use], pj[use]
         block = ds.projective_equations(
             ci, cj, X, pi, pj, visibility, vis_j, j_is_main=j_main, sigma_lambda=o.sigma_lambda,
             subpixel_i=xi, subpixel_j=xj,
@@ -332,9 +389,11 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     t_rows = time.perf_counter()
     surface_rows = surface.n_rows
     surface = block = None  # the rows live in `blocks` only, which normal_block empties (unless LSMR needs them)
-    touched = [c for c in plan.main if c in visibilities]  # system order
+    if fixed is not None:
+        blocks[:] = [sel_k.eliminate_fixed(b, fixed, values) for b in blocks]
+        del fixed, values, interior
     local = ds.UnknownLayout.from_visibility(
-        touched, [visibilities[c] for c in touched], np.stack([cams[c].C for c in touched]),
+        touched, [unknowns[c] for c in touched], np.stack([cams[c].C for c in touched]),
         estimate_centres=o.centres_in_system,  # else resected after the solve
     )
     lsmr = o.solver_method == "lsmr"  # LSMR works on the rows themselves
@@ -346,6 +405,7 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         "correspondences_used": n_corr,
         "rows_seconds": t_rows - t0,
         "normal_nonzeros": int(normal.pixel.nnz),
+        "frozen": {c: int(frozen.get(c, 0)) for c in touched},  # fixed pixels per camera (5.3)
         "seconds": time.perf_counter() - t0,
     }
     store.commit(step, receipt, arrays=arrays)
@@ -353,6 +413,43 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     if lsmr:
         out["blocks"] = blocks
     return out
+
+
+def _selective_unknowns(store, iteration: int, cameras, visibilities: dict, frozen: dict) -> dict:
+    """``visibilities`` with the selective run's fixed pixels set to 0 (5.3), for the layout.
+
+    ``frozen`` is the discontinuity receipts' count of fixed pixels per camera;
+    a camera with none keeps its map. Returns ``visibilities`` itself when no
+    camera has fixed pixels.
+    """
+    if not any(frozen.get(c, 0) for c in cameras):
+        return visibilities
+    out = dict(visibilities)
+    for c in cameras:
+        if frozen.get(c, 0):
+            active = read_state(store, iteration, c, "active").astype(bool)
+            out[c] = np.where(active, visibilities[c], 0).astype(visibilities[c].dtype)
+    return out
+
+
+def _all_fixed(interior, pixel):
+    """Matches whose rounded ``pixel`` (-1: outside) has its whole 3 x 3 window fixed, or is outside."""
+    out = pixel < 0
+    if interior is not None:
+        ok = ~out
+        out[ok] = interior[pixel[ok]]
+    return out
+
+
+def _fixed_depths(store, iteration: int, visibilities: dict, unknowns: dict):
+    """The fixed pixels (flat bool) and their depths (flat float64, ``depth_interpolated``) per camera."""
+    fixed, values = {}, {}
+    for c, vis in visibilities.items():
+        f = (vis >= 1) & ~(unknowns[c] >= 1)
+        if f.any():
+            fixed[c] = f.reshape(-1)
+            values[c] = read_state(store, iteration, c, "depth_interpolated").astype(np.float64).reshape(-1)
+    return fixed, values
 
 
 def _take_normal_blocks(equations: list[dict]) -> list:
@@ -409,8 +506,13 @@ def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches
     o = plan.options
     visibilities = [read_state(store, iteration, c, "visibility_discontinuity") for c in main]
     depths0 = [read_state(store, iteration, c, "depth_interpolated") for c in main]
+    frozen = {}
+    for e in equations:
+        frozen.update(e["receipt"].get("frozen", {}))
+    unknowns = _selective_unknowns(store, iteration, main, dict(zip(main, visibilities)), frozen)  # (5.3)
+    unknowns = [unknowns[c] for c in main]
     layout = ds.UnknownLayout.from_visibility(
-        main, visibilities, np.stack([cams[c].C for c in main]), estimate_centres=o.centres_in_system
+        main, unknowns, np.stack([cams[c].C for c in main]), estimate_centres=o.centres_in_system
     )
     normals = _take_normal_blocks(equations) if o.solver_method != "lsmr" else [e["normal"] for e in equations]
     counts = {}
@@ -420,7 +522,6 @@ def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches
     prior = ds.centre_prior(layout, [ds.CentreRowCounts(counts)], centre_prior_weight=o.centre_prior_weight,
                             sigma_lambda=o.sigma_lambda)
     x0 = ds.initial_vector(layout, depths0)
-    del depths0
     maxiter = max(o.solver_max_iterations_per_camera * len(main), 1000)
     method = None if o.solver_method == "default" else o.solver_method
     if method == "lsmr":  # on the rows (3.15)
@@ -436,13 +537,21 @@ def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches
         threads = min(2, os.cpu_count() or 1)  # the reduction runs alone: its products use two threads
         system = ds.normal_system(normals, layout, rows=[prior], threads=threads, consume=True)  # (3.19)
         t_build = time.perf_counter()
-        interpolated = np.concatenate([layout.index_maps[k][v.ravel() == 1] for k, v in enumerate(visibilities)])
+        interpolated = np.concatenate([layout.index_maps[k][v.ravel() == 1] for k, v in enumerate(unknowns)])
         x, info = ds.solve_normal(system, x0, method=method, tol=o.solver_tolerance, maxiter=maxiter,
                                   interpolated=interpolated)  # v = 1: no data rows, solved as one block
         residuals, _ = ds.normal_residual_map(system, x)  # eq. (3.25)
         n_rows, nnz = system.n_rows, system.nnz
         del system
     solution = ds.unpack(x, layout, cameras=[cams[c] for c in main])
+    n_fixed = 0
+    for k, c in enumerate(main):  # the selective run's fixed pixels keep their depth and residual (5.3)
+        fixed = (visibilities[k] >= 1) & (unknowns[k] < 1)
+        if fixed.any():
+            n_fixed += int(np.count_nonzero(fixed))
+            solution.depths[k][fixed] = depths0[k][fixed]
+            residuals[k][fixed] = read_state(store, iteration - 1, c, "residual")[fixed]
+    del depths0
     centres = np.stack([cams[c].C for c in plan.camera_ids])
 
     def write_maps():
@@ -466,6 +575,7 @@ def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches
     arrays.append(write_state(store, iteration, None, "centres", centres, step=step))
     receipt = {
         "unknowns": int(layout.n_unknowns),
+        "fixed": n_fixed,
         "equations": n_rows,
         "nonzeros": nnz,
         "solver": info,
@@ -554,6 +664,7 @@ def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
     before = cameras_at(store, iteration - 1)
     after_ = cameras_at(store, iteration)
     X, visible = pair_points(store, iteration - 1, pair_name)
+    X_in = X
     retriangulated = 0
     if plan.options.centres_resected and any(
         np.any(before[c].C != after_[c].C) for c in (i, j)
@@ -595,6 +706,15 @@ def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
         write_state(store, iteration, None, f"pairs/{pair_name}/X", result.X, step=step),
         write_state(store, iteration, None, f"pairs/{pair_name}/visible", flags, step=step),
     ]
+    if plan.options.freeze_max_change > 0:  # for the next iteration's selective run (5.3)
+        moved = result.moved | (flags != visible[src]).any(axis=1) | sel_k.moved_points(
+            result.X, X_in[src], before[i].C, max_change=plan.options.freeze_max_change)
+        for c in (i, j) if j_main else (i,):
+            _, old = _project_rounded(before[c], X_in[src[moved]])  # where the last solve had the rows
+            _, new = _project_rounded(after_[c], result.X[moved])  # where the next one has them
+            pixels = np.unique(np.concatenate([old, new]))
+            arrays.append(write_state(store, iteration, None, f"pairs/{pair_name}/moved_{c}",
+                                      pixels[pixels >= 0].astype(np.int32), step=step))
     receipt = {
         "pair": pair_name,
         "correspondences": int(len(result.X)),

@@ -8,6 +8,7 @@ the field.
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, fields, replace
 
 __all__ = ["FusionOptions"]
@@ -74,6 +75,11 @@ class FusionOptions:
     # as the thesis) or "resection" (depths with centres fixed, then each main centre resected from
     # the surface seen by its partners, workers/centres.py; the unrepaired points re-triangulated)
     centre_step: float = 1.0  # ours: fraction of the resected centre change applied per iteration
+    freeze_max_change: float = 1e-4  # ours, 5.3 "selective run": from iteration 3, a depth that moved by
+    # less than this share of itself between the last two solves, with no label, depth or correspondence
+    # change within freeze_margin_px, is fixed in the next solve (workers/selective.py; the final
+    # iteration is solved whole; 0: off, every visible pixel an unknown in every solve as in 3.5.4)
+    freeze_margin_px: int = 4  # ours, 5.3: pixels within this many px of a change stay unknowns
     solver_method: str = "default"  # ours, 3.5.4: "default" (the fastest measured: "cg_sgs" with pyamg,
     # else "cg_jacobi") or a workers.depth_system.SolverMethod value: "cg_sgs" (CG, symmetric
     # Gauss-Seidel preconditioner), "cg_jacobi" (CG, diagonal), "cg_amg", "lsmr", "splu"
@@ -141,6 +147,10 @@ class FusionOptions:
             ("centre_prior_weight", self.centre_prior_weight >= 0, "must be >= 0"),
             ("centre_update", self.centre_update in ("system", "resection"), "must be system or resection"),
             ("centre_step", 0 < self.centre_step <= 1, "must be in (0, 1]"),
+            ("freeze_max_change", 0 <= self.freeze_max_change < 1, "must be in [0, 1)"),
+            ("freeze_max_change", self.freeze_max_change == 0 or not self.centres_in_system,
+             "must be 0 with centre_update = system (the selective run fixes depths with the centres constant)"),
+            ("freeze_margin_px", self.freeze_margin_px >= 0, "must be >= 0"),
             ("solver_method", self.solver_method in ("default", "cg_amg", "cg_jacobi", "cg_sgs", "lsmr", "splu"),
              "must be default, cg_amg, cg_jacobi, cg_sgs, lsmr or splu"),
             ("sigma_image_sq", self.sigma_image_sq > 0, "must be > 0"),
@@ -160,6 +170,20 @@ class FusionOptions:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_assignments(cls, items, *, source: str = "--set", **values) -> "FusionOptions":
+        """Options from ``FIELD=JSON`` strings (a bare word is a string), over ``values``; as :meth:`from_dict`."""
+        values = dict(values)
+        for item in items:
+            name, sep, text = item.partition("=")
+            if not sep:
+                raise ValueError(f"{source}: {item!r} is not FIELD=VALUE")
+            try:
+                values[name] = json.loads(text)
+            except json.JSONDecodeError:
+                values[name] = text
+        return cls.from_dict(values, source=source)
 
     @classmethod
     def from_dict(cls, values: dict, *, source: str = "config") -> "FusionOptions":
