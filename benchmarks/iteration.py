@@ -40,7 +40,14 @@ does not sum; ``solve`` = the CG/solver time inside ``depth``).
 
 The last line is ``iteration_s=<float> peak_rss_mb=<float>`` for scale 1:
 iteration_s is the wall time of iteration 1 (a complete iteration; with
-``--iterations 2`` the second one is the final, visibility-less one).
+``--iterations 2`` the second one is the final, visibility-less one). With
+``--iterations 5`` or more, iterations 3 to K-1 run the selective run of 5.3
+(``freeze_max_change``; ``--set freeze_max_change=0`` turns it off): a line
+before the last gives their median wall time and share of unknowns. With
+``--scheduler local`` the table's ``rss_MB`` is each iteration's own peak of
+the cluster's summed RSS.
+
+    .venv/bin/python benchmarks/iteration.py --scales 1 --iterations 6   # 3 selective iterations
 """
 
 from __future__ import annotations
@@ -167,6 +174,7 @@ class _TreeMemory:
 
         self._me = psutil.Process()
         self._peak = 0.0
+        self._lap = 0.0  # the peak since the last lap()
         self.pss_peak = float("nan")
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -188,8 +196,14 @@ class _TreeMemory:
                 except AttributeError:  # no PSS on this platform
                     pss = None
             self._peak = max(self._peak, total / 2**20)
+            self._lap = max(self._lap, total / 2**20)
             if pss is not None:
                 self.pss_peak = pss / 2**20 if self.pss_peak != self.pss_peak else max(self.pss_peak, pss / 2**20)
+
+    def lap(self) -> float:
+        """The peak summed RSS since the last call (or the start), in MB."""
+        peak, self._lap = self._lap, 0.0
+        return peak
 
     def stop(self) -> float:
         self._stop.set()
@@ -256,8 +270,12 @@ def child(args, scale) -> dict:
     process_cpu = [time.process_time()]
     load = [os.getloadavg()[0]]
 
+    laps = []
+
     def progress(entry):
         entries.append(entry)
+        if tree is not None:
+            laps.append(tree.lap())
         process_cpu.append(time.process_time())
         load.append(os.getloadavg()[0])
         print(json.dumps({"iteration": entry["iteration"], "seconds": entry["seconds"]}), file=sys.stderr, flush=True)
@@ -292,6 +310,7 @@ def child(args, scale) -> dict:
         n = len(its) + 1
         its.append({"iteration": k, "seconds": sec, "cpu": cpu.get(k, {}),
                     "process_cpu": process_cpu[n + 1] - process_cpu[n], "load": load[n + 1], "unknowns": e["unknowns"], "fixed": e.get("fixed", 0),
+                    "tree_peak_mb": laps[n] if len(laps) > n else float("nan"),
                     "correspondences": e["correspondences"],
                     "visible": e["labels"][1] + e["labels"][2], "labels": e["labels"],
                     "equations": depth_rec["equations"], "nonzeros": depth_rec["nonzeros"],
@@ -325,6 +344,12 @@ def selective_lines(results) -> list[str]:
     return lines
 
 
+def rss_of(result, iteration) -> float:
+    """The iteration's peak summed RSS of the cluster (``--scheduler local``), else the run's peak RSS."""
+    lap = iteration.get("tree_peak_mb", float("nan"))
+    return lap if lap == lap else result["peak_rss_mb"]
+
+
 def fmt_table(results) -> list[str]:
     lines = []
     hdr = (f"{'scale':>5} {'WxH':>9} {'pixels':>8} {'visible':>8} {'corresp':>8} {'unknowns':>8} {'init_s':>7} "
@@ -337,7 +362,7 @@ def fmt_table(results) -> list[str]:
                 f"{r['scale']:>5g} {r['width']:>4}x{r['height']:<4} {r['pixels'] / 1e6:>7.2f}M "
                 f"{it['visible'] / 1e6:>7.2f}M {it['correspondences'] / 1e6:>7.2f}M {it['unknowns'] / 1e6:>7.2f}M "
                 f"{r['init_seconds']:>7.1f} {it['iteration']:>2} "
-                + " ".join(f"{s.get(k, 0.0):>7.1f}" for k in STAGES) + f" {r['peak_rss_mb']:>7.0f} {it['load']:>5.1f}")
+                + " ".join(f"{s.get(k, 0.0):>7.1f}" for k in STAGES) + f" {rss_of(r, it):>7.0f} {it['load']:>5.1f}")
     if results and results[0].get("scheduler") in ("processes", "local"):
         lines.append("(CPU seconds per stage are not measured here: the tasks run in worker processes)")
         return lines
