@@ -154,8 +154,9 @@ def test_a_selective_run_fixes_settled_depths_and_solves_the_last_iteration_whol
 
 
 def test_a_selective_run_keeps_the_quality(selective_run):
-    """Against the per-pixel mean, as test_fusion's 3-iteration run (measured on this scene at 5
-    iterations: median 0.736, floaters 0.583 of the mean's, coverage -0.6 points)."""
+    """Against the per-pixel mean, as test_fusion's 3-iteration run. Measured on this scene at 5
+    iterations: median 0.735, floaters 0.489 of the mean's, coverage +0.18 points (every pixel
+    solved in every iteration: 0.729, 0.476, +0.08)."""
     scene, store, result, _ = selective_run
     s = open_store(store)
     before, after = [], []
