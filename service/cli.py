@@ -170,8 +170,9 @@ def _print_iteration(entry):
         shift = max(entry["centre_shift"].values(), default=0.0)
         line += (
             f" | repaired {entry['repaired']:,} split {entry['split']:,} | solve {s['method']} "
-            f"{s['iterations']} it, residual {s['relative_residual']:.1e} | max centre shift {shift:.3g}"
-            f" | {entry['seconds']['wall']:.1f} s"
+            f"{s['iterations']} it, residual {s['relative_residual']:.1e}"
+            + (f", {entry['fixed']:,} depths fixed (5.3)" if entry.get("fixed") else "")
+            + f" | max centre shift {shift:.3g} | {entry['seconds']['wall']:.1f} s"
         )
     print(line, flush=True)
 
