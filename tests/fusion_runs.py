@@ -9,6 +9,7 @@ from service.fusion import run_fusion
 from service.state import read_state
 from service.synth import make_synthetic
 from storage.store import copy_store, ingest, open_store
+from workers.evaluation import depth_quality
 from workers.options import FusionOptions
 
 ITERATIONS = 2
@@ -21,6 +22,31 @@ def final_maps(location, iteration=ITERATIONS):
     main_cams = s.committed("fusion")["metadata"]["main_cameras"]
     return {c: (read_state(s, iteration, c, "depth"), read_state(s, iteration, c, "visibility_discontinuity"))
             for c in main_cams}
+
+
+def fuse_small_castle(root, options):
+    """The 160x120, 4-camera synthetic castle fused with ``options`` (sync scheduler) under ``root``:
+    the scene, the store, the FusionResult and the iteration logs."""
+    scene = make_synthetic("castle", root / "castle", width=160, height=120, num_cameras=4)
+    store = ingest(scene.root, root / "castle.zarr")
+    log = []
+    result = run_fusion(store, options, scheduler="sync", progress=log.append)
+    return scene, store, result, log
+
+
+def quality_against_mean(scene, location, cameras, iteration):
+    """Mean over ``cameras`` of :func:`workers.evaluation.depth_quality` for the per-pixel mean
+    depths (3.3.3) and for the fused depths of ``iteration``: two dicts, and the per-camera rows."""
+    s = open_store(location)
+    before, after = [], []
+    for c in cameras:
+        gt = np.load(scene.root / "gt" / "depth" / f"{c}.npy")
+        d0 = read_state(s, 0, c, "depth")
+        before.append(depth_quality(d0, d0 > 0, gt))
+        after.append(depth_quality(read_state(s, iteration, c, "depth"),
+                                   read_state(s, iteration, c, "visibility_discontinuity") >= 1, gt))
+    mean = lambda rows: {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}  # noqa: E731
+    return mean(before), mean(after), before, after
 
 
 def assert_same_maps(got, want):

@@ -5,24 +5,19 @@ import plyfile
 import pytest
 
 from service.cli import main
-from service.fusion import run_fusion
 from service.plan import make_plan
 from service.state import read_state
 from service.tasks import visibility_task
 from service.synth import make_synthetic
 from storage.store import ingest, open_store
-from workers.evaluation import depth_quality
 from workers.options import FusionOptions
+
+from tests.fusion_runs import fuse_small_castle, quality_against_mean
 
 
 @pytest.fixture(scope="module")
 def fused(tmp_path_factory):
-    root = tmp_path_factory.mktemp("fusion")
-    scene = make_synthetic("castle", root / "castle", width=160, height=120, num_cameras=4)
-    store = ingest(scene.root, root / "castle.zarr")
-    log = []
-    result = run_fusion(store, FusionOptions(num_iterations=3, min_iterations=3), scheduler="sync", progress=log.append)
-    return scene, store, result, log
+    return fuse_small_castle(tmp_path_factory.mktemp("fusion"), FusionOptions(num_iterations=3, min_iterations=3))
 
 
 def test_every_step_is_committed(fused):
@@ -73,18 +68,11 @@ def test_fused_depths_beat_the_per_pixel_mean(fused):
     The margins below are below those numbers, not the fusion issue's targets
     (-30% median, floaters halved), which this small scene does not reach."""
     scene, store, result, _ = fused
-    s = open_store(store)
-    before, after = [], []
-    for c in result.main:
-        gt = np.load(scene.root / "gt" / "depth" / f"{c}.npy")
-        d0 = read_state(s, 0, c, "depth")
-        before.append(depth_quality(d0, d0 > 0, gt))
-        after.append(depth_quality(read_state(s, 3, c, "depth"), read_state(s, 3, c, "visibility_discontinuity") >= 1, gt))
-    mean = lambda rows, key: float(np.mean([r[key] for r in rows]))  # noqa: E731
-    assert mean(after, "median") < 0.85 * mean(before, "median")
-    assert mean(after, "floaters") < 0.9 * mean(before, "floaters")
-    assert mean(after, "within") > mean(before, "within") - 0.01
-    assert mean(after, "coverage") > mean(before, "coverage") - 0.01
+    mean_before, mean_after, before, after = quality_against_mean(scene, store, result.main, 3)
+    assert mean_after["median"] < 0.85 * mean_before["median"]
+    assert mean_after["floaters"] < 0.9 * mean_before["floaters"]
+    assert mean_after["within"] > mean_before["within"] - 0.01
+    assert mean_after["coverage"] > mean_before["coverage"] - 0.01
     assert all(a["median"] < b["median"] for a, b in zip(after, before))
 
 

@@ -4,12 +4,10 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 
-from service.fusion import run_fusion
 from service.state import read_state
-from service.synth import make_synthetic
-from storage.store import ingest, open_store
+from storage.store import open_store
+from tests.fusion_runs import fuse_small_castle, quality_against_mean
 from workers import depth_system as ds
-from workers.evaluation import depth_quality
 from workers.options import FusionOptions
 from workers.selective import active_pixels, eliminate_fixed, fixed_interior, moved_points
 
@@ -123,15 +121,10 @@ def test_options_refuse_a_selective_run_with_centres_in_the_system():
 
 @pytest.fixture(scope="module")
 def selective_run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("selective")
-    scene = make_synthetic("castle", root / "castle", width=160, height=120, num_cameras=4)
-    store = ingest(scene.root, root / "castle.zarr")
-    log = []
     # (this small scene's resected centres move by up to 1.1e-4 of the depth per iteration, which blocks
     # freezing at 1e-4; at 320x240 and above 1e-4 freezes 60 to 90% of the pixels)
     options = FusionOptions(num_iterations=5, min_iterations=5, freeze_max_change=3e-4)
-    result = run_fusion(store, options, scheduler="sync", progress=log.append)
-    return scene, store, result, log
+    return fuse_small_castle(tmp_path_factory.mktemp("selective"), options)
 
 
 def test_a_selective_run_fixes_settled_depths_and_solves_the_last_iteration_whole(selective_run):
@@ -158,17 +151,10 @@ def test_a_selective_run_keeps_the_quality(selective_run):
     iterations: median 0.735, floaters 0.489 of the mean's, coverage +0.18 points (every pixel
     solved in every iteration: 0.729, 0.476, +0.08)."""
     scene, store, result, _ = selective_run
-    s = open_store(store)
-    before, after = [], []
-    for c in result.main:
-        gt = np.load(scene.root / "gt" / "depth" / f"{c}.npy")
-        d0 = read_state(s, 0, c, "depth")
-        before.append(depth_quality(d0, d0 > 0, gt))
-        after.append(depth_quality(read_state(s, 5, c, "depth"), read_state(s, 5, c, "visibility_discontinuity") >= 1, gt))
-    mean = lambda rows, key: float(np.mean([r[key] for r in rows]))  # noqa: E731
-    assert mean(after, "median") < 0.8 * mean(before, "median")
-    assert mean(after, "floaters") < 0.7 * mean(before, "floaters")
-    assert mean(after, "coverage") > mean(before, "coverage") - 0.01
+    before, after, _, _ = quality_against_mean(scene, store, result.main, 5)
+    assert after["median"] < 0.8 * before["median"]
+    assert after["floaters"] < 0.7 * before["floaters"]
+    assert after["coverage"] > before["coverage"] - 0.01
 
 
 def test_fixed_interior_is_the_erosion_that_keeps_the_border():
