@@ -37,6 +37,7 @@ from storage.store import Store, state_path
 __all__ = [
     "step_name",
     "cameras_at",
+    "moved_pixels",
     "pair_points",
     "read_state",
     "write_state",
@@ -70,6 +71,13 @@ def pair_points(store: Store, iteration: int, name: str) -> tuple[np.ndarray, np
             return store.read_array(path), store.read_array(state_path(k, f"pairs/{name}/visible"))
     _, _, _, X = store.read_pair(name)
     return X, np.ones((len(X), 2), dtype=bool)
+
+
+def moved_pixels(store: Store, iteration: int, name: str, camera: str) -> np.ndarray | None:
+    """Flat pixels of ``camera`` whose matches of pair ``name`` the repair of ``iteration`` moved
+    (``pairs/<name>/moved_<camera>``, written for the selective run of 5.3), or None if not written."""
+    path = state_path(iteration, f"pairs/{name}/moved_{camera}")
+    return store.read_array(path) if store.exists(path) else None
 
 
 def read_state(store: Store, iteration: int, camera: str, name: str) -> np.ndarray:

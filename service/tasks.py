@@ -21,7 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from storage.store import open_store, state_path
+from storage.store import open_store
 from workers import centres as centres_k
 from workers import depth_system as ds
 from workers import geometry
@@ -32,7 +32,7 @@ from workers import selective as sel_k
 from workers import visibility as vis_k
 
 from .plan import Plan
-from .state import cameras_at, pair_points, read_state, step_name, write_state
+from .state import cameras_at, moved_pixels, pair_points, read_state, step_name, write_state
 
 log = logging.getLogger(__name__)
 
@@ -281,10 +281,10 @@ def _active_pixels(store, plan: Plan, iteration: int, camera: str, solved, visib
             return None
     moved = np.zeros(visibility.size, bool)
     for pair, _, _ in plan.pairs_of(camera):
-        path = state_path(iteration - 1, f"pairs/{pair.name}/moved_{camera}")
-        if not store.exists(path):  # (the last repair ran without the selective run)
+        pixels = moved_pixels(store, iteration - 1, pair.name, camera)
+        if pixels is None:  # (the last repair ran without the selective run)
             return None
-        moved[store.read_array(path)] = True
+        moved[pixels] = True
     return sel_k.active_pixels(
         solved, read_state(store, iteration - 2, camera, "depth"), visibility,
         read_state(store, iteration - 1, camera, "visibility_discontinuity"), moved=moved.reshape(visibility.shape),
@@ -509,8 +509,8 @@ def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches
     frozen = {}
     for e in equations:
         frozen.update(e["receipt"].get("frozen", {}))
-    unknowns = _selective_unknowns(store, iteration, main, dict(zip(main, visibilities)), frozen)  # (5.3)
-    unknowns = [unknowns[c] for c in main]
+    selected = _selective_unknowns(store, iteration, main, dict(zip(main, visibilities)), frozen)  # (5.3)
+    unknowns = [selected[c] for c in main]
     layout = ds.UnknownLayout.from_visibility(
         main, unknowns, np.stack([cams[c].C for c in main]), estimate_centres=o.centres_in_system
     )
