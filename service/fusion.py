@@ -199,7 +199,10 @@ def _compute(tasks: list, scheduler, monitor: FusionMonitor, *, keep: list[bool]
     With a distributed Client every task is a future, polled every 0.2 s: the
     monitor sees each one finish and may stop the run (the futures are then
     cancelled); a task that raised is retried once; losing the scheduler raises
-    :class:`SchedulerLost`.
+    :class:`SchedulerLost`. A finished task whose result is not kept is
+    released at once, so the workers free it as soon as its dependents have
+    run (the equations tasks' normal blocks: once the depth task has summed
+    them, not at the end of the iteration).
     """
     keep = keep or [True] * len(tasks)
     if scheduler is None or isinstance(scheduler, str):
@@ -209,6 +212,7 @@ def _compute(tasks: list, scheduler, monitor: FusionMonitor, *, keep: list[bool]
         return [r if k else None for r, k in zip(out, keep)]
     client = scheduler
     futures = client.compute(tasks, retries=TASK_RETRIES)
+    unwanted = {f.key for f, k in zip(futures, keep) if not k}
     try:
         pending = list(futures)
         while pending:
@@ -218,6 +222,8 @@ def _compute(tasks: list, scheduler, monitor: FusionMonitor, *, keep: list[bool]
                 status = f.status
                 if status == "finished":
                     monitor.task_done(str(f.key))
+                    if f.key in unwanted:  # the scheduler keeps it for its dependents, then frees it
+                        f.release()
                 elif status == "error":
                     f.result()  # raises the task's exception
                 elif status == "cancelled":
