@@ -12,7 +12,9 @@ from storage.store import Store, StoreError
 from workers.cameras import select_main_cameras
 from workers.options import FusionOptions
 
-__all__ = ["Plan", "make_plan"]
+__all__ = ["Plan", "make_plan", "balanced_owners"]
+
+MIN_SHARE = 0.05  # the least share of a pair that balanced_owners moves to its other main camera
 
 
 @dataclass(frozen=True)
@@ -28,6 +30,24 @@ class Plan:
     main: tuple[str, ...]
     pairs: tuple[PairRef, ...]  # pairs with at least one main camera (3.2: supporting-only pairs unused)
     options: FusionOptions
+    # (pair, main camera, first, last): that camera's equations task builds the rows of the pair's
+    # correspondences [first N, last N) (fractions; N the pair's current count)
+    owners: tuple[tuple[str, str, float, float], ...] = ()
+
+    def owned(self, camera: str) -> list[tuple[PairRef, float, float]]:
+        """The pairs whose rows the equations task of ``camera`` builds (3.5.1), with
+        the share of their correspondences, ``(pair, first, last)``. Without
+        ``owners``, each pair wholly by its first main camera."""
+        out = []
+        for p in self.pairs:
+            shares = [(lo, hi) for name, c, lo, hi in self.owners if name == p.name]
+            if not shares:
+                first = p.cameras[0] if p.cameras[0] in self.main else p.cameras[1]
+                if first == camera:
+                    out.append((p, 0.0, 1.0))
+                continue
+            out.extend((p, lo, hi) for name, c, lo, hi in self.owners if name == p.name and c == camera)
+        return out
 
     def is_main(self, camera: str) -> bool:
         return camera in self.main
@@ -67,4 +87,52 @@ def make_plan(store: Store, options: FusionOptions, *, main_cameras=None) -> Pla
         value = list(given) if given is not None else list(store.pair_names())
         raise StoreError(f"{store.path}: {field} = {value}: {exc}") from None
     used = tuple(p for p in pairs if p.cameras[0] in main or p.cameras[1] in main)
-    return Plan(str(store.path), tuple(store.camera_ids), main, used, options)
+    sizes = {p.name: store.pair_size(p.name) for p in used}
+    return Plan(str(store.path), tuple(store.camera_ids), main, used, options, balanced_owners(used, main, sizes))
+
+
+def balanced_owners(pairs, main, sizes: dict) -> tuple[tuple[str, str, float, float], ...]:
+    """Which main camera's equations task builds the rows of which correspondences, balanced.
+
+    The equations tasks run a few at a time, and each costs about the rows it
+    builds: a main-main pair has twice the rows per match of a main-supporting
+    one (two projective rows and two data rows, 2.49-2.50). Pairs with one main
+    camera go to it; then the others, largest first, to the one of their two
+    main cameras with the least so far (ties: the first in ``main``); last, the
+    most loaded camera shares one of its main-main pairs with the partner that
+    has the least, so that both end equal (a share under ``MIN_SHARE`` of the
+    pair is not split off: it stays, or the whole pair moves). On the thesis-size castle (9 pairs,
+    4 main cameras) the first-main-camera rule gave the four tasks 5 : 5 : 3 : 1
+    units of rows (two at a time: 8 units on one core, 6 on the other); this
+    gives 3 : 3 : 4 : 4 (7 and 7).
+
+    Returns ``(pair, camera, first, last)``: the camera builds the rows of the
+    correspondences from ``first`` to ``last`` (fractions of the pair's count).
+    """
+    load = {c: 0.0 for c in main}
+    weight = {p.name: float(sizes.get(p.name, 1)) * (2 if all(c in load for c in p.cameras) else 1) for p in pairs}
+    whole = {}
+    flexible = []
+    for p in pairs:
+        mains = [c for c in main if c in p.cameras]
+        if len(mains) == 1:
+            whole[p.name] = mains[0]
+            load[mains[0]] += weight[p.name]
+        else:
+            flexible.append((p, mains))
+    for p, mains in sorted(flexible, key=lambda pm: -weight[pm[0].name]):  # stable: scene order among equals
+        owner = min(mains, key=lambda c: load[c])
+        load[owner] += weight[p.name]
+        whole[p.name] = owner
+    shares = {p.name: [(whole[p.name], 0.0, 1.0)] for p in pairs}
+    top = max(main, key=lambda c: load[c]) if main else None
+    options = [(load[other], p) for p, mains in flexible if whole[p.name] == top
+               for other in mains if other != top]
+    if options:
+        low, p = min(options, key=lambda o: o[0])
+        other = next(c for c in p.cameras if c != top)
+        moved = min((load[top] - low) / 2.0, weight[p.name])
+        if moved >= MIN_SHARE * weight[p.name]:  # (a smaller share is not worth a second pass over the pair)
+            keep = 1.0 - moved / weight[p.name]
+            shares[p.name] = [(top, 0.0, keep), (other, keep, 1.0)] if keep >= MIN_SHARE else [(other, 0.0, 1.0)]
+    return tuple((p.name, c, lo, hi) for p in pairs for c, lo, hi in shares[p.name])

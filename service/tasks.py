@@ -319,12 +319,12 @@ def _oriented(plan: Plan, pair):
 
 
 def _owned_pairs(plan: Plan, camera: str):
-    """Pairs whose projective equations the equations task of ``camera`` builds:
-    each pair once, by its first main camera."""
-    for pair, _, _ in plan.pairs_of(camera):
-        i, _, _ = _oriented(plan, pair)
-        if i == camera:
-            yield pair
+    """Pairs whose projective equations the equations task of ``camera`` builds, as
+    ``(pair, i, j, first, last)`` with ``i = camera``: each correspondence once, by the
+    main camera :meth:`Plan.owned` gives (balanced, :func:`service.plan.balanced_owners`)."""
+    for pair, first, last in plan.owned(camera):
+        a, b = pair.cameras
+        yield pair, camera, (b if a == camera else a), first, last
 
 
 @_one_blas_thread
@@ -342,9 +342,9 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     cams = cameras_at(store, iteration - 1)
     visibility = read_state(store, iteration, camera, "visibility_discontinuity")
     contrast = read_state(store, 0, camera, "contrast")
-    owned = [(pair, *_oriented(plan, pair)) for pair in _owned_pairs(plan, camera)]
+    owned = list(_owned_pairs(plan, camera))
     visibilities = {camera: visibility}
-    for _, _, j, _ in owned:
+    for _, _, j, _, _ in owned:
         if plan.is_main(j) and j not in visibilities:
             visibilities[j] = read_state(store, iteration, j, "visibility_discontinuity")
     touched = [c for c in plan.main if c in visibilities]  # system order
@@ -364,8 +364,9 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     )
     blocks = [surface]
     n_corr = 0
-    for pair, i, j, swapped in owned:
+    for pair, i, j, first, last in owned:
         X, _ = pair_points(store, iteration - 1, pair.name)
+        X = X[round(first * len(X)) : round(last * len(X))]  # this task's share of the pair
         ci, cj = cams[i], cams[j]
         xi, pi = _project_rounded(ci, X)  # eq. (3.13)
         xj, pj = _project_rounded(cj, X)

@@ -433,6 +433,14 @@ class Store:
         a, b = self._root[f"pairs/{name}"].attrs["cameras"]
         return a, b
 
+    def pair_size(self, name: str) -> int:
+        """The number of matches of a stored pair, without reading its arrays."""
+        if name not in self.pair_names():
+            raise KeyError(f"no pair {name!r} in store {self.path} (has {list(self.pair_names())})")
+        g = self._root[f"pairs/{name}"]
+        n = g.attrs.get("n_matches")
+        return int(n) if n is not None else int(g["xi"].shape[0])
+
     def read_pair(self, name: str) -> tuple[tuple[str, str], np.ndarray, np.ndarray, np.ndarray]:
         """``((a, b), xi, xj, X)``: matches (N, 2) float32 in cameras a and b, points (N, 3) float64."""
         if name not in self.pair_names():

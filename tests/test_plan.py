@@ -1,0 +1,97 @@
+"""Who builds which rows: the equations tasks' balanced share of the pairs (service/plan.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from service import fusion as fusion_mod
+from service.fusion import run_fusion
+from service.plan import PairRef, Plan, balanced_owners
+from service.state import read_state
+from storage.store import copy_store, open_store
+from tests.fusion_runs import fuse_small_castle
+from workers.options import FusionOptions
+
+
+def _ring(n_cameras, offsets):
+    cams = [f"cam{k:02d}" for k in range(n_cameras)]
+    return [PairRef(f"{cams[a]}-{cams[a + d]}", (cams[a], cams[a + d]))
+            for a in range(n_cameras) for d in offsets if a + d < n_cameras], cams
+
+
+def _units(owners, pairs, main, sizes):
+    """Rows per main camera in units of one main-supporting pair's."""
+    both = {p.name: all(c in main for c in p.cameras) for p in pairs}
+    load = dict.fromkeys(main, 0.0)
+    for name, cam, lo, hi in owners:
+        load[cam] += (hi - lo) * sizes[name] * (2 if both[name] else 1)
+    return [load[c] / 100.0 for c in main]
+
+
+def test_the_thesis_case_is_balanced_to_4_4_3_3():
+    # 6 cameras, pairs (i, i+1) and (i, i+2), cam01..cam04 main (benchmarks/iteration.py --case thesis):
+    # 5 main-main pairs (2 units each), 4 main-supporting (1 unit); the first-main-camera rule gives 5 5 3 1
+    pairs, cams = _ring(6, (1, 2))
+    main = cams[1:5]
+    sizes = {p.name: 100 for p in pairs}
+    owners = balanced_owners(pairs, main, sizes)
+    assert sorted(_units(owners, pairs, main, sizes)) == [3.0, 3.0, 4.0, 4.0]
+    for p in pairs:  # every correspondence once, by one of the pair's main cameras
+        shares = sorted((lo, hi, cam) for name, cam, lo, hi in owners if name == p.name)
+        assert shares[0][0] == 0.0 and shares[-1][1] == 1.0
+        assert all(a[1] == b[0] for a, b in zip(shares, shares[1:]))
+        assert all(cam in main and cam in p.cameras for _, _, cam in shares)
+
+
+def test_pairs_with_one_main_camera_go_to_it_whole():
+    pairs, cams = _ring(4, (1,))
+    main = ["cam01"]
+    owners = balanced_owners([p for p in pairs if "cam01" in p.cameras], main, {})
+    assert owners == (("cam00-cam01", "cam01", 0.0, 1.0), ("cam01-cam02", "cam01", 0.0, 1.0))
+
+
+def test_no_sliver_of_a_pair_is_split_off():
+    pairs, cams = _ring(3, (1, 2))  # all main, sizes nearly equal: the greedy pass gives cam01 two pairs,
+    sizes = {"cam00-cam01": 100, "cam01-cam02": 101, "cam00-cam02": 102}  # cam02 none; levelling would
+    owners = balanced_owners(pairs, cams, sizes)  # leave cam01 0.5% of cam01-cam02: the pair moves whole
+    assert sorted(owners) == [("cam00-cam01", "cam01", 0.0, 1.0), ("cam00-cam02", "cam00", 0.0, 1.0),
+                              ("cam01-cam02", "cam02", 0.0, 1.0)]
+
+
+def test_plan_owned_defaults_to_the_first_main_camera():
+    pairs, cams = _ring(3, (1,))
+    plan = Plan("x", tuple(cams), ("cam01", "cam02"), tuple(pairs), FusionOptions())
+    assert [(p.name, lo, hi) for p, lo, hi in plan.owned("cam01")] == [("cam00-cam01", 0.0, 1.0),
+                                                                      ("cam01-cam02", 0.0, 1.0)]
+    assert plan.owned("cam02") == []
+
+
+def test_split_pairs_give_the_same_depths(tmp_path, monkeypatch):
+    """Every main-main pair halved between its two cameras' tasks: the same system, so the
+    same depths (to the solver's tolerance) and the same visibility as one owner per pair."""
+    options = FusionOptions(num_iterations=1, min_iterations=1)
+    scene, store, _, _ = fuse_small_castle(tmp_path, options)
+    s = open_store(store)
+    whole = {c: read_state(s, 1, c, "depth") for c in s.committed("fusion")["metadata"]["main_cameras"]}
+
+    make_plan = fusion_mod.make_plan
+
+    def halved(*a, **kw):
+        plan = make_plan(*a, **kw)
+        owners = []
+        for p in plan.pairs:
+            if all(plan.is_main(c) for c in p.cameras):
+                owners += [(p.name, p.cameras[1], 0.0, 0.5), (p.name, p.cameras[0], 0.5, 1.0)]
+            else:
+                owners.append((p.name, next(c for c in p.cameras if plan.is_main(c)), 0.0, 1.0))
+        assert len(owners) > len(plan.pairs)  # the scene has main-main pairs to split
+        return dataclasses.replace(plan, owners=tuple(owners))
+
+    monkeypatch.setattr(fusion_mod, "make_plan", halved)
+    again = copy_store(store, tmp_path / "again.zarr")
+    run_fusion(again, options, scheduler="sync")
+    s2 = open_store(again)
+    for c, depth in whole.items():
+        np.testing.assert_allclose(read_state(s2, 1, c, "depth"), depth, rtol=1e-5, atol=0, err_msg=c)
