@@ -40,13 +40,10 @@ class Plan:
         ``owners``, each pair wholly by its first main camera."""
         out = []
         for p in self.pairs:
-            shares = [(lo, hi) for name, c, lo, hi in self.owners if name == p.name]
-            if not shares:
-                first = p.cameras[0] if p.cameras[0] in self.main else p.cameras[1]
-                if first == camera:
-                    out.append((p, 0.0, 1.0))
-                continue
-            out.extend((p, lo, hi) for name, c, lo, hi in self.owners if name == p.name and c == camera)
+            if any(name == p.name for name, *_ in self.owners):
+                out.extend((p, lo, hi) for name, c, lo, hi in self.owners if name == p.name and c == camera)
+            elif (p.cameras[0] if p.cameras[0] in self.main else p.cameras[1]) == camera:
+                out.append((p, 0.0, 1.0))
         return out
 
     def is_main(self, camera: str) -> bool:
@@ -96,15 +93,16 @@ def balanced_owners(pairs, main, sizes: dict) -> tuple[tuple[str, str, float, fl
 
     The equations tasks run a few at a time, and each costs about the rows it
     builds: a main-main pair has twice the rows per match of a main-supporting
-    one (two projective rows and two data rows, 2.49-2.50). Pairs with one main
-    camera go to it; then the others, largest first, to the one of their two
-    main cameras with the least so far (ties: the first in ``main``); last, the
-    most loaded camera shares one of its main-main pairs with the partner that
-    has the least, so that both end equal (a share under ``MIN_SHARE`` of the
-    pair is not split off: it stays, or the whole pair moves). On the thesis-size castle (9 pairs,
-    4 main cameras) the first-main-camera rule gave the four tasks 5 : 5 : 3 : 1
-    units of rows (two at a time: 8 units on one core, 6 on the other); this
-    gives 3 : 3 : 4 : 4 (7 and 7).
+    one (two projective rows and two data rows, 2.49-2.50). Pairs with one
+    main camera go to it; then the others, largest first, to the one of their
+    two main cameras with the least so far (ties: the first in ``main``);
+    last, the most loaded camera shares one of its main-main pairs with the
+    partner that has the least, so that both end equal (a share under
+    ``MIN_SHARE`` of the pair is not split off: it stays, or the whole pair
+    moves). On the thesis-size castle (9 pairs, 4 main cameras) the
+    first-main-camera rule gave the four tasks 5 : 5 : 3 : 1 units of rows
+    (two at a time: 8 units on one core, 6 on the other); this gives
+    4 : 4 : 3 : 3 (7 and 7).
 
     Returns ``(pair, camera, first, last)``: the camera builds the rows of the
     correspondences from ``first`` to ``last`` (fractions of the pair's count).
