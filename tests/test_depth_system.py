@@ -675,6 +675,119 @@ def test_compiled_bilinear_matches_the_formula():
 
 
 
+
+def _random_rows(rng, n_rows, n_cols, max_len, *, duplicates, zeros, sort, dtype):
+    """Random sparse rows (row-major G, V): empty rows, optional repeated columns and zero values."""
+    lengths = rng.integers(0, max_len + 1, n_rows)
+    lengths[rng.random(n_rows) < 0.1] = 0  # empty rows
+    rowptr = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    G = np.empty(rowptr[-1], dtype)
+    for r in range(n_rows):  # (small test arrays)
+        L = lengths[r]
+        if duplicates:
+            cols = rng.integers(0, n_cols, L)
+            if L > 1:
+                cols[-1] = cols[0]  # at least one repeat
+        else:
+            cols = rng.choice(n_cols, L, replace=False)
+        G[rowptr[r] : rowptr[r + 1]] = np.sort(cols, kind="stable") if sort else cols
+    V = rng.normal(size=G.size)
+    if zeros:
+        V[rng.random(G.size) < 0.15] = 0.0
+    return rowptr, G, V, rng.normal(size=n_rows)
+
+
+@pytest.mark.parametrize("duplicates", [False, True])
+@pytest.mark.parametrize("sort", [False, True])
+@pytest.mark.parametrize("dtype", [np.int32, np.int64])
+def test_gram_against_scipy(duplicates, sort, dtype):
+    """nk.gram = scipy's sorted A.T @ A and A.T @ b: the same pattern (exact zeros dropped), symmetric, bit for bit
+    without repeated columns in a row, else within 1e-12 of the row's largest entry; A^T b bit for bit."""
+    from workers import normal_kernels as nk
+
+    rng = np.random.default_rng(11 + 2 * duplicates + sort)
+    n_rows, n_cols = 3000, 700
+    rowptr, G, V, b = _random_rows(rng, n_rows, n_cols, 9, duplicates=duplicates, zeros=True, sort=sort, dtype=dtype)
+    G0, V0 = G.copy(), V.copy()
+    indptr, indices, data, Atb = nk.gram(rowptr, G, V, b, n_cols)
+    assert np.array_equal(G, G0) and np.array_equal(V, V0)  # the inputs are not changed
+    A = sp.csr_matrix((V, G, rowptr), shape=(n_rows, n_cols))
+    At = A.T.tocsr()
+    ref = At @ A
+    ref.sort_indices()
+    assert indices.dtype == dtype and indptr.shape == (n_cols + 1,)
+    got = sp.csr_matrix((data, indices, indptr), shape=(n_cols, n_cols))
+    assert got.has_sorted_indices and not np.any(data == 0)
+    # the same pattern up to entries whose sum is exactly 0 in one summation order only (none occur here)
+    assert np.array_equal(indptr, ref.indptr) and np.array_equal(indices, ref.indices)
+    rowmax = np.repeat(np.maximum.reduceat(np.abs(ref.data), ref.indptr[:-1]), np.diff(ref.indptr))
+    rel = np.max(np.abs(data - ref.data) / rowmax)
+    if duplicates:
+        assert rel <= 1e-12
+    else:
+        assert rel == 0.0 and np.array_equal(data, ref.data)
+    assert np.array_equal(got.T.tocsr().data, data)  # exactly symmetric
+    assert np.array_equal(Atb, At @ b)
+    assert np.allclose(got.toarray(), A.toarray().T @ A.toarray(), rtol=0, atol=1e-12)
+
+
+def test_gram_consume_empties_the_list_and_handles_long_rows():
+    """gram_consume clears its list; a row of 5000 entries on 7 columns (the transpose's packed entries need
+    64 bits then) and rows that cancel exactly to 0 (dropped)."""
+    from workers import normal_kernels as nk
+
+    rng = np.random.default_rng(5)
+    long_cols = np.sort(rng.integers(0, 7, 5000)).astype(np.int32)
+    G = np.concatenate([long_cols, np.array([2, 3, 2, 3], np.int32), np.array([8, 9], np.int32)])
+    V = np.concatenate([rng.normal(size=5000), [1.0, 1.0, -1.0, -1.0], [0.5, 0.0]])
+    rowptr = np.array([0, 5000, 5002, 5004, 5006], np.int64)  # row 1 + row 2: (2, 3) cancels to 0
+    b = rng.normal(size=4)
+    rows = [rowptr, G, V, b]
+    indptr, indices, data, Atb = nk.gram_consume(rows, 10)
+    assert rows == []
+    A = sp.csr_matrix((V, G, rowptr), shape=(4, 10))
+    ref = A.T.tocsr() @ A
+    ref.eliminate_zeros()
+    ref.sort_indices()
+    assert np.array_equal(indptr, ref.indptr) and np.array_equal(indices, ref.indices)
+    absA = sp.csr_matrix((np.abs(V), G, rowptr), shape=(4, 10))  # (abs(A) would sum the repeats first)
+    scale = (absA.T.tocsr() @ absA).toarray()[np.repeat(np.arange(10), np.diff(indptr)), indices]
+    # 700 occurrences of every column in the long row: its 500 000 products per entry summed in another order
+    assert np.all(np.abs(data - ref.data) <= 1e-12 * scale)
+    assert np.array_equal(Atb, A.T.tocsr() @ b)
+    assert indices.tolist()[indptr[8] : indptr[9]] == [8] and indptr[10] == indptr[9]  # (9, 9): 0 * 0 dropped
+
+
+def test_gram_rejects_bad_arguments():
+    from workers import normal_kernels as nk
+
+    rowptr, G, V, b = np.array([0, 2]), np.array([0, 1], np.int32), np.ones(2), np.ones(1)
+    with pytest.raises(ValueError, match="rowptr"):
+        nk.gram(np.array([1, 2]), G, V, b, 2)
+    with pytest.raises(ValueError, match="G and V"):
+        nk.gram(rowptr, G, np.ones(3), b, 2)
+    with pytest.raises(ValueError, match="b must"):
+        nk.gram(rowptr, G, V, np.ones(2), 2)
+    with pytest.raises(ValueError, match="columns in"):
+        nk.gram(rowptr, G, V, b, 1)
+    indptr, indices, data, Atb = nk.gram(np.zeros(1, np.int64), np.zeros(0, np.int32), np.zeros(0), np.zeros(0), 3)
+    assert indptr.tolist() == [0, 0, 0, 0] and indices.size == 0 and data.size == 0 and Atb.tolist() == [0, 0, 0]
+    assert all(nk.empty(5, t).dtype == t and nk.empty(5, t).shape == (5,) for t in (np.int32, np.int64, np.float64))
+
+
+def test_block_entries_sorts_each_row():
+    """block_entries writes every row's layout columns in increasing order (stable), zeros left out."""
+    from workers import normal_kernels as nk
+
+    cols = np.array([[3, 1, 2, 0], [0, 0, 3, 1]], np.int32)
+    cams = np.zeros(cols.shape, np.int8)
+    vals = np.array([[1.0, 2.0, 3.0, 4.0], [5.0, 6.0, 0.0, 7.0]])
+    bigmap = np.array([10, 11, 12, 13], np.int32)
+    G, V, rowptr = np.empty(8, np.int32), np.empty(8), np.zeros(3, np.int64)
+    bad, end = nk.block_entries(cols, cams, vals, np.arange(4), np.zeros(1), np.array([4]), bigmap, G, V, 0, rowptr, 0)
+    assert bad == -1 and end == 7 and rowptr.tolist() == [0, 4, 7]
+    assert G[:7].tolist() == [10, 11, 12, 13, 10, 10, 11] and V[:7].tolist() == [4.0, 2.0, 3.0, 1.0, 5.0, 6.0, 7.0]
+
 @pytest.mark.parametrize("n_parts", [1, 2, 3])
 def test_merge_rows_is_scipys_chained_sum_bit_for_bit(n_parts):
     """The depth task's band sum (workers.normal_kernels.merge_rows) against scipy's S_0 + S_1 + ...:
@@ -766,12 +879,12 @@ def test_normal_block_consume_empties_the_list_and_gives_the_same_block():
             seen["alive"] = sum(r() is not None for r in alive)
             return gram(*a, **k)
 
-        gram = nk.gram
-        nk.gram = spy
+        gram = nk.gram_consume
+        nk.gram_consume = spy
         try:
             consumed = ds.normal_block(given, local, consume=True)
         finally:
-            nk.gram = gram
+            nk.gram_consume = gram
         assert given == [] and seen["alive"] == 0
         assert _same_csr(consumed.pixel, kept.pixel) and np.array_equal(consumed.rhs_pixel, kept.rhs_pixel)
         assert consumed.n_rows == kept.n_rows

@@ -1142,13 +1142,16 @@ def _pixel_gram(blocks, layout, *, source=None):
     """``A^T A`` (canonical CSR) and ``A^T b`` of the rows of :func:`_pixel_rows`, compiled.
 
     The same checks and numbers as ``_pixel_rows`` followed by scipy's
-    ``A.T @ A`` (sorted) and ``A.T @ b``, bit-identical
-    (:mod:`workers.normal_kernels`): the entries mapped to layout columns in
-    one compiled pass per block, then one compiled product (transpose,
-    Gustavson's row-by-row product with the rows' columns sorted as they are
-    emitted, ``A^T b``) instead of scipy's CSR of ``A``, its transpose, the
-    product's size pass, the product and the sort (1.3 to 1.4 times faster at
-    scale 1, less memory). Returns ``(pixel, rhs_pixel, n_rows)``, or None
+    ``A.T @ A`` (sorted) and ``A.T @ b``, bit-identical when no row names a
+    pixel twice, else equal to rounding (:mod:`workers.normal_kernels`): the
+    entries mapped to layout columns in one compiled pass per block (each
+    row's columns sorted), then one compiled product (transpose with ``A^T b``,
+    Gustavson's row-by-row product for the upper triangle, mirrored in place)
+    instead of scipy's CSR of ``A``, its transpose, the product's size pass,
+    the product and the sort. The rows are let go before the mirror. At
+    scale 1 this is 1.3 to 1.5 times faster than the full compiled product it
+    replaced (per equations task 0.8-1.2 s instead of 0.9-1.7 s) and its peak
+    over the rows is 320 MB instead of 420 MB. Returns ``(pixel, rhs_pixel, n_rows)``, or None
     where ``_pixel_rows`` does (a block mixes centre and pixel entries in a
     column), for no rows, or when numba is missing.
     """
@@ -1192,9 +1195,9 @@ def _pixel_gram(blocks, layout, *, source=None):
     maps = layout.index_maps[used[0]] if len(used) == 1 else np.concatenate([layout.index_maps[c] for c in used])
 
     nnz = sum(blk.n_rows * pos.size for blk, pos, _, _ in prepared)
-    G = np.empty(nnz, maps.dtype)  # at the bound: the zero entries are left out (untouched pages: no memory)
-    V = np.empty(nnz, np.float64)
-    rowptr = np.empty(n_rows + 1, np.int64)
+    G = nk.empty(nnz, maps.dtype)  # at the bound: the zero entries are left out (untouched pages: no memory)
+    V = nk.empty(nnz, np.float64)  # (nk.empty: no transparent huge pages, whose first touch can stall)
+    rowptr = nk.empty(n_rows + 1, np.int64)
     rowptr[0] = 0
     b = np.empty(n_rows, np.float64)
     r0 = e0 = 0
@@ -1214,9 +1217,9 @@ def _pixel_gram(blocks, layout, *, source=None):
         parts.clear()
         blocks.clear()
         source.clear()
-    res = nk.gram(rowptr, G[:e0], V[:e0], b, n)
-    del G, V, rowptr, b
-    indptr, indices, data, rhs_pixel = res
+    rows = [rowptr, G[:e0], V[:e0], b]
+    del G, V, rowptr, b  # the product lets the rows go after its upper triangle (gram_consume empties `rows`)
+    indptr, indices, data, rhs_pixel = nk.gram_consume(rows, n)
     if indices.dtype == np.int32 and indptr[-1] < 2**31 - 1:
         indptr = indptr.astype(np.int32)
     pixel = _csr_view(data, indices, indptr, (n, n), sorted_indices=True)

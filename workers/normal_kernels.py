@@ -9,14 +9,23 @@ product's size pass, the product, the index sort). Here it is two compiled
 kernels (numba, GIL released):
 
 * :func:`block_entries` maps a block's camera-local pixel entries to the
-  columns of the layout, straight into the row-major arrays of ``A``;
-* :func:`gram` forms ``A^T A`` (canonical CSR: sorted columns, exact zeros
-  dropped) and ``A^T b`` from them.
+  columns of the layout, straight into the row-major arrays of ``A``, each
+  row's columns in increasing order;
+* :func:`gram` (:func:`gram_consume`, which lets the rows go half way) forms
+  ``A^T A`` (canonical CSR: sorted columns, exact zeros dropped) and
+  ``A^T b`` from them.
 
-:func:`gram` performs the arithmetic of scipy's ``csr_matmat`` on
-``A.T.tocsr()`` and ``A`` (Gustavson's row-by-row product; each entry's
-products summed in the same order) and of ``csr_matvec``, so the results are
-bit-identical to ``(A.T @ A).sort_indices()`` and ``A.T @ b``. :func:`bilinear`
+:func:`gram` is Gustavson's row-by-row product (scipy's ``csr_matmat`` on
+``A.T.tocsr()`` and ``A``) for the upper triangle only: per column ``i`` of
+``A`` its rows from the entry of ``i`` on (the rows' columns increase), each
+entry's products summed in scipy's order (row order), written compactly; the
+lower triangle is then mirrored in place (entry ``(k, i)`` is ``(i, k)``:
+``v_ri v_rk`` summed in the same row order is the same number). About half the
+products of the full product and half its output before the mirror. So the
+results are bit-identical to ``(A.T @ A).sort_indices()`` and ``A.T @ b``
+(``csr_matvec``) when no row names a column twice; otherwise the products of
+one row's repeated column are summed in another order (equal to rounding;
+``A^T b`` stays bit-identical). The result is exactly symmetric. :func:`bilinear`
 is :func:`workers.depth_system._bilinear` in one pass (the same numbers).
 :func:`merge_rows` sums the cameras' blocks into the system's band of rows
 (the depth task's reduction) the way scipy's chained CSR additions do, but
@@ -28,7 +37,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["block_entries", "gram", "bilinear", "merge_rows"]
+__all__ = ["block_entries", "empty", "gram", "gram_consume", "bilinear", "merge_rows"]
 
 
 @numba.njit(nogil=True, cache=True)
@@ -37,6 +46,7 @@ def _block_entries(cols, cams, vals, pixel_pos, slot_offset, slot_size, bigmap, 
     kp = pixel_pos.size
     e = e0
     for r in range(n):
+        rs = e
         for t in range(kp):
             c = pixel_pos[t]
             s = cams[r, c]
@@ -46,15 +56,22 @@ def _block_entries(cols, cams, vals, pixel_pos, slot_offset, slot_size, bigmap, 
             if g < 0:
                 return r * cols.shape[1] + c, e
             if vals[r, c] != 0:
-                G[e] = g
-                V[e] = vals[r, c]
+                x, y = g, vals[r, c]
+                d = e - 1
+                while d >= rs and G[d] > x:  # the row's columns in increasing order (stable)
+                    G[d + 1] = G[d]
+                    V[d + 1] = V[d]
+                    d -= 1
+                G[d + 1] = x
+                V[d + 1] = y
                 e += 1
         rowptr[r0 + r + 1] = e
     return -1, e
 
 
 def block_entries(cols, cams, vals, pixel_pos, slot_offset, slot_size, bigmap, G, V, e0, rowptr, r0):
-    """Write a block's non-zero pixel entries as layout columns into ``G``, ``V`` from entry ``e0``, row by row.
+    """Write a block's non-zero pixel entries as layout columns into ``G``, ``V`` from entry ``e0``, row by row,
+    each row's columns in increasing order (stable: repeated columns keep their order).
 
     Zero entries (the padding of lower-order surface rows, the nearest-pixel
     rows' weights 0) add nothing to ``A^T A`` or ``A^T b`` (a sum that ends
@@ -94,75 +111,109 @@ def block_entries(cols, cams, vals, pixel_pos, slot_offset, slot_size, bigmap, G
 
 
 @numba.njit(nogil=True, cache=True)
-def _gram(rowptr, G, V, b, n_cols):  # pragma: no cover - compiled
-    n_rows = rowptr.size - 1
-    # the transpose (CSC of A) as row numbers only: a column's entries in row order and, within a row, in
-    # entry order (as csr_tocsc); zero entries add nothing (a sum that ends at 0 is dropped either way) and
-    # are left out. The value of an entry is found again in its row (the k-th occurrence of the column there).
+def _empty(n, like):  # pragma: no cover - compiled
+    return np.empty(n, like.dtype)
+
+
+def empty(n, dtype):
+    """``np.empty(n, dtype)`` from numba's allocator (plain ``malloc``).
+
+    numpy advises the kernel to back large arrays with transparent huge
+    pages; on a long-running machine whose memory is fragmented, the first
+    touch of those pages stalls (compaction; measured at scale 1: a fresh
+    process' first product 1.55 s instead of 1.1 s). The kernels' large
+    buffers come from here.
+    """
+    return _empty(int(n), np.empty(0, dtype))
+
+
+@numba.njit(nogil=True, cache=True)
+def _column_counts(rowptr, G, V, n_cols):  # pragma: no cover - compiled
+    # colptr of the transpose (zero entries add nothing and are left out), its longest column, the longest
+    # row, and whether every row's columns increase
     colptr = np.zeros(n_cols + 1, np.int64)
-    for e in range(G.size):
-        if V[e] != 0:
-            colptr[G[e] + 1] += 1
-    for i in range(n_cols):
-        colptr[i + 1] += colptr[i]
-    crow = np.empty(colptr[n_cols], np.int32)
-    fill = colptr[:-1].copy()
-    for r in range(n_rows):
-        for e in range(rowptr[r], rowptr[r + 1]):
+    lmax = 0
+    ordered = True
+    for r in range(rowptr.size - 1):
+        e0, e1 = rowptr[r], rowptr[r + 1]
+        lmax = max(lmax, e1 - e0)
+        for e in range(e0, e1):
             if V[e] != 0:
-                p = fill[G[e]]
-                crow[p] = r
-                fill[G[e]] = p + 1
-    # bound of the product's entries: per row the summed lengths of the rows it meets (at most n_cols)
-    bound = 0
+                colptr[G[e] + 1] += 1
+            if e > e0 and G[e] < G[e - 1]:
+                ordered = False
     widest = 0
     for i in range(n_cols):
-        s = 0
-        for p in range(colptr[i], colptr[i + 1]):
-            r = crow[p]
-            s += rowptr[r + 1] - rowptr[r]
-        s = min(s, n_cols)
-        bound += s
-        widest = max(widest, s)
-    Atb = np.empty(n_cols)
-    indptr = np.empty(n_cols + 1, np.int64)
-    indices = np.empty(bound, G.dtype)  # pages past the final entry count are never touched (no memory)
-    data = np.empty(bound, np.float64)
+        widest = max(widest, colptr[i + 1])
+        colptr[i + 1] += colptr[i]
+    return colptr, widest, lmax, ordered
+
+
+@numba.njit(nogil=True, cache=True)
+def _transpose(rowptr, G, V, b, colptr, crow, bits, Atb):  # pragma: no cover - compiled
+    # per column its entries in row order (within a row in entry order, as csr_tocsc), each packed as
+    # (entry << 2 bits) | (offset in its row << bits) | (row length - 1): its value and row without rowptr.
+    # A^T b on the way: every column's products summed in row order from 0, as csr_matvec on A^T
+    fill = colptr[:-1].copy()
+    Atb[:] = 0.0
+    for r in range(rowptr.size - 1):
+        e0, e1 = rowptr[r], rowptr[r + 1]
+        tail = e1 - e0 - 1
+        br = b[r]
+        for e in range(e0, e1):
+            w = V[e]
+            if w != 0:
+                g = G[e]
+                p = fill[g]
+                crow[p] = (e << (2 * bits)) | ((e - e0) << bits) | tail
+                fill[g] = p + 1
+                Atb[g] += w * br
+    return fill
+
+
+@numba.njit(nogil=True, cache=True)
+def _upper(G, V, n_cols, colptr, crow, bits, sorted_rows, lower, uptr, indices, data, touched):  # pragma: no cover
+    # Gustavson's row-by-row product for the upper triangle (columns k >= i) of every row i of A^T A, written
+    # compactly from entry 0 (row i at uptr[i]); lower[k] counts the entries (i, k), i < k, that row k mirrors
+    m1 = (1 << bits) - 1
     sums = np.zeros(n_cols)
     mark = np.full(n_cols, -1, G.dtype)
-    touched = np.empty(max(widest, 1), G.dtype)
-    indptr[0] = 0
+    lower[:] = 0
+    uptr[0] = 0
     nz = 0
     for i in range(n_cols):
         t = 0
-        acc = 0.0  # A^T b: csr_matvec's running sum from 0 over the column's entries
-        occ = 0
         for p in range(colptr[i], colptr[i + 1]):
-            r = crow[p]
-            occ = occ + 1 if p > colptr[i] and crow[p - 1] == r else 0  # which occurrence of i in row r
-            v = 0.0
-            seen = 0
-            for e in range(rowptr[r], rowptr[r + 1]):
-                if G[e] == i and V[e] != 0:
-                    if seen == occ:
-                        v = V[e]
-                        break
-                    seen += 1
-            acc += v * b[r]
-            for e in range(rowptr[r], rowptr[r + 1]):
-                w = V[e]
-                if w == 0:
-                    continue
-                k = G[e]
-                if mark[k] != i:  # first contribution: 0 + v w
-                    mark[k] = i
-                    sums[k] = v * w
-                    touched[t] = k
-                    t += 1
-                else:
-                    sums[k] += v * w
-        Atb[i] = acc
-        for a in range(1, t):  # insertion sort of the row's columns (a few dozen, partly ordered)
+            q = crow[p]
+            e = q >> (2 * bits)
+            e0 = e - ((q >> bits) & m1)
+            end = e0 + (q & m1) + 1
+            v = V[e]
+            if sorted_rows:  # the row's columns >= i: from the first occurrence of i on
+                while e > e0 and G[e - 1] == i:
+                    e -= 1
+                for f in range(e, end):  # (a zero entry adds 0 to its sum: no change, or a sum 0 dropped below)
+                    k = G[f]
+                    if mark[k] != i:  # first contribution: 0 + v w
+                        mark[k] = i
+                        sums[k] = v * V[f]
+                        touched[t] = k
+                        t += 1
+                    else:
+                        sums[k] += v * V[f]
+            else:
+                for f in range(e0, end):
+                    k = G[f]
+                    if k < i:
+                        continue
+                    if mark[k] != i:
+                        mark[k] = i
+                        sums[k] = v * V[f]
+                        touched[t] = k
+                        t += 1
+                    else:
+                        sums[k] += v * V[f]
+        for a in range(1, t):  # insertion sort of the row's columns (a dozen, partly ordered)
             x = touched[a]
             c = a - 1
             while c >= 0 and touched[c] > x:
@@ -176,21 +227,65 @@ def _gram(rowptr, G, V, b, n_cols):  # pragma: no cover - compiled
                 indices[nz] = k
                 data[nz] = s
                 nz += 1
-        indptr[i + 1] = nz
-    return indptr, indices, data, nz, Atb
+                if k != i:
+                    lower[k] += 1
+        uptr[i + 1] = nz
+    return nz
+
+
+@numba.njit(nogil=True, cache=True)
+def _mirror(uptr, indices, data, lower, indptr, n_cols):  # pragma: no cover - compiled
+    # the full rows in place: row i = its mirrored lower entries (i, j), j < i, in column order, then its upper part
+    indptr[0] = 0
+    for i in range(n_cols):
+        indptr[i + 1] = indptr[i] + lower[i] + (uptr[i + 1] - uptr[i])
+    for i in range(n_cols - 1, -1, -1):  # move the upper parts back to front (a row's target is at or after it)
+        a = uptr[i]
+        m = uptr[i + 1] - a
+        d = indptr[i + 1] - m
+        for q in range(m - 1, -1, -1):
+            indices[d + q] = indices[a + q]
+            data[d + q] = data[a + q]
+        lower[i] = indptr[i]  # where row i's lower part is written
+    for j in range(n_cols):  # row j's lower part is complete when j comes: its upper part starts at lower[j]
+        for q in range(lower[j], indptr[j + 1]):
+            k = indices[q]
+            if k != j:
+                c = lower[k]
+                indices[c] = j
+                data[c] = data[q]
+                lower[k] = c + 1
+    return indptr[n_cols]
+
+
+def _check_rows(rowptr, G, V, b, n_cols):
+    rowptr = np.ascontiguousarray(rowptr, np.int64)
+    if rowptr.ndim != 1 or rowptr.size < 1 or rowptr[0] != 0:
+        raise ValueError(f"rowptr must be (n_rows + 1,) starting at 0, got shape {rowptr.shape}")
+    if G.shape != V.shape or G.ndim != 1 or int(rowptr[-1]) != G.size:
+        raise ValueError(f"G and V must be (nnz,) with nnz = rowptr[-1] = {int(rowptr[-1])}, got {G.shape}, {V.shape}")
+    if b.shape != (rowptr.size - 1,):
+        raise ValueError(f"b must have shape ({rowptr.size - 1},), got {b.shape}")
+    if G.size and (int(G.min()) < 0 or int(G.max()) >= n_cols):
+        raise ValueError(f"G must hold columns in [0, {n_cols}), got [{int(G.min())}, {int(G.max())}]")
+    if G.dtype not in (np.int32, np.int64):
+        raise ValueError(f"G must be int32 or int64, got {G.dtype}")
+    return rowptr, np.ascontiguousarray(G), np.ascontiguousarray(V, np.float64), np.ascontiguousarray(b, np.float64)
 
 
 def gram(rowptr, G, V, b, n_cols):
     """``A^T A`` and ``A^T b`` of the row-major sparse ``A`` (rows ``rowptr``, columns ``G``, values ``V``).
 
-    Bit-identical to scipy's ``A.T.tocsr() @ A`` (with ``sort_indices``) and
-    ``A.T.tocsr() @ b`` (module docstring).
+    Equal to scipy's ``A.T.tocsr() @ A`` (with ``sort_indices``) and
+    ``A.T.tocsr() @ b`` to rounding, bit for bit when no row names a column
+    twice (module docstring).
 
     Parameters
     ----------
     rowptr : (n_rows + 1,) int64
     G : (nnz,) int32 or int64
         Columns ``< n_cols``; duplicates within a row are allowed (summed).
+        Rows whose columns increase are the fast case.
     V : (nnz,) float64
     b : (n_rows,) float64
     n_cols : int
@@ -200,24 +295,38 @@ def gram(rowptr, G, V, b, n_cols):
     indptr : (n_cols + 1,) int64
     indices : (nnz_out,) dtype of ``G``
     data : (nnz_out,) float64
-        ``A^T A`` as CSR with sorted columns and no zeros (views of arrays
-        allocated at a bound; their untouched pages take no memory).
+        ``A^T A`` as CSR with sorted columns and no zeros, exactly symmetric
+        (views of arrays allocated at a bound; their untouched pages take no memory).
     Atb : (n_cols,) float64
     """
-    rowptr = np.ascontiguousarray(rowptr, np.int64)
-    n_cols = int(n_cols)
-    if rowptr.ndim != 1 or rowptr.size < 1 or rowptr[0] != 0:
-        raise ValueError(f"rowptr must be (n_rows + 1,) starting at 0, got shape {rowptr.shape}")
-    if G.shape != V.shape or G.ndim != 1 or int(rowptr[-1]) != G.size:
-        raise ValueError(f"G and V must be (nnz,) with nnz = rowptr[-1] = {int(rowptr[-1])}, got {G.shape}, {V.shape}")
-    if b.shape != (rowptr.size - 1,):
-        raise ValueError(f"b must have shape ({rowptr.size - 1},), got {b.shape}")
-    if G.size and (int(G.min()) < 0 or int(G.max()) >= n_cols):
-        raise ValueError(f"G must hold columns in [0, {n_cols}), got [{int(G.min())}, {int(G.max())}]")
-    indptr, indices, data, nz, Atb = _gram(rowptr, G, np.ascontiguousarray(V, np.float64),
-                                           np.ascontiguousarray(b, np.float64), n_cols)
-    return indptr, indices[:nz], data[:nz], Atb
+    return gram_consume([rowptr, G, V, b], n_cols)
 
+
+def gram_consume(rows, n_cols):
+    """:func:`gram` of ``rows = [rowptr, G, V, b]``, a list emptied once the rows are read.
+
+    After the upper triangle is formed the list is cleared, so the caller
+    that holds no other reference to the rows frees them (about 12 bytes per
+    entry of ``A``) before the mirrored lower triangle fills the output.
+    """
+    n_cols = int(n_cols)
+    rowptr, G, V, b = _check_rows(*rows, n_cols)
+    colptr, widest, lmax, sorted_rows = _column_counts(rowptr, G, V, n_cols)
+    bits = max(1, int(lmax - 1).bit_length())
+    crow = empty(int(colptr[-1]), np.int32 if (max(G.size, 1) << (2 * bits)) < 2**31 else np.int64)
+    Atb = empty(n_cols, np.float64)
+    lower = _transpose(rowptr, G, V, b, colptr, crow, bits, Atb)
+    lengths = np.diff(rowptr)
+    bound = int(min(int(np.dot(lengths, lengths)), n_cols * n_cols))  # every entry of the product has a product
+    indices = empty(bound, G.dtype)  # pages past the final entry count are never touched (no memory)
+    data = empty(bound, np.float64)
+    uptr = empty(n_cols + 1, np.int64)
+    touched = np.empty(max(1, min(n_cols, int(widest) * int(lmax))), G.dtype)
+    _upper(G, V, n_cols, colptr, crow, bits, bool(sorted_rows), lower, uptr, indices, data, touched)
+    del crow, touched, rowptr, G, V, b, lengths
+    rows.clear()
+    total = int(_mirror(uptr, indices, data, lower, colptr, n_cols))
+    return colptr, indices[:total], data[:total], Atb
 
 
 @numba.njit(nogil=True, cache=True)
