@@ -398,14 +398,15 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         estimate_centres=o.centres_in_system,  # else resected after the solve
     )
     lsmr = o.solver_method == "lsmr"  # LSMR works on the rows themselves
-    normal = ds.normal_block(blocks, local, consume=not lsmr)  # this camera's share of (3.18)-(3.19)
+    # this camera's share of (3.18)-(3.19), as its upper triangle (half the bytes to hold and to send)
+    normal = ds.normal_block(blocks, local, consume=not lsmr, upper=not lsmr)
     arrays = [write_state(store, iteration, camera, "order", order.astype(np.int8), step=step)]
     receipt = {
         "camera": camera,
         "surface_rows": surface_rows,
         "correspondences_used": n_corr,
         "rows_seconds": t_rows - t0,
-        "normal_nonzeros": int(normal.pixel.nnz),
+        "normal_nonzeros": int(normal.pixel.nnz),  # stored: the upper triangle's
         "frozen": {c: int(frozen.get(c, 0)) for c in touched},  # fixed pixels per camera (5.3)
         "seconds": time.perf_counter() - t0,
     }

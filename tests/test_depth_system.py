@@ -888,3 +888,50 @@ def test_normal_block_consume_empties_the_list_and_gives_the_same_block():
         assert given == [] and seen["alive"] == 0
         assert _same_csr(consumed.pixel, kept.pixel) and np.array_equal(consumed.rhs_pixel, kept.rhs_pixel)
         assert consumed.n_rows == kept.n_rows
+
+
+def test_upper_normal_blocks_sum_to_the_same_system(monkeypatch):
+    """Blocks kept as upper triangles (compiled, and through scipy): the summed system is the one of the
+    whole blocks, bit for bit, and each block is the upper triangle of its whole block."""
+    cams, vis, groups, layout = three_camera_blocks(False)
+    whole, upper = [], []
+    for blocks, local in _camera_blocks_and_layouts():
+        full = ds.normal_block(list(blocks), local)
+        half = ds.normal_block(list(blocks), local, upper=True)
+        assert half.upper and not full.upper
+        assert _same_csr(half.pixel, sp.triu(full.pixel, format="csr"))
+        assert half.pixel.nnz < 0.7 * full.pixel.nnz
+        whole.append(full)
+        upper.append(half)
+    blocks, local = next(_camera_blocks_and_layouts())
+    with monkeypatch.context() as m:  # the scipy path keeps the same triangle
+        m.setattr(ds, "_pixel_gram", lambda *a, **k: None)
+        scipy_half = ds.normal_block(list(blocks), local, upper=True)
+    assert scipy_half.upper and _same_csr(scipy_half.pixel, upper[0].pixel)
+    prior = ds.centre_prior(layout, [ds.CentreRowCounts({c.id: 10 for c in cams})])
+    want = ds.normal_system(whole, layout, rows=[prior])
+    got = ds.normal_system(upper, layout, rows=[prior])
+    assert _same_csr(got.pixel, want.pixel)
+    assert np.array_equal(got.rhs, want.rhs) and np.array_equal(got.diagonal, want.diagonal)
+    mixed = ds.normal_system([upper[0], *whole[1:]], layout, rows=[prior])  # a whole block among upper ones
+    assert _same_csr(mixed.pixel, want.pixel)
+
+
+def test_mirror_completes_an_upper_triangle_in_place():
+    from workers import normal_kernels as nk
+
+    rng = np.random.default_rng(7)
+    M = sp.random(40, 40, density=0.15, random_state=rng, format="csr")
+    M = (M + M.T + sp.eye(40) * 3).tocsr()
+    M.sort_indices()
+    U = sp.triu(M, format="csr")
+    U.sort_indices()
+    indices = np.zeros(M.nnz + 5, np.int32)
+    data = np.zeros(M.nnz + 5)
+    indices[: U.nnz], data[: U.nnz] = U.indices, U.data
+    indptr, total = nk.mirror(U.indptr, indices, data, 40)
+    assert total == M.nnz
+    got = sp.csr_matrix((data[:total], indices[:total], indptr), shape=(40, 40))
+    assert _same_csr(got, M)
+    with pytest.raises(ValueError, match="room"):
+        nk.mirror(U.indptr, U.indices.copy(), U.data.copy(), 40)

@@ -993,6 +993,8 @@ class NormalBlock:
         Projective rows with a centre unknown, per camera id (for :func:`centre_prior`).
     n_rows : int
         Rows summed.
+    upper : bool
+        ``pixel`` is only the upper triangle of ``A_p^T A_p`` (with the diagonal).
     """
 
     cameras: tuple
@@ -1005,6 +1007,7 @@ class NormalBlock:
     rhs_centre: np.ndarray = field(repr=False)
     centre_rows: dict = field(default_factory=dict)
     n_rows: int = 0
+    upper: bool = False  # ``pixel`` holds the upper triangle only (columns >= row)
 
     @property
     def nbytes(self) -> int:
@@ -1138,7 +1141,7 @@ def _pixel_rows(blocks, layout):
     return sp.csr_matrix((data, indices, indptr), shape=(n_rows, layout.n_pixels)), b
 
 
-def _pixel_gram(blocks, layout, *, source=None):
+def _pixel_gram(blocks, layout, *, source=None, upper=False):
     """``A^T A`` (canonical CSR) and ``A^T b`` of the rows of :func:`_pixel_rows`, compiled.
 
     The same checks and numbers as ``_pixel_rows`` followed by scipy's
@@ -1151,7 +1154,8 @@ def _pixel_gram(blocks, layout, *, source=None):
     the product and the sort. The rows are let go before the mirror. At
     scale 1 this is 1.3 to 1.5 times faster than the full compiled product it
     replaced (per equations task 0.8-1.2 s instead of 0.9-1.7 s) and its peak
-    over the rows is 320 MB instead of 420 MB. Returns ``(pixel, rhs_pixel, n_rows)``, or None
+    over the rows is 320 MB instead of 420 MB. With ``upper`` ``pixel`` is the
+    upper triangle only (not mirrored). Returns ``(pixel, rhs_pixel, n_rows)``, or None
     where ``_pixel_rows`` does (a block mixes centre and pixel entries in a
     column), for no rows, or when numba is missing.
     """
@@ -1219,7 +1223,7 @@ def _pixel_gram(blocks, layout, *, source=None):
         source.clear()
     rows = [rowptr, G[:e0], V[:e0], b]
     del G, V, rowptr, b  # the product lets the rows go after its upper triangle (gram_consume empties `rows`)
-    indptr, indices, data, rhs_pixel = nk.gram_consume(rows, n)
+    indptr, indices, data, rhs_pixel = nk.gram_consume(rows, n, upper=upper)
     if indices.dtype == np.int32 and indptr[-1] < 2**31 - 1:
         indptr = indptr.astype(np.int32)
     pixel = _csr_view(data, indices, indptr, (n, n), sorted_indices=True)
@@ -1227,7 +1231,7 @@ def _pixel_gram(blocks, layout, *, source=None):
     return pixel, rhs_pixel, n_rows
 
 
-def normal_block(blocks, layout, *, consume=False):
+def normal_block(blocks, layout, *, consume=False, upper=False):
     """Normal-equation block :class:`NormalBlock` of equation blocks, thesis (3.18)-(3.19).
 
     Offsets ``blocks`` into ``layout`` (with :func:`assemble`, same checks and
@@ -1247,6 +1251,11 @@ def normal_block(blocks, layout, *, consume=False):
         product's input (compiled path), so the blocks can be freed before
         the product: an equations task at thesis scale holds 380 MB of rows.
         The caller must hold no other reference to them for that to help.
+    upper : bool, optional
+        Keep only the upper triangle of ``A_p^T A_p`` (columns >= row, with
+        the diagonal: about half the entries; :func:`normal_system` completes
+        the sum). Half the memory, and half the bytes when the block travels
+        to the depth task.
 
     Returns
     -------
@@ -1262,11 +1271,11 @@ def normal_block(blocks, layout, *, consume=False):
     blk = None  # (no reference left behind for consume)
     n = layout.n_pixels
     pixel_counts = tuple(int(layout.pixel_offsets[k + 1] - layout.pixel_offsets[k]) for k in range(layout.n_cameras))
-    gram = None if layout.estimate_centres else _pixel_gram(blocks, layout, source=source)
+    gram = None if layout.estimate_centres else _pixel_gram(blocks, layout, source=source, upper=upper)
     if gram is not None:  # centres constant, compiled: the same numbers as the scipy path below
         pixel, rhs_pixel, n_rows = gram
         return NormalBlock(layout.camera_ids, pixel_counts, pixel, sp.csr_matrix((0, n)), np.zeros((0, 0)),
-                           np.zeros((0, 0)), rhs_pixel, np.zeros(0), counts, n_rows)
+                           np.zeros((0, 0)), rhs_pixel, np.zeros(0), counts, n_rows, upper=upper)
     fast = None if layout.estimate_centres else _pixel_rows(blocks, layout)
     if fast is not None:  # centres constant: no centre columns at all
         Ap, b = fast
@@ -1278,8 +1287,9 @@ def normal_block(blocks, layout, *, consume=False):
         rhs_pixel = At @ b
         del At
         pixel.sort_indices()  # canonical: normal_system adds the blocks by sorted merges
-        return NormalBlock(layout.camera_ids, pixel_counts, pixel, sp.csr_matrix((0, n)), np.zeros((0, 0)),
-                           np.zeros((0, 0)), rhs_pixel, np.zeros(0), counts, n_rows)
+        return NormalBlock(layout.camera_ids, pixel_counts, _triangle(pixel) if upper else pixel,
+                           sp.csr_matrix((0, n)), np.zeros((0, 0)), np.zeros((0, 0)), rhs_pixel, np.zeros(0), counts,
+                           n_rows, upper=upper)
     A, b = assemble(blocks, layout)
     n_rows = A.shape[0]
     Ap, rows_c, dense = _split_columns(A, n)
@@ -1308,8 +1318,15 @@ def normal_block(blocks, layout, *, consume=False):
         coupling_t = sp.csr_matrix((0, n))
         centre = np.zeros((0, 0))
         rhs_centre = np.zeros(0)
-    return NormalBlock(layout.camera_ids, pixel_counts, pixel, coupling_t, G, centre, rhs_pixel, rhs_centre,
-                       counts, n_rows)
+    return NormalBlock(layout.camera_ids, pixel_counts, _triangle(pixel) if upper else pixel, coupling_t, G,
+                       centre, rhs_pixel, rhs_centre, counts, n_rows, upper=upper)
+
+
+def _triangle(M):
+    """The upper triangle (with the diagonal) of a canonical CSR, canonical."""
+    U = sp.triu(M, format="csr")
+    U.sort_indices()
+    return U
 
 
 def _merge_rows(parts, n_rows, n_cols):
@@ -1393,7 +1410,7 @@ def _merge_band(band, n_k, n_cols, data, indices, indptr, r0, e0):
     return e0 + acc.nnz
 
 
-def _sum_bands(parts, offsets, n_cols, *, release=False):
+def _sum_bands(parts, offsets, n_cols, *, release=False, upper=False):
     """Sum of canonical CSR blocks embedded by monotone row/column maps, one camera band at a time.
 
     ``parts``: ``(M, [(camera k, local row offset), ...], col_map)`` where
@@ -1403,13 +1420,18 @@ def _sum_bands(parts, offsets, n_cols, *, release=False):
     slices (as scipy's canonical CSR addition, :func:`_merge_band`), written
     straight into one preallocated CSR.
     With ``release`` the list ``parts`` is emptied, each part as soon as its
-    last band is summed (so that it can be freed). Returns the canonical
-    (sorted, no duplicates) CSR sum.
+    last band is summed (so that it can be freed). With ``upper`` the parts
+    are upper triangles (so is their sum, the maps being increasing), and the
+    sum is mirrored in place into the whole symmetric matrix
+    (:func:`workers.normal_kernels.mirror`). Returns the canonical (sorted, no
+    duplicates) CSR sum.
     """
     n_cam = len(offsets) - 1
     last_band = [max((kk for kk, _ in rows), default=-1) for _, rows, _ in parts]
     n_rows = int(offsets[-1])
     bound = sum(int(M.nnz) for M, _, _ in parts)  # nnz of the sum <= this
+    if upper:  # room for the mirrored lower triangle
+        bound *= 2
     idx_dtype = np.int32 if max(bound, n_cols) < 2**31 - 1 else np.int64
     # allocated at the bound, written band by band: pages past the final nnz are never touched (no RSS)
     data = np.empty(bound, np.float64)
@@ -1435,6 +1457,11 @@ def _sum_bands(parts, offsets, n_cols, *, release=False):
             for i, kk in enumerate(last_band):
                 if kk <= k:
                     parts[i] = None
+    if upper:
+        from workers.normal_kernels import mirror
+
+        full, e0 = mirror(indptr, indices, data, n_cols)
+        indptr = full.astype(idx_dtype) if idx_dtype != np.int64 else full
     data, indices = data[:e0], indices[:e0]
     out = _csr_view(data, indices, indptr, (n_rows, n_cols), sorted_indices=True)
     out.has_canonical_format = True
@@ -1603,8 +1630,9 @@ def normal_system(normal_blocks, layout, *, rows=(), threads=1, consume=False):
     nblocks = list(normal_blocks)
     if consume:
         normal_blocks.clear()
+    upper = any(nb.upper for nb in nblocks)  # then all are summed as upper triangles and mirrored once
     if any(blk.n_rows for blk in rows):
-        nblocks.append(normal_block(rows, layout))
+        nblocks.append(normal_block(rows, layout, upper=upper))
     n = layout.n_pixels
     nc = layout.n_unknowns - n
     rhs = np.zeros(layout.n_unknowns)
@@ -1633,7 +1661,7 @@ def normal_system(normal_blocks, layout, *, rows=(), threads=1, consume=False):
             raise ValueError(f"normal_system: block cameras {nb.cameras!r} are not in system order")
         pmap = np.concatenate(pmap) if pmap else np.zeros(0, pdtype)
         cmap = np.concatenate(cmap) if cmap else np.zeros(0, np.int64)
-        parts.append((_canonical(nb.pixel), rows, pmap))
+        parts.append((_canonical(nb.pixel) if nb.upper or not upper else _triangle(_canonical(nb.pixel)), rows, pmap))
         rhs[pmap] += nb.rhs_pixel
         if nc and nb.groups.size:
             Gg = np.zeros((nb.groups.shape[0], nc))
@@ -1648,7 +1676,7 @@ def normal_system(normal_blocks, layout, *, rows=(), threads=1, consume=False):
     nb = None
     if consume:
         nblocks.clear()
-    pixel = _sum_bands(parts, layout.pixel_offsets, n, release=consume)  # sorted: products run about 2x faster
+    pixel = _sum_bands(parts, layout.pixel_offsets, n, release=consume, upper=upper)  # sorted: products 2x faster
     del parts
     diagonal[:n] = pixel.diagonal()
     coupling_t = _merge_rows(cparts, g0, n) if cparts else sp.csr_matrix((0, n))

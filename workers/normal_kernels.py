@@ -37,7 +37,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["block_entries", "empty", "gram", "gram_consume", "bilinear", "merge_rows"]
+__all__ = ["block_entries", "empty", "gram", "gram_consume", "mirror", "bilinear", "merge_rows"]
 
 
 @numba.njit(nogil=True, cache=True)
@@ -302,12 +302,14 @@ def gram(rowptr, G, V, b, n_cols):
     return gram_consume([rowptr, G, V, b], n_cols)
 
 
-def gram_consume(rows, n_cols):
+def gram_consume(rows, n_cols, *, upper=False):
     """:func:`gram` of ``rows = [rowptr, G, V, b]``, a list emptied once the rows are read.
 
     After the upper triangle is formed the list is cleared, so the caller
     that holds no other reference to the rows frees them (about 12 bytes per
     entry of ``A``) before the mirrored lower triangle fills the output.
+    With ``upper`` the result is the upper triangle only (columns >= row,
+    about half the entries; :func:`mirror` completes it).
     """
     n_cols = int(n_cols)
     rowptr, G, V, b = _check_rows(*rows, n_cols)
@@ -322,11 +324,46 @@ def gram_consume(rows, n_cols):
     data = empty(bound, np.float64)
     uptr = empty(n_cols + 1, np.int64)
     touched = np.empty(max(1, min(n_cols, int(widest) * int(lmax))), G.dtype)
-    _upper(G, V, n_cols, colptr, crow, bits, bool(sorted_rows), lower, uptr, indices, data, touched)
+    nz = _upper(G, V, n_cols, colptr, crow, bits, bool(sorted_rows), lower, uptr, indices, data, touched)
     del crow, touched, rowptr, G, V, b, lengths
     rows.clear()
+    if upper:
+        return uptr, indices[:nz], data[:nz], Atb
     total = int(_mirror(uptr, indices, data, lower, colptr, n_cols))
     return colptr, indices[:total], data[:total], Atb
+
+
+@numba.njit(nogil=True, cache=True)
+def _lower_counts(indptr, indices, n_cols):  # pragma: no cover - compiled
+    # per row k the entries (i, k), i < k, of an upper triangle: the entries its mirror gets in front
+    lower = np.zeros(n_cols, np.int64)
+    for i in range(n_cols):
+        for q in range(indptr[i], indptr[i + 1]):
+            if indices[q] != i:
+                lower[indices[q]] += 1
+    return lower
+
+
+def mirror(indptr, indices, data, n_cols):
+    """The symmetric CSR whose upper triangle (with the diagonal) is ``indptr, indices, data``, in place.
+
+    ``indices`` and ``data`` are arrays whose first ``indptr[-1]`` entries
+    hold the upper triangle's rows (sorted columns ``>= row``) and that have
+    room for the whole matrix; they are overwritten with its rows (sorted,
+    each entry ``(k, i)`` the same number as ``(i, k)``). Returns the new
+    ``indptr`` (int64) and the entry count.
+    """
+    indptr = np.ascontiguousarray(indptr, np.int64)
+    n_cols = int(n_cols)
+    if indptr.shape != (n_cols + 1,):
+        raise ValueError(f"indptr must have shape ({n_cols + 1},), got {indptr.shape}")
+    lower = _lower_counts(indptr, indices, n_cols)
+    total = int(indptr[-1]) + int(lower.sum())
+    if indices.size < total or data.size < total:
+        raise ValueError(f"indices and data must have room for {total} entries, got {indices.size}, {data.size}")
+    out = np.empty(n_cols + 1, np.int64)
+    _mirror(indptr, indices, data, lower, out, n_cols)
+    return out, total
 
 
 @numba.njit(nogil=True, cache=True)
