@@ -926,12 +926,13 @@ def test_mirror_completes_an_upper_triangle_in_place():
     M.sort_indices()
     U = sp.triu(M, format="csr")
     U.sort_indices()
-    indices = np.zeros(M.nnz + 5, np.int32)
-    data = np.zeros(M.nnz + 5)
-    indices[: U.nnz], data[: U.nnz] = U.indices, U.data
-    indptr, total = nk.mirror(U.indptr, indices, data, 40)
-    assert total == M.nnz
-    got = sp.csr_matrix((data[:total], indices[:total], indptr), shape=(40, 40))
-    assert _same_csr(got, M)
+    for threads in (1, 2, 3):  # each thread fills the lower parts of its own rows
+        indices = np.zeros(M.nnz + 5, np.int32)
+        data = np.zeros(M.nnz + 5)
+        indices[: U.nnz], data[: U.nnz] = U.indices, U.data
+        indptr, total = nk.mirror(U.indptr, indices, data, 40, threads=threads)
+        assert total == M.nnz
+        got = sp.csr_matrix((data[:total], indices[:total], indptr), shape=(40, 40))
+        assert _same_csr(got, M)
     with pytest.raises(ValueError, match="room"):
         nk.mirror(U.indptr, U.indices.copy(), U.data.copy(), 40)

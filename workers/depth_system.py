@@ -1434,8 +1434,12 @@ def _sum_bands(parts, offsets, n_cols, *, release=False, upper=False):
         bound *= 2
     idx_dtype = np.int32 if max(bound, n_cols) < 2**31 - 1 else np.int64
     # allocated at the bound, written band by band: pages past the final nnz are never touched (no RSS)
-    data = np.empty(bound, np.float64)
-    indices = np.empty(bound, idx_dtype)
+    try:  # without transparent huge pages, whose first touch can stall (workers.normal_kernels.empty)
+        from workers.normal_kernels import empty
+    except ImportError:
+        empty = np.empty
+    data = empty(bound, np.float64)
+    indices = empty(bound, idx_dtype)
     indptr = np.empty(n_rows + 1, idx_dtype)
     indptr[0] = 0
     e0 = 0

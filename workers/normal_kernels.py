@@ -344,14 +344,51 @@ def _lower_counts(indptr, indices, n_cols):  # pragma: no cover - compiled
     return lower
 
 
-def mirror(indptr, indices, data, n_cols):
+@numba.njit(nogil=True, cache=True)
+def _mirror_move(uptr, indices, data, lower, indptr, n_cols):  # pragma: no cover - compiled
+    # the rows' places in the full matrix (indptr) and the upper parts moved there, back to front (a row's
+    # target is at or after it); returns where each row's upper part starts now
+    indptr[0] = 0
+    for i in range(n_cols):
+        indptr[i + 1] = indptr[i] + lower[i] + (uptr[i + 1] - uptr[i])
+    ustart = np.empty(n_cols, np.int64)
+    for i in range(n_cols - 1, -1, -1):
+        a = uptr[i]
+        m = uptr[i + 1] - a
+        d = indptr[i + 1] - m
+        for q in range(m - 1, -1, -1):
+            indices[d + q] = indices[a + q]
+            data[d + q] = data[a + q]
+        ustart[i] = d
+    return ustart
+
+
+@numba.njit(nogil=True, cache=True)
+def _mirror_fill(indices, data, indptr, ustart, n_cols, k0, k1):  # pragma: no cover - compiled
+    # the lower parts of rows k0:k1: entry (k, j), j < k, is the upper entry (j, k); rows j in order, so each
+    # row's lower part comes out sorted. Reads only upper parts, writes only lower parts: threads on
+    # disjoint row ranges do not meet
+    pos = indptr[k0:k1].copy()
+    for j in range(n_cols):
+        for q in range(ustart[j], indptr[j + 1]):
+            k = indices[q]
+            if k != j and k0 <= k < k1:
+                c = pos[k - k0]
+                indices[c] = j
+                data[c] = data[q]
+                pos[k - k0] = c + 1
+
+
+def mirror(indptr, indices, data, n_cols, *, threads=2):
     """The symmetric CSR whose upper triangle (with the diagonal) is ``indptr, indices, data``, in place.
 
     ``indices`` and ``data`` are arrays whose first ``indptr[-1]`` entries
     hold the upper triangle's rows (sorted columns ``>= row``) and that have
     room for the whole matrix; they are overwritten with its rows (sorted,
-    each entry ``(k, i)`` the same number as ``(i, k)``). Returns the new
-    ``indptr`` (int64) and the entry count.
+    each entry ``(k, i)`` the same number as ``(i, k)``). The lower parts are
+    filled by ``threads`` threads, each for a range of rows (every thread
+    reads the whole triangle; the writes, scattered, are the cost). Returns
+    the new ``indptr`` (int64) and the entry count.
     """
     indptr = np.ascontiguousarray(indptr, np.int64)
     n_cols = int(n_cols)
@@ -362,7 +399,18 @@ def mirror(indptr, indices, data, n_cols):
     if indices.size < total or data.size < total:
         raise ValueError(f"indices and data must have room for {total} entries, got {indices.size}, {data.size}")
     out = np.empty(n_cols + 1, np.int64)
-    _mirror(indptr, indices, data, lower, out, n_cols)
+    ustart = _mirror_move(indptr, indices, data, lower, out, n_cols)
+    cum = np.cumsum(lower)
+    cuts = [0, *(int(np.searchsorted(cum, cum[-1] * t / threads)) for t in range(1, threads)), n_cols] \
+        if n_cols and threads > 1 else [0, n_cols]
+    ranges = [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+    if len(ranges) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(len(ranges)) as pool:
+            list(pool.map(lambda r: _mirror_fill(indices, data, out, ustart, n_cols, r[0], r[1]), ranges))
+    else:
+        _mirror_fill(indices, data, out, ustart, n_cols, 0, n_cols)
     return out, total
 
 
