@@ -227,7 +227,13 @@ class BlockTriangles:
         sweep_dtype = np.dtype(sweep_dtype)
         if sweep_dtype not in (np.float32, np.float64):
             raise ValueError(f"sweep_dtype must be float32 or float64, got {sweep_dtype}")
-        values = M.data if sweep_dtype == M.data.dtype else M.data.astype(sweep_dtype)
+        if sweep_dtype == M.data.dtype:
+            values = M.data
+        else:  # (memory without transparent huge pages: their first touch can stall, see normal_kernels.empty)
+            from workers.normal_kernels import empty
+
+            values = empty(M.data.size, sweep_dtype)
+            values[:] = M.data
         self._matrix_values = M.data
         self._arrays = (M.indptr, M.indices, values)
         blocks = max(1, min(int(blocks), n // 2 if n >= 2 else 1))
