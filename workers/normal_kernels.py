@@ -189,30 +189,22 @@ def _upper(G, V, n_cols, colptr, crow, bits, sorted_rows, lower, uptr, indices, 
             e0 = e - ((q >> bits) & m1)
             end = e0 + (q & m1) + 1
             v = V[e]
+            start = e0
             if sorted_rows:  # the row's columns >= i: from the first occurrence of i on
                 while e > e0 and G[e - 1] == i:
                     e -= 1
-                for f in range(e, end):  # (a zero entry adds 0 to its sum: no change, or a sum 0 dropped below)
-                    k = G[f]
-                    if mark[k] != i:  # first contribution: 0 + v w
-                        mark[k] = i
-                        sums[k] = v * V[f]
-                        touched[t] = k
-                        t += 1
-                    else:
-                        sums[k] += v * V[f]
-            else:
-                for f in range(e0, end):
-                    k = G[f]
-                    if k < i:
-                        continue
-                    if mark[k] != i:
-                        mark[k] = i
-                        sums[k] = v * V[f]
-                        touched[t] = k
-                        t += 1
-                    else:
-                        sums[k] += v * V[f]
+                start = e
+            for f in range(start, end):  # (a zero entry adds 0 to its sum: no change, or a sum 0 dropped below)
+                k = G[f]
+                if k < i:  # (unsorted rows only)
+                    continue
+                if mark[k] != i:  # first contribution: 0 + v w
+                    mark[k] = i
+                    sums[k] = v * V[f]
+                    touched[t] = k
+                    t += 1
+                else:
+                    sums[k] += v * V[f]
         for a in range(1, t):  # insertion sort of the row's columns (a dozen, partly ordered)
             x = touched[a]
             c = a - 1
@@ -231,31 +223,6 @@ def _upper(G, V, n_cols, colptr, crow, bits, sorted_rows, lower, uptr, indices, 
                     lower[k] += 1
         uptr[i + 1] = nz
     return nz
-
-
-@numba.njit(nogil=True, cache=True)
-def _mirror(uptr, indices, data, lower, indptr, n_cols):  # pragma: no cover - compiled
-    # the full rows in place: row i = its mirrored lower entries (i, j), j < i, in column order, then its upper part
-    indptr[0] = 0
-    for i in range(n_cols):
-        indptr[i + 1] = indptr[i] + lower[i] + (uptr[i + 1] - uptr[i])
-    for i in range(n_cols - 1, -1, -1):  # move the upper parts back to front (a row's target is at or after it)
-        a = uptr[i]
-        m = uptr[i + 1] - a
-        d = indptr[i + 1] - m
-        for q in range(m - 1, -1, -1):
-            indices[d + q] = indices[a + q]
-            data[d + q] = data[a + q]
-        lower[i] = indptr[i]  # where row i's lower part is written
-    for j in range(n_cols):  # row j's lower part is complete when j comes: its upper part starts at lower[j]
-        for q in range(lower[j], indptr[j + 1]):
-            k = indices[q]
-            if k != j:
-                c = lower[k]
-                indices[c] = j
-                data[c] = data[q]
-                lower[k] = c + 1
-    return indptr[n_cols]
 
 
 def _check_rows(rowptr, G, V, b, n_cols):
@@ -329,7 +296,9 @@ def gram_consume(rows, n_cols, *, upper=False):
     rows.clear()
     if upper:
         return uptr, indices[:nz], data[:nz], Atb
-    total = int(_mirror(uptr, indices, data, lower, colptr, n_cols))
+    ustart = _mirror_move(uptr, indices, data, lower, colptr, n_cols)  # (one thread: tasks run side by side)
+    _mirror_fill(indices, data, colptr, ustart, n_cols, 0, n_cols)
+    total = int(colptr[n_cols])
     return colptr, indices[:total], data[:total], Atb
 
 
