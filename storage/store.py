@@ -426,26 +426,26 @@ class Store:
         """Names ``<a>-<b>`` of the stored pairs, in scene order."""
         return tuple(self._info.get("pairs", ()))
 
-    def pair_cameras(self, name: str) -> tuple[str, str]:
-        """The two camera ids ``(a, b)`` of a stored pair, without reading its arrays."""
+    def _pair_group(self, name: str):
+        """The zarr group of a stored pair; ``KeyError`` naming the stored ones when there is none."""
         if name not in self.pair_names():
             raise KeyError(f"no pair {name!r} in store {self.path} (has {list(self.pair_names())})")
-        a, b = self._root[f"pairs/{name}"].attrs["cameras"]
+        return self._root[f"pairs/{name}"]
+
+    def pair_cameras(self, name: str) -> tuple[str, str]:
+        """The two camera ids ``(a, b)`` of a stored pair, without reading its arrays."""
+        a, b = self._pair_group(name).attrs["cameras"]
         return a, b
 
     def pair_size(self, name: str) -> int:
         """The number of matches of a stored pair, without reading its arrays."""
-        if name not in self.pair_names():
-            raise KeyError(f"no pair {name!r} in store {self.path} (has {list(self.pair_names())})")
-        g = self._root[f"pairs/{name}"]
+        g = self._pair_group(name)
         n = g.attrs.get("n_matches")
         return int(n) if n is not None else int(g["xi"].shape[0])
 
     def read_pair(self, name: str) -> tuple[tuple[str, str], np.ndarray, np.ndarray, np.ndarray]:
         """``((a, b), xi, xj, X)``: matches (N, 2) float32 in cameras a and b, points (N, 3) float64."""
-        if name not in self.pair_names():
-            raise KeyError(f"no pair {name!r} in store {self.path} (has {list(self.pair_names())})")
-        g = self._root[f"pairs/{name}"]
+        g = self._pair_group(name)
         a, b = g.attrs["cameras"]
         return (a, b), g["xi"][...], g["xj"][...], g["X"][...]
 
