@@ -202,16 +202,21 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
     released = np.zeros(discontinuity.shape, bool)
     cams = cameras_at(store, iteration - 1)
     cam = cams[camera]
-    others = None
+
+    @functools.cache
+    def views():  # this camera's image and the others' (K, R, C, image): read once, and only if a test needs them
+        others = [(oc.K, oc.R, oc.C, store.read_image(j)) for j, oc in cams.items() if j != camera]
+        return store.read_image(camera), others
+
     if 0 < o.keep_discontinuity_from <= iteration - 1:  # the lines do not vanish (ours, 3.4.3, 5.2)
         previous_d = read_state(store, iteration - 1, camera, "discontinuity").astype(bool)
         discontinuity, kept = disc_k.keep_discontinuity(discontinuity, previous_d)
         if o.release_line_depth_jump > 0 and kept.any():  # ... unless the depth no longer jumps there (ours)
             smooth, estimate = disc_k.smooth_line_pixels(
                 discontinuity, kept, depth, visible, depth_jump=o.release_line_depth_jump)
-            others = [(oc.K, oc.R, oc.C, store.read_image(j)) for j, oc in cams.items() if j != camera]
+            image, others = views()
             released = vis_k.colour_consistent(
-                estimate, smooth, store.read_image(camera), (cam.K, cam.R, cam.C), others,
+                estimate, smooth, image, (cam.K, cam.R, cam.C), others,
                 colour_floor=o.release_line_colour_floor, min_cameras=o.release_line_cameras)
             discontinuity &= ~released
             kept &= ~released
@@ -221,10 +226,9 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
     visibility, near = disc_k.hide_near_discontinuity(visibility, discontinuity, radius_px=o.hide_near_discontinuity_px)
     far_side = np.zeros(visibility.shape, bool)
     if o.far_side_colour_px > 0:  # the matcher's fattening (ours, after 3.6.1)
-        if others is None:
-            others = [(oc.K, oc.R, oc.C, store.read_image(j)) for j, oc in cams.items() if j != camera]
+        image, others = views()
         far_side = vis_k.far_side_colour_test(
-            depth, visibility >= 1, store.read_image(camera), (cam.K, cam.R, cam.C), others,
+            depth, visibility >= 1, image, (cam.K, cam.R, cam.C), others,
             window_px=o.far_side_colour_px, colour_ratio=o.far_side_colour_ratio, colour_floor=o.far_side_colour_floor,
         )
         visibility[far_side] = 0
