@@ -47,8 +47,9 @@ __all__ = [
 ]
 
 
-def _one_blas_thread(task):
-    """Run ``task`` with numpy's BLAS on one thread (threadpoolctl).
+def _task_resources(task):
+    """Run ``task`` with numpy's BLAS on one thread (threadpoolctl), and hand the
+    memory it freed back to the OS when it ends in a worker (:func:`_trim_in_worker`).
 
     The kernels' BLAS calls are thin products such as ``(N, 3) @ (3, 3)``; a
     multithreaded OpenBLAS busy-waits its threads in them and spent 10 to 25
@@ -130,7 +131,7 @@ def _camera_correspondences(store, plan: Plan, iteration: int, camera: str, cams
     return cat(idx_all, np.int64), cat(depth_all, np.float64), cat(flag_all, bool)
 
 
-@_one_blas_thread
+@_task_resources
 def initialise_task(plan: Plan, camera: str) -> dict:
     """Initialisation of one main camera, thesis 3.3: data visibility (3.4),
     "blind" max-flow visibility (3.5)-(3.7), mean depths (3.8), contrast (3.3.4)."""
@@ -167,7 +168,7 @@ def initialise_task(plan: Plan, camera: str) -> dict:
     return receipt
 
 
-@_one_blas_thread
+@_task_resources
 def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float | None, final: bool = False) -> dict:
     """Discontinuity estimation of one main camera, thesis 3.4: median
     interpolation of newly visible depths (3.9), local depth error (3.10)-(3.11),
@@ -331,7 +332,7 @@ def _owned_pairs(plan: Plan, camera: str):
         yield pair, camera, (b if a == camera else a), first, last
 
 
-@_one_blas_thread
+@_task_resources
 def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     """Equation blocks of one main camera, thesis 3.5.1-3.5.3: the surface model
     rows with order fallback (2.31), (2.37), (2.41) and the projective rows
@@ -473,7 +474,7 @@ def _take_normal_blocks(equations: list[dict]) -> list:
     return [e.pop("normal") for e in equations]
 
 
-@_one_blas_thread
+@_task_resources
 def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     """The coupled depth system over all main cameras, thesis 3.5.4-3.5.5: one
     reduction that sums the cameras' normal-equation blocks and the centre prior
@@ -658,7 +659,7 @@ def _resect_centres(plan: Plan, cams, depths, visibilities, matches):
     return new, info
 
 
-@_one_blas_thread
+@_task_resources
 def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
     """Repair of one pair's correspondences, thesis 3.5.6, with the data
     visibility moving with the matches (3.5.5)."""
@@ -760,7 +761,7 @@ def _visibility_correspondences(store, plan: Plan, iteration: int, camera: str, 
     return cat(data_all, np.int64), cat(idx_all, np.int64), cat(colour_all, np.uint8, (3,))
 
 
-@_one_blas_thread
+@_task_resources
 def visibility_task(plan: Plan, iteration: int, camera: str, solve_receipt: dict, *after) -> dict:
     """Visibility estimation of one main camera, thesis 3.6: image colour error
     (3.23), depth error with residual sigma (3.24)-(3.26), invisible colour

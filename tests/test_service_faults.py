@@ -196,7 +196,7 @@ def test_tasks_trim_freed_memory_only_in_distributed_workers(monkeypatch):
             return 1
 
     monkeypatch.setattr(tasks, "_LIBC", FakeLibc())
-    task = tasks._one_blas_thread(lambda x: x + 1)
+    task = tasks._task_resources(lambda x: x + 1)
     assert task(1) == 2 and calls == []  # in-process: the process is shared, nothing trimmed
 
     def in_worker():
@@ -209,5 +209,5 @@ def test_tasks_trim_freed_memory_only_in_distributed_workers(monkeypatch):
         raise RuntimeError("boom")
 
     with pytest.raises(RuntimeError, match="boom"):
-        tasks._one_blas_thread(failing)(0)
+        tasks._task_resources(failing)(0)
     assert calls == [0, 0]  # trimmed after a failed task too
