@@ -25,6 +25,17 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
+# The kernels index with unsigned integers (views of the CSR's arrays): numba
+# then drops the negative-index wraparound it adds to every signed index, which
+# made the sweeps 1.5 to 1.8 times slower (they are bound by instructions, not
+# memory traffic). Offsets move by ``_ONE``, an unsigned 1: ``k + 1`` would be signed.
+_ONE = np.uint32(1)
+
+
+def _unsigned(a):
+    """``a`` (int32 or int64) viewed as the unsigned type of its width."""
+    return a.view(np.uint32 if a.dtype.itemsize == 4 else np.uint64)
+
 
 @numba.njit(nogil=True, cache=True)
 def _row_offsets(indptr, indices, r0, r1, start, diag, end):  # pragma: no cover - compiled
@@ -72,7 +83,7 @@ def _upper_solve(indptr, indices, data, diag, end, skip, r0, r1, b, out):  # pra
             out[i] = 0.0
             continue
         s = b[i]
-        for k in range(diag[i] + 1, end[i]):
+        for k in range(diag[i] + _ONE, end[i]):
             s -= data[k] * out[indices[k]]
         out[i] = s / data[diag[i]]
 
@@ -83,7 +94,7 @@ def _lower_product(indptr, indices, data, start, diag, skip, r0, r1, x, out):  #
     for i in range(r0, r1):
         s = 0.0
         if not skip[i] and indptr[i] < indptr[i + 1]:
-            for k in range(start[i], diag[i] + 1):
+            for k in range(start[i], diag[i] + _ONE):
                 s += data[k] * x[indices[k]]
         out[i] = s
 
@@ -120,7 +131,7 @@ def _cg_upper(indptr, indices, data, diag, end, skip, r0, r1, z, beta, corr, p, 
             t[i] = 0.0
             continue
         s = pi - corr[i] if flag == 2 else pi
-        for k in range(diag[i] + 1, end[i]):
+        for k in range(diag[i] + _ONE, end[i]):
             s -= data[k] * t[indices[k]]
         t[i] = s / data[diag[i]]
 
@@ -235,7 +246,7 @@ class BlockTriangles:
             values = empty(M.data.size, sweep_dtype)
             values[:] = M.data
         self._matrix_values = M.data
-        self._arrays = (M.indptr, M.indices, values)
+        self._arrays = (_unsigned(M.indptr), _unsigned(M.indices), values)
         blocks = max(1, min(int(blocks), n // 2 if n >= 2 else 1))
         cuts = np.searchsorted(M.indptr, np.linspace(0, M.nnz, blocks + 1)[1:-1]) if blocks > 1 else []
         edges = sorted({0, n, *(int(c) for c in cuts)})
@@ -248,6 +259,7 @@ class BlockTriangles:
             bad = _row_offsets(M.indptr, M.indices, r0, r1, self._start, self._diag, self._end)
             if bad >= 0:
                 raise ValueError(f"M: row {bad} has entries but no diagonal entry")
+        self._start, self._diag, self._end = (_unsigned(a) for a in (self._start, self._diag, self._end))
         filled = np.diff(M.indptr) > 0
         self._diagonal = np.zeros(n)
         self._diagonal[filled] = values[self._diag[filled]]  # rounded as the sweeps read it
