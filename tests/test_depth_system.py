@@ -313,14 +313,14 @@ def test_residual_map_reading_of_eq_3_25():
     A_, B, S, vis, corr, Z = plane_scene()
     M, b, layout = build_system([A_, B], vis, corr)
     x = ds.initial_vector(layout, [np.full((30, 40), Z)] * 2)
-    x[5] += 0.1  # one wrong depth in camera a
+    pix = np.flatnonzero(layout.index_maps[0] >= 0)[5]  # the sixth visible pixel in row-major order
+    x[layout.index_maps[0][pix]] += 0.1  # one wrong depth in camera a
     maps, rel = ds.residual_map(M, x, b, layout)
     r = M.T @ (M @ x - b)
     assert np.isclose(rel, np.linalg.norm(r) / np.linalg.norm(M.T @ b))
     assert np.isclose(np.linalg.norm(np.concatenate([m.ravel() for m in maps])) ** 2
                       + np.sum((np.abs(r[layout.centre_offset:]) / rel) ** 2),
                       np.linalg.norm(M.T @ b) ** 2)
-    pix = np.flatnonzero(layout.index_maps[0] == 5)[0]
     assert maps[0].reshape(-1)[pix] == maps[0].max()
     assert np.all(maps[0][vis["a"] == 0] == 0)
     exact = ds.initial_vector(layout, [np.full((30, 40), Z)] * 2)
@@ -341,6 +341,41 @@ def test_layout_and_assemble_checks():
         ds.assemble([bad], layout)
     with pytest.raises(ValueError, match="camera_ids"):
         ds.UnknownLayout.from_visibility(["a", "a"], [vis, vis], np.zeros((2, 3)))
+
+
+
+def test_layout_numbers_each_camera_tile_by_tile_and_the_order_leaves_the_solution():
+    """Unknowns in 8 x 8 tiles (tile=1: row-major); renumbering them permutes the system, not its solution."""
+    vis = np.zeros((11, 19), np.uint8)
+    vis[1:10, 2:18] = 2
+    vis[4, 5] = 0
+    rowwise = ds.UnknownLayout.from_visibility(["a"], [vis], [[0, 0, 0]], tile=1)
+    assert rowwise.index_maps[0][np.flatnonzero(vis)].tolist() == list(range(int(np.count_nonzero(vis))))
+    tiled = ds.UnknownLayout.from_visibility(["a"], [vis], [[0, 0, 0]], tile=4)
+    cols = tiled.index_maps[0].reshape(vis.shape)
+    assert sorted(cols[vis > 0].tolist()) == list(range(int(np.count_nonzero(vis))))
+    assert np.all(cols[vis == 0] == -1)
+    # tile (0, 0) covers rows 0-3, columns 0-3: its visible pixels (rows 1-3, columns 2-3) come first, row by row
+    assert cols[1:4, 2:4].ravel().tolist() == list(range(6))
+    assert cols[1, 4] == 6  # then tile (0, 1), from its first visible row
+    with pytest.raises(ValueError, match="tile"):
+        ds.UnknownLayout.from_visibility(["a"], [vis], [[0, 0, 0]], tile=0)
+    A_, B, S, pvis, corr, Z = plane_scene()
+    depths = []
+    for t in (1, ds.UNKNOWN_TILE):
+        blocks = [ds.surface_equations(pvis[c.id], np.full(pvis[c.id].shape, 0.5), camera=c.id)[0] for c in (A_, B)]
+        for ci, cj, X, main in corr:
+            blocks.append(ds.projective_equations(ci, cj, X, pixel_index(ci, X), pixel_index(cj, X), pvis[ci.id],
+                                                  pvis[cj.id] if main else None, j_is_main=main))
+        layout = ds.UnknownLayout.from_visibility(["a", "b"], [pvis["a"], pvis["b"]], [A_.C, B.C],
+                                                  estimate_centres=False, tile=t)
+        M, b = ds.assemble(blocks, layout)
+        x0 = ds.initial_vector(layout, [np.full(pvis["a"].shape, Z + 0.2)] * 2)
+        x, info = ds.solve(M, b, x0, method="cg_sgs", tol=1e-10)
+        assert info["converged"]
+        depths.append(np.concatenate([m.ravel() for m in layout.to_maps(x)]))
+    assert np.allclose(depths[0], depths[1], rtol=1e-7, atol=0)
+    assert np.allclose(depths[1][depths[1] > 0], Z, rtol=1e-6)
 
 
 # ---------------------------------------------------------------- normal blocks (reduction)

@@ -3,8 +3,9 @@
 One linear system over all main cameras (eqs. (3.15)-(3.19)):
 
 * unknowns (eq. (3.16), :class:`UnknownLayout`): for each main camera, in the
-  order of ``camera_ids``, its visible pixels (``v >= 1``) in row-major order,
-  then 3 centre unknowns per main camera (all centres after all pixels);
+  order of ``camera_ids``, its visible pixels (``v >= 1``) tile by tile
+  (:data:`UNKNOWN_TILE`), then 3 centre unknowns per main camera (all centres
+  after all pixels);
 * surface-model rows per main camera (:func:`surface_equations`, eqs. (2.31),
   (2.37), (2.41) with the order fallback of 3.5.3);
 * projective rows per pair (:func:`projective_equations`, eqs. (2.49), (3.14));
@@ -77,6 +78,16 @@ STENCILS = (
     np.array([1.0, -3.0, 3.0, -1.0]),
 )
 
+#: Side in pixels of the square tiles in whose order a camera's unknowns are numbered
+#: (tiles row by row, each tile row-major; 1 is plain row-major order). The order does not
+#: change the system, only how its products and sweeps walk memory: a main-main
+#: correspondence couples a pixel to a 4 x 4 neighbourhood in the other camera, and in
+#: row-major order consecutive rows of P reach into that camera along a slanted line
+#: across many image rows. With 8 x 8 tiles a product with P at thesis scale took 44 ms
+#: instead of 68 ms (0.75 ns an entry in every camera, against 0.79 to 1.43), and
+#: SSOR-CG needed the same 104 iterations.
+UNKNOWN_TILE = 8
+
 
 # --------------------------------------------------------------------------------------
 # layout of the unknowns
@@ -88,7 +99,8 @@ class UnknownLayout:
     """Map (main camera, pixel) -> column of the system, eq. (3.16).
 
     Columns ``pixel_offsets[k] : pixel_offsets[k + 1]`` are the visible pixels
-    of main camera ``k`` in row-major order; when ``estimate_centres`` the last
+    of main camera ``k`` in tile order (``tile`` x ``tile`` squares row by row,
+    each row-major; ``tile=1``: row-major order); when ``estimate_centres`` the last
     ``3 * len(camera_ids)`` columns are the centres (camera ``k``, coordinate
     ``c`` at ``centre_offset + 3 k + c``). Without ``estimate_centres`` the
     centres are constants (``centres``) and have no column.
@@ -104,7 +116,7 @@ class UnknownLayout:
     estimate_centres: bool = True
 
     @classmethod
-    def from_visibility(cls, camera_ids, visibilities, centres, *, estimate_centres=True):
+    def from_visibility(cls, camera_ids, visibilities, centres, *, estimate_centres=True, tile=UNKNOWN_TILE):
         """Layout from the visibility maps of the main cameras.
 
         Parameters
@@ -117,7 +129,11 @@ class UnknownLayout:
             Current centres ``C`` of the main cameras.
         estimate_centres : bool, optional
             Centres are unknowns (3.5.5); otherwise constants.
+        tile : int, optional
+            Side of the tiles that order each camera's unknowns (:data:`UNKNOWN_TILE`).
         """
+        if not (isinstance(tile, (int, np.integer)) and tile >= 1):
+            raise ValueError(f"tile must be an integer >= 1, got {tile!r}")
         camera_ids = tuple(camera_ids)
         if len(set(camera_ids)) != len(camera_ids):
             raise ValueError(f"camera_ids must be distinct, got {camera_ids!r}")
@@ -140,9 +156,8 @@ class UnknownLayout:
         dtype = np.int32 if n_total < 2**31 - 1 else np.int64
         maps = []
         for k, vis in enumerate(visibilities):
-            flat = np.asarray(vis).ravel() >= 1
-            m = np.full(flat.size, -1, dtype=dtype)
-            m[flat] = np.arange(offsets[k], offsets[k + 1], dtype=dtype)
+            m = np.full(vis.size, -1, dtype=dtype)
+            m[_tile_order(np.asarray(vis) >= 1, int(tile))] = np.arange(offsets[k], offsets[k + 1], dtype=dtype)
             maps.append(m)
         return cls(camera_ids, tuple(shapes), offsets, tuple(maps), centres.copy(), bool(estimate_centres))
 
@@ -189,6 +204,21 @@ class UnknownLayout:
         if not self.estimate_centres:
             raise ValueError("centre_column: centres are constants (estimate_centres=False)")
         return self.centre_offset + 3 * self.camera_index(camera_id) + int(coordinate)
+
+
+def _tile_order(mask, tile):
+    """Row-major indices of the True pixels of ``mask`` (H, W), tile by tile (see :data:`UNKNOWN_TILE`)."""
+    H, W = mask.shape
+    if tile == 1 or (H <= tile and W <= tile):
+        return np.flatnonzero(mask)
+    hp, wp = -(-H // tile) * tile, -(-W // tile) * tile
+    padded = np.zeros((hp, wp), bool)
+    padded[:H, :W] = mask
+    index = np.full((hp, wp), -1, np.int64)
+    index[:H, :W] = np.arange(H * W).reshape(H, W)
+    by_tile = (hp // tile, tile, wp // tile, tile)
+    keep = padded.reshape(by_tile).transpose(0, 2, 1, 3).ravel()
+    return index.reshape(by_tile).transpose(0, 2, 1, 3).ravel()[keep]
 
 
 # --------------------------------------------------------------------------------------
