@@ -174,28 +174,33 @@ def _transpose(rowptr, G, V, b, colptr, crow, bits, Atb):  # pragma: no cover - 
 @numba.njit(nogil=True, cache=True)
 def _upper(G, V, n_cols, colptr, crow, bits, sorted_rows, lower, uptr, indices, data, touched):  # pragma: no cover
     # Gustavson's row-by-row product for the upper triangle (columns k >= i) of every row i of A^T A, written
-    # compactly from entry 0 (row i at uptr[i]); lower[k] counts the entries (i, k), i < k, that row k mirrors
-    m1 = (1 << bits) - 1
+    # compactly from entry 0 (row i at uptr[i]); lower[k] counts the entries (i, k), i < k, that row k mirrors.
+    # G, colptr, crow come as unsigned views and every index below is unsigned: numba then adds no
+    # negative-index wraparound to the inner loop's accesses (1.3x at thesis scale, the same numbers)
+    one = np.uint64(1)
+    m1 = (one << bits) - one
+    shift = np.uint64(2) * bits
     sums = np.zeros(n_cols)
-    mark = np.full(n_cols, -1, G.dtype)
+    mark = np.full(n_cols, n_cols, np.uint64)  # (no row is n_cols)
     lower[:] = 0
     uptr[0] = 0
     nz = 0
-    for i in range(n_cols):
+    for i0 in range(n_cols):
+        i = np.uint64(i0)
         t = 0
-        for p in range(colptr[i], colptr[i + 1]):
-            q = crow[p]
-            e = q >> (2 * bits)
+        for p in range(colptr[i], colptr[i + one]):
+            q = np.uint64(crow[p])
+            e = q >> shift
             e0 = e - ((q >> bits) & m1)
-            end = e0 + (q & m1) + 1
+            end = e0 + (q & m1) + one
             v = V[e]
             start = e0
             if sorted_rows:  # the row's columns >= i: from the first occurrence of i on
-                while e > e0 and G[e - 1] == i:
-                    e -= 1
+                while e > e0 and G[e - one] == i:
+                    e -= one
                 start = e
             for f in range(start, end):  # (a zero entry adds 0 to its sum: no change, or a sum 0 dropped below)
-                k = G[f]
+                k = np.uint64(G[f])
                 if k < i:  # (unsorted rows only)
                     continue
                 if mark[k] != i:  # first contribution: 0 + v w
@@ -221,8 +226,13 @@ def _upper(G, V, n_cols, colptr, crow, bits, sorted_rows, lower, uptr, indices, 
                 nz += 1
                 if k != i:
                     lower[k] += 1
-        uptr[i + 1] = nz
+        uptr[i + one] = nz
     return nz
+
+
+def _unsigned(a):
+    """``a`` (int32 or int64) viewed as the unsigned type of its width (no copy)."""
+    return a.view(np.uint32 if a.dtype.itemsize == 4 else np.uint64)
 
 
 def _check_rows(rowptr, G, V, b, n_cols):
@@ -290,8 +300,9 @@ def gram_consume(rows, n_cols, *, upper=False):
     indices = empty(bound, G.dtype)  # pages past the final entry count are never touched (no memory)
     data = empty(bound, np.float64)
     uptr = empty(n_cols + 1, np.int64)
-    touched = np.empty(max(1, min(n_cols, int(widest) * int(lmax))), G.dtype)
-    nz = _upper(G, V, n_cols, colptr, crow, bits, bool(sorted_rows), lower, uptr, indices, data, touched)
+    touched = np.empty(max(1, min(n_cols, int(widest) * int(lmax))), np.uint64)
+    nz = _upper(_unsigned(G), V, n_cols, _unsigned(colptr), _unsigned(crow), np.uint64(bits), bool(sorted_rows),
+                lower, uptr, indices, data, touched)
     del crow, touched, rowptr, G, V, b, lengths
     rows.clear()
     if upper:
