@@ -167,7 +167,12 @@ class _TreeMemory:
     """Peak of the summed RSS of this process and all its descendants (the LocalCluster's workers),
     sampled every 50 ms: getrusage gives only the largest single descendant. The summed RSS counts
     the pages the processes share (the libraries' code) once per process; ``pss_peak`` is the peak
-    of the summed proportional set size (``/proc/PID/smaps_rollup``), which counts them once."""
+    of the summed proportional set size (``/proc/PID/smaps_rollup``), which counts them once,
+    sampled once a second only (``PSS_EVERY``): reading smaps_rollup walks a process' whole address
+    space under its memory-map lock, and at 50 ms it slowed the workers' page faults so much that
+    iteration 1 at scale 1 took 27.5 s instead of 20.3 s (the depth solve 12.4 s instead of 8.8 s)."""
+
+    PSS_EVERY = 20  # RSS samples per PSS sample
 
     def __init__(self):
         import psutil
@@ -183,9 +188,11 @@ class _TreeMemory:
     def _run(self):
         import psutil
 
+        sample = 0
         while not self._stop.wait(0.05):
             total = 0
-            pss = 0
+            pss = 0 if sample % self.PSS_EVERY == 0 else None
+            sample += 1
             for p in [self._me, *self._me.children(recursive=True)]:
                 try:
                     total += p.memory_info().rss
