@@ -80,12 +80,12 @@ STENCILS = (
 
 #: Side in pixels of the square tiles in whose order a camera's unknowns are numbered
 #: (tiles row by row, each tile row-major; 1 is plain row-major order). The order does not
-#: change the system, only how its products and sweeps walk memory: a main-main
-#: correspondence couples a pixel to a 4 x 4 neighbourhood in the other camera, and in
-#: row-major order consecutive rows of P reach into that camera along a slanted line
-#: across many image rows. With 8 x 8 tiles a product with P at thesis scale took 44 ms
-#: instead of 68 ms (0.75 ns an entry in every camera, against 0.79 to 1.43), and
-#: SSOR-CG needed the same 104 iterations.
+#: change the system, only how its products and sweeps walk memory. A main-main
+#: correspondence couples a pixel to a 4 x 4 neighbourhood in the other camera; with tiles,
+#: the rows of one tile reach into a few tiles of that camera. Measured on the thesis-scale
+#: system of iteration 1: a product with P (one thread) 44 ms instead of 68 ms, 0.75 ns an
+#: entry in every camera where row-major order cost 0.79 to 1.43 ns depending on the camera;
+#: SSOR-CG needed the same 104 iterations (16 x 16 tiles: the same; 32 x 32: 112).
 UNKNOWN_TILE = 8
 
 
@@ -988,8 +988,8 @@ class NormalBlock:
     """Normal-equation contribution ``A_B^T A_B``, ``A_B^T b_B`` of some rows, in a local space.
 
     The columns of the rows ``A_B`` are split into the depth unknowns of the
-    cameras ``cameras`` (camera-local visible pixels in row-major order, the
-    cameras one after the other, as :class:`UnknownLayout` orders them) and
+    cameras ``cameras`` (camera-local visible pixels in the order of
+    :class:`UnknownLayout`, the cameras one after the other) and
     their centres (``3 * len(cameras)``, when estimated). The centre columns
     of such rows take few distinct values (the projective rows (2.49) of one
     pair and direction all have the centre coefficients ``R_j(3) /
