@@ -37,7 +37,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["block_entries", "empty", "gram", "gram_consume", "mirror", "bilinear", "merge_rows"]
+__all__ = ["block_entries", "empty", "unsigned", "gram", "gram_consume", "mirror", "bilinear", "merge_rows"]
 
 
 @numba.njit(nogil=True, cache=True)
@@ -125,6 +125,16 @@ def empty(n, dtype):
     buffers come from here.
     """
     return _empty(int(n), np.empty(0, dtype))
+
+
+def unsigned(a):
+    """``a`` (an int32 or int64 index array) viewed as the unsigned type of its width (no copy).
+
+    numba adds a negative-index wraparound to every access through a signed
+    index; kernels that index through these views (and keep their offsets
+    unsigned) go without it: 1.3 to 1.8 times faster inner loops here.
+    """
+    return a.view(np.uint32 if a.dtype.itemsize == 4 else np.uint64)
 
 
 @numba.njit(nogil=True, cache=True)
@@ -230,11 +240,6 @@ def _upper(G, V, n_cols, colptr, crow, bits, sorted_rows, lower, uptr, indices, 
     return nz
 
 
-def _unsigned(a):
-    """``a`` (int32 or int64) viewed as the unsigned type of its width (no copy)."""
-    return a.view(np.uint32 if a.dtype.itemsize == 4 else np.uint64)
-
-
 def _check_rows(rowptr, G, V, b, n_cols):
     rowptr = np.ascontiguousarray(rowptr, np.int64)
     if rowptr.ndim != 1 or rowptr.size < 1 or rowptr[0] != 0:
@@ -301,7 +306,7 @@ def gram_consume(rows, n_cols, *, upper=False):
     data = empty(bound, np.float64)
     uptr = empty(n_cols + 1, np.int64)
     touched = np.empty(max(1, min(n_cols, int(widest) * int(lmax))), np.uint64)
-    nz = _upper(_unsigned(G), V, n_cols, _unsigned(colptr), _unsigned(crow), np.uint64(bits), bool(sorted_rows),
+    nz = _upper(unsigned(G), V, n_cols, unsigned(colptr), unsigned(crow), np.uint64(bits), bool(sorted_rows),
                 lower, uptr, indices, data, touched)
     del crow, touched, rowptr, G, V, b, lengths
     rows.clear()

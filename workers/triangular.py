@@ -25,16 +25,13 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
-# The kernels index with unsigned integers (views of the CSR's arrays): numba
-# then drops the negative-index wraparound it adds to every signed index, which
-# made the sweeps 1.5 to 1.8 times slower (they are bound by instructions, not
-# memory traffic). Offsets move by ``_ONE``, an unsigned 1: ``k + 1`` would be signed.
+from workers.normal_kernels import empty, unsigned
+
+# The kernels index with unsigned integers (views of the CSR's arrays, normal_kernels.unsigned): numba
+# then drops the negative-index wraparound it adds to every signed index, which made
+# the sweeps on one thread 1.5 to 1.8 times slower. Offsets move by ``_ONE``, an
+# unsigned 1: ``k + 1`` would be signed.
 _ONE = np.uint32(1)
-
-
-def _unsigned(a):
-    """``a`` (int32 or int64) viewed as the unsigned type of its width."""
-    return a.view(np.uint32 if a.dtype.itemsize == 4 else np.uint64)
 
 
 @numba.njit(nogil=True, cache=True)
@@ -241,12 +238,10 @@ class BlockTriangles:
         if sweep_dtype == M.data.dtype:
             values = M.data
         else:  # (memory without transparent huge pages: their first touch can stall, see normal_kernels.empty)
-            from workers.normal_kernels import empty
-
             values = empty(M.data.size, sweep_dtype)
             values[:] = M.data
         self._matrix_values = M.data
-        self._arrays = (_unsigned(M.indptr), _unsigned(M.indices), values)
+        self._arrays = (unsigned(M.indptr), unsigned(M.indices), values)
         blocks = max(1, min(int(blocks), n // 2 if n >= 2 else 1))
         cuts = np.searchsorted(M.indptr, np.linspace(0, M.nnz, blocks + 1)[1:-1]) if blocks > 1 else []
         edges = sorted({0, n, *(int(c) for c in cuts)})
@@ -259,7 +254,7 @@ class BlockTriangles:
             bad = _row_offsets(M.indptr, M.indices, r0, r1, self._start, self._diag, self._end)
             if bad >= 0:
                 raise ValueError(f"M: row {bad} has entries but no diagonal entry")
-        self._start, self._diag, self._end = (_unsigned(a) for a in (self._start, self._diag, self._end))
+        self._start, self._diag, self._end = (unsigned(a) for a in (self._start, self._diag, self._end))
         filled = np.diff(M.indptr) > 0
         self._diagonal = np.zeros(n)
         self._diagonal[filled] = values[self._diag[filled]]  # rounded as the sweeps read it
