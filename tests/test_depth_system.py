@@ -590,6 +590,21 @@ def test_cg_sgs_is_the_default_and_cheaper_in_iterations():
     assert info["iterations"] < info_j["iterations"]
 
 
+
+def test_cg_sgs_sweep_blocks_reach_the_same_tolerance():
+    """One global SSOR (the default) or two block-Jacobi thread blocks: both stop at the tolerance, near the direct solution."""
+    cams, vis, groups, layout = three_camera_blocks(False)
+    system = ds.normal_system(normal_blocks_of(cams, vis, groups, layout), layout)
+    x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
+    x_lu, _ = ds.solve_normal(system, x0, method="splu", tol=1e-12)
+    runs = [ds.solve_normal(system, x0, method="cg_sgs", tol=1e-8, maxiter=20000, sweep_blocks=b) for b in (1, 2)]
+    for x, info in runs:
+        assert info["converged"] and info["relative_residual"] <= 1e-8
+        assert np.abs(x - x_lu).max() < 1e-5 * np.abs(x_lu).max()
+    assert not np.array_equal(runs[0][0], runs[1][0])  # a different preconditioner: other rounding, other path
+    with pytest.raises(ValueError, match="blocks"):
+        ds.solve_normal(system, x0, method="cg_sgs", sweep_blocks=0)
+
 def test_sgs_cg_solves_a_random_spd_system():
     """(The triangular solves themselves: tests/test_triangular.py.)"""
     rng = np.random.default_rng(5)

@@ -1896,13 +1896,14 @@ def _pcg_block_sgs(matvec, P, dinv, r, target, maxiter):
     return _pcg(matvec, prec, r, target, maxiter)
 
 
-def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True, interpolated=None):
+def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True, interpolated=None,
+                 sweep_blocks=1):
     """:func:`solve` on a :class:`NormalSystem` (no rows needed), thesis 3.5.4.
 
     Same stopping measure ``||N x - A^T b|| / ||A^T b||`` (3.25), warm start,
     empty unknowns (zero diagonal) kept at ``x0``. Methods ``"cg_sgs"``
     (default with numba: without centre unknowns Eisenstat's SSOR-CG on ``P``
-    in ``system.threads`` parallel blocks and the ``interpolated`` unknowns
+    in ``sweep_blocks`` parallel blocks and the ``interpolated`` unknowns
     as one factorised block, :func:`_pcg_sgs`; with them
     symmetric Gauss-Seidel on ``P`` (pyamg's kernel) and Jacobi on the
     centres), ``"cg_jacobi"`` (default without numba) and ``"cg_amg"`` /
@@ -1920,6 +1921,10 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
         Unknowns without data rows (the interpolated pixels, v = 1, whose
         columns :meth:`UnknownLayout.pixel_column` gives); ``"cg_sgs"`` solves
         them as one block (see :func:`_pcg_sgs`), the other methods ignore it.
+    sweep_blocks : int, optional
+        ``"cg_sgs"``: thread blocks of the sweeps (:func:`_pcg_sgs`'s
+        ``blocks``; ``FusionOptions.num_sweep_blocks``). Results depend on
+        it; ``system.threads`` is for the products only.
 
     Returns
     -------
@@ -1972,7 +1977,7 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
         r0[empty] = 0.0
         if n == system.layout.n_pixels:  # centres constant (centre_update="resection"): N = P
             dx, iterations = _pcg_sgs(system.pixel, r0, tol * nb, maxiter, matvec=system.matvec,
-                                      blocks=system.threads, exact=interpolated, sweep_dtype=np.float32)
+                                      blocks=int(sweep_blocks), exact=interpolated, sweep_dtype=np.float32)
         else:
             dinv = np.where(empty, 0.0, 1.0 / np.where(empty, 1.0, diag))
             dx, iterations = _pcg_block_sgs(system.matvec, system.pixel, dinv, r0, tol * nb, maxiter)

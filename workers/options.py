@@ -83,6 +83,12 @@ class FusionOptions:
     solver_method: str = "default"  # ours, 3.5.4: "default" (the fastest measured: "cg_sgs" with pyamg,
     # else "cg_jacobi") or a workers.depth_system.SolverMethod value: "cg_sgs" (CG, symmetric
     # Gauss-Seidel preconditioner), "cg_jacobi" (CG, diagonal), "cg_amg", "lsmr", "splu"
+    num_sweep_blocks: int = 1  # ours, 3.5.4: contiguous blocks of unknowns whose Gauss-Seidel sweeps
+    # ("cg_sgs") run in parallel threads, block-Jacobi between them; 1: the global SSOR. At thesis scale
+    # on 2 cores two threads barely beat one per iteration (memory bandwidth), and 2 blocks need more
+    # iterations: iteration 1's solve 76 CG iterations with 1 block, 104 with 2; on the local cluster
+    # 7.4 to 9.2 s (median 8.6) against 7.9 to 11.5 s (median 9.7), on dask's threads scheduler
+    # 7.3 to 10.1 s (median 8.2) against 6.7 to 8.8 s (median 7.5). More may pay on wider machines
 
     # --- visibility, 3.6 --------------------------------------------------------------------
     sigma_image_sq: float = 0.16  # sigma_I^2 of eq. (3.23), 3.6.1 (colours in [0, 1])
@@ -153,6 +159,7 @@ class FusionOptions:
             ("freeze_margin_px", self.freeze_margin_px >= 0, "must be >= 0"),
             ("solver_method", self.solver_method in ("default", "cg_amg", "cg_jacobi", "cg_sgs", "lsmr", "splu"),
              "must be default, cg_amg, cg_jacobi, cg_sgs, lsmr or splu"),
+            ("num_sweep_blocks", self.num_sweep_blocks >= 1, "must be >= 1"),
             ("sigma_image_sq", self.sigma_image_sq > 0, "must be > 0"),
             ("sigma_lambda0_sq", self.sigma_lambda0_sq > 0, "must be > 0"),
             ("histogram_bin_width", self.histogram_bin_width in (1, 2, 4, 8, 16, 32), "must divide 256: 1, 2, 4, ..., 32"),
