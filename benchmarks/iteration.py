@@ -169,8 +169,8 @@ class _TreeMemory:
     the pages the processes share (the libraries' code) once per process; ``pss_peak`` is the peak
     of the summed proportional set size (``/proc/PID/smaps_rollup``), which counts them once,
     sampled once a second only (``PSS_EVERY``): reading smaps_rollup walks a process' whole address
-    space under its memory-map lock, and at 50 ms it slowed the workers' page faults so much that
-    iteration 1 at scale 1 took 27.5 s instead of 20.3 s (the depth solve 12.4 s instead of 8.8 s)."""
+    space under its memory-map lock, which the workers' allocations then wait for. Alternated runs at
+    scale 1, the same code: iteration 1 19.7 and 22.5 s with PSS every 50 ms, 18.3 and 17.9 s with 1 s."""
 
     PSS_EVERY = 20  # RSS samples per PSS sample
 

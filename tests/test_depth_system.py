@@ -343,9 +343,8 @@ def test_layout_and_assemble_checks():
         ds.UnknownLayout.from_visibility(["a", "a"], [vis, vis], np.zeros((2, 3)))
 
 
-
 def test_layout_numbers_each_camera_tile_by_tile_and_the_order_leaves_the_solution():
-    """Unknowns in 8 x 8 tiles (tile=1: row-major); renumbering them permutes the system, not its solution."""
+    """Unknowns tile by tile (tile=1: row-major); renumbering them permutes the system, not its solution."""
     vis = np.zeros((11, 19), np.uint8)
     vis[1:10, 2:18] = 2
     vis[4, 5] = 0
@@ -590,9 +589,9 @@ def test_cg_sgs_is_the_default_and_cheaper_in_iterations():
     assert info["iterations"] < info_j["iterations"]
 
 
-
 def test_cg_sgs_sweep_blocks_reach_the_same_tolerance():
-    """One global SSOR (the default) or two block-Jacobi thread blocks: both stop at the tolerance, near the direct solution."""
+    """One global SSOR (the default) or two block-Jacobi thread blocks: both reach the tolerance,
+    near the direct solution."""
     cams, vis, groups, layout = three_camera_blocks(False)
     system = ds.normal_system(normal_blocks_of(cams, vis, groups, layout), layout)
     x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
@@ -604,6 +603,7 @@ def test_cg_sgs_sweep_blocks_reach_the_same_tolerance():
     assert not np.array_equal(runs[0][0], runs[1][0])  # a different preconditioner: other rounding, other path
     with pytest.raises(ValueError, match="blocks"):
         ds.solve_normal(system, x0, method="cg_sgs", sweep_blocks=0)
+
 
 def test_sgs_cg_solves_a_random_spd_system():
     """(The triangular solves themselves: tests/test_triangular.py.)"""
