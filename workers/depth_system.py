@@ -33,6 +33,7 @@ Every row is a weighted residual in depth units: surface rows are divided by
 from __future__ import annotations
 
 import enum
+import functools
 import logging
 import time
 import warnings
@@ -211,14 +212,20 @@ def _tile_order(mask, tile):
     H, W = mask.shape
     if tile == 1 or (H <= tile and W <= tile):
         return np.flatnonzero(mask)
+    order = _tile_permutation(H, W, tile)
+    return order[mask.reshape(-1)[order]]
+
+
+@functools.lru_cache(maxsize=8)
+def _tile_permutation(H, W, tile):
+    """All row-major pixel indices of an (H, W) image in tile order (read-only; one per image size)."""
     hp, wp = -(-H // tile) * tile, -(-W // tile) * tile
-    padded = np.zeros((hp, wp), bool)
-    padded[:H, :W] = mask
     index = np.full((hp, wp), -1, np.int64)
     index[:H, :W] = np.arange(H * W).reshape(H, W)
-    by_tile = (hp // tile, tile, wp // tile, tile)
-    keep = padded.reshape(by_tile).transpose(0, 2, 1, 3).ravel()
-    return index.reshape(by_tile).transpose(0, 2, 1, 3).ravel()[keep]
+    order = index.reshape(hp // tile, tile, wp // tile, tile).transpose(0, 2, 1, 3).ravel()
+    order = order[order >= 0]
+    order.flags.writeable = False
+    return order
 
 
 # --------------------------------------------------------------------------------------
