@@ -69,7 +69,7 @@ def pair_points(store: Store, iteration: int, name: str) -> tuple[np.ndarray, np
         path = state_path(k, f"pairs/{name}/X")
         if store.exists(path):
             return store.read_array(path), store.read_array(state_path(k, f"pairs/{name}/visible"))
-    _, _, _, X = store.read_pair(name)
+    X = store.read_points(name)
     return X, np.ones((len(X), 2), dtype=bool)
 
 

@@ -503,7 +503,7 @@ def _read_matches(plan: Plan) -> dict:
     for i in plan.main:
         for pair, _, _ in plan.pairs_of(i):
             if pair.name not in matches:
-                xa, xb = store.read_pair(pair.name)[1:3]
+                _, xa, xb = store.read_matches(pair.name)
                 matches[pair.name] = (np.ascontiguousarray(xa, np.float64), np.ascontiguousarray(xb, np.float64))
     return matches
 
@@ -677,7 +677,7 @@ def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
     if plan.options.centres_resected and any(
         np.any(before[c].C != after_[c].C) for c in (i, j)
     ):  # the centres moved (3.5.5): unrepaired points follow their measurements
-        (a, _), xa, xb, _ = store.read_pair(pair_name)
+        (a, _), xa, xb = store.read_matches(pair_name)
         xi, xj = (xa, xb) if a == i else (xb, xa)
         P = {k: {c: geometry.projection_matrix(cs[c].K, cs[c].R, cs[c].C) for c in (i, j)}
              for k, cs in (("b", before), ("a", after_))}

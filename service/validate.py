@@ -95,7 +95,7 @@ def summarize_store(store) -> str:
     cams = {c.id: c for c in store.cameras()}
     stats = []
     for name in store.pair_names():
-        (a, b), xi, xj, _ = store.read_pair(name)
+        (a, b), xi, xj = store.read_matches(name)
         stats.append(pair_statistics(name, cams[a], cams[b], xi, xj))
     title = f"store {store.path}: valid (layout {store.info.get('layout')})"
     return format_summary(title, tuple(cams.values()), stats, store.main_cameras)

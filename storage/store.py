@@ -445,9 +445,18 @@ class Store:
 
     def read_pair(self, name: str) -> tuple[tuple[str, str], np.ndarray, np.ndarray, np.ndarray]:
         """``((a, b), xi, xj, X)``: matches (N, 2) float32 in cameras a and b, points (N, 3) float64."""
+        (a, b), xi, xj = self.read_matches(name)
+        return (a, b), xi, xj, self.read_points(name)
+
+    def read_matches(self, name: str) -> tuple[tuple[str, str], np.ndarray, np.ndarray]:
+        """``((a, b), xi, xj)`` of :meth:`read_pair` without reading the points."""
         g = self._pair_group(name)
         a, b = g.attrs["cameras"]
-        return (a, b), g["xi"][...], g["xj"][...], g["X"][...]
+        return (a, b), g["xi"][...], g["xj"][...]
+
+    def read_points(self, name: str) -> np.ndarray:
+        """The ingested points ``X`` (N, 3) float64 of :meth:`read_pair` without reading the matches."""
+        return self._pair_group(name)["X"][...]
 
     # -- generic arrays and steps -------------------------------------------
 

@@ -122,8 +122,13 @@ def test_round_trip(scene, store_path):
     assert record["metadata"]["n_matches"] == {"a-b": 40}
     assert "images/a" in record["arrays"]
     assert list(s.steps()) == ["ingest"]
+    (ma, mb), mi, mj = s.read_matches("a-b")  # the parts of read_pair, each alone
+    assert (ma, mb) == cams and np.array_equal(mi, xi) and np.array_equal(mj, xj)
+    np.testing.assert_array_equal(s.read_points("a-b"), X)
     with pytest.raises(KeyError):
         s.read_pair("b-a")
+    with pytest.raises(KeyError, match="no pair 'b-a'"):
+        s.read_points("b-a")
 
 
 def test_disparity_pair_becomes_matches(tmp_path, stereo):
