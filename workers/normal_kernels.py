@@ -312,10 +312,9 @@ def gram_consume(rows, n_cols, *, upper=False):
     rows.clear()
     if upper:
         return uptr, indices[:nz], data[:nz], Atb
-    ustart = _mirror_move(uptr, indices, data, lower, colptr, n_cols)  # (one thread: tasks run side by side)
-    _mirror_fill(indices, data, colptr, ustart, n_cols, 0, n_cols)
-    total = int(colptr[n_cols])
-    return colptr, indices[:total], data[:total], Atb
+    # (the product counted the lower parts; one thread: the equations tasks run side by side)
+    indptr, total = mirror(uptr, indices, data, n_cols, threads=1, lower=lower, out=colptr)
+    return indptr, indices[:total], data[:total], Atb
 
 
 @numba.njit(nogil=True, cache=True)
@@ -364,7 +363,7 @@ def _mirror_fill(indices, data, indptr, ustart, n_cols, k0, k1):  # pragma: no c
                 pos[k - k0] = c + 1
 
 
-def mirror(indptr, indices, data, n_cols, *, threads=2):
+def mirror(indptr, indices, data, n_cols, *, threads=2, lower=None, out=None):
     """The symmetric CSR whose upper triangle (with the diagonal) is ``indptr, indices, data``, in place.
 
     ``indices`` and ``data`` are arrays whose first ``indptr[-1]`` entries
@@ -372,18 +371,21 @@ def mirror(indptr, indices, data, n_cols, *, threads=2):
     room for the whole matrix; they are overwritten with its rows (sorted,
     each entry ``(k, i)`` the same number as ``(i, k)``). The lower parts are
     filled by ``threads`` threads, each for a range of rows (every thread
-    reads the whole triangle; the writes, scattered, are the cost). Returns
-    the new ``indptr`` (int64) and the entry count.
+    reads the whole triangle; the writes, scattered, are the cost). ``lower``
+    (int64, per row its entries left of the diagonal) is counted when not
+    given; ``out`` (int64, ``n_cols + 1``) receives the new ``indptr``.
+    Returns the new ``indptr`` and the entry count.
     """
     indptr = np.ascontiguousarray(indptr, np.int64)
     n_cols = int(n_cols)
     if indptr.shape != (n_cols + 1,):
         raise ValueError(f"indptr must have shape ({n_cols + 1},), got {indptr.shape}")
-    lower = _lower_counts(indptr, indices, n_cols)
+    if lower is None:
+        lower = _lower_counts(indptr, indices, n_cols)
     total = int(indptr[-1]) + int(lower.sum())
     if indices.size < total or data.size < total:
         raise ValueError(f"indices and data must have room for {total} entries, got {indices.size}, {data.size}")
-    out = np.empty(n_cols + 1, np.int64)
+    out = np.empty(n_cols + 1, np.int64) if out is None else out
     ustart = _mirror_move(indptr, indices, data, lower, out, n_cols)
     cum = np.cumsum(lower)
     cuts = [0, *(int(np.searchsorted(cum, cum[-1] * t / threads)) for t in range(1, threads)), n_cols] \
