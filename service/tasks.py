@@ -547,7 +547,8 @@ def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches
         interpolated = np.concatenate([layout.index_maps[k][v.ravel() == 1] for k, v in enumerate(unknowns)])
         x, info = ds.solve_normal(system, x0, method=method, tol=o.solver_tolerance, maxiter=maxiter,
                                   interpolated=interpolated,  # v = 1: no data rows, solved as one block
-                                  sweep_blocks=o.num_sweep_blocks)
+                                  sweep_blocks=o.num_sweep_blocks,
+                                  sweep_threads=min(o.num_sweep_threads, os.cpu_count() or 1))
         residuals, _ = ds.normal_residual_map(system, x)  # eq. (3.25)
         n_rows, nnz = system.n_rows, system.nnz
         del system

@@ -605,6 +605,19 @@ def test_cg_sgs_sweep_blocks_reach_the_same_tolerance():
         ds.solve_normal(system, x0, method="cg_sgs", sweep_blocks=0)
 
 
+def test_cg_sgs_sweep_threads_share_the_sweep_without_changing_the_depths():
+    """One block swept by 1 or 2 wavefront threads over the tile rows: the same depths, bit for bit,
+    and the receipt counts the CG iterations per thread count."""
+    cams, vis, groups, layout = three_camera_blocks(False)
+    system = ds.normal_system(normal_blocks_of(cams, vis, groups, layout), layout)
+    x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
+    assert layout.tile_rows().size > 2
+    (x1, i1), (x2, i2) = (ds.solve_normal(system, x0, tol=1e-8, maxiter=20000, sweep_threads=t) for t in (1, 2))
+    assert i1["converged"] and np.array_equal(x1, x2) and i1["iterations"] == i2["iterations"]
+    assert i1["sweep_threads"] == {"1": i1["iterations"]}
+    assert sum(i2["sweep_threads"].values()) == i2["iterations"] and set(i2["sweep_threads"]) <= {"1", "2"}
+
+
 def test_sgs_cg_solves_a_random_spd_system():
     """(The triangular solves themselves: tests/test_triangular.py.)"""
     rng = np.random.default_rng(5)
@@ -986,3 +999,18 @@ def test_mirror_completes_an_upper_triangle_in_place():
         assert _same_csr(got, M)
     with pytest.raises(ValueError, match="room"):
         nk.mirror(U.indptr, U.indices.copy(), U.data.copy(), 40)
+
+
+def test_tile_rows_are_the_first_columns_of_each_cameras_tile_rows():
+    """Two cameras; tile rows of 2 pixel rows: camera a (5 x 3) has rows {0,1}, {2,3}, {4}, camera b
+    (4 x 2) has {0,1} (empty) and {2,3}: the columns where each non-empty tile row starts."""
+    va = np.ones((5, 3), int)
+    va[2:4, :] = 0  # its second tile row is empty
+    vb = np.zeros((4, 2), int)
+    vb[3, 1] = 1
+    layout = ds.UnknownLayout.from_visibility(["a", "b"], [va, vb], np.zeros((2, 3)), estimate_centres=False, tile=2)
+    # a: 6 unknowns in rows 0-1, 3 in row 4 (columns 6..8); b: its one unknown is column 9
+    np.testing.assert_array_equal(layout.tile_rows(), [0, 6, 9])
+    assert layout.tile == 2
+    with pytest.raises(ValueError, match="sweep_threads"):
+        ds.solve_normal(ds.normal_system([], layout), sweep_threads=0)

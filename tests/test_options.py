@@ -25,7 +25,7 @@ def test_thesis_defaults():
     [("surface_order", 3), ("alpha", 1.5), ("num_iterations", 0), ("histogram_bin_width", 3),
      ("redundancy_high", 0.5), ("solver_tolerance", 0.0), ("solver_method", "qmr"),
      ("release_line_depth_jump", -0.01), ("release_line_colour_floor", -1.0), ("release_line_cameras", 0),
-     ("num_sweep_blocks", 0)],
+     ("num_sweep_blocks", 0), ("num_sweep_threads", 0)],
 )
 def test_check_names_the_field(field, value):
     with pytest.raises(ValueError, match=rf"FusionOptions\.{field} = "):

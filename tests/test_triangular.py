@@ -230,3 +230,120 @@ def test_single_precision_sweeps_still_reach_the_double_precision_tolerance():
     assert T.nbytes >= 4 * M.nnz and T._arrays[2].dtype == np.float32
     with pytest.raises(ValueError, match="sweep_dtype"):
         BlockTriangles(M, sweep_dtype=np.int32)
+
+
+def _striped(n=900, seed=20):
+    """A grid matrix (30 x 30, its rows as 10 stripes of 3 grid rows) with random far couplings."""
+    M = _spd(n, seed=seed, empty=(17, 400))
+    M.sum_duplicates()
+    return M, np.arange(0, n, 90)
+
+
+def test_segment_needs_are_the_nearest_rows_of_the_other_threads():
+    """Against a brute force: per segment and thread, the last row of that thread below the
+    segment's rows that they read, and the first one above."""
+    from workers.triangular import _segment_needs, _segments
+
+    M, stripes = _striped()
+    n = M.shape[0]
+    for threads in (2, 3):
+        seg, owner = _segments(stripes, n, threads)
+        T = BlockTriangles(M, stripes=stripes, threads=threads)
+        lower, upper = _segment_needs(M.indptr, M.indices, T._diag, seg, owner, threads)
+        row_owner = np.repeat(owner, np.diff(seg))
+        for s in range(owner.size):
+            rows = range(seg[s], seg[s + 1])
+            for w in range(threads):
+                if w == owner[s]:
+                    continue
+                below = [j for i in rows for j in M.indices[M.indptr[i]:M.indptr[i + 1]]
+                         if row_owner[j] == w and j < i]
+                above = [j for i in rows for j in M.indices[M.indptr[i]:M.indptr[i + 1]]
+                         if row_owner[j] == w and j > i]
+                assert lower[s, w] == (max(below) if below else -1), (s, w)
+                assert upper[s, w] == (min(above) if above else n), (s, w)
+        T.close()
+
+
+@pytest.mark.parametrize("exact", [[], [3, 4, 5, 95, 96, 400, 899]])
+def test_wavefront_sweeps_are_the_global_sweeps_on_any_number_of_threads(exact):
+    """Stripes shared by 1, 2 or 3 threads give the plain one-block SSOR bit for bit (p . q summed per segment)."""
+    M, stripes = _striped()
+    n = M.shape[0]
+    plain = BlockTriangles(M, exact=exact, exact_shift=1e-3, sweep_dtype=np.float32)
+    rng = np.random.default_rng(21)
+    z, p0, v = (rng.standard_normal(n) for _ in range(3))
+    z[[17, 400]] = p0[[17, 400]] = 0.0
+
+    def run(T):
+        p, t, u, q = p0.copy(), np.empty(n), np.empty(n), np.empty(n)
+        pq = T.cg_direction(z, 0.4, p, t, u, q)
+        return p, t, u, q, pq, T.lower_solve(v), T.upper_solve(v)
+
+    ref = run(plain)
+    for threads in (1, 2, 3):
+        T = BlockTriangles(M, stripes=stripes, threads=threads, exact=exact, exact_shift=1e-3, sweep_dtype=np.float32)
+        assert T.threads == threads == T.active_threads
+        got = run(T)
+        for a, b in zip(ref[:4] + ref[5:], got[:4] + got[5:]):
+            assert np.array_equal(a, b)
+        assert got[4] == pytest.approx(ref[4], rel=1e-12)
+        if threads > 1:
+            T.active_threads = 1  # the same segments in order on one thread
+            again = run(T)
+            assert all(np.array_equal(a, b) for a, b in zip(got[:4] + got[5:], again[:4] + again[5:]))
+            assert again[4] == got[4]
+        T.close()
+
+
+def test_wavefront_cg_reaches_the_tolerance_and_threads_do_not_change_it():
+    M, stripes = _striped(seed=22)
+    x_true = np.random.default_rng(23).standard_normal(900)
+    x_true[[17, 400]] = 0.0
+    r = M @ x_true
+    target = 1e-10 * np.linalg.norm(r)
+    runs = [ds._pcg_sgs(M, r, target, 2000, stripes=stripes, threads=t, exact=[5, 6], stats={}) for t in (1, 2)]
+    (dx1, it1), (dx2, it2) = runs
+    assert np.linalg.norm(r - M @ dx1) <= target
+    np.testing.assert_allclose(dx1, x_true, atol=1e-7)
+    assert it1 == it2 and np.array_equal(dx1, dx2)
+
+
+def test_wavefront_arguments_are_checked():
+    M, stripes = _striped()
+    with pytest.raises(ValueError, match="give stripes"):
+        BlockTriangles(M, threads=2)
+    with pytest.raises(ValueError, match="need blocks=1"):
+        BlockTriangles(M, blocks=2, stripes=stripes)
+    with pytest.raises(ValueError, match="threads must be an integer"):
+        BlockTriangles(M, stripes=stripes, threads=0)
+    with pytest.raises(ValueError, match="stripes must increase"):
+        BlockTriangles(M, stripes=[0, 90, 90])
+    with pytest.raises(ValueError, match="stripes must increase"):
+        BlockTriangles(M, stripes=[0, 901])
+    with pytest.raises(ValueError, match="stripes must be a 1-D array"):
+        BlockTriangles(M, stripes=[[0, 90]])
+    T = BlockTriangles(M, stripes=stripes, threads=2)
+    with pytest.raises(ValueError, match="active_threads must be 1 or 2"):
+        T.active_threads = 3
+    T.close()
+
+
+def test_sweep_pace_keeps_the_faster_thread_count():
+    """Every 16th iteration probes the other count; it is kept when it beat the recent median by 10%."""
+    pace = ds._SweepPace(2)
+    counts = []
+    for it in range(48):
+        c = pace.choose(it)
+        counts.append(c)
+        pace.record(c, 0.05 if c == 1 else 0.10)  # one thread twice as fast (a busy core)
+    assert counts[:15] == [2] * 15 and counts[15] == 1  # the first probe
+    assert set(counts[16:]) == {1, 2} and counts[16:31] == [1] * 15  # switched, then probes 2 again
+    assert pace.current == 1 and pace.iterations == {1: 31, 2: 17}  # probes of 2 at iterations 31 and 47
+    steady = ds._SweepPace(2)
+    for it in range(48):
+        c = steady.choose(it)
+        steady.record(c, 0.05 if c == 2 else 0.08)
+    assert steady.current == 2 and steady.iterations == {1: 3, 2: 45}
+    single = ds._SweepPace(1)
+    assert all(single.choose(it) == 1 for it in range(40))

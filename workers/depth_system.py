@@ -115,6 +115,7 @@ class UnknownLayout:
     index_maps: tuple = field(repr=False)  # per camera (H * W,) column or -1
     centres: np.ndarray = field(repr=False)  # (n_main, 3) current centres
     estimate_centres: bool = True
+    tile: int = UNKNOWN_TILE
 
     @classmethod
     def from_visibility(cls, camera_ids, visibilities, centres, *, estimate_centres=True, tile=UNKNOWN_TILE):
@@ -160,7 +161,7 @@ class UnknownLayout:
             m = np.full(vis.size, -1, dtype=dtype)
             m[_tile_order(np.asarray(vis) >= 1, int(tile))] = np.arange(offsets[k], offsets[k + 1], dtype=dtype)
             maps.append(m)
-        return cls(camera_ids, tuple(shapes), offsets, tuple(maps), centres.copy(), bool(estimate_centres))
+        return cls(camera_ids, tuple(shapes), offsets, tuple(maps), centres.copy(), bool(estimate_centres), int(tile))
 
     @property
     def n_cameras(self) -> int:
@@ -184,6 +185,21 @@ class UnknownLayout:
             return self.camera_ids.index(camera_id)
         except ValueError:
             raise ValueError(f"camera {camera_id!r} is not a main camera of the layout") from None
+
+    def tile_rows(self):
+        """First column of every camera's tile rows (``tile`` pixel rows each), increasing (int64).
+
+        A tile row's unknowns are consecutive columns and couple within the
+        camera only to the tile rows next to it: the stripes of the sweeps'
+        wavefront (:class:`workers.triangular.BlockTriangles`).
+        """
+        starts = []
+        for k, (H, W) in enumerate(self.shapes):
+            pixels = np.flatnonzero(self.index_maps[k] >= 0)
+            per_row = np.bincount(pixels // W // self.tile, minlength=-(-H // self.tile))
+            starts.append(self.pixel_offsets[k] + np.concatenate([[0], np.cumsum(per_row)[:-1]]))
+        starts = np.concatenate(starts) if starts else np.zeros(0, np.int64)
+        return np.unique(starts[starts < self.n_pixels]).astype(np.int64)
 
     def pixel_column(self, camera_id, pixel):
         """Columns of row-major ``pixel`` indices of a main camera (-1 where invisible)."""
@@ -1797,7 +1813,40 @@ def _gs_csr(M):
     return M
 
 
-def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, sweep_dtype=np.float64, check_every=4):
+class _SweepPace:
+    """How many threads CG's next iteration sweeps with: 1 or ``threads`` (the results do not change).
+
+    The wavefront needs a core for each of its threads: when something else
+    runs on one (another worker, I/O in the same task), a thread waits for
+    the other and two threads are slower than one (measured with one busy
+    process beside the solve: 15.0 s against 8.7 s). So every
+    ``probe_every``-th iteration runs with the other count, and that count
+    is kept when it beat the median of the last iterations with the current one.
+    """
+
+    def __init__(self, threads, *, probe_every=16):
+        self.threads = int(threads)
+        self.current = self.threads
+        self.probe_every = int(probe_every)
+        self._recent = []
+        self.iterations = {}
+
+    def choose(self, it):
+        """Thread count of iteration ``it`` (0-based)."""
+        if self.threads == 1 or it % self.probe_every != self.probe_every - 1 or len(self._recent) < 3:
+            return self.current
+        return 1 if self.current == self.threads else self.threads
+
+    def record(self, count, seconds):
+        self.iterations[count] = self.iterations.get(count, 0) + 1
+        if count == self.current:
+            self._recent = (self._recent + [seconds])[-5:]
+        elif seconds < 0.9 * float(np.median(self._recent)):
+            self.current, self._recent = count, [seconds]
+
+
+def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, stripes=None, threads=1, exact=None,
+             sweep_dtype=np.float64, check_every=4, stats=None):
     """CG for ``M dx = r`` preconditioned by block symmetric Gauss-Seidel, until ``||r - M dx|| <= target``.
 
     ``M = L + D + U + O`` symmetric positive (semi-)definite CSR
@@ -1821,6 +1870,15 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, sweep_
     ``8 check_every`` iterations; CG stops only on a checked residual, and
     restarts from the true residual if rounding let the two drift apart.
 
+    With one block, ``stripes`` and ``threads`` share each sweep out among
+    threads as a wavefront (:class:`workers.triangular.BlockTriangles`):
+    the same global SSOR, results independent of ``threads``; when two
+    threads turn out slower than one (a busy core), the iterations sweep on
+    one (:class:`_SweepPace`). numpy's BLAS runs on one thread meanwhile (its
+    idle threads spin and take the sweeps' cores: the exact block's dot
+    product made a CG iteration 2x slower). ``stats``, a dict, receives the
+    iterations per thread count (``sweep_threads``).
+
     Why the exact block: in the depth system (3.19) the interpolated pixels
     (v = 1) have only surface-model rows (a sixth-order operator for order 2),
     and in the depth solves of the castle 99.9% of the error left after 30 to
@@ -1842,7 +1900,11 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, sweep_
 
     if matvec is None:
         matvec = M.__matmul__
-    tri = BlockTriangles(M, blocks=blocks, exact=exact, sweep_dtype=sweep_dtype)
+    from threadpoolctl import threadpool_limits
+
+    tri = BlockTriangles(M, blocks=blocks, stripes=stripes, threads=threads, exact=exact, sweep_dtype=sweep_dtype)
+    limits = threadpool_limits(1, user_api="blas")
+    pace = _SweepPace(tri.threads)
     n = r.shape[0]
     p, t, u, q, work = (np.empty(n) for _ in range(5))  # the loop allocates nothing (scale 1: 18.6 MB a vector)
     dx = np.zeros_like(r)
@@ -1859,7 +1921,10 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, sweep_
             done = False
             ratio, checked = None, it  # ||r|| / ||r_B||_D at the last check: predicts when the next can succeed
             while it < maxiter and rz > 0:
+                tri.active_threads = count = pace.choose(it)
+                started = time.perf_counter()
                 pq = tri.cg_direction(z, beta, p, t, u, q)  # p = z + beta p, q = B p
+                pace.record(count, time.perf_counter() - started)
                 if not pq > 0:
                     done = True
                     break
@@ -1880,6 +1945,9 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, exact=None, sweep_
                 break
     finally:
         tri.close()
+        limits.restore_original_limits()
+    if stats is not None:
+        stats["sweep_threads"] = {str(k): v for k, v in sorted(pace.iterations.items())}
     return dx, it
 
 
@@ -1904,7 +1972,7 @@ def _pcg_block_sgs(matvec, P, dinv, r, target, maxiter):
 
 
 def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True, interpolated=None,
-                 sweep_blocks=1):
+                 sweep_blocks=1, sweep_threads=1):
     """:func:`solve` on a :class:`NormalSystem` (no rows needed), thesis 3.5.4.
 
     Same stopping measure ``||N x - A^T b|| / ||A^T b||`` (3.25), warm start,
@@ -1932,16 +2000,23 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
         ``"cg_sgs"``: thread blocks of the sweeps (:func:`_pcg_sgs`'s
         ``blocks``; ``FusionOptions.num_sweep_blocks``). Results depend on
         it; ``system.threads`` is for the products only.
+    sweep_threads : int, optional
+        ``"cg_sgs"`` with one block: threads that share each sweep as a
+        wavefront over the cameras' tile rows (:meth:`UnknownLayout.tile_rows`;
+        ``FusionOptions.num_sweep_threads``). Results do not depend on it.
 
     Returns
     -------
     x : (n_unknowns,) ndarray
     info : dict
-        As :func:`solve`.
+        As :func:`solve`; ``"cg_sgs"`` without centre unknowns adds
+        ``sweep_threads``, the CG iterations per thread count of the sweeps.
     """
     method = _as_method(method)
     if not 0 < tol < 1:
         raise ValueError(f"tol must be in (0, 1), got {tol!r}")
+    if not (isinstance(sweep_threads, (int, np.integer)) and sweep_threads >= 1):
+        raise ValueError(f"sweep_threads must be an integer >= 1, got {sweep_threads!r}")
     if method is SolverMethod.LSMR:
         raise ValueError("method 'lsmr' works on the rows A, not the normal equations: use solve(A, b)")
     if not _available(method):
@@ -1960,6 +2035,7 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
     diag = system.diagonal
     empty = diag == 0
     iterations = 0
+    extra = {}
     if init_rel <= tol:
         x = x0
     elif method is SolverMethod.SPLU:
@@ -1983,8 +2059,10 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
     elif method is SolverMethod.CG_SGS:
         r0[empty] = 0.0
         if n == system.layout.n_pixels:  # centres constant (centre_update="resection"): N = P
+            stripes = system.layout.tile_rows() if int(sweep_blocks) == 1 else None
             dx, iterations = _pcg_sgs(system.pixel, r0, tol * nb, maxiter, matvec=system.matvec,
-                                      blocks=int(sweep_blocks), exact=interpolated, sweep_dtype=np.float32)
+                                      blocks=int(sweep_blocks), stripes=stripes, threads=int(sweep_threads),
+                                      exact=interpolated, sweep_dtype=np.float32, stats=extra)
         else:
             dinv = np.where(empty, 0.0, 1.0 / np.where(empty, 1.0, diag))
             dx, iterations = _pcg_block_sgs(system.matvec, system.pixel, dinv, r0, tol * nb, maxiter)
@@ -2010,7 +2088,7 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
         iterations = count[0]
     _, rel = system.residual(x)
     seconds = time.perf_counter() - t0
-    info = _solve_info(method, iterations, rel, init_rel, seconds, tol)
+    info = {**_solve_info(method, iterations, rel, init_rel, seconds, tol), **extra}
     log.info("depth solve %s (normal blocks): %d iterations, relative residual %.3g (%.2f s)",
              method.value, iterations, rel, seconds)
     if check and not info["converged"]:

@@ -89,6 +89,10 @@ class FusionOptions:
     # iterations: iteration 1's solve 76 CG iterations with 1 block, 104 with 2; on the local cluster
     # 7.4 to 9.2 s (median 8.6) against 7.9 to 11.5 s (median 9.7), on dask's threads scheduler
     # 7.3 to 10.1 s (median 8.2) against 6.7 to 8.8 s (median 7.5). More may pay on wider machines
+    num_sweep_threads: int = 2  # ours, 3.5.4: threads that share the one global sweep as a wavefront over
+    # the cameras' tile rows (workers/triangular.py; capped at the machine's cores). The same SSOR, results
+    # independent of it; iteration 1's saved thesis-scale system: 76 CG iterations either way, the solve
+    # 5.7 to 6.8 s with 2 threads against 7.7 to 9.7 s with 1. Used with num_sweep_blocks = 1
 
     # --- visibility, 3.6 --------------------------------------------------------------------
     sigma_image_sq: float = 0.16  # sigma_I^2 of eq. (3.23), 3.6.1 (colours in [0, 1])
@@ -160,6 +164,7 @@ class FusionOptions:
             ("solver_method", self.solver_method in ("default", "cg_amg", "cg_jacobi", "cg_sgs", "lsmr", "splu"),
              "must be default, cg_amg, cg_jacobi, cg_sgs, lsmr or splu"),
             ("num_sweep_blocks", self.num_sweep_blocks >= 1, "must be >= 1"),
+            ("num_sweep_threads", 1 <= self.num_sweep_threads <= 64, "must be in [1, 64]"),
             ("sigma_image_sq", self.sigma_image_sq > 0, "must be > 0"),
             ("sigma_lambda0_sq", self.sigma_lambda0_sq > 0, "must be > 0"),
             ("histogram_bin_width", self.histogram_bin_width in (1, 2, 4, 8, 16, 32), "must divide 256: 1, 2, 4, ..., 32"),

@@ -19,11 +19,16 @@ SSOR-CG into three passes per block (the solve is bound by memory traffic).
 
 from __future__ import annotations
 
+import platform
 from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
 import scipy.sparse as sp
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from workers.normal_kernels import empty, unsigned
 
@@ -59,30 +64,191 @@ def _row_offsets(indptr, indices, r0, r1, start, diag, end):  # pragma: no cover
     return bad
 
 
-@numba.njit(nogil=True, cache=True)
-def _lower_solve(indptr, indices, data, start, diag, skip, r0, r1, b, out):  # pragma: no cover - compiled
-    """``out[r0:r1] = (D + L)^-1 b[r0:r1]`` of the diagonal block ``r0:r1``; empty and ``skip`` rows give 0."""
-    for i in range(r0, r1):
-        if skip[i] or indptr[i] == indptr[i + 1]:
-            out[i] = 0.0
-            continue
-        s = b[i]
-        for k in range(start[i], diag[i]):
-            s -= data[k] * out[indices[k]]
-        out[i] = s / data[diag[i]]
+# --------------------------------------------------------------------------------------
+# wavefront: threads that share one sweep wait for the rows they read (atomics below)
+# --------------------------------------------------------------------------------------
+
+#: Rows of a wavefront segment: a thread publishes its progress after each segment and
+#: checks the other threads' before one. On the thesis-scale system of iteration 1 (stripes
+#: of one 8-pixel tile row), 32 to 128 rows gave the same times (43 to 48 ms for both passes
+#: on two threads, against 70 to 74 ms on one), 512 rows were slower.
+SEGMENT_ROWS = 64
+
+#: Spins on a busy thread's progress before a waiting thread yields its core (sched_yield):
+#: only an oversubscribed machine gets there.
+_SPINS = 4096
+_X86 = platform.machine().lower() in ("x86_64", "amd64", "i386", "i686")
+
+
+@intrinsic
+def _load_acquire(typingctx, array, index):  # pragma: no cover - compiled
+    """``array[index]`` read atomically (acquire): the loop that waits on it cannot hoist it."""
+    sig = array.dtype(array, index)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
+        return builder.load_atomic(ptr, ordering="acquire", align=aryty.dtype.bitwidth // 8)
+
+    return sig, codegen
+
+
+@intrinsic
+def _store_release(typingctx, array, index, value):  # pragma: no cover - compiled
+    """``array[index] = value`` atomically (release): every write before it is seen before it."""
+    sig = types.void(array, index, value)
+
+    def codegen(context, builder, signature, args):
+        aryty, _, valty = signature.args
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
+        v = context.cast(builder, args[2], valty, aryty.dtype)
+        builder.store_atomic(v, ptr, ordering="release", align=aryty.dtype.bitwidth // 8)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
+def _relax(typingctx, spins):  # pragma: no cover - compiled
+    """A spin-wait step: the CPU's pause (x86), and from ``_SPINS`` spins on ``sched_yield``."""
+    sig = types.void(spins)
+
+    def codegen(context, builder, signature, args):
+        yield_ = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.IntType(32), []),
+                                                "sched_yield")
+        many = builder.icmp_signed(">=", args[0], ir.Constant(args[0].type, _SPINS))
+        with builder.if_else(many) as (then, otherwise):
+            with then:
+                builder.call(yield_, [])
+            with otherwise:
+                if _X86:
+                    pause = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), []),
+                                                           "llvm.x86.sse2.pause")
+                    builder.call(pause, [])
+        return context.get_dummy_value()
+
+    return sig, codegen
 
 
 @numba.njit(nogil=True, cache=True)
-def _upper_solve(indptr, indices, data, diag, end, skip, r0, r1, b, out):  # pragma: no cover - compiled
-    """``out[r0:r1] = (D + U)^-1 b[r0:r1]`` of the diagonal block ``r0:r1``; empty and ``skip`` rows give 0."""
-    for i in range(r1 - 1, r0 - 1, -1):
-        if skip[i] or indptr[i] == indptr[i + 1]:
-            out[i] = 0.0
-            continue
-        s = b[i]
-        for k in range(diag[i] + _ONE, end[i]):
-            s -= data[k] * out[indices[k]]
-        out[i] = s / data[diag[i]]
+def _segment_needs(indptr, indices, diag, seg, owner, threads):  # pragma: no cover - compiled
+    """Per segment and thread ``w``: the last row of ``w`` below the segment's rows that they read
+    (forward sweeps; -1 if none), and the first above (backward sweeps; ``n`` if none).
+
+    Each row's columns are sorted: the nearest other-thread columns on either side of its
+    diagonal are found by scanning outwards, stopping once every other thread has one.
+    """
+    nseg = owner.size
+    n = seg[nseg]
+    row_owner = np.empty(n, np.uint8)
+    for s in range(nseg):
+        for i in range(seg[s], seg[s + 1]):
+            row_owner[i] = owner[s]
+    lower = np.full((nseg, threads), -1, np.int64)
+    upper = np.full((nseg, threads), n, np.int64)
+    found = np.zeros(threads, np.uint8)
+    for s in range(nseg):
+        me = owner[s]
+        for i in range(seg[s], seg[s + 1]):
+            a, d, e = np.int64(indptr[i]), np.int64(diag[i]), np.int64(indptr[i + 1])
+            found[:] = 0
+            left = threads - 1
+            k = d - 1
+            while k >= a and left > 0:  # below the diagonal, nearest first
+                j = np.int64(indices[k])
+                w = row_owner[j]
+                if w != me and found[w] == 0:
+                    found[w] = 1
+                    left -= 1
+                    if j > lower[s, w]:
+                        lower[s, w] = j
+                k -= 1
+            found[:] = 0
+            left = threads - 1
+            k = d + 1 if d < e and np.int64(indices[d]) == i else d
+            while k < e and left > 0:  # above it
+                j = np.int64(indices[k])
+                w = row_owner[j]
+                if w != me and found[w] == 0:
+                    found[w] = 1
+                    left -= 1
+                    if j < upper[s, w]:
+                        upper[s, w] = j
+                k += 1
+    return lower, upper
+
+
+@numba.njit(nogil=True, cache=True)
+def _progress(marker):  # pragma: no cover - compiled
+    """Every thread's published progress, read once."""
+    seen = np.empty(marker.size, np.int64)
+    for w in range(marker.size):
+        seen[w] = _load_acquire(marker, w)
+    return seen
+
+
+@numba.njit(nogil=True, cache=True)
+def _wait_forward(marker, me, need, s, seen):  # pragma: no cover - compiled
+    """Until every other thread ``w`` has finished its rows up to ``need[s, w]`` (its rows below ``marker[w]`` are)."""
+    for w in range(marker.size):
+        if w != me:
+            spins = 0
+            while seen[w] <= need[s, w]:
+                _relax(spins)
+                spins += 1
+                seen[w] = _load_acquire(marker, w)
+
+
+@numba.njit(nogil=True, cache=True)
+def _wait_backward(marker, me, need, s, seen):  # pragma: no cover - compiled
+    """Until every other thread ``w`` has finished its rows from ``need[s, w]`` on (its rows from ``marker[w]`` are)."""
+    for w in range(marker.size):
+        if w != me:
+            spins = 0
+            while seen[w] > need[s, w]:
+                _relax(spins)
+                spins += 1
+                seen[w] = _load_acquire(marker, w)
+
+
+@numba.njit(nogil=True, cache=True)
+def _lower_solve(indptr, indices, data, start, diag, skip, seg, mine, need, marker, me, b, out):  # pragma: no cover - compiled
+    """``out = (D + L)^-1 b`` on the segments ``mine`` (forwards); empty and ``skip`` rows give 0."""
+    seen = _progress(marker)
+    for m in range(mine.size):
+        sg = mine[m]
+        _wait_forward(marker, me, need, sg, seen)
+        for i in range(seg[sg], seg[sg + 1]):
+            if skip[i] or indptr[i] == indptr[i + 1]:
+                out[i] = 0.0
+                continue
+            s = b[i]
+            for k in range(start[i], diag[i]):
+                s -= data[k] * out[indices[k]]
+            out[i] = s / data[diag[i]]
+        _store_release(marker, me, seg[sg + 1])
+    _store_release(marker, me, seg[seg.size - 1])
+
+
+@numba.njit(nogil=True, cache=True)
+def _upper_solve(indptr, indices, data, diag, end, skip, seg, mine, need, marker, me, b, out):  # pragma: no cover - compiled
+    """``out = (D + U)^-1 b`` on the segments ``mine`` (backwards); empty and ``skip`` rows give 0."""
+    seen = _progress(marker)
+    for m in range(mine.size - 1, -1, -1):
+        sg = mine[m]
+        _wait_backward(marker, me, need, sg, seen)
+        for i in range(seg[sg + 1] - 1, seg[sg] - 1, -1):
+            if skip[i] or indptr[i] == indptr[i + 1]:
+                out[i] = 0.0
+                continue
+            s = b[i]
+            for k in range(diag[i] + _ONE, end[i]):
+                s -= data[k] * out[indices[k]]
+            out[i] = s / data[diag[i]]
+        _store_release(marker, me, seg[sg])
+    _store_release(marker, me, seg[0])
 
 
 @numba.njit(nogil=True, cache=True)
@@ -110,57 +276,70 @@ def _coupling_product(indptr, indices, data, start, end, skip, r0, r1, x, out): 
 
 
 @numba.njit(nogil=True, cache=True)
-def _cg_upper(indptr, indices, data, diag, end, skip, r0, r1, z, beta, corr, p, t):  # pragma: no cover - compiled
-    """CG's new direction and ``t = (D + U)^-1 p`` on rows ``r0:r1``, in one backward pass.
+def _cg_upper(indptr, indices, data, diag, end, skip, seg, mine, need, marker, me, z, beta, corr, p, t):  # pragma: no cover - compiled
+    """CG's new direction and ``t = (D + U)^-1 p`` on the segments ``mine``, in one backward pass.
 
     ``p = z + beta p`` on the rows outside the exact block (``skip`` 1, whose
     ``p`` the caller updates); the rows the exact block touches (``skip`` 2)
     take ``corr``, its coupling, off. Exact and empty rows give ``t = 0``.
     """
-    for i in range(r1 - 1, r0 - 1, -1):
-        flag = skip[i]
-        if flag == 1:
-            t[i] = 0.0
-            continue
-        pi = z[i] + beta * p[i]
-        p[i] = pi
-        if indptr[i] == indptr[i + 1]:
-            t[i] = 0.0
-            continue
-        s = pi - corr[i] if flag == 2 else pi
-        for k in range(diag[i] + _ONE, end[i]):
-            s -= data[k] * t[indices[k]]
-        t[i] = s / data[diag[i]]
+    seen = _progress(marker)
+    for m in range(mine.size - 1, -1, -1):
+        sg = mine[m]
+        _wait_backward(marker, me, need, sg, seen)
+        for i in range(seg[sg + 1] - 1, seg[sg] - 1, -1):
+            flag = skip[i]
+            if flag == 1:
+                t[i] = 0.0
+                continue
+            pi = z[i] + beta * p[i]
+            p[i] = pi
+            if indptr[i] == indptr[i + 1]:
+                t[i] = 0.0
+                continue
+            s = pi - corr[i] if flag == 2 else pi
+            for k in range(diag[i] + _ONE, end[i]):
+                s -= data[k] * t[indices[k]]
+            t[i] = s / data[diag[i]]
+        _store_release(marker, me, seg[sg])
+    _store_release(marker, me, seg[0])
 
 
 @numba.njit(nogil=True, cache=True)
-def _cg_lower(indptr, indices, data, start, diag, end, skip, r0, r1, p, t, u, q):  # pragma: no cover - compiled
-    """``q = t + (D + L)^-1 (p - D t + O t)`` on rows ``r0:r1`` in one forward pass; returns their ``p . q``.
+def _cg_lower(indptr, indices, data, start, diag, end, skip, seg, mine, need, marker, me, p, t, u, q, partial):  # pragma: no cover - compiled
+    """``q = t + (D + L)^-1 (p - D t + O t)`` on the segments ``mine`` in one forward pass; ``p . q`` of
+    each segment's rows into ``partial``.
 
     ``u`` receives the triangular solve; exact (``skip`` 1) and empty rows
     give ``u = 0`` and are left out of ``q`` and of the sum (``t`` must be 0
     on the exact block here).
     """
-    pq = 0.0
-    for i in range(r0, r1):
-        if skip[i] == 1 or indptr[i] == indptr[i + 1]:
-            u[i] = 0.0
-            q[i] = t[i]
-            continue
-        dk = diag[i]
-        s = p[i] - data[dk] * t[i]
-        for k in range(indptr[i], start[i]):
-            s += data[k] * t[indices[k]]
-        for k in range(end[i], indptr[i + 1]):
-            s += data[k] * t[indices[k]]
-        for k in range(start[i], dk):
-            s -= data[k] * u[indices[k]]
-        ui = s / data[dk]
-        u[i] = ui
-        qi = t[i] + ui
-        q[i] = qi
-        pq += p[i] * qi
-    return pq
+    seen = _progress(marker)
+    for m in range(mine.size):
+        sg = mine[m]
+        _wait_forward(marker, me, need, sg, seen)
+        pq = 0.0
+        for i in range(seg[sg], seg[sg + 1]):
+            if skip[i] == 1 or indptr[i] == indptr[i + 1]:
+                u[i] = 0.0
+                q[i] = t[i]
+                continue
+            dk = diag[i]
+            s = p[i] - data[dk] * t[i]
+            for k in range(indptr[i], start[i]):
+                s += data[k] * t[indices[k]]
+            for k in range(end[i], indptr[i + 1]):
+                s += data[k] * t[indices[k]]
+            for k in range(start[i], dk):
+                s -= data[k] * u[indices[k]]
+            ui = s / data[dk]
+            u[i] = ui
+            qi = t[i] + ui
+            q[i] = qi
+            pq += p[i] * qi
+        partial[sg] = pq
+        _store_release(marker, me, seg[sg + 1])
+    _store_release(marker, me, seg[seg.size - 1])
 
 
 @numba.njit(nogil=True, cache=True)
@@ -178,6 +357,22 @@ def _cg_update(skip, diagonal, r0, r1, alpha, p, q, y, rb, z):  # pragma: no cov
     return rz
 
 
+def _segments(stripes, n, threads):
+    """Segment bounds (at most :data:`SEGMENT_ROWS` rows, within a stripe) and each segment's thread."""
+    stripes = np.asarray(stripes)
+    if stripes.ndim != 1 or not np.issubdtype(stripes.dtype, np.integer):
+        raise ValueError(f"stripes must be a 1-D array of row indices, got {stripes.dtype} shape {stripes.shape}")
+    if stripes.size and (stripes[0] < 0 or stripes[-1] > n or np.any(np.diff(stripes) <= 0)):
+        raise ValueError(f"stripes must increase strictly within [0, {n}], got {stripes[:8]!r} ...")
+    edges = np.unique(np.concatenate([[0, n], stripes.astype(np.int64)]))
+    counts = -(-np.diff(edges) // SEGMENT_ROWS)  # segments a stripe
+    first = np.repeat(edges[:-1], counts)
+    within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    seg = np.append(first + within * SEGMENT_ROWS, n).astype(np.int64)
+    owner = (np.repeat(np.arange(counts.size), counts) % threads).astype(np.uint8)
+    return seg, owner
+
+
 class BlockTriangles:
     """SSOR pieces ``M = L + D + U + O`` of a symmetric CSR matrix, in blocks (see the module).
 
@@ -193,6 +388,18 @@ class BlockTriangles:
     between different thread blocks. ``M``'s arrays are used in place (a
     canonical CSR, sorted without duplicates, is not copied).
 
+    With one block, ``stripes`` and ``threads`` share each sweep out as a
+    *wavefront*: the rows fall into stripes (consecutive ranges, e.g. a
+    camera's tile rows, :meth:`workers.depth_system.UnknownLayout.tile_rows`),
+    stripe ``s`` goes to thread ``s % threads``, and a thread starts a segment
+    of :data:`SEGMENT_ROWS` rows only once the other threads have finished
+    every row it reads (its entries' columns, found once here). Each row is
+    computed as in the plain sweep, so the results do not depend on
+    ``threads`` (nor on timing): they are the global SSOR's, except that
+    ``p . q`` is summed per segment. The sweeps are bound by memory traffic,
+    which two threads share: on the thesis-scale system, two threads take
+    both passes of an iteration in 43 to 48 ms instead of 70 to 74 ms.
+
     Parameters
     ----------
     M : (n, n) scipy.sparse matrix
@@ -200,6 +407,11 @@ class BlockTriangles:
     blocks : int, optional
         Contiguous thread blocks, about equal in entries. Results depend on
         ``blocks`` (not on timing).
+    stripes : (k,) int array, optional
+        First rows of the wavefront's stripes, increasing, in ``[0, n]``
+        (0 and ``n`` implied); needs ``blocks=1``. Results depend on them.
+    threads : int, optional
+        Threads of the wavefront (with ``stripes``). Results do not depend on it.
     exact : (k,) int array, optional
         Unknowns of the exact block (rows without entries are left out).
     exact_shift : float, optional
@@ -218,9 +430,16 @@ class BlockTriangles:
         The exact block's unknowns.
     """
 
-    def __init__(self, M, *, blocks=1, exact=None, exact_shift=1e-6, sweep_dtype=np.float64):
+    def __init__(self, M, *, blocks=1, stripes=None, threads=1, exact=None, exact_shift=1e-6,
+                 sweep_dtype=np.float64):
         if int(blocks) < 1:
             raise ValueError(f"blocks must be >= 1, got {blocks!r}")
+        if not (isinstance(threads, (int, np.integer)) and 1 <= threads <= 64):
+            raise ValueError(f"threads must be an integer in [1, 64], got {threads!r}")
+        if threads > 1 and stripes is None:
+            raise ValueError("threads > 1 shares the sweep by stripes: give stripes")
+        if stripes is not None and int(blocks) != 1:
+            raise ValueError(f"stripes share the one global sweep: they need blocks=1, got blocks={blocks!r}")
         if not exact_shift >= 0:
             raise ValueError(f"exact_shift must be >= 0, got {exact_shift!r}")
         if not (sp.issparse(M) and M.format == "csr"):
@@ -246,6 +465,15 @@ class BlockTriangles:
         cuts = np.searchsorted(M.indptr, np.linspace(0, M.nnz, blocks + 1)[1:-1]) if blocks > 1 else []
         edges = sorted({0, n, *(int(c) for c in cuts)})
         self.bounds = list(zip(edges[:-1], edges[1:]))
+        if stripes is None:  # one segment a block, no waiting (one progress slot, never read)
+            self._seg = np.asarray(edges, np.int64)
+            self._lanes = [(np.array([b], np.int64), 0) for b in range(len(self.bounds))]
+            owner = np.zeros(len(self.bounds), np.uint8)
+            wave = 1
+        else:
+            self._seg, owner = _segments(stripes, n, int(threads))
+            wave = int(threads)
+            self._lanes = [(np.flatnonzero(owner == w).astype(np.int64), w) for w in range(wave)]
         offset = M.indptr.dtype  # int32 below 2^31 entries: the sweeps read fewer bytes
         self._start = np.empty(n, offset)
         self._diag = np.empty(n, offset)
@@ -281,12 +509,28 @@ class BlockTriangles:
         self._flags = self._skip.copy()
         if self.exact.size:
             self._flags[self._touched[self._skip[self._touched] == 0]] = 2
-        self._pool = ThreadPoolExecutor(len(self.bounds)) if len(self.bounds) > 1 else None
+        if wave > 1:
+            self._need_lower, self._need_upper = _segment_needs(self._arrays[0], self._arrays[1], self._diag, self._seg,
+                                                                 owner, wave)
+        else:
+            self._need_lower = np.full((owner.size, 1), -1, np.int64)
+            self._need_upper = np.full((owner.size, 1), n, np.int64)
+        self._marker = np.zeros(wave, np.int64)  # each thread's progress in the sweep (the kernels' atomics)
+        self._active = wave
+        self._striped = stripes is not None
+        self._all_segments = np.arange(owner.size, dtype=np.int64)
+        self._partial = np.zeros(owner.size)  # p . q of each segment
+        lanes = max(len(self._lanes), len(self.bounds))
+        self._pool = ThreadPoolExecutor(lanes) if lanes > 1 else None
 
     @property
     def nbytes(self) -> int:
-        """Bytes kept besides ``M`` (offsets, a single-precision copy; the exact block's rows and factor)."""
+        """Bytes kept besides ``M`` (offsets, a single-precision copy, the exact block's rows and factor, the
+        wavefront's segments)."""
         b = self._start.nbytes + self._diag.nbytes + self._end.nbytes + self._skip.nbytes + self._flags.nbytes
+        if self._striped:  # the wavefront's segment tables
+            b += sum(a.nbytes for a in (self._seg, self._need_lower, self._need_upper, self._partial,
+                                        self._all_segments))
         if self._arrays[2] is not self._matrix_values:
             b += self._arrays[2].nbytes
         if self.exact.size:
@@ -312,6 +556,34 @@ class BlockTriangles:
             return [run(*self.bounds[0])]
         return list(self._pool.map(lambda b: run(*b), self.bounds))
 
+    @property
+    def threads(self) -> int:
+        """Threads of the wavefront (1 without ``stripes``)."""
+        return self._marker.size
+
+    @property
+    def active_threads(self) -> int:
+        """Threads the next sweeps use: 1 or :attr:`threads` (settable; results do not change)."""
+        return self._active
+
+    @active_threads.setter
+    def active_threads(self, value):
+        if value not in (1, self.threads):
+            raise ValueError(f"active_threads must be 1 or {self.threads}, got {value!r}")
+        self._active = int(value)
+
+    def _sweep(self, run, *, forward):
+        """``run(segments, thread)`` in each lane (a thread block, or a thread of the wavefront)."""
+        if self._active == 1 and self.threads > 1:  # the wavefront's segments in order on one thread
+            self._marker[:] = self.n if forward else 0  # (the others' progress: all done, no waiting)
+            run(self._all_segments, 0)
+            return
+        self._marker[:] = 0 if forward else self.n  # nothing done yet: rows below 0 / from n on
+        if len(self._lanes) == 1:
+            run(*self._lanes[0])
+        else:
+            list(self._pool.map(lambda lane: run(*lane), self._lanes))
+
     def cg_direction(self, z, beta, p, t, u, q):
         """The product step of Eisenstat's SSOR-CG, fused (see :func:`workers.depth_system._pcg_sgs`).
 
@@ -331,10 +603,13 @@ class BlockTriangles:
             t_exact = self._lu.solve(p_exact)
             corr[self._touched] = self._exact_cols @ t_exact
         indptr, indices, data = self._arrays
-        self._each(lambda r0, r1: _cg_upper(indptr, indices, data, self._diag, self._end, self._flags, r0, r1,
-                                            z, beta, corr, p, t))
-        pq = sum(self._map(lambda r0, r1: _cg_lower(indptr, indices, data, self._start, self._diag, self._end,
-                                                    self._skip, r0, r1, p, t, u, q)))
+        seg, marker = self._seg, self._marker
+        self._sweep(lambda mine, me: _cg_upper(indptr, indices, data, self._diag, self._end, self._flags, seg, mine,
+                                               self._need_upper, marker, me, z, beta, corr, p, t), forward=False)
+        self._sweep(lambda mine, me: _cg_lower(indptr, indices, data, self._start, self._diag, self._end, self._skip,
+                                               seg, mine, self._need_lower, marker, me, p, t, u, q, self._partial),
+                    forward=True)
+        pq = float(self._partial.sum())
         if exact.size:  # t is 0 on the exact block until here; u is 0 there
             w_exact = p_exact - (self._exact_block @ t_exact + self._shift * t_exact)
             q_exact = t_exact + self._lu.solve(w_exact - self._exact_rows @ u)
@@ -369,7 +644,8 @@ class BlockTriangles:
             np.copyto(self._work, v)
             self._work[self._touched] -= self._exact_cols @ x_exact
             v = self._work
-        self._each(lambda r0, r1: _upper_solve(*self._arrays, self._diag, self._end, self._skip, r0, r1, v, out))
+        self._sweep(lambda mine, me: _upper_solve(*self._arrays, self._diag, self._end, self._skip, self._seg, mine,
+                                                  self._need_upper, self._marker, me, v, out), forward=False)
         if self.exact.size:
             out[self.exact] = x_exact
         return out
@@ -378,7 +654,8 @@ class BlockTriangles:
         """``(D + L)^-1 v`` (the thread blocks forwards, then the exact block)."""
         v = np.ascontiguousarray(v, dtype=np.float64)
         out = np.empty(self.n) if out is None else out
-        self._each(lambda r0, r1: _lower_solve(*self._arrays, self._start, self._diag, self._skip, r0, r1, v, out))
+        self._sweep(lambda mine, me: _lower_solve(*self._arrays, self._start, self._diag, self._skip, self._seg, mine,
+                                                  self._need_lower, self._marker, me, v, out), forward=True)
         if self.exact.size:  # out is 0 on the exact block here
             out[self.exact] = self._lu.solve(v[self.exact] - self._exact_rows @ out)
         return out
