@@ -74,6 +74,10 @@ def _row_offsets(indptr, indices, r0, r1, start, diag, end):  # pragma: no cover
 #: on two threads, against 70 to 74 ms on one), 512 rows were slower.
 SEGMENT_ROWS = 64
 
+#: Row parts of the passes without a sweep (products, CG's vector update) with stripes: two threads
+#: run them when the wavefront has two or more.
+_ROW_PARTS = 2
+
 #: Spins on a busy thread's progress before a waiting thread yields its core (sched_yield):
 #: only an oversubscribed machine gets there.
 _SPINS = 4096
@@ -357,6 +361,14 @@ def _cg_update(skip, diagonal, r0, r1, alpha, p, q, y, rb, z):  # pragma: no cov
     return rz
 
 
+def _parts(indptr, parts):
+    """Row ranges of ``parts`` contiguous parts of about equal entries."""
+    n = indptr.size - 1
+    cuts = np.searchsorted(indptr, np.linspace(0, indptr[-1], parts + 1)[1:-1]) if parts > 1 and n > 1 else []
+    edges = sorted({0, n, *(int(c) for c in cuts)})
+    return list(zip(edges[:-1], edges[1:]))
+
+
 def _segments(stripes, n, threads):
     """Segment bounds (at most :data:`SEGMENT_ROWS` rows, within a stripe) and each segment's thread."""
     stripes = np.asarray(stripes)
@@ -462,9 +474,8 @@ class BlockTriangles:
         self._matrix_values = M.data
         self._arrays = (unsigned(M.indptr), unsigned(M.indices), values)
         blocks = max(1, min(int(blocks), n // 2 if n >= 2 else 1))
-        cuts = np.searchsorted(M.indptr, np.linspace(0, M.nnz, blocks + 1)[1:-1]) if blocks > 1 else []
-        edges = sorted({0, n, *(int(c) for c in cuts)})
-        self.bounds = list(zip(edges[:-1], edges[1:]))
+        self.bounds = _parts(M.indptr, blocks)
+        edges = [0] + [b for _, b in self.bounds]
         if stripes is None:  # one segment a block, no waiting (one progress slot, never read)
             self._seg = np.asarray(edges, np.int64)
             self._lanes = [(np.array([b], np.int64), 0) for b in range(len(self.bounds))]
@@ -518,9 +529,12 @@ class BlockTriangles:
         self._marker = np.zeros(wave, np.int64)  # each thread's progress in the sweep (the kernels' atomics)
         self._active = wave
         self._striped = stripes is not None
+        # the row-wise passes (products, CG's vector update) in _ROW_PARTS parts of about equal entries
+        # with stripes, however many threads run them, so that their sums do not depend on the threads
+        self._parts = _parts(M.indptr, _ROW_PARTS) if self._striped else self.bounds
         self._all_segments = np.arange(owner.size, dtype=np.int64)
         self._partial = np.zeros(owner.size)  # p . q of each segment
-        lanes = max(len(self._lanes), len(self.bounds))
+        lanes = max(len(self._lanes), len(self.bounds), len(self._parts) if wave > 1 else 1)
         self._pool = ThreadPoolExecutor(lanes) if lanes > 1 else None
 
     @property
@@ -545,16 +559,14 @@ class BlockTriangles:
         """Whether there is more than one thread block (so ``O`` may be nonzero)."""
         return len(self.bounds) > 1
 
-    def _each(self, run):
-        if self._pool is None:
-            run(*self.bounds[0])
-        else:
-            list(self._pool.map(lambda b: run(*b), self.bounds))
-
     def _map(self, run):
-        if self._pool is None:
-            return [run(*self.bounds[0])]
-        return list(self._pool.map(lambda b: run(*b), self.bounds))
+        """``run(r0, r1)`` over the row parts (the thread blocks; the wavefront's ``threads`` parts, on one
+        thread one after the other when :attr:`active_threads` is 1), in order."""
+        if self._pool is None or (self._striped and self._active == 1):
+            return [run(*b) for b in self._parts]
+        return list(self._pool.map(lambda b: run(*b), self._parts))
+
+    _each = _map
 
     @property
     def threads(self) -> int:
