@@ -321,7 +321,7 @@ def child(args, scale) -> dict:
                     "correspondences": e["correspondences"],
                     "visible": e["labels"][1] + e["labels"][2], "labels": e["labels"],
                     "equations": depth_rec["equations"], "nonzeros": depth_rec["nonzeros"],
-                    "solver": {k2: e["solver"].get(k2) for k2 in ("method", "iterations", "converged", "sweep_threads")}})
+                    "solver": {k2: e["solver"].get(k2) for k2 in ("method", "iterations", "converged", "sweep_threads", "sweep_ms")}})
     e0 = entries[0]
     out = {
         "scale": scale, "width": info["width"], "height": info["height"], "main": list(result.main),

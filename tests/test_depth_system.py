@@ -616,6 +616,7 @@ def test_cg_sgs_sweep_threads_share_the_sweep_without_changing_the_depths():
     assert i1["converged"] and np.array_equal(x1, x2) and i1["iterations"] == i2["iterations"]
     assert i1["sweep_threads"] == {"1": i1["iterations"]}
     assert sum(i2["sweep_threads"].values()) == i2["iterations"] and set(i2["sweep_threads"]) <= {"1", "2"}
+    assert set(i2["sweep_ms"]) == set(i2["sweep_threads"]) and all(v > 0 for v in i2["sweep_ms"].values())
 
 
 def test_sgs_cg_solves_a_random_spd_system():

@@ -1830,6 +1830,7 @@ class _SweepPace:
         self.probe_every = int(probe_every)
         self._recent = []
         self.iterations = {}
+        self.seconds = {}
 
     def choose(self, it):
         """Thread count of iteration ``it`` (0-based)."""
@@ -1839,6 +1840,7 @@ class _SweepPace:
 
     def record(self, count, seconds):
         self.iterations[count] = self.iterations.get(count, 0) + 1
+        self.seconds.setdefault(count, []).append(seconds)
         if count == self.current:
             self._recent = (self._recent + [seconds])[-5:]
         elif seconds < 0.9 * float(np.median(self._recent)):
@@ -1877,7 +1879,8 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, stripes=None, thre
     one (:class:`_SweepPace`). numpy's BLAS runs on one thread meanwhile (its
     idle threads spin and take the sweeps' cores: the exact block's dot
     product made a CG iteration 2x slower). ``stats``, a dict, receives the
-    iterations per thread count (``sweep_threads``).
+    iterations per thread count (``sweep_threads``) and their median
+    milliseconds in the sweeps (``sweep_ms``).
 
     Why the exact block: in the depth system (3.19) the interpolated pixels
     (v = 1) have only surface-model rows (a sixth-order operator for order 2),
@@ -1948,6 +1951,7 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, stripes=None, thre
         limits.restore_original_limits()
     if stats is not None:
         stats["sweep_threads"] = {str(k): v for k, v in sorted(pace.iterations.items())}
+        stats["sweep_ms"] = {str(k): round(1e3 * float(np.median(v)), 2) for k, v in sorted(pace.seconds.items())}
     return dx, it
 
 
@@ -2010,7 +2014,8 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
     x : (n_unknowns,) ndarray
     info : dict
         As :func:`solve`; ``"cg_sgs"`` without centre unknowns adds
-        ``sweep_threads``, the CG iterations per thread count of the sweeps.
+        ``sweep_threads``, the CG iterations per thread count of the sweeps,
+        and ``sweep_ms``, their median milliseconds in the sweeps.
     """
     method = _as_method(method)
     if not 0 < tol < 1:
