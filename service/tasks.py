@@ -385,7 +385,7 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
                 X, xi, pi, xj, pj = X[use], xi[use], pi[use], xj[use], pj[use]
         block = ds.projective_equations(
             ci, cj, X, pi, pj, visibility, vis_j, j_is_main=j_main, sigma_lambda=o.sigma_lambda,
-            subpixel_i=xi, subpixel_j=xj,
+            subpixel_i=xi, subpixel_j=xj, constant_centres=not o.centres_in_system,
         )  # eqs. (2.49), (3.14)
         n_corr += block.n_rows // (2 if j_main else 1)
         blocks.append(block)

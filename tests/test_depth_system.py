@@ -1015,3 +1015,23 @@ def test_tile_rows_are_the_first_columns_of_each_cameras_tile_rows():
     assert layout.tile == 2
     with pytest.raises(ValueError, match="sweep_threads"):
         ds.solve_normal(ds.normal_system([], layout), sweep_threads=0)
+
+
+def test_constant_centres_fold_the_centre_columns_into_the_right_side():
+    """With the centres constant, the projective rows without centre columns (their R_to(3) C_from on the
+    right side) give the normal equations that assemble / normal_block make of the rows with them."""
+    A, B, S, vis, corr, _ = plane_scene()
+    layout = ds.UnknownLayout.from_visibility(["a", "b"], [vis["a"], vis["b"]], [A.C, B.C], estimate_centres=False)
+    for ci, cj, X, main in corr:
+        pi, pj = pixel_index(ci, X), pixel_index(cj, X)
+        args = (ci, cj, X, pi, pj, vis[ci.id], vis[cj.id] if main else None)
+        with_c = ds.projective_equations(*args, j_is_main=main, sigma_lambda=0.7)
+        folded = ds.projective_equations(*args, j_is_main=main, sigma_lambda=0.7, constant_centres=True)
+        assert with_c.width == folded.width + 3 and not (folded.cols < 0).any() and folded.centre_row_counts() == {}
+        A1, b1 = ds.assemble([with_c], layout)
+        A2, b2 = ds.assemble([folded], layout)
+        assert (A1 != A2).nnz == 0
+        np.testing.assert_allclose(b2, b1, rtol=1e-13, atol=1e-13)
+        n1, n2 = ds.normal_block([with_c], layout), ds.normal_block([folded], layout)
+        assert (n1.pixel != n2.pixel).nnz == 0
+        np.testing.assert_allclose(n2.rhs_pixel, n1.rhs_pixel, rtol=1e-12, atol=1e-12)

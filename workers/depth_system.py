@@ -535,6 +535,7 @@ def projective_equations(
     sigma_lambda=1.0,
     subpixel_i=None,
     subpixel_j=None,
+    constant_centres=False,
 ):
     """Projective rows of the correspondences of one pair, eqs. (2.49), (3.14).
 
@@ -606,15 +607,20 @@ def projective_equations(
         (z-depth agreement, not point agreement), so the rounding error is
         amplified about 30 times at 10 degrees; with interpolation the rows
         are exact for exact data on any locally planar surface.
+    constant_centres : bool, optional
+        The centres are constants of the system (``centre_update =
+        "resection"``, 3.5.5): ``R_to(3) C_from`` moves to the right side at
+        once and the rows have no centre entries (what :func:`assemble` and
+        :func:`normal_block` would do with them, without the three columns).
 
     Returns
     -------
     block : EquationBlock
-        ``kind="projective"``, ``cameras=(cam_i.id, cam_j.id)``; width 5
-        (``lambda_ip``, ``lambda_jq``, ``C``) for a main-main pair, 4
-        (``lambda_ip``, ``C_i``) for a supporting ``j``. Main-main: first the
-        ``i -> j`` rows, then the ``j -> i`` rows, both over the same kept
-        correspondences.
+        ``kind="projective"``, ``cameras=(cam_i.id, cam_j.id)``; per row the
+        entries of ``lambda_ip`` (1, or 4 with ``subpixel_i``), of
+        ``lambda_jq`` for a main-main pair (1 or 4) and of ``C_i`` (3, not
+        with ``constant_centres``). Main-main: first the ``i -> j`` rows,
+        then the ``j -> i`` rows, both over the same kept correspondences.
     """
     X, M = _check_points(X, sigma_lambda)
     Wi, Hi = int(cam_i.width), int(cam_i.height)
@@ -652,47 +658,54 @@ def projective_equations(
     Ri3 = np.asarray(cam_i.R, dtype=np.float64)[2]
     Rj3 = np.asarray(cam_j.R, dtype=np.float64)[2]
 
-    def rows(p_from, p_to, cam_from, cam_to, R_to3, C_to, slot_from, slot_to, with_to, xy_from=None, xy_to=None,
-             vis_from=None, vis_to=None):
-        W_from, H_from = int(cam_from.width), int(cam_from.height)
+    def weights(p_from, cam_from, xy_from, vis_from):
         if xy_from is None:
-            u, v = _pixel_centres(p_from, W_from)
-            idx_from, w_from = p_from[:, None], np.ones((n, 1))
-        else:
-            u, v = xy_from[:, 0], xy_from[:, 1]
-            idx_from, w_from = _bilinear(xy_from, p_from, vis_from, W_from, H_from)
-        if with_to:
-            if xy_to is None:
-                idx_to, w_to = p_to[:, None], np.ones((n, 1))
-            else:
-                idx_to, w_to = _bilinear(xy_to, p_to, vis_to, int(cam_to.width), int(cam_to.height))
+            return p_from[:, None], np.ones((n, 1))
+        return _bilinear(xy_from, p_from, vis_from, int(cam_from.width), int(cam_from.height))
+
+    def rows(out, start, p_from, cam_from, cam_to, R_to3, C_from, C_to, slot_from, slot_to, from_w, to_w, xy_from):
+        """One direction's rows into ``out`` (cols, cams, vals, rhs) at row ``start``."""
+        cols, cams, vals, rhs = (a[start : start + n] for a in out)
+        W_from = int(cam_from.width)
+        u, v = _pixel_centres(p_from, W_from) if xy_from is None else (xy_from[:, 0], xy_from[:, 1])
+        idx_from, w_from = from_w
         m = _ray_coefficients(cam_from, cam_to)
         a = m[0] * u + m[1] * v + m[2]
         kf = idx_from.shape[1]
-        kt = idx_to.shape[1] if with_to else 0
-        k = kf + kt + 3
-        cols = np.empty((n, k), np.int32)
-        cams = np.empty((n, k), np.int8)
-        vals = np.empty((n, k), np.float64)
         cols[:, :kf], cams[:, :kf], vals[:, :kf] = idx_from, slot_from, (a * inv)[:, None] * w_from
-        if with_to:
+        c0 = kf
+        if to_w is not None:
+            idx_to, w_to = to_w
+            kt = idx_to.shape[1]
             cols[:, kf:kf + kt], cams[:, kf:kf + kt], vals[:, kf:kf + kt] = idx_to, slot_to, -inv * w_to
-        c0 = kf + kt
-        for c in range(3):
-            cols[:, c0 + c], cams[:, c0 + c], vals[:, c0 + c] = -1 - c, slot_from, R_to3[c] * inv
-        rhs = np.full(n, float(R_to3 @ C_to) * inv)
-        return cols, cams, vals, rhs
+            c0 += kt
+        constant = float(R_to3 @ C_to) * inv
+        if constant_centres:  # R_to(3) C_from moved to the right side, as assemble does with constant centres
+            constant -= float(((R_to3 * inv) * C_from).sum())
+        else:
+            for c in range(3):
+                cols[:, c0 + c], cams[:, c0 + c], vals[:, c0 + c] = -1 - c, slot_from, R_to3[c] * inv
+        rhs[:] = constant
 
-    if j_is_main:
+    def allocate(n_rows, k):
+        k += 0 if constant_centres else 3
+        return (np.empty((n_rows, k), np.int32), np.empty((n_rows, k), np.int8), np.empty((n_rows, k), np.float64),
+                np.empty(n_rows, np.float64))
+
+    if j_is_main:  # both directions into one block
         si, sj = sub.get("subpixel_i"), sub.get("subpixel_j")
-        a = rows(pi, pj, cam_i, cam_j, Rj3, Cj, 0, 1, True, si, sj, visibility_i, visibility_j)
-        b = rows(pj, pi, cam_j, cam_i, Ri3, Ci, 1, 0, True, sj, si, visibility_j, visibility_i)
-        cols, cams, vals, rhs = (np.concatenate([x, y]) for x, y in zip(a, b))
+        wi, wj = weights(pi, cam_i, si, visibility_i), weights(pj, cam_j, sj, visibility_j)
+        out = allocate(2 * n, wi[0].shape[1] + wj[0].shape[1])
+        rows(out, 0, pi, cam_i, cam_j, Rj3, Ci, Cj, 0, 1, wi, wj, si)
+        rows(out, n, pj, cam_j, cam_i, Ri3, Cj, Ci, 1, 0, wj, wi, sj)
+        cols, cams, vals, rhs = out
     else:
-        cols, cams, vals, rhs = rows(pi, None, cam_i, cam_j, Rj3, Cj, 0, None, False, sub.get("subpixel_i"), None,
-                                     visibility_i, None)
+        si = sub.get("subpixel_i")
+        wi = weights(pi, cam_i, si, visibility_i)
+        cols, cams, vals, rhs = out = allocate(n, wi[0].shape[1])
+        rows(out, 0, pi, cam_i, cam_j, Rj3, Ci, Cj, 0, None, wi, None, si)
         lam_j = _depth_along(X[keep], Cj, Rj3)  # known z-depth of X in j, moved right (3.14)
-        rhs = rhs + lam_j * inv
+        rhs += lam_j * inv
     return EquationBlock(cols, cams, vals, rhs, cameras, "projective")
 
 
