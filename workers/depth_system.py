@@ -294,6 +294,8 @@ class EquationBlock:
         if self.n_rows == 0:
             return out
         centre = self.cols < 0
+        if not centre.any():  # (rows with constant centres, e.g. projective_equations(constant_centres=True))
+            return out
         for k, cam in enumerate(self.cameras):
             n = int(np.count_nonzero(np.any(centre & (self.cams == k), axis=1)))
             if n:
@@ -1137,7 +1139,7 @@ def _centre_columns(blocks):
     for blk in blocks:
         is_c = blk.cols < 0
         centre_col = is_c.any(axis=0)
-        if not np.array_equal(is_c, np.broadcast_to(centre_col, is_c.shape)):
+        if centre_col.any() and not np.array_equal(is_c, np.broadcast_to(centre_col, is_c.shape)):
             return None
         parts.append((blk, centre_col))
     return parts
