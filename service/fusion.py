@@ -412,7 +412,8 @@ def run_fusion(
                       "fixed": solve_r.get("fixed", 0),
                       "equations": solve_r["equations"], "nonzeros": solve_r["nonzeros"],
                       "solver_iterations": solve_r["solver"].get("iterations"),
-                      "relative_residual": solve_r["solver"].get("relative_residual")},
+                      "relative_residual": solve_r["solver"].get("relative_residual"),
+                      **{k: solve_r["solver"][k] for k in ("sweep_threads", "sweep_ms") if k in solve_r["solver"]}},
             "repair": _stage_record(out["repair"], counts=("correspondences", "repaired", "split")),
         }
         if out["visibility"]:

@@ -93,6 +93,9 @@ def test_run_records_state_log_and_status(store, reference, capsys):
     assert stages[0] == (0, "initialise")
     assert {(1, s) for s in STAGES[1:]} <= set(stages) and (2, "visibility") not in stages
     assert all(r["seconds"] >= 0 and r["tasks"] >= 1 for r in log if r["event"] == "stage")
+    depth = [r for r in log if r["event"] == "stage" and r["stage"] == "depth"]
+    assert len(depth) == 2 and all(sum(r["sweep_threads"].values()) == r["solver_iterations"] for r in depth)
+    assert all(set(r["sweep_ms"]) == set(r["sweep_threads"]) for r in depth)
     assert [r["state"] for r in log if r["event"] == "job"] == ["running", "done"]
     assert_same_maps(final_maps(store), reference)
 

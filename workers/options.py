@@ -92,7 +92,8 @@ class FusionOptions:
     num_sweep_threads: int = 2  # ours, 3.5.4: threads that share the one global sweep as a wavefront over
     # the cameras' tile rows (workers/triangular.py; capped at the machine's cores). The same SSOR, results
     # independent of it; iteration 1's saved thesis-scale system: 76 CG iterations either way, the solve
-    # 5.7 to 6.8 s with 2 threads against 7.7 to 9.7 s with 1. Used with num_sweep_blocks = 1
+    # 4.9 to 5.2 s with 2 threads against 6.7 to 6.8 s with 1 (alternated runs); when a core is busy the
+    # solve falls back to 1 thread by itself (depth_system._SweepPace). Used with num_sweep_blocks = 1
 
     # --- visibility, 3.6 --------------------------------------------------------------------
     sigma_image_sq: float = 0.16  # sigma_I^2 of eq. (3.23), 3.6.1 (colours in [0, 1])
