@@ -330,7 +330,7 @@ def test_wavefront_arguments_are_checked():
 
 
 def test_sweep_pace_keeps_the_faster_thread_count():
-    """Every 16th iteration probes the other count; it is kept when it beat the recent median by 10%."""
+    """Every 16th iteration probes the other count; it is kept when it beat the recent median by 20%."""
     pace = ds._SweepPace(2)
     counts = []
     for it in range(48):
@@ -345,5 +345,10 @@ def test_sweep_pace_keeps_the_faster_thread_count():
         c = steady.choose(it)
         steady.record(c, 0.05 if c == 2 else 0.08)
     assert steady.current == 2 and steady.iterations == {1: 3, 2: 45}
+    noisy = ds._SweepPace(2)  # a probe only 15% faster (the host's noise) does not switch
+    for it in range(48):
+        c = noisy.choose(it)
+        noisy.record(c, 0.085 if c == 1 else 0.10)
+    assert noisy.current == 2 and noisy.iterations == {1: 3, 2: 45}
     single = ds._SweepPace(1)
     assert all(single.choose(it) == 1 for it in range(40))

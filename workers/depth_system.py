@@ -1836,11 +1836,14 @@ class _SweepPace:
     the other and two threads are slower than one (measured with one busy
     process beside the solve: 15.0 s against 8.7 s). So every
     ``probe_every``-th iteration runs with the other count, and that count
-    is kept when it beat the median of the last iterations with the current one.
+    is kept when it beat the median of the last iterations with the current
+    one by 20% (``margin``: the host's own noise switched it at 10%; a busy
+    core makes the wavefront 1.7x slower).
     """
 
-    def __init__(self, threads, *, probe_every=16):
+    def __init__(self, threads, *, probe_every=16, margin=0.8):
         self.threads = int(threads)
+        self.margin = float(margin)
         self.current = self.threads
         self.probe_every = int(probe_every)
         self._recent = []
@@ -1858,7 +1861,7 @@ class _SweepPace:
         self.seconds.setdefault(count, []).append(seconds)
         if count == self.current:
             self._recent = (self._recent + [seconds])[-5:]
-        elif seconds < 0.9 * float(np.median(self._recent)):
+        elif seconds < self.margin * float(np.median(self._recent)):
             self.current, self._recent = count, [seconds]
 
 
