@@ -596,7 +596,8 @@ def test_cg_sgs_sweep_blocks_reach_the_same_tolerance():
     system = ds.normal_system(normal_blocks_of(cams, vis, groups, layout), layout)
     x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
     x_lu, _ = ds.solve_normal(system, x0, method="splu", tol=1e-12)
-    runs = [ds.solve_normal(system, x0, method="cg_sgs", tol=1e-8, maxiter=20000, sweep_blocks=b) for b in (1, 2)]
+    runs = [ds.solve_normal(system, x0, method="cg_sgs", tol=1e-8, maxiter=20000, sweep_blocks=b, sweep_threads=2)
+            for b in (1, 2)]  # (two blocks run a thread each: sweep_threads does not apply)
     for x, info in runs:
         assert info["converged"] and info["relative_residual"] <= 1e-8
         assert np.abs(x - x_lu).max() < 1e-5 * np.abs(x_lu).max()

@@ -1917,20 +1917,20 @@ def _pcg_sgs(M, r, target, maxiter, *, matvec=None, blocks=1, stripes=None, thre
 
     Returns ``dx`` and the number of iterations.
     """
+    from threadpoolctl import threadpool_limits
+
     from workers.triangular import BlockTriangles
 
     if matvec is None:
         matvec = M.__matmul__
-    from threadpoolctl import threadpool_limits
-
-    tri = BlockTriangles(M, blocks=blocks, stripes=stripes, threads=threads, exact=exact, sweep_dtype=sweep_dtype)
-    limits = threadpool_limits(1, user_api="blas")
-    pace = _SweepPace(tri.threads)
     n = r.shape[0]
     p, t, u, q, work = (np.empty(n) for _ in range(5))  # the loop allocates nothing (scale 1: 18.6 MB a vector)
     dx = np.zeros_like(r)
     res = r.copy()
     it = 0
+    tri = BlockTriangles(M, blocks=blocks, stripes=stripes, threads=threads, exact=exact, sweep_dtype=sweep_dtype)
+    pace = _SweepPace(tri.threads)
+    limits = threadpool_limits(1, user_api="blas")
     try:
         for _restart in range(4):
             rb = tri.lower_solve(res)
@@ -2026,6 +2026,7 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
         ``"cg_sgs"`` with one block: threads that share each sweep as a
         wavefront over the cameras' tile rows (:meth:`UnknownLayout.tile_rows`;
         ``FusionOptions.num_sweep_threads``). Results do not depend on it.
+        Ignored with ``sweep_blocks > 1`` (a thread a block).
 
     Returns
     -------
@@ -2084,7 +2085,8 @@ def solve_normal(system, x0=None, *, method=None, tol=1e-6, maxiter=None, check=
         if n == system.layout.n_pixels:  # centres constant (centre_update="resection"): N = P
             stripes = system.layout.tile_rows() if int(sweep_blocks) == 1 else None
             dx, iterations = _pcg_sgs(system.pixel, r0, tol * nb, maxiter, matvec=system.matvec,
-                                      blocks=int(sweep_blocks), stripes=stripes, threads=int(sweep_threads),
+                                      blocks=int(sweep_blocks), stripes=stripes,
+                                      threads=int(sweep_threads) if stripes is not None else 1,  # (blocks: 1 each)
                                       exact=interpolated, sweep_dtype=np.float32, stats=extra)
         else:
             dinv = np.where(empty, 0.0, 1.0 / np.where(empty, 1.0, diag))

@@ -14,7 +14,9 @@ threads (block-Jacobi SSOR: the couplings between blocks, the entries
 outside those offsets, are left to CG). One block is the plain global SSOR.
 Besides the single solves and products, :meth:`BlockTriangles.cg_direction`
 and :meth:`BlockTriangles.cg_update` fuse a whole iteration of Eisenstat's
-SSOR-CG into three passes per block (the solve is bound by memory traffic).
+SSOR-CG into three passes per block. With one block, ``stripes`` let several
+threads share the one sweep as a wavefront (the same results, bit for bit):
+each waits, segment by segment, for the rows the others still owe it.
 """
 
 from __future__ import annotations
@@ -408,9 +410,10 @@ class BlockTriangles:
     every row it reads (its entries' columns, found once here). Each row is
     computed as in the plain sweep, so the results do not depend on
     ``threads`` (nor on timing): they are the global SSOR's, except that
-    ``p . q`` is summed per segment. The sweeps are bound by memory traffic,
-    which two threads share: on the thesis-scale system, two threads take
-    both passes of an iteration in 43 to 48 ms instead of 70 to 74 ms.
+    ``p . q`` is summed per segment. A sweep is bound by its row loops (about
+    20 entries a row, one running sum each; as fast as a product over the same
+    rows), not by memory bandwidth: on the thesis-scale system two threads
+    take both passes of an iteration in 43 to 48 ms instead of 70 to 74 ms.
 
     Parameters
     ----------
@@ -566,8 +569,6 @@ class BlockTriangles:
             return [run(*b) for b in self._parts]
         return list(self._pool.map(lambda b: run(*b), self._parts))
 
-    _each = _map
-
     @property
     def threads(self) -> int:
         """Threads of the wavefront (1 without ``stripes``)."""
@@ -677,7 +678,7 @@ class BlockTriangles:
         v = np.ascontiguousarray(v, dtype=np.float64)
         out = np.empty(self.n) if out is None else out
         vz = self._without_exact(v)
-        self._each(lambda r0, r1: _lower_product(*self._arrays, self._start, self._diag, self._skip, r0, r1, vz, out))
+        self._map(lambda r0, r1: _lower_product(*self._arrays, self._start, self._diag, self._skip, r0, r1, vz, out))
         if self.exact.size:
             out[self.exact] = self._exact_rows @ v + self._shift * v[self.exact]
         return out
@@ -687,7 +688,7 @@ class BlockTriangles:
         v = np.ascontiguousarray(v, dtype=np.float64)
         out = np.empty(self.n) if out is None else out
         vz = self._without_exact(v)
-        self._each(lambda r0, r1: _coupling_product(*self._arrays, self._start, self._end, self._skip, r0, r1, vz, out))
+        self._map(lambda r0, r1: _coupling_product(*self._arrays, self._start, self._end, self._skip, r0, r1, vz, out))
         return out
 
     def diagonal_product(self, v, out=None, *, splitting=False):
