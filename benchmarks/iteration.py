@@ -170,7 +170,9 @@ class _TreeMemory:
     of the summed proportional set size (``/proc/PID/smaps_rollup``), which counts them once,
     sampled once a second only (``PSS_EVERY``): reading smaps_rollup walks a process' whole address
     space under its memory-map lock, which the workers' allocations then wait for. Alternated runs at
-    scale 1, the same code: iteration 1 19.7 and 22.5 s with PSS every 50 ms, 18.3 and 17.9 s with 1 s."""
+    scale 1, the same code: iteration 1 19.7 and 22.5 s with PSS every 50 ms, 18.3 and 17.9 s with 1 s.
+    The process tree is listed once a second too (psutil scans all of /proc for it): listed every 50 ms
+    this process took 12 to 17% of a core through the solve, which the two-thread sweeps need."""
 
     PSS_EVERY = 20  # RSS samples per PSS sample
 
@@ -189,11 +191,14 @@ class _TreeMemory:
         import psutil
 
         sample = 0
+        tree = [self._me]
         while not self._stop.wait(0.05):
             total = 0
             pss = 0 if sample % self.PSS_EVERY == 0 else None
+            if pss is not None:  # the process tree once a second: listing it scans all of /proc
+                tree = [self._me, *self._me.children(recursive=True)]
             sample += 1
-            for p in [self._me, *self._me.children(recursive=True)]:
+            for p in tree:
                 try:
                     total += p.memory_info().rss
                     if pss is not None:
