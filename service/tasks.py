@@ -68,6 +68,14 @@ def _task_resources(task):
     return run
 
 
+def _cores() -> int:
+    """CPUs this process may run on (its affinity where the OS tells it, else the machine's)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def _trim_in_worker() -> None:
     """In a distributed worker process, hand the memory the task freed back to the OS (glibc ``malloc_trim``).
 
@@ -548,7 +556,7 @@ def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches
         x, info = ds.solve_normal(system, x0, method=method, tol=o.solver_tolerance, maxiter=maxiter,
                                   interpolated=interpolated,  # v = 1: no data rows, solved as one block
                                   sweep_blocks=o.num_sweep_blocks,
-                                  sweep_threads=min(o.num_sweep_threads, os.cpu_count() or 1))
+                                  sweep_threads=min(o.num_sweep_threads, _cores()))
         residuals, _ = ds.normal_residual_map(system, x)  # eq. (3.25)
         n_rows, nnz = system.n_rows, system.nnz
         del system
