@@ -22,6 +22,7 @@ each waits, segment by segment, for the rows the others still owe it.
 from __future__ import annotations
 
 import platform
+import sys
 from concurrent.futures import ThreadPoolExecutor
 
 import numba
@@ -84,6 +85,7 @@ _ROW_PARTS = 2
 #: only an oversubscribed machine gets there.
 _SPINS = 4096
 _X86 = platform.machine().lower() in ("x86_64", "amd64", "i386", "i686")
+_YIELD = sys.platform != "win32"  # sched_yield is POSIX
 
 
 @intrinsic
@@ -118,16 +120,17 @@ def _store_release(typingctx, array, index, value):  # pragma: no cover - compil
 
 @intrinsic
 def _relax(typingctx, spins):  # pragma: no cover - compiled
-    """A spin-wait step: the CPU's pause (x86), and from ``_SPINS`` spins on ``sched_yield``."""
+    """A spin-wait step: the CPU's pause (x86), and from ``_SPINS`` spins on ``sched_yield`` (POSIX)."""
     sig = types.void(spins)
 
     def codegen(context, builder, signature, args):
-        yield_ = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.IntType(32), []),
-                                                "sched_yield")
         many = builder.icmp_signed(">=", args[0], ir.Constant(args[0].type, _SPINS))
         with builder.if_else(many) as (then, otherwise):
             with then:
-                builder.call(yield_, [])
+                if _YIELD:
+                    yield_ = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.IntType(32), []),
+                                                            "sched_yield")
+                    builder.call(yield_, [])
             with otherwise:
                 if _X86:
                     pause = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), []),
