@@ -84,11 +84,10 @@ class FusionOptions:
     # else "cg_jacobi") or a workers.depth_system.SolverMethod value: "cg_sgs" (CG, symmetric
     # Gauss-Seidel preconditioner), "cg_jacobi" (CG, diagonal), "cg_amg", "lsmr", "splu"
     num_sweep_blocks: int = 1  # ours, 3.5.4: contiguous blocks of unknowns whose Gauss-Seidel sweeps
-    # ("cg_sgs") run in parallel threads, block-Jacobi between them; 1: the global SSOR. At thesis scale
-    # on 2 cores two threads barely beat one per iteration (memory bandwidth), and 2 blocks need more
-    # iterations: iteration 1's solve 76 CG iterations with 1 block, 104 with 2; on the local cluster
-    # 7.4 to 9.2 s (median 8.6) against 7.9 to 11.5 s (median 9.7), on dask's threads scheduler
-    # 7.3 to 10.1 s (median 8.2) against 6.7 to 8.8 s (median 7.5). More may pay on wider machines
+    # ("cg_sgs") run in parallel threads, block-Jacobi between them; 1: the global SSOR. 2 blocks need
+    # more iterations: iteration 1's solve at thesis scale 76 CG iterations with 1 block, 104 with 2
+    # (session 8, before num_sweep_threads: on the local cluster 7.4 to 9.2 s, median 8.6, against 7.9
+    # to 11.5 s, median 9.7). The one block's sweep is shared by num_sweep_threads instead
     num_sweep_threads: int = 2  # ours, 3.5.4: threads that share the one global sweep as a wavefront over
     # the cameras' tile rows (workers/triangular.py; capped at the machine's cores). The same SSOR, results
     # independent of it; iteration 1's saved thesis-scale system: 76 CG iterations either way, the solve
