@@ -324,6 +324,7 @@ def test_wavefront_arguments_are_checked():
     with pytest.raises(ValueError, match="stripes must be a 1-D array"):
         BlockTriangles(M, stripes=[[0, 90]])
     T = BlockTriangles(M, stripes=stripes, threads=2)
+    assert len(T._pool._threads) == 2  # started with the object, before any sweep needs them
     with pytest.raises(ValueError, match="active_threads must be 1 or 2"):
         T.active_threads = 3
     T.close()

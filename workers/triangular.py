@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import platform
 import sys
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numba
@@ -542,6 +543,9 @@ class BlockTriangles:
         self._partial = np.zeros(owner.size)  # p . q of each segment
         lanes = max(len(self._lanes), len(self.bounds), len(self._parts) if wave > 1 else 1)
         self._pool = ThreadPoolExecutor(lanes) if lanes > 1 else None
+        if self._pool is not None:  # every thread started now: a lane of a wavefront must never wait for a
+            started = threading.Barrier(lanes)  # thread that cannot start (it would wait for ever)
+            list(self._pool.map(lambda _: started.wait(timeout=60), range(lanes)))
 
     @property
     def nbytes(self) -> int:
