@@ -200,24 +200,16 @@ def _progress(marker):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True)
-def _wait_forward(marker, me, need, s, seen):  # pragma: no cover - compiled
-    """Until every other thread ``w`` has finished its rows up to ``need[s, w]`` (its rows below ``marker[w]`` are)."""
+def _wait(marker, me, need, s, seen, forward):  # pragma: no cover - compiled
+    """Until every other thread ``w`` has finished the rows segment ``s`` reads from it.
+
+    Forwards, ``w``'s rows below ``marker[w]`` are done and ``need[s, w]`` is the last one read;
+    backwards, its rows from ``marker[w]`` on, and ``need[s, w]`` the first one read.
+    """
     for w in range(marker.size):
         if w != me:
             spins = 0
-            while seen[w] <= need[s, w]:
-                _relax(spins)
-                spins += 1
-                seen[w] = _load_acquire(marker, w)
-
-
-@numba.njit(nogil=True, cache=True)
-def _wait_backward(marker, me, need, s, seen):  # pragma: no cover - compiled
-    """Until every other thread ``w`` has finished its rows from ``need[s, w]`` on (its rows from ``marker[w]`` are)."""
-    for w in range(marker.size):
-        if w != me:
-            spins = 0
-            while seen[w] > need[s, w]:
+            while (seen[w] <= need[s, w]) if forward else (seen[w] > need[s, w]):
                 _relax(spins)
                 spins += 1
                 seen[w] = _load_acquire(marker, w)
@@ -229,7 +221,7 @@ def _lower_solve(indptr, indices, data, start, diag, skip, seg, mine, need, mark
     seen = _progress(marker)
     for m in range(mine.size):
         sg = mine[m]
-        _wait_forward(marker, me, need, sg, seen)
+        _wait(marker, me, need, sg, seen, True)
         for i in range(seg[sg], seg[sg + 1]):
             if skip[i] or indptr[i] == indptr[i + 1]:
                 out[i] = 0.0
@@ -248,7 +240,7 @@ def _upper_solve(indptr, indices, data, diag, end, skip, seg, mine, need, marker
     seen = _progress(marker)
     for m in range(mine.size - 1, -1, -1):
         sg = mine[m]
-        _wait_backward(marker, me, need, sg, seen)
+        _wait(marker, me, need, sg, seen, False)
         for i in range(seg[sg + 1] - 1, seg[sg] - 1, -1):
             if skip[i] or indptr[i] == indptr[i + 1]:
                 out[i] = 0.0
@@ -296,7 +288,7 @@ def _cg_upper(indptr, indices, data, diag, end, skip, seg, mine, need, marker, m
     seen = _progress(marker)
     for m in range(mine.size - 1, -1, -1):
         sg = mine[m]
-        _wait_backward(marker, me, need, sg, seen)
+        _wait(marker, me, need, sg, seen, False)
         for i in range(seg[sg + 1] - 1, seg[sg] - 1, -1):
             flag = skip[i]
             if flag == 1:
@@ -327,7 +319,7 @@ def _cg_lower(indptr, indices, data, start, diag, end, skip, seg, mine, need, ma
     seen = _progress(marker)
     for m in range(mine.size):
         sg = mine[m]
-        _wait_forward(marker, me, need, sg, seen)
+        _wait(marker, me, need, sg, seen, True)
         pq = 0.0
         for i in range(seg[sg], seg[sg + 1]):
             if skip[i] == 1 or indptr[i] == indptr[i + 1]:
