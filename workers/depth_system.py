@@ -1847,8 +1847,7 @@ class _SweepPace:
         self.current = self.threads
         self.probe_every = int(probe_every)
         self._recent = []
-        self.iterations = {}
-        self.seconds = {}
+        self.seconds = {}  # per thread count, the seconds of each of its iterations
 
     def choose(self, it):
         """Thread count of iteration ``it`` (0-based)."""
@@ -1856,8 +1855,12 @@ class _SweepPace:
             return self.current
         return 1 if self.current == self.threads else self.threads
 
+    @property
+    def iterations(self) -> dict:
+        """CG iterations per thread count."""
+        return {count: len(times) for count, times in self.seconds.items()}
+
     def record(self, count, seconds):
-        self.iterations[count] = self.iterations.get(count, 0) + 1
         self.seconds.setdefault(count, []).append(seconds)
         if count == self.current:
             self._recent = (self._recent + [seconds])[-5:]
