@@ -549,7 +549,7 @@ def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches
         n_rows, nnz = int(A.shape[0]), int(A.nnz)
         del A, b
     else:
-        threads = min(2, os.cpu_count() or 1)  # the reduction runs alone: its products use two threads
+        threads = min(2, _cores())  # the reduction runs alone: its products use two threads
         system = ds.normal_system(normals, layout, rows=[prior], threads=threads, consume=True)  # (3.19)
         t_build = time.perf_counter()
         interpolated = np.concatenate([layout.index_maps[k][v.ravel() == 1] for k, v in enumerate(unknowns)])
@@ -662,7 +662,7 @@ def _resect_centres(plan: Plan, cams, depths, visibilities, matches):
             return np.asarray(ci.C, np.float64), {}
 
     # the kernels release the GIL: the cameras in parallel (the depth task runs alone)
-    with ThreadPoolExecutor(max(1, min(2, os.cpu_count() or 1, len(plan.main)))) as pool:
+    with ThreadPoolExecutor(max(1, min(2, _cores(), len(plan.main)))) as pool:
         results = list(pool.map(resect, plan.main))
     new = {i: C for i, (C, _) in zip(plan.main, results)}
     info = {i: r for i, (_, r) in zip(plan.main, results)}

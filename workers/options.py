@@ -89,7 +89,7 @@ class FusionOptions:
     # (session 8, before num_sweep_threads: on the local cluster 7.4 to 9.2 s, median 8.6, against 7.9
     # to 11.5 s, median 9.7). The one block's sweep is shared by num_sweep_threads instead
     num_sweep_threads: int = 2  # ours, 3.5.4: threads that share the one global sweep as a wavefront over
-    # the cameras' tile rows (workers/triangular.py; capped at the machine's cores). The same SSOR, results
+    # the cameras' tile rows (workers/triangular.py; capped at the worker's CPUs). The same SSOR, results
     # independent of it; iteration 1's saved thesis-scale system: 76 CG iterations either way, the solve
     # 4.9 to 5.2 s with 2 threads against 6.7 to 6.8 s with 1 (alternated runs); when a core is busy the
     # solve falls back to 1 thread by itself (depth_system._SweepPace). Used with num_sweep_blocks = 1
