@@ -171,8 +171,9 @@ class _TreeMemory:
     sampled once a second only (``PSS_EVERY``): reading smaps_rollup walks a process' whole address
     space under its memory-map lock, which the workers' allocations then wait for. Alternated runs at
     scale 1, the same code: iteration 1 19.7 and 22.5 s with PSS every 50 ms, 18.3 and 17.9 s with 1 s.
-    The process tree is listed once a second too (psutil scans all of /proc for it): listed every 50 ms
-    this process took 12 to 17% of a core through the solve, which the two-thread sweeps need."""
+    The process tree is listed once a second too (psutil scans all of /proc for it). This process takes
+    10 to 12% of a core through the solve either way (12 to 17% in a run that listed it every 50 ms);
+    most of it is dask's scheduler, which the LocalCluster runs here (5% of a core when idle)."""
 
     PSS_EVERY = 20  # RSS samples per PSS sample
 
