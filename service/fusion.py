@@ -166,7 +166,7 @@ def _iteration_graph(plan: Plan, k: int, thresholds: dict, final: bool):
     for c in plan.main:
         deps = [disc[c]] + [disc[j] for j in plan.partners(c) if j in disc]
         eqs[c] = delayed(equations_task, pure=False)(plan, k, c, *deps, dask_key_name=step_name("equations", k, c))
-    solve = delayed(depth_task, pure=False)(plan, k, list(eqs.values()), dask_key_name=step_name("depth", k))
+    solve = delayed(depth_task, pure=False)(plan, k, list(eqs.values()), final, dask_key_name=step_name("depth", k))
     repairs = {
         p.name: delayed(repair_task, pure=False)(plan, k, p.name, solve, dask_key_name=step_name("repair", k, p.name))
         for p in plan.pairs
@@ -413,7 +413,8 @@ def run_fusion(
                       "equations": solve_r["equations"], "nonzeros": solve_r["nonzeros"],
                       "solver_iterations": solve_r["solver"].get("iterations"),
                       "relative_residual": solve_r["solver"].get("relative_residual"),
-                      **{k: solve_r["solver"][k] for k in ("sweep_threads", "sweep_ms") if k in solve_r["solver"]}},
+                      **{k: solve_r["solver"][k] for k in ("tolerance", "sweep_threads", "sweep_ms")
+                         if k in solve_r["solver"]}},
             "repair": _stage_record(out["repair"], counts=("correspondences", "repaired", "split")),
         }
         if out["visibility"]:

@@ -483,11 +483,13 @@ def _take_normal_blocks(equations: list[dict]) -> list:
 
 
 @_task_resources
-def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
+def depth_task(plan: Plan, iteration: int, equations: list[dict], final: bool = False) -> dict:
     """The coupled depth system over all main cameras, thesis 3.5.4-3.5.5: one
     reduction that sums the cameras' normal-equation blocks and the centre prior
     (3.15), (3.19), solves them warm-started from the interpolated depths, and
-    writes the depths, the residual (3.25) and the updated centres (3.20)."""
+    writes the depths, the residual (3.25) and the updated centres (3.20).
+    The solve's relative residual is ``FusionOptions.solver_tolerance_at(iteration,
+    final=final)`` (5.3 "Dynamic parameters"; the receipt's ``solver.tolerance``)."""
     t0 = time.perf_counter()
     o = plan.options
     store = open_store(plan.store, "r+")
@@ -499,7 +501,7 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict]) -> dict:
     io = ThreadPoolExecutor(1, thread_name_prefix="depfusion-depth-io")
     matches = io.submit(_read_matches, plan) if o.centres_resected else None
     try:
-        return _depth_task(plan, iteration, equations, store, step, cams, main, io, matches, t0)
+        return _depth_task(plan, iteration, equations, final, store, step, cams, main, io, matches, t0)
     finally:
         io.shutdown(wait=True)
 
@@ -516,9 +518,10 @@ def _read_matches(plan: Plan) -> dict:
     return matches
 
 
-def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches, t0):
+def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, matches, t0):
     """The body of :func:`depth_task`; ``io`` runs its writes, ``matches`` is the future of :func:`_read_matches`."""
     o = plan.options
+    tol = o.solver_tolerance_at(iteration, final=final)
     visibilities = [read_state(store, iteration, c, "visibility_discontinuity") for c in main]
     depths0 = [read_state(store, iteration, c, "depth_interpolated") for c in main]
     frozen = {}
@@ -544,7 +547,7 @@ def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches
         A, b = ds.assemble(blocks, layout)
         del blocks
         t_build = time.perf_counter()
-        x, info = ds.solve(A, b, x0, method=method, tol=o.solver_tolerance, maxiter=maxiter)
+        x, info = ds.solve(A, b, x0, method=method, tol=tol, maxiter=maxiter)
         residuals, _ = ds.residual_map(A, x, b, layout)  # eq. (3.25)
         n_rows, nnz = int(A.shape[0]), int(A.nnz)
         del A, b
@@ -553,13 +556,14 @@ def _depth_task(plan, iteration, equations, store, step, cams, main, io, matches
         system = ds.normal_system(normals, layout, rows=[prior], threads=threads, consume=True)  # (3.19)
         t_build = time.perf_counter()
         interpolated = np.concatenate([layout.index_maps[k][v.ravel() == 1] for k, v in enumerate(unknowns)])
-        x, info = ds.solve_normal(system, x0, method=method, tol=o.solver_tolerance, maxiter=maxiter,
+        x, info = ds.solve_normal(system, x0, method=method, tol=tol, maxiter=maxiter,
                                   interpolated=interpolated,  # v = 1: no data rows, solved as one block
                                   sweep_blocks=o.num_sweep_blocks,
                                   sweep_threads=min(o.num_sweep_threads, _cores()))
         residuals, _ = ds.normal_residual_map(system, x)  # eq. (3.25)
         n_rows, nnz = system.n_rows, system.nnz
         del system
+    info["tolerance"] = tol
     solution = ds.unpack(x, layout, cameras=[cams[c] for c in main])
     n_fixed = 0
     for k, c in enumerate(main):  # the selective run's fixed pixels keep their depth and residual (5.3)

@@ -76,6 +76,28 @@ def test_fused_depths_beat_the_per_pixel_mean(fused):
     assert all(a["median"] < b["median"] for a, b in zip(after, before))
 
 
+def test_a_decreasing_solver_tolerance_ends_at_the_target(fused, tmp_path):
+    """5.3 "Dynamic parameters": iteration k solves to 1e-3 * 0.1^(k-1), the final one to 1e-6.
+
+    Measured on this scene (3 iterations): CG iterations 12, 20, 56 against
+    72, 48, 52 with the fixed 1e-6; the final depths 5e-6 to 9e-6 relative
+    off the fixed run's at the median pixel visible in both (0.6 to 0.9% at
+    the 99th percentile), the mean median error 0.00251 in both runs and the
+    floaters 0.0330 in both."""
+    _, _, ref_result, ref_log = fused
+    scene, store, result, log = fuse_small_castle(
+        tmp_path, FusionOptions(num_iterations=3, min_iterations=3, solver_tolerance_start=1e-3))
+    solver = [e["solver"] for e in log[1:]]
+    assert [s["tolerance"] for s in solver] == pytest.approx([1e-3, 1e-4, 1e-6])
+    assert all(s["converged"] and s["relative_residual"] <= s["tolerance"] for s in solver)
+    assert [e["solver"]["tolerance"] for e in ref_log[1:]] == [1e-6] * 3
+    assert solver[0]["iterations"] < ref_log[1]["solver"]["iterations"]
+    _, mean_after, _, _ = quality_against_mean(scene, store, result.main, 3)
+    _, ref_after, _, _ = quality_against_mean(*fused[:2], ref_result.main, 3)
+    assert mean_after["median"] < 1.1 * ref_after["median"]
+    assert mean_after["floaters"] < 1.1 * ref_after["floaters"]
+
+
 def test_rerunning_a_task_is_harmless(fused):
     _, store, result, _ = fused
     s = open_store(store, "r+")

@@ -25,7 +25,8 @@ def test_thesis_defaults():
     [("surface_order", 3), ("alpha", 1.5), ("num_iterations", 0), ("histogram_bin_width", 3),
      ("redundancy_high", 0.5), ("solver_tolerance", 0.0), ("solver_method", "qmr"),
      ("release_line_depth_jump", -0.01), ("release_line_colour_floor", -1.0), ("release_line_cameras", 0),
-     ("num_sweep_blocks", 0), ("num_sweep_threads", 0)],
+     ("num_sweep_blocks", 0), ("num_sweep_threads", 0), ("solver_tolerance_start", 1e-7),
+     ("solver_tolerance_start", 1.0), ("solver_tolerance_decay", 0.0), ("solver_tolerance_decay", 1.5)],
 )
 def test_check_names_the_field(field, value):
     with pytest.raises(ValueError, match=rf"FusionOptions\.{field} = "):
@@ -52,3 +53,20 @@ def test_line_release_defaults_and_off_switch():
     o = FusionOptions()
     assert (o.release_line_depth_jump, o.release_line_colour_floor, o.release_line_cameras) == (0.03, 0.002, 2)
     assert FusionOptions.from_dict({"release_line_depth_jump": 0}).release_line_depth_jump == 0.0
+
+
+def test_solver_tolerance_schedule():
+    o = FusionOptions()
+    assert o.solver_tolerance_start == 0  # off: the thesis' fixed 1e-6 (3.9.1) in every iteration
+    assert [o.solver_tolerance_at(k) for k in (1, 2, 7)] == [1e-6] * 3
+    o = FusionOptions(solver_tolerance_start=1e-4).check()  # 5.3 "Dynamic parameters": a decade per iteration
+    assert [o.solver_tolerance_at(k) for k in (1, 2, 3, 4, 9)] == pytest.approx([1e-4, 1e-5, 1e-6, 1e-6, 1e-6])
+    assert o.solver_tolerance_at(1, final=True) == 1e-6  # the depths a run returns: always the target
+    o = FusionOptions(solver_tolerance=1e-5, solver_tolerance_start=1e-3, solver_tolerance_decay=0.5).check()
+    assert [o.solver_tolerance_at(k) for k in (1, 2, 3)] == pytest.approx([1e-3, 5e-4, 2.5e-4])
+    assert o.solver_tolerance_at(30) == 1e-5
+    with pytest.raises(ValueError, match="iteration must be >= 1, got 0"):
+        o.solver_tolerance_at(0)
+    with pytest.raises(ValueError, match=r"FusionOptions\.solver_tolerance_start = 1e-07: must be 0 \(off\) or in "
+                                         r"\[solver_tolerance = 1e-06, 1\)"):
+        FusionOptions(solver_tolerance_start=1e-7).check()

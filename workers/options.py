@@ -67,6 +67,12 @@ class FusionOptions:
     # sigma_c,p = smoothing_sigma * contrast_p, eq. (2.28)
     min_contrast: float = 0.05  # ours: floor of the normalised contrast in sigma_c,p (keeps weights finite)
     solver_tolerance: float = 1e-6  # relative residual Lambda_rel of eq. (3.25), 3.9.1
+    solver_tolerance_start: float = 0.0  # ours, 5.3 "Dynamic parameters" ("the target residual for QMR
+    # solver could decrease as the errors are continually removed"): iteration 1's relative residual; each
+    # later iteration's is solver_tolerance_decay times the previous one's, down to solver_tolerance, and
+    # the final iteration always solves to solver_tolerance (solver_tolerance_at). 0 (default): off, the
+    # thesis' fixed solver_tolerance in every iteration (3.9.1)
+    solver_tolerance_decay: float = 0.1  # ours, 5.3: factor of the tolerance from one iteration to the next
     solver_max_iterations_per_camera: int = 200  # 3.9.1: "200 x |T_m| iterations"
     centre_prior_weight: float = 1.0  # ours: gauge, weak prior tying each main centre to its input,
     # relative to a projective equation (0 fixes nothing; supporting cameras are always fixed)
@@ -124,6 +130,21 @@ class FusionOptions:
         """Centres are constants in the solve and resected after it (ours, 3.5.5)."""
         return self.estimate_centres and self.centre_update == "resection"
 
+    def solver_tolerance_at(self, iteration: int, *, final: bool = False) -> float:
+        """The depth solve's relative residual in ``iteration`` (1, 2, ...), after 5.3 "Dynamic parameters".
+
+        ``solver_tolerance_start * solver_tolerance_decay ** (iteration - 1)``,
+        not below ``solver_tolerance``; the ``final`` iteration's solve (the
+        depths a run returns) always goes to ``solver_tolerance``, and so does
+        every solve when ``solver_tolerance_start`` is 0 (the thesis' fixed
+        tolerance, 3.9.1).
+        """
+        if iteration < 1:
+            raise ValueError(f"iteration must be >= 1, got {iteration!r}")
+        if final or self.solver_tolerance_start == 0:
+            return self.solver_tolerance
+        return max(self.solver_tolerance, self.solver_tolerance_start * self.solver_tolerance_decay ** (iteration - 1))
+
     def check(self) -> "FusionOptions":
         """Raise ``ValueError`` naming the first field out of range; return self."""
         checks = [
@@ -153,6 +174,10 @@ class FusionOptions:
             ("smoothing_sigma", self.smoothing_sigma > 0, "must be > 0"),
             ("min_contrast", 0 < self.min_contrast <= 1, "must be in (0, 1]"),
             ("solver_tolerance", 0 < self.solver_tolerance < 1, "must be in (0, 1)"),
+            ("solver_tolerance_start", self.solver_tolerance_start == 0
+             or self.solver_tolerance <= self.solver_tolerance_start < 1,
+             f"must be 0 (off) or in [solver_tolerance = {self.solver_tolerance!r}, 1)"),
+            ("solver_tolerance_decay", 0 < self.solver_tolerance_decay <= 1, "must be in (0, 1]"),
             ("solver_max_iterations_per_camera", self.solver_max_iterations_per_camera >= 1, "must be >= 1"),
             ("centre_prior_weight", self.centre_prior_weight >= 0, "must be >= 0"),
             ("centre_update", self.centre_update in ("system", "resection"), "must be system or resection"),
