@@ -130,6 +130,20 @@ def test_resume_after_a_crash_mid_iteration_equals_an_uninterrupted_run(store, r
     assert again.iterations == 2 and again.resumed_from == 2
 
 
+def test_resume_of_a_store_fused_before_an_option_existed(store, reference):
+    with pytest.raises(SystemExit):
+        run_fusion(store, OPTIONS, scheduler="sync", monitor=_Crash(2, 6))
+    s = open_store(store, "r+")
+    first = s.committed("iteration-it000")
+    plan = first["metadata"]["plan"]
+    for name in ("solver_tolerance_start", "solver_tolerance_decay"):  # as written before these options
+        del plan["options"][name]
+    s.commit("iteration-it000", first["metadata"], arrays=first["arrays"])
+    result = run_fusion(store, None, scheduler="sync", resume=True)  # they take their defaults
+    assert result.resumed_from == 1 and result.iterations == 2
+    assert_same_maps(final_maps(store), reference)
+
+
 def test_resume_refuses_other_options(store):
     with pytest.raises(SystemExit):
         run_fusion(store, OPTIONS, scheduler="sync", monitor=_Crash(1, 2))
