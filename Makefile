@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 DEMO   := out/demo
 
-.PHONY: demo test install clean
+.PHONY: demo test install chromium clean
 
 install: $(STAMP)
 
@@ -28,8 +28,15 @@ demo: $(STAMP)
 	$(BIN)/depfusion export $(DEMO)/fused.zarr --format glb --y-up -o $(DEMO)/templeRing.glb
 	$(BIN)/depfusion report $(DEMO)/fused.zarr -o $(DEMO)/report
 
-test: $(STAMP)
+test: $(STAMP) chromium
 	$(BIN)/python -m pytest -q
+
+# Debian's headless Chromium for the report's 3D-view test (tests/test_report.py), if missing
+chromium:
+	@command -v chromium >/dev/null || { \
+	    S=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+	    $$S apt-get update -qq && \
+	    $$S env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -41,7 +41,7 @@ def fused(tmp_path_factory):
 
 def _chromium_screenshot(page: Path, png: Path, tmp: Path) -> np.ndarray:
     exe = shutil.which("chromium")
-    assert exe, "chromium is not installed (Debian: apt-get install -y chromium); .ci/run installs it"
+    assert exe, "chromium is not installed (Debian: apt-get install -y chromium); make test installs it"
     cmd = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--use-gl=angle", "--use-angle=swiftshader",
            "--enable-unsafe-swiftshader", "--disable-background-networking", "--disable-component-update",
            "--disable-sync", "--no-first-run", f"--user-data-dir={tmp / 'chromium-profile'}",
