@@ -563,7 +563,6 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
         residuals, _ = ds.normal_residual_map(system, x)  # eq. (3.25)
         n_rows, nnz = system.n_rows, system.nnz
         del system
-    info["tolerance"] = tol
     solution = ds.unpack(x, layout, cameras=[cams[c] for c in main])
     n_fixed = 0
     for k, c in enumerate(main):  # the selective run's fixed pixels keep their depth and residual (5.3)

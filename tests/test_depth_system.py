@@ -268,7 +268,8 @@ def test_each_method_reaches_tolerance(method):
     assert info["converged"] and info["relative_residual"] <= 1e-6
     _, rel = ds.normal_residual(M, x, b)
     assert np.isclose(rel, info["relative_residual"])
-    assert set(info) >= {"method", "iterations", "relative_residual", "seconds", "converged"}
+    assert set(info) >= {"method", "iterations", "relative_residual", "tolerance", "seconds", "converged"}
+    assert info["tolerance"] == 1e-6
 
 
 def test_bad_method_raises_naming_it():

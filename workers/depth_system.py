@@ -1758,12 +1758,13 @@ def normal_system(normal_blocks, layout, *, rows=(), threads=1, consume=False):
 
 
 def _solve_info(method, iterations, rel, init_rel, seconds, tol) -> dict:
-    """The solver's receipt: method, iterations, relative residuals, seconds, converged."""
+    """The solver's receipt: method, iterations, relative residuals, the tolerance, seconds, converged."""
     return {
         "method": method.value,
         "iterations": int(iterations),
         "relative_residual": rel,
         "initial_relative_residual": init_rel,
+        "tolerance": tol,
         "seconds": seconds,
         "converged": bool(rel <= tol),
     }
@@ -2174,7 +2175,8 @@ def solve(A, b, x0=None, *, method=None, tol=1e-6, maxiter=None, check=True):
     x : (n,) ndarray
     info : dict
         ``method`` (value string), ``iterations``, ``relative_residual``,
-        ``seconds``, ``converged``, ``initial_relative_residual``.
+        ``tolerance`` (``tol``), ``seconds``, ``converged``,
+        ``initial_relative_residual``.
     """
     method = _as_method(method)
     if not 0 < tol < 1:
