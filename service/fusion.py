@@ -267,10 +267,9 @@ def _resume_state(store, plan: Plan, options: FusionOptions):
     if not history:
         return history, {}
     recorded = history[0].get("plan")
-    if recorded is not None:  # options added since the store was fused are recorded as their defaults
-        recorded = dict(recorded, options=FusionOptions.from_dict(
-            recorded["options"], source=f"{store.location} iteration-it000.plan").to_dict())
-    if recorded is not None and (recorded["main_cameras"] != list(plan.main) or recorded["options"] != options.to_dict()):
+    if recorded is not None and (  # (options added since the store was fused count as their defaults)
+            recorded["main_cameras"] != list(plan.main)
+            or FusionOptions.from_dict(recorded["options"], source=f"{store.location} iteration-it000.plan") != options):
         raise StoreError(
             f"{store.location}: iteration-it000.plan = {recorded}: the committed iterations were fused with other "
             "main cameras or options; resume with the job's own (depfusion resume reads them from the store) "
