@@ -46,6 +46,7 @@ from workers.options import FusionOptions
 from .plan import Plan, make_plan
 from .state import step_name
 from .tasks import (
+    centres_task,
     depth_task,
     discontinuity_task,
     equations_task,
@@ -166,7 +167,14 @@ def _iteration_graph(plan: Plan, k: int, thresholds: dict, final: bool):
     for c in plan.main:
         deps = [disc[c]] + [disc[j] for j in plan.partners(c) if j in disc]
         eqs[c] = delayed(equations_task, pure=False)(plan, k, c, *deps, dask_key_name=step_name("equations", k, c))
-    solve = delayed(depth_task, pure=False)(plan, k, list(eqs.values()), final, dask_key_name=step_name("depth", k))
+    parts = []  # the solve groups' depth tasks (5.2), then one task for the centres
+    if plan.grouped:
+        parts = [delayed(depth_task, pure=False)(plan, k, [eqs[c] for c in members], final, g,
+                                                 dask_key_name=step_name("depth", k, plan.group_name(g)))
+                 for g, members in enumerate(plan.solve_groups)]
+        solve = delayed(centres_task, pure=False)(plan, k, parts, dask_key_name=step_name("depth", k))
+    else:
+        solve = delayed(depth_task, pure=False)(plan, k, list(eqs.values()), final, dask_key_name=step_name("depth", k))
     repairs = {
         p.name: delayed(repair_task, pure=False)(plan, k, p.name, solve, dask_key_name=step_name("repair", k, p.name))
         for p in plan.pairs
@@ -178,7 +186,7 @@ def _iteration_graph(plan: Plan, k: int, thresholds: dict, final: bool):
             vis[c] = delayed(visibility_task, pure=False)(
                 plan, k, c, solve, *deps, dask_key_name=step_name("visibility", k, c)
             )
-    return disc, eqs, solve, repairs, vis
+    return disc, eqs, parts, solve, repairs, vis
 
 
 class _LocalCallback(Callback):
@@ -378,15 +386,15 @@ def run_fusion(
         k += 1
         final = k == options.num_iterations or converged
         t0 = time.perf_counter()
-        disc, eqs, solve, repairs, vis = _iteration_graph(plan, k, thresholds, final)
-        groups = {"discontinuity": list(disc.values()), "equations": list(eqs.values()), "depth": [solve],
+        disc, eqs, parts, solve, repairs, vis = _iteration_graph(plan, k, thresholds, final)
+        groups = {"discontinuity": list(disc.values()), "equations": list(eqs.values()), "depth": [*parts, solve],
                   "repair": list(repairs.values()), "visibility": list(vis.values())}
         monitor.begin_iteration(k, {s: len(t) for s, t in groups.items() if t})
         tasks = [t for ts in groups.values() for t in ts]
         keep = [s != "equations" for s, ts in groups.items() for _ in ts]  # equation blocks stay on the workers
         results = iter(_compute(tasks, scheduler, monitor, keep=keep))
         out = {s: [next(results) for _ in ts] for s, ts in groups.items()}
-        solve_r = out["depth"][0]
+        solve_r = out["depth"][-1]  # (after the solve groups' receipts, 5.2)
         equations = [store.committed(step_name("equations", k, c)) for c in plan.main]
         eq_receipts = [e["metadata"] for e in equations if e]
         seconds = time.perf_counter() - t0
@@ -410,7 +418,7 @@ def run_fusion(
         stages = {
             "discontinuity": _stage_record(out["discontinuity"], counts=("interpolated", "interpolation_failed", "discontinuity_pixels")),
             "equations": _stage_record(eq_receipts, counts=("surface_rows", "correspondences_used")),
-            "depth": {"tasks": 1, "seconds": solve_r["seconds"], "unknowns": solve_r["unknowns"],
+            "depth": {"tasks": len(out["depth"]), "seconds": solve_r["seconds"], "unknowns": solve_r["unknowns"],
                       "fixed": solve_r.get("fixed", 0),
                       "equations": solve_r["equations"], "nonzeros": solve_r["nonzeros"],
                       "solver_iterations": solve_r["solver"].get("iterations"),

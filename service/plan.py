@@ -9,10 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from storage.store import Store, StoreError
-from workers.cameras import select_main_cameras
+from workers.cameras import camera_groups, select_main_cameras
 from workers.options import FusionOptions
 
-__all__ = ["Plan", "make_plan", "balanced_owners"]
+__all__ = ["Plan", "make_plan", "balanced_owners", "grouped_owners"]
 
 MIN_SHARE = 0.05  # the least share of a pair that balanced_owners moves to its other main camera
 
@@ -33,6 +33,31 @@ class Plan:
     # (pair, main camera, first, last): that camera's equations task builds the rows of the pair's
     # correspondences [first N, last N) (fractions; N the pair's current count)
     owners: tuple[tuple[str, str, float, float], ...] = ()
+    # the main cameras' solve groups (5.2, FusionOptions.max_cameras_per_solve); () or one group: one system
+    groups: tuple[tuple[str, ...], ...] = ()
+
+    @property
+    def grouped(self) -> bool:
+        """The depths are solved in more than one group (5.2), one depth task each."""
+        return len(self.groups) > 1
+
+    @property
+    def solve_groups(self) -> tuple[tuple[str, ...], ...]:
+        """The groups of main cameras whose depths are one system each; ``(main,)`` when not grouped."""
+        return self.groups if self.grouped else (self.main,)
+
+    def group_of(self, camera: str) -> int:
+        """Index of the solve group of main camera ``camera``."""
+        return next(g for g, members in enumerate(self.solve_groups) if camera in members)
+
+    @staticmethod
+    def group_name(group: int) -> str:
+        """``group00``: the name of a solve group in its depth task's key (``depth-it001-group00``)."""
+        return f"group{group:02d}"
+
+    def solved_with(self, camera: str, other: str) -> bool:
+        """``other`` is a main camera whose depths are unknowns of ``camera``'s system (its group's)."""
+        return self.is_main(other) and (not self.grouped or self.group_of(other) == self.group_of(camera))
 
     def owned(self, camera: str) -> list[tuple[PairRef, float, float]]:
         """The pairs whose rows the equations task of ``camera`` builds (3.5.1), with
@@ -85,7 +110,23 @@ def make_plan(store: Store, options: FusionOptions, *, main_cameras=None) -> Pla
         raise StoreError(f"{store.path}: {field} = {value}: {exc}") from None
     used = tuple(p for p in pairs if p.cameras[0] in main or p.cameras[1] in main)
     sizes = {p.name: store.pair_size(p.name) for p in used}
-    return Plan(str(store.path), tuple(store.camera_ids), main, used, options, balanced_owners(used, main, sizes))
+    groups = camera_groups(main, [p.cameras for p in used], max_cameras_per_solve=options.max_cameras_per_solve)
+    if len(groups) <= 1:
+        return Plan(str(store.path), tuple(store.camera_ids), main, used, options, balanced_owners(used, main, sizes))
+    return Plan(str(store.path), tuple(store.camera_ids), main, used, options, grouped_owners(used, groups, sizes),
+                groups)
+
+
+def grouped_owners(pairs, groups, sizes: dict) -> tuple[tuple[str, str, float, float], ...]:
+    """:func:`balanced_owners` within each solve group (5.2).
+
+    A group's equations tasks build the rows of its pairs, balanced among its
+    cameras; a pair across two groups is built whole by both its cameras,
+    each in its own direction, with the other camera's current depths known
+    (3.14). Returns ``(pair, camera, first, last)`` as :func:`balanced_owners`.
+    """
+    return tuple(o for g in groups
+                 for o in balanced_owners(tuple(p for p in pairs if set(p.cameras) & set(g)), g, sizes))
 
 
 def balanced_owners(pairs, main, sizes: dict) -> tuple[tuple[str, str, float, float], ...]:

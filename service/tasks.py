@@ -41,6 +41,7 @@ __all__ = [
     "discontinuity_task",
     "equations_task",
     "depth_task",
+    "centres_task",
     "repair_task",
     "visibility_task",
     "label_counts",
@@ -289,6 +290,8 @@ def _active_pixels(store, plan: Plan, iteration: int, camera: str, solved, visib
     scale = float(np.median(solved[solved > 0])) if (solved > 0).any() else 0.0
     if not scale > 0:
         return None
+    if any(plan.is_main(j) and not plan.solved_with(camera, j) for j in plan.partners(camera)):
+        return None  # (5.2) another group's depths enter its rows and move in every solve
     for c in [camera, *(j for j in plan.partners(camera) if plan.is_main(j))]:  # its rows' centres
         if np.linalg.norm(np.asarray(cams[c].C) - np.asarray(before[c].C)) > tol * scale:
             return None
@@ -357,9 +360,13 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     contrast = read_state(store, 0, camera, "contrast")
     owned = list(_owned_pairs(plan, camera))
     visibilities = {camera: visibility}
+    others = {}  # main cameras of other solve groups (5.2): their current depths are known (3.14)
     for _, _, j, _, _ in owned:
-        if plan.is_main(j) and j not in visibilities:
+        if plan.solved_with(camera, j) and j not in visibilities:
             visibilities[j] = read_state(store, iteration, j, "visibility_discontinuity")
+        elif plan.is_main(j) and j not in others:
+            others[j] = (read_state(store, iteration, j, "depth_interpolated"),
+                         read_state(store, iteration, j, "visibility_discontinuity"))
     touched = [c for c in plan.main if c in visibilities]  # system order
     frozen = {r["camera"]: r.get("frozen", 0) for r in after if isinstance(r, dict) and "camera" in r}
     unknowns = _selective_unknowns(store, iteration, touched, visibilities, frozen)
@@ -383,17 +390,19 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         ci, cj = cams[i], cams[j]
         xi, pi = _project_rounded(ci, X)  # eq. (3.13)
         xj, pj = _project_rounded(cj, X)
-        j_main = plan.is_main(j)
+        j_main = plan.solved_with(i, j)
         vis_j = visibilities[j] if j_main else None
+        depth_j = ds.known_depths(*others[j], xj, pj) if j in others else None  # (5.2) another group's
         if fixed is not None:  # (5.3) no rows for matches whose every entry would be a fixed depth
             use = ~_all_fixed(interior.get(i), pi)
             if j_main:
                 use |= ~_all_fixed(interior.get(j), pj)
             if not use.all():
                 X, xi, pi, xj, pj = X[use], xi[use], pi[use], xj[use], pj[use]
+                depth_j = None if depth_j is None else depth_j[use]
         block = ds.projective_equations(
             ci, cj, X, pi, pj, visibility, vis_j, j_is_main=j_main, sigma_lambda=o.sigma_lambda,
-            subpixel_i=xi, subpixel_j=xj, constant_centres=not o.centres_in_system,
+            subpixel_i=xi, subpixel_j=xj, constant_centres=not o.centres_in_system, depth_j=depth_j,
         )  # eqs. (2.49), (3.14)
         n_corr += block.n_rows // (2 if j_main else 1)
         blocks.append(block)
@@ -483,25 +492,33 @@ def _take_normal_blocks(equations: list[dict]) -> list:
 
 
 @_task_resources
-def depth_task(plan: Plan, iteration: int, equations: list[dict], final: bool = False) -> dict:
+def depth_task(plan: Plan, iteration: int, equations: list[dict], final: bool = False,
+               group: int | None = None) -> dict:
     """The coupled depth system over all main cameras, thesis 3.5.4-3.5.5: one
     reduction that sums the cameras' normal-equation blocks and the centre prior
     (3.15), (3.19), solves them warm-started from the interpolated depths, and
     writes the depths, the residual (3.25) and the updated centres (3.20).
     The solve's relative residual is ``FusionOptions.solver_tolerance_at(iteration,
-    final=final)`` (5.3 "Dynamic parameters"; the receipt's ``solver.tolerance``)."""
+    final=final)`` (5.3 "Dynamic parameters"; the receipt's ``solver.tolerance``).
+
+    With ``group`` (the plan's solve groups, 5.2 "Scenes with high complexity"):
+    the system of that group's cameras only, from their equations tasks; it
+    writes their depths and residuals and returns their centres when the
+    system holds them (``centre_update = "system"``); :func:`centres_task`
+    then updates every centre once all groups are solved."""
     t0 = time.perf_counter()
     o = plan.options
     store = open_store(plan.store, "r+")
-    step = step_name("depth", iteration)
+    whole = group is None
+    step = step_name("depth", iteration, None if whole else plan.group_name(group))
     cams = cameras_at(store, iteration - 1)
-    main = list(plan.main)
+    main = list(plan.main if whole else plan.solve_groups[group])
     # off the critical path: the resection's matches are read (in float64) while the system is summed and
     # solved; the depth and residual maps are written while the centres are resected
     io = ThreadPoolExecutor(1, thread_name_prefix="depfusion-depth-io")
-    matches = io.submit(_read_matches, plan) if o.centres_resected else None
+    matches = io.submit(_read_matches, plan) if o.centres_resected and whole else None
     try:
-        return _depth_task(plan, iteration, equations, final, store, step, cams, main, io, matches, t0)
+        return _depth_task(plan, iteration, equations, final, store, step, cams, main, io, matches, t0, whole)
     finally:
         io.shutdown(wait=True)
 
@@ -518,8 +535,9 @@ def _read_matches(plan: Plan) -> dict:
     return matches
 
 
-def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, matches, t0):
-    """The body of :func:`depth_task`; ``io`` runs its writes, ``matches`` is the future of :func:`_read_matches`."""
+def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, matches, t0, whole=True):
+    """The body of :func:`depth_task` for the cameras ``main``; ``io`` runs its writes, ``matches`` is the
+    future of :func:`_read_matches`; ``whole``: all main cameras (else one solve group: no centres written)."""
     o = plan.options
     tol = o.solver_tolerance_at(iteration, final=final)
     visibilities = [read_state(store, iteration, c, "visibility_discontinuity") for c in main]
@@ -583,16 +601,17 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
 
     written = io.submit(write_maps)  # (the resection only reads the depths)
     resection = {}
-    if o.centres_resected:
+    if o.centres_resected and whole:
         new, resection = _resect_centres(plan, cams, dict(zip(main, solution.depths)),
                                          dict(zip(main, visibilities)), matches.result())
         for k, c in enumerate(main):
-            solution.centres[k] = cams[c].C + o.centre_step * (new[c] - cams[c].C)
+            solution.centres[k] = _centre_step(o, cams[c].C, new[c])
         solution.centre_shift[:] = np.linalg.norm(solution.centres - layout.centres, axis=1)
     for k, c in enumerate(main):
         centres[plan.camera_number(c)] = solution.centres[k]
     arrays = written.result()
-    arrays.append(write_state(store, iteration, None, "centres", centres, step=step))
+    if whole:
+        arrays.append(write_state(store, iteration, None, "centres", centres, step=step))
     receipt = {
         "unknowns": int(layout.n_unknowns),
         "fixed": n_fixed,
@@ -603,6 +622,75 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
         "resection": resection,
         "build_seconds": t_build - t0,
         "seconds": time.perf_counter() - t0,
+    }
+    if not whole:  # (5.2) the group's cameras, and their centres as solved (unchanged unless in the system)
+        receipt["cameras"] = main
+        receipt["centres"] = {c: [float(v) for v in solution.centres[k]] for k, c in enumerate(main)}
+    store.commit(step, receipt, arrays=arrays)
+    return receipt
+
+
+def _centre_step(options, before, resected):
+    """The centre after a resection: ``centre_step`` of the way from ``before`` to ``resected`` (3.5.5)."""
+    before = np.asarray(before, np.float64)
+    return before + options.centre_step * (np.asarray(resected, np.float64) - before)
+
+
+def _merged_solver(infos: list[dict]) -> dict:
+    """One solver receipt for the solve groups' (5.2): the largest iterations and residuals, summed seconds."""
+    return {
+        "method": infos[0]["method"],
+        "iterations": max(i["iterations"] for i in infos),
+        "relative_residual": max(i["relative_residual"] for i in infos),
+        "initial_relative_residual": max(i["initial_relative_residual"] for i in infos),
+        "tolerance": infos[0]["tolerance"],
+        "seconds": sum(i["seconds"] for i in infos),
+        "converged": all(i["converged"] for i in infos),
+        "groups": [{k: i[k] for k in ("iterations", "relative_residual", "seconds", "converged")} for i in infos],
+    }
+
+
+@_task_resources
+def centres_task(plan: Plan, iteration: int, groups: list[dict]) -> dict:
+    """The centres after the solve groups' depth tasks (5.2), and the depth step's one receipt.
+
+    The groups' systems (:func:`depth_task` with ``group``) wrote every main
+    camera's depths; here each main centre is resected from them (3.5.5,
+    ``centre_update = "resection"``; as the single depth task does, but with
+    every partner's new depths) or taken as its group's system solved it, the
+    centres are written, and the step ``depth-itKKK`` is committed with the
+    groups' receipts merged (sums of unknowns, equations and seconds; the
+    solver's largest iterations and residual; ``groups``: each receipt).
+    """
+    t0 = time.perf_counter()
+    o = plan.options
+    store = open_store(plan.store, "r+")
+    step = step_name("depth", iteration)
+    cams = cameras_at(store, iteration - 1)
+    new = {c: np.asarray(r["centres"][c], np.float64) for r in groups for c in r["cameras"]}
+    resection = {}
+    if o.centres_resected:
+        depths = {c: read_state(store, iteration, c, "depth").astype(np.float64) for c in plan.main}
+        visibilities = {c: read_state(store, iteration, c, "visibility_discontinuity") for c in plan.main}
+        resected, resection = _resect_centres(plan, cams, depths, visibilities, _read_matches(plan))
+        new = {c: _centre_step(o, cams[c].C, resected[c]) for c in plan.main}
+    centres = np.stack([cams[c].C for c in plan.camera_ids])
+    for c in plan.main:
+        centres[plan.camera_number(c)] = new[c]
+    arrays = [write_state(store, iteration, None, "centres", centres, step=step)]
+    total = lambda key: sum(r[key] for r in groups)  # noqa: E731
+    receipt = {
+        "unknowns": total("unknowns"),
+        "fixed": total("fixed"),
+        "equations": total("equations"),
+        "nonzeros": total("nonzeros"),
+        "solver": _merged_solver([r["solver"] for r in groups]),
+        "centre_shift": {c: float(np.linalg.norm(new[c] - np.asarray(cams[c].C, np.float64))) for c in plan.main},
+        "resection": resection,
+        "build_seconds": total("build_seconds"),
+        "centres_seconds": time.perf_counter() - t0,
+        "seconds": total("seconds") + time.perf_counter() - t0,
+        "groups": [{k: v for k, v in r.items() if k != "centres"} for r in groups],
     }
     store.commit(step, receipt, arrays=arrays)
     return receipt

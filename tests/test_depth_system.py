@@ -191,6 +191,56 @@ def test_supporting_rows_use_depth_of_X():
     assert np.isclose(blk.rhs[0], (S.R[2] @ S.C + S.R[2] @ (X[0] - S.C)) / 2.0)
 
 
+def test_known_depths_interpolate_a_plane_exactly_on_data_pixels():
+    """5.2: another group's main camera enters like a supporting one, at its current depths (3.14)."""
+    H, W = 12, 16
+    v, u = np.mgrid[0:H, 0:W]
+    depth = 5.0 + 0.1 * u - 0.05 * v  # a plane in the image: bilinear interpolation is exact on it
+    vis = np.full((H, W), 2, np.uint8)
+    vis[0, 0] = 1  # interpolated: an unknown, but no data there
+    vis[6, 9] = 0  # hidden
+    xy = np.array([[3.25, 4.5], [10.4, 2.6], [0.2, 0.1], [8.6, 5.8], [3.0, 3.0], [-7.0, 1.0]])
+    pixel = np.floor(xy + 0.5).astype(np.int64) @ np.array([1, W])
+    pixel[-1] = -1  # outside the image
+    got = ds.known_depths(depth, vis, xy, pixel)
+    plane = 5.0 + 0.1 * xy[:, 0] - 0.05 * xy[:, 1]
+    np.testing.assert_allclose(got[[0, 1, 4]], plane[[0, 1, 4]], rtol=1e-12)
+    assert np.isnan(got[2])  # rounds to (0, 0), v = 1: no data support
+    assert np.isnan(got[3])  # rounds to (9, 6), hidden
+    assert np.isnan(got[5])
+    with pytest.raises(ValueError, match="one shape"):
+        ds.known_depths(depth, vis[:-1], xy, pixel)
+    with pytest.raises(ValueError, match="subpixel must have shape"):
+        ds.known_depths(depth, vis, xy[:, :1], pixel)
+
+
+def test_known_depths_fall_back_to_the_nearest_pixel_beside_a_hidden_one():
+    depth = np.arange(20.0).reshape(4, 5) + 1.0
+    vis = np.full((4, 5), 2, np.uint8)
+    vis[1, 3] = 0  # one of the four around (2.4, 1.2)
+    got = ds.known_depths(depth, vis, np.array([[2.4, 1.2]]), np.array([1 * 5 + 2]))
+    assert got[0] == depth[1, 2]  # the rounded pixel's own depth
+
+
+def test_supporting_rows_with_given_depths_replace_the_depth_of_X():
+    A = make_cam("a", [0, 0, 0])
+    S = make_cam("s", [1.0, 0, 0], R=look_at([1.0, 0, 0], [0, 0, 5]))
+    vis = np.full((30, 40), 2, np.uint8)
+    X = np.array([[0.1, 0.2, 5.0], [0.0, 0.0, 4.0], [-0.1, 0.1, 4.5]])
+    pa, ps = pixel_index(A, X), pixel_index(S, X)
+    ref = ds.projective_equations(A, S, X, pa, ps, vis, None, j_is_main=False)
+    z = (X - S.C) @ S.R[2]
+    same = ds.projective_equations(A, S, X, pa, ps, vis, None, j_is_main=False, depth_j=z)
+    np.testing.assert_array_equal(same.vals, ref.vals)
+    np.testing.assert_allclose(same.rhs, ref.rhs, rtol=1e-14)
+    other = ds.projective_equations(A, S, X, pa, ps, vis, None, j_is_main=False,
+                                    depth_j=[z[0] + 0.5, np.nan, z[2]])
+    assert other.n_rows == 2  # NaN: no row
+    np.testing.assert_allclose(other.rhs, ref.rhs[[0, 2]] + [0.5, 0.0], rtol=1e-14)
+    with pytest.raises(ValueError, match="depth_j must have one entry per correspondence"):
+        ds.projective_equations(A, S, X, pa, ps, vis, None, j_is_main=False, depth_j=z[:2])
+
+
 def test_perturbed_centre_moves_back_toward_truth():
     # main camera 'a' with a wrong centre; three fixed supporting cameras; X are accurate
     # points observed at known pixels of 'a' (tilted plane z = 0.1 x + 0.05 y)

@@ -98,6 +98,68 @@ def test_a_decreasing_solver_tolerance_ends_at_the_target(fused, tmp_path):
     assert mean_after["floaters"] < 1.1 * ref_after["floaters"]
 
 
+def test_solve_groups_give_the_coupled_quality(fused, tmp_path):
+    """5.2 "Scenes with high complexity": the 4 main cameras solved as 2 groups of 2 (one depth task each,
+    then the centres task), the other group's cameras at their current depths (3.14).
+
+    Measured on this scene (3 iterations): mean median error 0.714 of the per-pixel mean's against 0.721
+    for the coupled system, floaters 0.528 against 0.525; the groups' systems 19k to 23k unknowns each."""
+    _, _, ref_result, ref_log = fused
+    scene, store, result, log = fuse_small_castle(
+        tmp_path, FusionOptions(num_iterations=3, min_iterations=3, max_cameras_per_solve=2))
+    s = open_store(store)
+    groups = make_plan(s, FusionOptions(max_cameras_per_solve=2)).solve_groups
+    assert groups == (("cam00", "cam01"), ("cam02", "cam03"))
+    steps = s.steps()
+    for k in (1, 2, 3):
+        assert {f"depth-it{k:03d}-group00", f"depth-it{k:03d}-group01", f"depth-it{k:03d}"} <= set(steps)
+        receipt = s.committed(f"depth-it{k:03d}")["metadata"]
+        assert [tuple(g["cameras"]) for g in receipt["groups"]] == list(groups)
+        assert receipt["unknowns"] == sum(g["unknowns"] for g in receipt["groups"])
+        assert all(0.3 * receipt["unknowns"] < g["unknowns"] < 0.7 * receipt["unknowns"] for g in receipt["groups"])
+        assert all(g["solver"]["converged"] for g in receipt["groups"])
+        assert s.exists(f"state/it{k:03d}/centres")
+    entry = log[-1]
+    assert entry["stages"]["depth"]["tasks"] == 3
+    assert entry["unknowns"] == pytest.approx(ref_log[-1]["unknowns"], rel=0.01)
+    assert entry["solver"]["converged"] and len(entry["solver"]["groups"]) == 2
+    assert set(entry["centre_shift"]) == set(result.main)
+    _, mean_after, _, _ = quality_against_mean(scene, store, result.main, 3)
+    _, ref_after, _, _ = quality_against_mean(*fused[:2], ref_result.main, 3)
+    assert mean_after["median"] < 1.1 * ref_after["median"]
+    assert mean_after["floaters"] < 1.1 * ref_after["floaters"]
+
+
+def test_solve_groups_pull_perturbed_centres_back_as_the_coupled_system(tmp_path):
+    """The centres task resects every main centre from all groups' new depths (3.5.5). Centres
+    perturbed by 0.3% of the mean depth, one camera per group, 3 iterations: measured mean centre
+    error 0.748 of the input's against 0.735 for the coupled system (0.701 / 0.686 after 6; this
+    small scene does not reach the 0.5 of the fusion issue, which benchmarks/quality.py checks)."""
+    import json
+
+    from service.fusion import run_fusion
+
+    scene = make_synthetic("castle", tmp_path / "castle", width=160, height=120, num_cameras=4,
+                           perturb_centres=0.003)
+    truth = json.loads((scene.root / "gt" / "cameras_true.json").read_text())
+    true = {c["id"]: np.asarray(c["C"], float) for c in truth["cameras"]}
+    errors = {}
+    for m in (0, 1):
+        store = ingest(scene.root, tmp_path / f"castle{m}.zarr")
+        result = run_fusion(store, FusionOptions(num_iterations=3, min_iterations=3, max_cameras_per_solve=m),
+                            scheduler="sync")
+        s = open_store(store)
+        ids = list(s.camera_ids)
+        after = s.read_array("state/it003/centres")
+        errors[m] = [np.mean([np.linalg.norm(C - true[c]) for c, C in centres])
+                     for centres in ([(c.id, c.C) for c in s.cameras() if c.id in result.main],
+                                     [(c, after[ids.index(c)]) for c in result.main])]
+    (before, coupled), (before_grouped, grouped) = errors[0], errors[1]
+    assert before_grouped == before
+    assert grouped < 0.85 * before
+    assert grouped < 1.1 * coupled
+
+
 def test_rerunning_a_task_is_harmless(fused):
     _, store, result, _ = fused
     s = open_store(store, "r+")

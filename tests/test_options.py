@@ -26,7 +26,8 @@ def test_thesis_defaults():
      ("redundancy_high", 0.5), ("solver_tolerance", 0.0), ("solver_method", "qmr"),
      ("release_line_depth_jump", -0.01), ("release_line_colour_floor", -1.0), ("release_line_cameras", 0),
      ("num_sweep_blocks", 0), ("num_sweep_threads", 0), ("solver_tolerance_start", 1e-7),
-     ("solver_tolerance_start", 1.0), ("solver_tolerance_decay", 0.0), ("solver_tolerance_decay", 1.5)],
+     ("solver_tolerance_start", 1.0), ("solver_tolerance_decay", 0.0), ("solver_tolerance_decay", 1.5),
+     ("max_cameras_per_solve", -1)],
 )
 def test_check_names_the_field(field, value):
     with pytest.raises(ValueError, match=rf"FusionOptions\.{field} = "):

@@ -8,7 +8,7 @@ import numpy as np
 
 from service import fusion as fusion_mod
 from service.fusion import run_fusion
-from service.plan import PairRef, Plan, balanced_owners
+from service.plan import PairRef, Plan, balanced_owners, grouped_owners
 from service.state import read_state
 from storage.store import copy_store, open_store
 from tests.fusion_runs import fuse_small_castle
@@ -66,6 +66,29 @@ def test_plan_owned_defaults_to_the_first_main_camera():
     assert [(p.name, lo, hi) for p, lo, hi in plan.owned("cam01")] == [("cam00-cam01", 0.0, 1.0),
                                                                       ("cam01-cam02", 0.0, 1.0)]
     assert plan.owned("cam02") == []
+
+
+def test_a_pair_across_solve_groups_is_built_by_both_cameras():
+    # the thesis case in two groups (5.2): cam01-cam03, cam02-cam03, cam02-cam04 cross; cam01-cam02 and
+    # cam03-cam04 stay inside, with their two main cameras
+    pairs, cams = _ring(6, (1, 2))
+    main, groups = tuple(cams[1:5]), (("cam01", "cam02"), ("cam03", "cam04"))
+    sizes = {p.name: 100 for p in pairs}
+    owners = grouped_owners(pairs, groups, sizes)
+    plan = Plan("x", tuple(cams), main, tuple(pairs), FusionOptions(max_cameras_per_solve=2), owners, groups)
+    assert plan.grouped and plan.solve_groups == groups and plan.group_of("cam03") == 1
+    assert plan.solved_with("cam01", "cam02") and not plan.solved_with("cam01", "cam03")
+    assert not plan.solved_with("cam01", "cam00")  # supporting
+    by = {p.name: sorted((cam, lo, hi) for name, cam, lo, hi in owners if name == p.name) for p in pairs}
+    for name in ("cam01-cam03", "cam02-cam03", "cam02-cam04"):
+        a, b = name.split("-")
+        assert by[name] == sorted([(a, 0.0, 1.0), (b, 0.0, 1.0)])  # each side whole, in its own group
+    for name, group in (("cam01-cam02", groups[0]), ("cam03-cam04", groups[1])):
+        assert sum(hi - lo for _, lo, hi in by[name]) == 1.0 and all(c in group for c, _, _ in by[name])
+    assert [c for c, _, _ in by["cam00-cam01"]] == ["cam01"] and [c for c, _, _ in by["cam04-cam05"]] == ["cam04"]
+    assert {p.name for p, _, _ in plan.owned("cam03")} >= {"cam01-cam03", "cam02-cam03"}
+    single = Plan("x", tuple(cams), main, tuple(pairs), FusionOptions(), balanced_owners(pairs, main, sizes))
+    assert not single.grouped and single.solve_groups == (main,) and single.solved_with("cam01", "cam03")
 
 
 def test_split_pairs_give_the_same_depths(tmp_path, monkeypatch):

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from collections import defaultdict
+from collections import defaultdict, deque
 from typing import Iterable, Sequence
 
-__all__ = ["select_main_cameras"]
+__all__ = ["select_main_cameras", "camera_groups"]
 
 
 def select_main_cameras(
@@ -85,3 +85,74 @@ def select_main_cameras(
         if len(component) > len(best):
             best = component
     return tuple(sorted(best, key=order.__getitem__))
+
+
+def camera_groups(
+    main: Sequence[str],
+    pairs: Iterable[tuple[str, str]],
+    *,
+    max_cameras_per_solve: int = 0,
+) -> tuple[tuple[str, ...], ...]:
+    """Split the main cameras into groups solved as separate depth systems (5.2).
+
+    The thesis' open problem "Scenes with high complexity" (5.2): the coupled
+    depth system over all main cameras (3.5.4) outgrows memory with many of
+    them; "a solution could be to decompose the problem to subsets of
+    cameras". The main cameras are ordered breadth-first through the pairs
+    between them (from the first main camera, neighbours in ``main`` order,
+    each connected component after the previous one), and that order is cut
+    into ``ceil(n / max_cameras_per_solve)`` consecutive groups whose sizes
+    differ by at most one, so neighbours share a group (on a chain or an
+    arc of cameras: runs of consecutive cameras).
+
+    Parameters
+    ----------
+    main : sequence of str
+        The main cameras, in scene order (:func:`select_main_cameras`).
+    pairs : iterable of (str, str)
+        The stereo pairs; only those between two main cameras count.
+    max_cameras_per_solve : int, optional
+        Most cameras in a group; 0 (default), or at least ``len(main)``: one
+        group of all main cameras (the thesis' single system).
+
+    Returns
+    -------
+    groups : tuple of tuple of str
+        The groups, each in ``main`` order; every main camera in exactly one.
+
+    Raises
+    ------
+    ValueError
+        If ``max_cameras_per_solve`` is negative.
+    """
+    if max_cameras_per_solve < 0:
+        raise ValueError(f"max_cameras_per_solve must be >= 0, got {max_cameras_per_solve}")
+    main = tuple(main)
+    if max_cameras_per_solve == 0 or len(main) <= max_cameras_per_solve:
+        return (main,) if main else ()
+    rank = {c: i for i, c in enumerate(main)}
+    neighbours = {c: set() for c in main}
+    for a, b in pairs:
+        if a in neighbours and b in neighbours and a != b:
+            neighbours[a].add(b)
+            neighbours[b].add(a)
+    order, seen = [], set()
+    for start in main:
+        if start in seen:
+            continue
+        seen.add(start)
+        queue = deque([start])
+        while queue:
+            c = queue.popleft()
+            order.append(c)
+            for d in sorted(neighbours[c] - seen, key=rank.__getitem__):
+                seen.add(d)
+                queue.append(d)
+    n_groups = -(-len(main) // max_cameras_per_solve)
+    small, extra = divmod(len(main), n_groups)
+    groups, start = [], 0
+    for g in range(n_groups):
+        size = small + (1 if g < extra else 0)
+        groups.append(tuple(sorted(order[start:start + size], key=rank.__getitem__)))
+        start += size
+    return tuple(groups)

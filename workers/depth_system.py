@@ -55,6 +55,7 @@ __all__ = [
     "surface_equations",
     "projective_equations",
     "data_equations",
+    "known_depths",
     "centre_prior",
     "assemble",
     "initial_vector",
@@ -538,6 +539,7 @@ def projective_equations(
     subpixel_i=None,
     subpixel_j=None,
     constant_centres=False,
+    depth_j=None,
 ):
     """Projective rows of the correspondences of one pair, eqs. (2.49), (3.14).
 
@@ -614,6 +616,11 @@ def projective_equations(
         "resection"``, 3.5.5): ``R_to(3) C_from`` moves to the right side at
         once and the rows have no centre entries (what :func:`assemble` and
         :func:`normal_block` would do with them, without the three columns).
+    depth_j : (M,) array, optional
+        With ``j_is_main=False``: the known ``lambda_jq`` of (3.14) per
+        correspondence instead of the z-depth of ``X`` in ``j``; NaN drops the
+        correspondence. For a main camera of another solve group (5.2,
+        :func:`known_depths`: its current depths).
 
     Returns
     -------
@@ -643,6 +650,11 @@ def projective_equations(
                 f"visibility_j must have shape {(Hj, Wj)} of camera {cam_j.id!r}, got {visibility_j.shape}"
             )
         keep[keep] &= visibility_j.reshape(-1)[pj[keep]] == 2
+    elif depth_j is not None:
+        depth_j = np.asarray(depth_j, dtype=np.float64).reshape(-1)
+        if depth_j.shape[0] != M:
+            raise ValueError(f"depth_j must have one entry per correspondence: {depth_j.shape[0]} != {M}")
+        keep &= np.isfinite(depth_j)
     sub = {}
     for name, arr in (("subpixel_i", subpixel_i), ("subpixel_j", subpixel_j)):
         if arr is not None:
@@ -706,9 +718,56 @@ def projective_equations(
         wi = weights(pi, cam_i, si, visibility_i)
         cols, cams, vals, rhs = out = allocate(n, wi[0].shape[1])
         rows(out, 0, pi, cam_i, cam_j, Rj3, Ci, Cj, 0, None, wi, None, si)
-        lam_j = _depth_along(X[keep], Cj, Rj3)  # known z-depth of X in j, moved right (3.14)
+        # known z-depth in j (of X, or given), moved right (3.14)
+        lam_j = _depth_along(X[keep], Cj, Rj3) if depth_j is None else depth_j[keep]
         rhs += lam_j * inv
     return EquationBlock(cols, cams, vals, rhs, cameras, "projective")
+
+
+def known_depths(depth, visibility, subpixel, pixel_index):
+    """Depths of correspondences in a main camera solved in another group, for (3.14) (5.2).
+
+    When the main cameras are solved in groups (5.2, "decompose the problem
+    to subsets of cameras"), a main camera ``j`` outside a group enters that
+    group's projective rows like a supporting camera, with its current
+    depths as the known ``lambda_jq`` of (3.14): the bilinear interpolation
+    of ``depth`` at the correspondence's sub-pixel projection over the 4
+    pixels around it (the nearest pixel where one of them is not an unknown,
+    ``v = 0``: as :func:`projective_equations` interpolates the unknowns).
+    As for the main-main rows (2.49), only data-supported pixels
+    (``v_jq = 2``) give rows.
+
+    Parameters
+    ----------
+    depth : (H, W) array
+        ``lambda`` of camera ``j``.
+    visibility : (H, W) int array
+        Its visibility (0 hidden, 1 interpolated, 2 data).
+    subpixel : (M, 2) array
+        Sub-pixel projections of the correspondences in ``j`` (x right, y down).
+    pixel_index : (M,) int array
+        Their rounded row-major pixels, -1 outside the image (3.5.1).
+
+    Returns
+    -------
+    (M,) float64
+        The depths; NaN where ``pixel_index`` is -1 or ``v != 2`` there.
+    """
+    depth = np.asarray(depth)
+    visibility = np.asarray(visibility)
+    if depth.ndim != 2 or visibility.shape != depth.shape:
+        raise ValueError(f"depth and visibility must be (H, W) arrays of one shape, got {depth.shape} and {visibility.shape}")
+    H, W = depth.shape
+    subpixel = np.asarray(subpixel, dtype=np.float64)
+    pixel = _check_index("pixel_index", pixel_index, subpixel.shape[0], H * W)
+    if subpixel.ndim != 2 or subpixel.shape[1] != 2:
+        raise ValueError(f"subpixel must have shape (M, 2), got {subpixel.shape}")
+    out = np.full(pixel.shape[0], np.nan)
+    ok = pixel >= 0
+    ok[ok] = visibility.reshape(-1)[pixel[ok]] == 2
+    index, weight = _bilinear(subpixel[ok], pixel[ok], visibility, W, H)
+    out[ok] = (np.asarray(depth, dtype=np.float64).reshape(-1)[index] * weight).sum(axis=1)
+    return out
 
 
 def data_equations(cam, X, pixel_index, visibility, *, subpixel=None, sigma_lambda=1.0):

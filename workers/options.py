@@ -28,6 +28,12 @@ class FusionOptions:
 
     # --- camera selection, 3.2 --------------------------------------------------------------
     min_pairs_per_main_camera: int = 2  # 3.2: a main camera is in at least two disparity maps
+    max_cameras_per_solve: int = 0  # ours, 5.2 "Scenes with high complexity" ("decompose the problem to
+    # subsets of cameras"): with more main cameras than this, they are split into groups of at most this
+    # many neighbours (workers.cameras.camera_groups), each group's depths one coupled system and one depth
+    # task (memory per task bounded, the groups solved in parallel); a main camera of another group enters
+    # a group's rows like a supporting camera, at its current depths (3.14). 0 (default): all main cameras
+    # in one system, as 3.5.4
 
     # --- initial visibility, 3.3.2 ----------------------------------------------------------
     alpha: float = 1.0 / 3.0  # eq. (3.5): weight of the initial data visibility
@@ -154,6 +160,7 @@ class FusionOptions:
             ("convergence_tolerance", 0 <= self.convergence_tolerance < 1, "must be in [0, 1)"),
             ("convergence_lag", self.convergence_lag >= 1, "must be >= 1"),
             ("min_pairs_per_main_camera", self.min_pairs_per_main_camera >= 1, "must be >= 1"),
+            ("max_cameras_per_solve", self.max_cameras_per_solve >= 0, "must be >= 0 (0: one system)"),
             ("alpha", 0 <= self.alpha <= 1, "must be in [0, 1]"),
             ("beta", -1 < self.beta < 1, "must be in (-1, 1)"),
             ("data_blur_sigma_px", self.data_blur_sigma_px >= 0, "must be >= 0"),
