@@ -282,7 +282,9 @@ def _active_pixels(store, plan: Plan, iteration: int, camera: str, solved, visib
     :func:`workers.selective.active_pixels` of the last two solves' depths and
     labels, with the pixels of every correspondence that moved, appeared or
     changed its data visibility since the last solve (repair, 3.5.6) marked
-    changed, old and new position (the repair task's ``moved_<camera>`` lists).
+    changed, old and new position (the repair task's ``moved_<camera>`` lists),
+    and, for a partner solved in another group (5.2), the pixels whose
+    correspondences see its depth or label change (:func:`workers.selective.partner_changed`).
     """
     o = plan.options
     tol = o.freeze_max_change
@@ -290,17 +292,23 @@ def _active_pixels(store, plan: Plan, iteration: int, camera: str, solved, visib
     scale = float(np.median(solved[solved > 0])) if (solved > 0).any() else 0.0
     if not scale > 0:
         return None
-    if any(plan.is_main(j) and not plan.solved_with(camera, j) for j in plan.partners(camera)):
-        return None  # (5.2) another group's depths enter its rows and move in every solve
     for c in [camera, *(j for j in plan.partners(camera) if plan.is_main(j))]:  # its rows' centres
         if np.linalg.norm(np.asarray(cams[c].C) - np.asarray(before[c].C)) > tol * scale:
             return None
     moved = np.zeros(visibility.size, bool)
-    for pair, _, _ in plan.pairs_of(camera):
+    for pair, _, j in plan.pairs_of(camera):
         pixels = moved_pixels(store, iteration - 1, pair.name, camera)
         if pixels is None:  # (the last repair ran without the selective run)
             return None
         moved[pixels] = True
+        if plan.is_main(j) and not plan.solved_with(camera, j):  # (5.2) its depths are known in our rows
+            X, _ = pair_points(store, iteration - 1, pair.name)
+            moved |= sel_k.partner_changed(
+                _project_rounded(cams[camera], X)[1], _project_rounded(cams[j], X)[1],
+                read_state(store, iteration - 1, j, "depth"), read_state(store, iteration - 2, j, "depth"),
+                read_state(store, iteration - 1, j, "visibility_discontinuity"),
+                read_state(store, iteration - 2, j, "visibility_discontinuity"),
+                size=visibility.size, max_change=tol)
     return sel_k.active_pixels(
         solved, read_state(store, iteration - 2, camera, "depth"), visibility,
         read_state(store, iteration - 1, camera, "visibility_discontinuity"), moved=moved.reshape(visibility.shape),

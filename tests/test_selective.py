@@ -9,7 +9,7 @@ from storage.store import open_store
 from tests.fusion_runs import fuse_small_castle, quality_against_mean
 from workers import depth_system as ds
 from workers.options import FusionOptions
-from workers.selective import active_pixels, eliminate_fixed, fixed_interior, moved_points
+from workers.selective import active_pixels, eliminate_fixed, fixed_interior, moved_points, partner_changed
 
 
 def _data_block(pixels, depths, camera="a", weight=1.0):
@@ -103,6 +103,27 @@ def test_active_pixels_checks_its_arguments():
         active_pixels(d, d, d, d, margin_px=1.5)
 
 
+def test_partner_changed_marks_matches_of_a_moved_or_relabelled_partner_pixel():
+    """5.2 with 5.3: a partner of another group enters our rows at its depths, so its changes are ours."""
+    d0 = np.full((3, 4), 10.0)
+    d1 = d0.copy()
+    d1[0, 1] = 10.01  # moved by 1e-3 of itself
+    d1[2, 3] = 10.00001  # by 1e-6: settled
+    v0 = np.full((3, 4), 2, np.uint8)
+    v1 = v0.copy()
+    v1[1, 2] = 1  # relabelled
+    partner = np.array([1, 11, 6, 0, 5, -1])  # flat pixels in the partner
+    pixel = np.array([7, 8, 9, 10, -1, 3])  # here (a 2 x 6 image: 12 pixels)
+    got = partner_changed(pixel, partner, d1, d0, v1, v0, size=12, max_change=1e-4)
+    assert got.shape == (12,) and np.flatnonzero(got).tolist() == [7, 9]  # -1 on either side: no mark
+    with pytest.raises(ValueError, match="partner_previous_depth must have the shape"):
+        partner_changed(pixel, partner, d1, d0[:2], v1, v0, size=12)
+    with pytest.raises(ValueError, match="one entry per correspondence"):
+        partner_changed(pixel[:2], partner, d1, d0, v1, v0, size=12)
+    with pytest.raises(ValueError, match="max_change must be > 0"):
+        partner_changed(pixel, partner, d1, d0, v1, v0, size=12, max_change=0)
+
+
 def test_moved_points_relative_to_the_distance():
     C = np.zeros(3)
     X0 = np.array([[0.0, 0.0, 10.0], [0.0, 0.0, 10.0], [1.0, 2.0, 3.0]])
@@ -165,3 +186,25 @@ def test_fixed_interior_is_the_erosion_that_keeps_the_border():
     np.testing.assert_array_equal(fixed_interior(fixed), want)  # the image border does not erode
     with pytest.raises(ValueError, match="fixed"):
         fixed_interior(np.ones(4, bool))
+
+
+def test_a_selective_run_with_solve_groups_fixes_settled_depths_too(selective_run, tmp_path):
+    """5.3 with 5.2's solve groups: a partner of another group enters the rows at its depths, and
+    the matches that see its depth or label change keep their pixels unknown (partner_changed).
+    Measured on this scene (2 groups of 2): fixed 0% and 18% of the unknowns in iterations 3 and 4
+    (the coupled run: 18%, 29%); median 0.722, floaters 0.484 of the mean's (coupled: 0.735, 0.520)."""
+    scene, store, result, log = fuse_small_castle(
+        tmp_path, FusionOptions(num_iterations=5, min_iterations=5, freeze_max_change=3e-4, max_cameras_per_solve=2))
+    fixed = {e["iteration"]: e["fixed"] for e in log[1:]}
+    assert fixed[1] == fixed[2] == 0 and fixed[5] == 0 and log[5]["final"]
+    assert fixed[4] > 0.1 * (log[4]["unknowns"] + fixed[4])
+    assert all(e["solver"]["converged"] for e in log[1:])
+    s = open_store(store)
+    for c in result.main:
+        vis = read_state(s, 4, c, "visibility_discontinuity")
+        frozen = (vis >= 1) & ~read_state(s, 4, c, "active").astype(bool)
+        np.testing.assert_array_equal(read_state(s, 4, c, "depth")[frozen],
+                                      read_state(s, 4, c, "depth_interpolated")[frozen])
+    _, after, _, _ = quality_against_mean(scene, store, result.main, 5)
+    _, ref, _, _ = quality_against_mean(*selective_run[:2], selective_run[2].main, 5)
+    assert after["median"] < 1.1 * ref["median"] and after["floaters"] < 1.1 * ref["floaters"]

@@ -27,7 +27,7 @@ import numpy as np
 
 from .depth_system import EquationBlock
 
-__all__ = ["active_pixels", "moved_points", "fixed_interior", "eliminate_fixed"]
+__all__ = ["active_pixels", "moved_points", "partner_changed", "fixed_interior", "eliminate_fixed"]
 
 
 def moved_points(points, previous_points, centre, *, max_change=1e-5):
@@ -60,6 +60,60 @@ def moved_points(points, previous_points, centre, *, max_change=1e-5):
     reach = np.linalg.norm(previous_points - centre, axis=1)
     with np.errstate(invalid="ignore"):
         return ~(shift <= max_change * reach)  # NaN points count as moved
+
+
+def partner_changed(pixel, partner_pixel, partner_depth, partner_previous_depth, partner_visibility,
+                    partner_previous_visibility, *, size, max_change=1e-5):
+    """Pixels whose correspondences see a changed depth in a partner solved in another group (5.2, 5.3).
+
+    With solve groups (5.2) a main camera of another group enters this
+    camera's projective rows at its current depths (3.14), so a row changes
+    when the partner's depth at the correspondence changes. A correspondence
+    seen at ``pixel`` here and ``partner_pixel`` in the partner marks its
+    pixel when, at ``partner_pixel``, the partner's depth moved by more than
+    ``max_change`` of itself between its last two solves or its label
+    changed; :func:`active_pixels` takes these as ``moved``.
+
+    Parameters
+    ----------
+    pixel, partner_pixel : (M,) int arrays
+        Rounded row-major pixels of the correspondences here and in the
+        partner, -1 outside.
+    partner_depth, partner_previous_depth : (H, W) float arrays
+        The partner's depths of the last two solves (0 where none).
+    partner_visibility, partner_previous_visibility : (H, W) int arrays
+        Its labels in those solves' systems.
+    size : int
+        Pixels of this camera (the length of the result).
+    max_change : float, optional
+        Relative depth change below which the partner's depth is settled.
+
+    Returns
+    -------
+    (size,) bool
+        The marked pixels, flat.
+    """
+    pixel = np.asarray(pixel).reshape(-1)
+    partner_pixel = np.asarray(partner_pixel).reshape(-1)
+    if pixel.shape != partner_pixel.shape:
+        raise ValueError(f"pixel and partner_pixel must have one entry per correspondence, got "
+                         f"{pixel.shape[0]} and {partner_pixel.shape[0]}")
+    shape = np.shape(partner_depth)
+    for name, arr in (("partner_previous_depth", partner_previous_depth), ("partner_visibility", partner_visibility),
+                      ("partner_previous_visibility", partner_previous_visibility)):
+        if np.shape(arr) != shape:
+            raise ValueError(f"{name} must have the shape of partner_depth {shape}, got {np.shape(arr)}")
+    if not max_change > 0:
+        raise ValueError(f"max_change must be > 0, got {max_change!r}")
+    ok = (pixel >= 0) & (partner_pixel >= 0)
+    q = partner_pixel[ok]
+    d1 = np.asarray(partner_depth, np.float64).reshape(-1)[q]
+    d0 = np.asarray(partner_previous_depth, np.float64).reshape(-1)[q]
+    changed = (np.abs(d1 - d0) > max_change * np.abs(d1)) | (
+        np.asarray(partner_visibility).reshape(-1)[q] != np.asarray(partner_previous_visibility).reshape(-1)[q])
+    out = np.zeros(int(size), bool)
+    out[pixel[ok][changed]] = True
+    return out
 
 
 def active_pixels(depth, previous_depth, visibility, previous_visibility, *, moved=None, max_change=1e-5,
