@@ -130,13 +130,32 @@ def test_resume_after_a_crash_mid_iteration_equals_an_uninterrupted_run(store, r
     assert again.iterations == 2 and again.resumed_from == 2
 
 
+def test_resume_after_a_crash_between_solve_groups_equals_an_uninterrupted_run(store, ingested, tmp_path):
+    """5.2's groups: the crash comes after the first group's depth task of iteration 2 committed."""
+    options = FusionOptions(num_iterations=2, min_iterations=2, max_cameras_per_solve=2)
+    ref = copy_store(ingested, tmp_path / "ref.zarr")
+    run_fusion(ref, options, scheduler="sync")
+    class AfterFirstGroup(FusionMonitor):
+        def task_done(self, key):
+            if key == "depth-it002-group00":
+                raise SystemExit("crash")
+
+    with pytest.raises(SystemExit):
+        run_fusion(store, options, scheduler="sync", monitor=AfterFirstGroup())
+    s = open_store(store)
+    assert s.committed("depth-it002-group00") and not s.committed("depth-it002")
+    result = run_fusion(store, None, scheduler="sync", resume=True)
+    assert result.resumed_from == 1 and result.iterations == 2
+    assert_same_maps(final_maps(store), final_maps(ref))
+
+
 def test_resume_of_a_store_fused_before_an_option_existed(store, reference):
     with pytest.raises(SystemExit):
         run_fusion(store, OPTIONS, scheduler="sync", monitor=_Crash(2, 6))
     s = open_store(store, "r+")
     first = s.committed("iteration-it000")
     plan = first["metadata"]["plan"]
-    for name in ("solver_tolerance_start", "solver_tolerance_decay"):  # as written before these options
+    for name in ("solver_tolerance_start", "solver_tolerance_decay", "max_cameras_per_solve"):  # as written before these
         del plan["options"][name]
     s.commit("iteration-it000", first["metadata"], arrays=first["arrays"])
     result = run_fusion(store, None, scheduler="sync", resume=True)  # they take their defaults
