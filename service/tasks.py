@@ -511,9 +511,10 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict], final: bool = 
 
     With ``group`` (the plan's solve groups, 5.2 "Scenes with high complexity"):
     the system of that group's cameras only, from their equations tasks; it
-    writes their depths and residuals and returns their centres when the
-    system holds them (``centre_update = "system"``); :func:`centres_task`
-    then updates every centre once all groups are solved."""
+    writes their depths and residuals and returns their new centres (a main
+    partner of another group enters the resection at its depths of the
+    iteration's start), which :func:`centres_task` writes once all groups
+    are solved."""
     t0 = time.perf_counter()
     o = plan.options
     store = open_store(plan.store, "r+")
@@ -524,18 +525,19 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict], final: bool = 
     # off the critical path: the resection's matches are read (in float64) while the system is summed and
     # solved; the depth and residual maps are written while the centres are resected
     io = ThreadPoolExecutor(1, thread_name_prefix="depfusion-depth-io")
-    matches = io.submit(_read_matches, plan) if o.centres_resected and whole else None
+    matches = io.submit(_read_matches, plan, main) if o.centres_resected else None
     try:
         return _depth_task(plan, iteration, equations, final, store, step, cams, main, io, matches, t0, whole)
     finally:
         io.shutdown(wait=True)
 
 
-def _read_matches(plan: Plan) -> dict:
-    """Each pair's measured pixels of the main cameras' pairs, ``{pair: (xa, xb)}`` as float64 (N, 2)."""
+def _read_matches(plan: Plan, cameras=None) -> dict:
+    """Each pair's measured pixels of the pairs of ``cameras`` (default: the main cameras),
+    ``{pair: (xa, xb)}`` as float64 (N, 2)."""
     store = open_store(plan.store, "r")
     matches = {}
-    for i in plan.main:
+    for i in plan.main if cameras is None else cameras:
         for pair, _, _ in plan.pairs_of(i):
             if pair.name not in matches:
                 _, xa, xb = store.read_matches(pair.name)
@@ -609,11 +611,15 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
 
     written = io.submit(write_maps)  # (the resection only reads the depths)
     resection = {}
-    if o.centres_resected and whole:
-        new, resection = _resect_centres(plan, cams, dict(zip(main, solution.depths)),
-                                         dict(zip(main, visibilities)), matches.result())
+    if o.centres_resected:
+        depths, labels = dict(zip(main, solution.depths)), dict(zip(main, visibilities))
+        partners = {j for i in main for j in plan.partners(i) if plan.is_main(j)}
+        for c in sorted(partners - set(depths)):  # (5.2) other groups' cameras: depths of the iteration's start
+            depths[c] = read_state(store, iteration, c, "depth_interpolated").astype(np.float64)
+            labels[c] = read_state(store, iteration, c, "visibility_discontinuity")
+        new, resection = _resect_centres(plan, cams, depths, labels, matches.result(), main)
         for k, c in enumerate(main):
-            solution.centres[k] = _centre_step(o, cams[c].C, new[c])
+            solution.centres[k] = cams[c].C + o.centre_step * (new[c] - cams[c].C)
         solution.centre_shift[:] = np.linalg.norm(solution.centres - layout.centres, axis=1)
     for k, c in enumerate(main):
         centres[plan.camera_number(c)] = solution.centres[k]
@@ -631,17 +637,11 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
         "build_seconds": t_build - t0,
         "seconds": time.perf_counter() - t0,
     }
-    if not whole:  # (5.2) the group's cameras, and their centres as solved (unchanged unless in the system)
+    if not whole:  # (5.2) the group's cameras and their new centres (resected, or solved in the system)
         receipt["cameras"] = main
         receipt["centres"] = {c: [float(v) for v in solution.centres[k]] for k, c in enumerate(main)}
     store.commit(step, receipt, arrays=arrays)
     return receipt
-
-
-def _centre_step(options, before, resected):
-    """The centre after a resection: ``centre_step`` of the way from ``before`` to ``resected`` (3.5.5)."""
-    before = np.asarray(before, np.float64)
-    return before + options.centre_step * (np.asarray(resected, np.float64) - before)
 
 
 def _merged_solver(infos: list[dict]) -> dict:
@@ -662,26 +662,19 @@ def _merged_solver(infos: list[dict]) -> dict:
 def centres_task(plan: Plan, iteration: int, groups: list[dict]) -> dict:
     """The centres after the solve groups' depth tasks (5.2), and the depth step's one receipt.
 
-    The groups' systems (:func:`depth_task` with ``group``) wrote every main
-    camera's depths; here each main centre is resected from them (3.5.5,
-    ``centre_update = "resection"``; as the single depth task does, but with
-    every partner's new depths) or taken as its group's system solved it, the
-    centres are written, and the step ``depth-itKKK`` is committed with the
-    groups' receipts merged (sums of unknowns, equations and seconds; the
-    solver's largest iterations and residual; ``groups``: each receipt).
+    Each group's task (:func:`depth_task` with ``group``) resected its
+    cameras' centres (3.5.5, ``centre_update = "resection"``; a partner of
+    another group at its depths of the iteration's start) or solved them in
+    its system; here they are written, and the step ``depth-itKKK`` is
+    committed with the groups' receipts merged (sums of unknowns, equations
+    and seconds; the solver's largest iterations and residual; ``groups``:
+    each receipt).
     """
     t0 = time.perf_counter()
-    o = plan.options
     store = open_store(plan.store, "r+")
     step = step_name("depth", iteration)
     cams = cameras_at(store, iteration - 1)
     new = {c: np.asarray(r["centres"][c], np.float64) for r in groups for c in r["cameras"]}
-    resection = {}
-    if o.centres_resected:
-        depths = {c: read_state(store, iteration, c, "depth").astype(np.float64) for c in plan.main}
-        visibilities = {c: read_state(store, iteration, c, "visibility_discontinuity") for c in plan.main}
-        resected, resection = _resect_centres(plan, cams, depths, visibilities, _read_matches(plan))
-        new = {c: _centre_step(o, cams[c].C, resected[c]) for c in plan.main}
     centres = np.stack([cams[c].C for c in plan.camera_ids])
     for c in plan.main:
         centres[plan.camera_number(c)] = new[c]
@@ -694,7 +687,7 @@ def centres_task(plan: Plan, iteration: int, groups: list[dict]) -> dict:
         "nonzeros": total("nonzeros"),
         "solver": _merged_solver([r["solver"] for r in groups]),
         "centre_shift": {c: float(np.linalg.norm(new[c] - np.asarray(cams[c].C, np.float64))) for c in plan.main},
-        "resection": resection,
+        "resection": {c: info for r in groups for c, info in r["resection"].items()},
         "build_seconds": total("build_seconds"),
         "centres_seconds": time.perf_counter() - t0,
         "seconds": total("seconds") + time.perf_counter() - t0,
@@ -704,8 +697,9 @@ def centres_task(plan: Plan, iteration: int, groups: list[dict]) -> dict:
     return receipt
 
 
-def _resect_centres(plan: Plan, cams, depths, visibilities, matches):
-    """Each main centre from the lines its matches put it on (3.5.5, workers/centres.py).
+def _resect_centres(plan: Plan, cams, depths, visibilities, matches, cameras=None):
+    """Each main centre (of ``cameras``; default all) from the lines its matches put it on (3.5.5,
+    workers/centres.py); ``depths`` and ``visibilities`` hold those cameras and their main partners.
 
     For a match of a pair (i, j) with measured pixels x_i, x_j and the fused
     depths (data pixels only, v = 2) with the centres fixed:
@@ -720,7 +714,8 @@ def _resect_centres(plan: Plan, cams, depths, visibilities, matches):
     ``matches`` is :func:`_read_matches`'s ``{pair: (x_a, x_b)}`` (read once; the threads only compute).
     """
     zero = np.zeros(3)
-    valid = {c: visibilities[c] == 2 for c in plan.main}
+    cameras = list(plan.main if cameras is None else cameras)
+    valid = {c: v == 2 for c, v in visibilities.items()}
     buffers = threading.local()  # each thread's lines, reused for its next camera (fresh pages fault: ~1 ms/MB)
 
     def lines(n):
@@ -732,7 +727,7 @@ def _resect_centres(plan: Plan, cams, depths, visibilities, matches):
     def size(i):
         return sum(len(matches[pair.name][side]) * (2 if plan.is_main(j) else 1) for pair, side, j in plan.pairs_of(i))
 
-    n_most = max(size(i) for i in plan.main) if plan.main else 0
+    n_most = max(size(i) for i in cameras) if cameras else 0
 
     def resect(i):
         ci = cams[i]
@@ -761,10 +756,10 @@ def _resect_centres(plan: Plan, cams, depths, visibilities, matches):
             return np.asarray(ci.C, np.float64), {}
 
     # the kernels release the GIL: the cameras in parallel (the depth task runs alone)
-    with ThreadPoolExecutor(max(1, min(2, _cores(), len(plan.main)))) as pool:
-        results = list(pool.map(resect, plan.main))
-    new = {i: C for i, (C, _) in zip(plan.main, results)}
-    info = {i: r for i, (_, r) in zip(plan.main, results)}
+    with ThreadPoolExecutor(max(1, min(2, _cores(), len(cameras)))) as pool:
+        results = list(pool.map(resect, cameras))
+    new = {i: C for i, (C, _) in zip(cameras, results)}
+    info = {i: r for i, (_, r) in zip(cameras, results)}
     return new, info
 
 

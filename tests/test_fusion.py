@@ -131,10 +131,11 @@ def test_solve_groups_give_the_coupled_quality(fused, tmp_path):
 
 
 def test_solve_groups_pull_perturbed_centres_back_as_the_coupled_system(tmp_path):
-    """The centres task resects every main centre from all groups' new depths (3.5.5). Centres
-    perturbed by 0.3% of the mean depth, one camera per group, 3 iterations: measured mean centre
-    error 0.748 of the input's against 0.735 for the coupled system (0.701 / 0.686 after 6; this
-    small scene does not reach the 0.5 of the fusion issue, which benchmarks/quality.py checks)."""
+    """Each group's depth task resects its centres (3.5.5), a partner of another group at its depths
+    of the iteration's start. Centres perturbed by 0.3% of the mean depth, one camera per group,
+    3 iterations: measured mean centre error 0.761 of the input's against 0.735 for the coupled
+    system (0.698 / 0.686 after 6; this small scene does not reach the 0.5 of the fusion issue,
+    which benchmarks/quality.py checks)."""
     import json
 
     from service.fusion import run_fusion
