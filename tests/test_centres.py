@@ -207,3 +207,27 @@ def test_centre_from_lines_on_views_of_a_reused_buffer():
     surface = ck.surface_points(np.eye(3), np.eye(3), np.zeros(3), np.full((4, 4), 2.0), np.ones((4, 4), bool),
                                 np.array([[1.5, 1.5], [0.2, 2.7]]), out=buf[0, :2])
     assert surface.base is not None and np.allclose(buf[0, :2], [[3.0, 3.0, 2.0], [0.4, 5.4, 2.0]])
+
+
+def test_compiled_selection_reproduces_the_numpy_expressions():
+    """centre_from_lines' finite-row test, selection and median: the numbers of the numpy
+    expressions they replaced (np.isfinite(...).all(axis=1), angle[use], np.median, ok & (angle <= t))."""
+    rng = np.random.default_rng(3)
+    Z, u = rng.normal(size=(1001, 3)), rng.normal(size=(1001, 3))
+    Z[rng.random(1001) < 0.05, 1] = np.nan
+    u[rng.random(1001) < 0.05, 2] = np.inf
+    ok = np.empty(1001, bool)
+    n = ck._finite_rows(Z, u, ok)
+    want = np.isfinite(Z).all(axis=1) & np.isfinite(u).all(axis=1)
+    np.testing.assert_array_equal(ok, want)
+    assert n == want.sum()
+    angle = rng.random(1001)
+    out = np.empty(1001)
+    k = ck._gather(angle, ok, out)
+    np.testing.assert_array_equal(out[:k], angle[ok])
+    for m in (1, 2, 7, 10, k):  # odd and even counts
+        a = rng.random(m)
+        assert ck._median_in_place(a.copy()) == np.median(a)
+    use = np.empty(1001, bool)
+    assert ck._cut(angle, ok, 0.5, use) == np.count_nonzero(ok & (angle <= 0.5))
+    np.testing.assert_array_equal(use, ok & (angle <= 0.5))

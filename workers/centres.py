@@ -124,6 +124,51 @@ def _line_angles(Z, u, ok, C, angle):  # pragma: no cover - compiled
         angle[i] = np.sqrt((p0 * p0 + p1 * p1 + p2 * p2) / max(r0 * r0 + r1 * r1 + r2 * r2, 1e-300))
 
 
+@numba.njit(nogil=True, cache=True)
+def _finite_rows(Z, u, ok):  # pragma: no cover - compiled
+    """``ok[i]``: the six numbers of row ``i`` of ``Z`` and ``u`` are finite; returns their count."""
+    n = 0
+    for i in range(Z.shape[0]):
+        f = (np.isfinite(Z[i, 0]) and np.isfinite(Z[i, 1]) and np.isfinite(Z[i, 2])
+             and np.isfinite(u[i, 0]) and np.isfinite(u[i, 1]) and np.isfinite(u[i, 2]))
+        ok[i] = f
+        n += f
+    return n
+
+
+@numba.njit(nogil=True, cache=True)
+def _gather(values, use, out):  # pragma: no cover - compiled
+    """``values[use]`` into ``out[:n]``; returns ``n``."""
+    n = 0
+    for i in range(values.shape[0]):
+        if use[i]:
+            out[n] = values[i]
+            n += 1
+    return n
+
+
+@numba.njit(nogil=True, cache=True)
+def _cut(angle, ok, limit, use):  # pragma: no cover - compiled
+    """``use = ok & (angle <= limit)`` in place; returns the count."""
+    n = 0
+    for i in range(angle.shape[0]):
+        f = ok[i] and angle[i] <= limit
+        use[i] = f
+        n += f
+    return n
+
+
+def _median_in_place(a):
+    """``np.median(a)`` of a non-empty 1-D float array, partitioning ``a`` itself (no copy)."""
+    n = a.shape[0]
+    h = n // 2
+    if n % 2:
+        a.partition(h)
+        return float(a[h])
+    a.partition((h - 1, h))
+    return float((a[h - 1] + a[h]) / 2)
+
+
 @numba.njit(nogil=True, cache=True, inline="always")
 def _unit_row(x, P, r):  # pragma: no cover - compiled
     """Row ``x P[2] - P[r]`` of the DLT system, divided by its norm."""
@@ -285,15 +330,16 @@ def centre_from_lines(points, directions, *, C0=None, trim=3.0, iterations=3):
     if int(iterations) < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations!r}")
     Z, u = np.ascontiguousarray(Z), np.ascontiguousarray(u)
-    ok = np.isfinite(Z).all(axis=1) & np.isfinite(u).all(axis=1)
-    n_ok = int(np.count_nonzero(ok))
+    ok = np.empty(len(Z), bool)
+    n_ok = int(_finite_rows(Z, u, ok))
     if n_ok < 3:
         raise ValueError(f"a centre needs at least 3 finite points, got {n_ok}")
     # projectors orthogonal to the lines, P_k = I - u_k u_k^T, applied without forming the (N, 3, 3) stack:
-    # the sums over the lines in one compiled pass (blocked partial sums), no (N, 3) temporaries
+    # the sums over the lines in one compiled pass (blocked partial sums), no (N, 3) temporaries; the
+    # selection and the median's copy in compiled passes over reused buffers
     C = None if C0 is None else np.asarray(C0, dtype=np.float64).reshape(3)
-    use = ok
-    angle = np.empty(len(Z))
+    use, n_use = ok.copy(), n_ok
+    angle, chosen = np.empty(len(Z)), np.empty(len(Z))
     cond, med = float("inf"), float("nan")
     for _ in range(int(iterations)):
         s = _line_sums(Z, u, use, np.zeros(3) if C is None else C, C is not None)
@@ -303,9 +349,9 @@ def centre_from_lines(points, directions, *, C0=None, trim=3.0, iterations=3):
         cond = float(np.linalg.cond(A))
         C = np.linalg.solve(A, b)
         _line_angles(Z, u, ok, C, angle)  # ||P_k r_k|| / ||r_k|| (not from ||r||^2 - (u.r)^2: that cancels)
-        med = float(np.median(angle[use]))
-        use = ok & (angle <= trim * max(med, 1e-12))
-    return C, {"points": int(np.count_nonzero(use)), "median_angle": med, "condition": cond}
+        med = _median_in_place(chosen[:_gather(angle, use, chosen)]) if n_use else float("nan")
+        n_use = int(_cut(angle, ok, trim * max(med, 1e-12), use))
+    return C, {"points": n_use, "median_angle": med, "condition": cond}
 
 
 def resect_centre(K, R, pixels, X, *, C0=None, trim=3.0, iterations=3):
