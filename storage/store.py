@@ -26,6 +26,7 @@ import logging
 import os
 import re
 import shutil
+import time
 import uuid
 import weakref
 from datetime import datetime, timezone
@@ -633,15 +634,35 @@ class Store:
         group = self._root
         for part in path.split("/"):
             try:
-                node = group[part]
+                node = _child(group, part)
             except KeyError:
                 try:
                     node = group.create_group(part)
                 except (zarr.errors.ContainsGroupError, FileExistsError):
-                    node = group[part]  # created concurrently by another task
+                    node = _child(group, part)  # created concurrently by another task
             if not isinstance(node, zarr.Group):
                 raise ValueError(f"{node.path!r} in store {self.path} is an array, not a group")
             group = node
+
+
+_HALF_WRITTEN_RETRIES = 50  # times 10 ms: how long a reader waits for another task's zarr.json
+
+
+def _child(group, name: str):
+    """``group[name]``, waiting while another task is still writing its ``zarr.json``.
+
+    A store behind fsspec (``file://`` and other URLs) writes metadata files in
+    place, so a task that creates a group a moment after another may read its
+    ``zarr.json`` empty or half written (``JSONDecodeError``); it reads again
+    for up to half a second. ``KeyError`` (no such node) is raised at once.
+    """
+    for attempt in range(_HALF_WRITTEN_RETRIES + 1):
+        try:
+            return group[name]
+        except json.JSONDecodeError:
+            if attempt == _HALF_WRITTEN_RETRIES:
+                raise
+            time.sleep(0.01)
 
 
 def open_store(path, mode: str = "r", *, storage_options: dict | None = None) -> Store:

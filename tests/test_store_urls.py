@@ -126,3 +126,30 @@ def test_file_url_store_end_to_end(tmp_path, capsys):
     # copies between a path and a URL
     back = st.copy_store(url, tmp_path / "copy.zarr")
     assert set(st.open_store(back).steps()) == set(a.steps())
+
+
+def test_a_group_another_task_is_still_writing_is_read_again(tmp_path, monkeypatch):
+    """fsspec stores write zarr.json in place: a task creating state/itKKK beside another may read
+    it empty (JSONDecodeError); the store reads it again instead of failing the task."""
+    scene = write_tiny_scene(tmp_path / "scene")
+    url = f"file://{tmp_path}/s.zarr"
+    st.ingest(scene.root, url)
+    s = st.open_store(url, "r+")
+    s.write_array("state/it001/a", np.zeros(3), dims=("x",))  # the group exists now
+    real = zarr.Group.__getitem__
+    failures = []
+
+    def half_written(self, key):
+        if key == "it001" and len(failures) < 2:
+            failures.append(key)
+            raise json.JSONDecodeError("Expecting value", "", 0)
+        return real(self, key)
+
+    monkeypatch.setattr(zarr.Group, "__getitem__", half_written)
+    s.write_array("state/it001/b", np.ones(3), dims=("x",))
+    assert failures == ["it001", "it001"]
+    np.testing.assert_array_equal(s.read_array("state/it001/b"), np.ones(3))
+    monkeypatch.setattr(st, "_HALF_WRITTEN_RETRIES", 1)
+    failures.clear()
+    with pytest.raises(json.JSONDecodeError):  # still half written after the retries: the error stands
+        s.write_array("state/it001/c", np.ones(3), dims=("x",))
