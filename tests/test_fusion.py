@@ -102,8 +102,8 @@ def test_solve_groups_give_the_coupled_quality(fused, tmp_path):
     """5.2 "Scenes with high complexity": the 4 main cameras solved as 2 groups of 2 (one depth task each,
     then the centres task), the other group's cameras at their current depths (3.14).
 
-    Measured on this scene (3 iterations): mean median error 0.714 of the per-pixel mean's against 0.721
-    for the coupled system, floaters 0.528 against 0.525; the groups' systems 19k to 23k unknowns each."""
+    Measured on this scene (3 iterations): mean median error 0.713 of the per-pixel mean's against 0.721
+    for the coupled system, floaters 0.528 against 0.525."""
     _, _, ref_result, ref_log = fused
     scene, store, result, log = fuse_small_castle(
         tmp_path, FusionOptions(num_iterations=3, min_iterations=3, max_cameras_per_solve=2))

@@ -192,7 +192,7 @@ def test_a_selective_run_with_solve_groups_fixes_settled_depths_too(selective_ru
     """5.3 with 5.2's solve groups: a partner of another group enters the rows at its depths, and
     the matches that see its depth or label change keep their pixels unknown (partner_changed).
     Measured on this scene (2 groups of 2): fixed 0% and 18% of the unknowns in iterations 3 and 4
-    (the coupled run: 18%, 29%); median 0.722, floaters 0.484 of the mean's (coupled: 0.735, 0.520)."""
+    (the coupled run: 19%, 29%); median 0.723, floaters 0.486 of the mean's (coupled: 0.735, 0.520)."""
     scene, store, result, log = fuse_small_castle(
         tmp_path, FusionOptions(num_iterations=5, min_iterations=5, freeze_max_change=3e-4, max_cameras_per_solve=2))
     fixed = {e["iteration"]: e["fixed"] for e in log[1:]}
