@@ -345,6 +345,8 @@ def run_fusion(
             main_cameras = main_cameras if main_cameras is not None else plan_rec["main_cameras"]
     options = (options or FusionOptions()).check()
     plan = make_plan(store, options, main_cameras=main_cameras)
+    final_plan = (make_plan(store, options, main_cameras=plan.main, grouped=False)  # (5.2) the last solve coupled
+                  if plan.grouped and options.coupled_final_solve else plan)
     log.info("fusion of %s: main cameras %s, %d pairs", store.location, ", ".join(plan.main), len(plan.pairs))
 
     if resume:
@@ -386,7 +388,7 @@ def run_fusion(
         k += 1
         final = k == options.num_iterations or converged
         t0 = time.perf_counter()
-        disc, eqs, parts, solve, repairs, vis = _iteration_graph(plan, k, thresholds, final)
+        disc, eqs, parts, solve, repairs, vis = _iteration_graph(final_plan if final else plan, k, thresholds, final)
         groups = {"discontinuity": list(disc.values()), "equations": list(eqs.values()), "depth": [*parts, solve],
                   "repair": list(repairs.values()), "visibility": list(vis.values())}
         monitor.begin_iteration(k, {s: len(t) for s, t in groups.items() if t})

@@ -90,8 +90,9 @@ class Plan:
         return sorted({other for _, _, other in self.pairs_of(camera)}, key=self.camera_number)
 
 
-def make_plan(store: Store, options: FusionOptions, *, main_cameras=None) -> Plan:
-    """Choose the main cameras (3.2) from the store's pairs, or check the given ones."""
+def make_plan(store: Store, options: FusionOptions, *, main_cameras=None, grouped=True) -> Plan:
+    """Choose the main cameras (3.2) from the store's pairs, or check the given ones; with
+    ``grouped=False`` one system of all main cameras whatever ``max_cameras_per_solve`` says."""
     options.check()
     pairs = []
     for name in store.pair_names():
@@ -110,7 +111,8 @@ def make_plan(store: Store, options: FusionOptions, *, main_cameras=None) -> Pla
         raise StoreError(f"{store.path}: {field} = {value}: {exc}") from None
     used = tuple(p for p in pairs if p.cameras[0] in main or p.cameras[1] in main)
     sizes = {p.name: store.pair_size(p.name) for p in used}
-    groups = camera_groups(main, [p.cameras for p in used], max_cameras_per_solve=options.max_cameras_per_solve)
+    groups = camera_groups(main, [p.cameras for p in used],
+                           max_cameras_per_solve=options.max_cameras_per_solve if grouped else 0)
     if len(groups) <= 1:
         return Plan(str(store.path), tuple(store.camera_ids), main, used, options, balanced_owners(used, main, sizes))
     return Plan(str(store.path), tuple(store.camera_ids), main, used, options, grouped_owners(used, groups, sizes),

@@ -161,6 +161,25 @@ def test_solve_groups_pull_perturbed_centres_back_as_the_coupled_system(tmp_path
     assert grouped < 1.1 * coupled
 
 
+def test_solve_groups_with_a_coupled_final_solve(fused, tmp_path):
+    """coupled_final_solve: groups until the final iteration, which solves the one system of 3.5.4.
+    Measured on this scene (3 iterations, 2 groups of 2): median 0.722, floaters 0.529 of the mean's
+    (coupled throughout: 0.721, 0.525); non-zeros 0.98M, 0.94M, then 1.24M in the coupled solve."""
+    _, _, ref_result, ref_log = fused
+    scene, store, result, log = fuse_small_castle(tmp_path, FusionOptions(
+        num_iterations=3, min_iterations=3, max_cameras_per_solve=2, coupled_final_solve=True))
+    steps = set(open_store(store).steps())
+    assert {"depth-it001-group00", "depth-it002-group01"} <= steps
+    assert "depth-it003" in steps and not any(name.startswith("depth-it003-") for name in steps)
+    assert [e["stages"]["depth"]["tasks"] for e in log[1:]] == [3, 3, 1]
+    assert "groups" not in log[3]["solver"] and log[3]["solver"]["converged"]
+    assert log[3]["stages"]["depth"]["nonzeros"] > 1.2 * log[2]["stages"]["depth"]["nonzeros"]  # the couplings
+    _, mean_after, _, _ = quality_against_mean(scene, store, result.main, 3)
+    _, ref_after, _, _ = quality_against_mean(*fused[:2], ref_result.main, 3)
+    assert mean_after["median"] < 1.1 * ref_after["median"]
+    assert mean_after["floaters"] < 1.1 * ref_after["floaters"]
+
+
 def test_solve_groups_with_centres_in_the_system(tmp_path):
     """centre_update = "system" (3.5.5 as printed): each group's system solves its centres, and the
     centres task writes them as solved."""

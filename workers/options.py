@@ -34,6 +34,9 @@ class FusionOptions:
     # task (memory per task bounded, the groups solved in parallel); a main camera of another group enters
     # a group's rows like a supporting camera, at its current depths (3.14). 0 (default): all main cameras
     # in one system, as 3.5.4
+    coupled_final_solve: bool = False  # ours (5.2): with solve groups, the final iteration (whose depths the
+    # run returns) solves the one coupled system of 3.5.4, as the selective run's final solve is whole
+    # (that iteration then needs the whole system's memory in one task)
 
     # --- initial visibility, 3.3.2 ----------------------------------------------------------
     alpha: float = 1.0 / 3.0  # eq. (3.5): weight of the initial data visibility
