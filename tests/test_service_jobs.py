@@ -155,7 +155,8 @@ def test_resume_of_a_store_fused_before_an_option_existed(store, reference):
     s = open_store(store, "r+")
     first = s.committed("iteration-it000")
     plan = first["metadata"]["plan"]
-    for name in ("solver_tolerance_start", "solver_tolerance_decay", "max_cameras_per_solve"):  # as written before these
+    for name in ("solver_tolerance_start", "solver_tolerance_decay", "max_cameras_per_solve",
+                 "coupled_final_solve"):  # as written before these options
         del plan["options"][name]
     s.commit("iteration-it000", first["metadata"], arrays=first["arrays"])
     result = run_fusion(store, None, scheduler="sync", resume=True)  # they take their defaults
