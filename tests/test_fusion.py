@@ -136,14 +136,12 @@ def test_solve_groups_pull_perturbed_centres_back_as_the_coupled_system(tmp_path
     3 iterations: measured mean centre error 0.761 of the input's against 0.735 for the coupled
     system (0.698 / 0.686 after 6; this small scene does not reach the 0.5 of the fusion issue,
     which benchmarks/quality.py checks)."""
-    import json
-
     from service.fusion import run_fusion
+    from storage.synth import read_cameras_true
 
     scene = make_synthetic("castle", tmp_path / "castle", width=160, height=120, num_cameras=4,
                            perturb_centres=0.003)
-    truth = json.loads((scene.root / "gt" / "cameras_true.json").read_text())
-    true = {c["id"]: np.asarray(c["C"], float) for c in truth["cameras"]}
+    true = read_cameras_true(scene.root)
     errors = {}
     for m in (0, 1):
         store = ingest(scene.root, tmp_path / f"castle{m}.zarr")
