@@ -522,32 +522,36 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict], final: bool = 
     step = step_name("depth", iteration, None if whole else plan.group_name(group))
     cams = cameras_at(store, iteration - 1)
     main = list(plan.main if whole else plan.solve_groups[group])
-    # off the critical path: the resection's matches are read (in float64) while the system is summed and
-    # solved; the depth and residual maps are written while the centres are resected
+    # off the critical path: the resection's inputs are read while the system is summed and solved; the
+    # depth and residual maps are written while the centres are resected
     io = ThreadPoolExecutor(1, thread_name_prefix="depfusion-depth-io")
-    matches = io.submit(_read_matches, plan, main) if o.centres_resected else None
+    matches = io.submit(_resection_inputs, plan, iteration, main) if o.centres_resected else None
     try:
         return _depth_task(plan, iteration, equations, final, store, step, cams, main, io, matches, t0, whole)
     finally:
         io.shutdown(wait=True)
 
 
-def _read_matches(plan: Plan, cameras=None) -> dict:
-    """Each pair's measured pixels of the pairs of ``cameras`` (default: the main cameras),
-    ``{pair: (xa, xb)}`` as float64 (N, 2)."""
+def _resection_inputs(plan: Plan, iteration: int, cameras):
+    """What the resection of ``cameras`` reads besides their new depths: each pair's measured pixels,
+    ``{pair: (xa, xb)}`` as float64 (N, 2), and, for the main partners outside ``cameras`` (5.2: other
+    solve groups), their depths (float64) and labels at the iteration's start, ``{camera: (depth, v)}``."""
     store = open_store(plan.store, "r")
     matches = {}
-    for i in plan.main if cameras is None else cameras:
+    for i in cameras:
         for pair, _, _ in plan.pairs_of(i):
             if pair.name not in matches:
                 _, xa, xb = store.read_matches(pair.name)
                 matches[pair.name] = (np.ascontiguousarray(xa, np.float64), np.ascontiguousarray(xb, np.float64))
-    return matches
+    others = sorted({j for i in cameras for j in plan.partners(i) if plan.is_main(j)} - set(cameras))
+    maps = {c: (read_state(store, iteration, c, "depth_interpolated").astype(np.float64),
+                read_state(store, iteration, c, "visibility_discontinuity")) for c in others}
+    return matches, maps
 
 
 def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, matches, t0, whole=True):
     """The body of :func:`depth_task` for the cameras ``main``; ``io`` runs its writes, ``matches`` is the
-    future of :func:`_read_matches`; ``whole``: all main cameras (else one solve group: no centres written)."""
+    future of :func:`_resection_inputs`; ``whole``: all main cameras (else one solve group: no centres written)."""
     o = plan.options
     tol = o.solver_tolerance_at(iteration, final=final)
     visibilities = [read_state(store, iteration, c, "visibility_discontinuity") for c in main]
@@ -612,12 +616,10 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
     written = io.submit(write_maps)  # (the resection only reads the depths)
     resection = {}
     if o.centres_resected:
-        depths, labels = dict(zip(main, solution.depths)), dict(zip(main, visibilities))
-        partners = {j for i in main for j in plan.partners(i) if plan.is_main(j)}
-        for c in sorted(partners - set(depths)):  # (5.2) other groups' cameras: depths of the iteration's start
-            depths[c] = read_state(store, iteration, c, "depth_interpolated").astype(np.float64)
-            labels[c] = read_state(store, iteration, c, "visibility_discontinuity")
-        new, resection = _resect_centres(plan, cams, depths, labels, matches.result(), main)
+        pairs, others = matches.result()  # (5.2: other groups' cameras at their depths of the iteration's start)
+        depths = {**dict(zip(main, solution.depths)), **{c: d for c, (d, _) in others.items()}}
+        labels = {**dict(zip(main, visibilities)), **{c: v for c, (_, v) in others.items()}}
+        new, resection = _resect_centres(plan, cams, depths, labels, pairs, main)
         for k, c in enumerate(main):
             solution.centres[k] = cams[c].C + o.centre_step * (new[c] - cams[c].C)
         solution.centre_shift[:] = np.linalg.norm(solution.centres - layout.centres, axis=1)
@@ -697,8 +699,8 @@ def centres_task(plan: Plan, iteration: int, groups: list[dict]) -> dict:
     return receipt
 
 
-def _resect_centres(plan: Plan, cams, depths, visibilities, matches, cameras=None):
-    """Each main centre (of ``cameras``; default all) from the lines its matches put it on (3.5.5,
+def _resect_centres(plan: Plan, cams, depths, visibilities, matches, cameras):
+    """The centres of the main cameras ``cameras`` from the lines their matches put them on (3.5.5,
     workers/centres.py); ``depths`` and ``visibilities`` hold those cameras and their main partners.
 
     For a match of a pair (i, j) with measured pixels x_i, x_j and the fused
@@ -711,10 +713,9 @@ def _resect_centres(plan: Plan, cams, depths, visibilities, matches, cameras=Non
     * when j is main, j's surface point at x_j must lie on i's ray through
       x_i: ``C_i`` on the line through that point along i's ray (resection).
 
-    ``matches`` is :func:`_read_matches`'s ``{pair: (x_a, x_b)}`` (read once; the threads only compute).
+    ``matches`` is ``{pair: (x_a, x_b)}`` (:func:`_resection_inputs`; read once, the threads only compute).
     """
     zero = np.zeros(3)
-    cameras = list(plan.main if cameras is None else cameras)
     valid = {c: v == 2 for c, v in visibilities.items()}
     buffers = threading.local()  # each thread's lines, reused for its next camera (fresh pages fault: ~1 ms/MB)
 
