@@ -681,6 +681,7 @@ def centres_task(plan: Plan, iteration: int, groups: list[dict]) -> dict:
     for c in plan.main:
         centres[plan.camera_number(c)] = new[c]
     arrays = [write_state(store, iteration, None, "centres", centres, step=step)]
+    shifts = {c: shift for r in groups for c, shift in r["centre_shift"].items()}
     total = lambda key: sum(r[key] for r in groups)  # noqa: E731
     receipt = {
         "unknowns": total("unknowns"),
@@ -688,7 +689,7 @@ def centres_task(plan: Plan, iteration: int, groups: list[dict]) -> dict:
         "equations": total("equations"),
         "nonzeros": total("nonzeros"),
         "solver": _merged_solver([r["solver"] for r in groups]),
-        "centre_shift": {c: float(np.linalg.norm(new[c] - np.asarray(cams[c].C, np.float64))) for c in plan.main},
+        "centre_shift": {c: shifts[c] for c in plan.main},  # (as each group measured it)
         "resection": {c: info for r in groups for c, info in r["resection"].items()},
         "build_seconds": total("build_seconds"),
         "centres_seconds": time.perf_counter() - t0,
