@@ -25,6 +25,7 @@ from storage.store import open_store
 from workers import centres as centres_k
 from workers import depth_system as ds
 from workers import geometry
+from workers import holes as holes_k
 from workers import discontinuity as disc_k
 from workers import initialise as init_k
 from workers import repair as repair_k
@@ -242,6 +243,10 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
             window_px=o.far_side_colour_px, colour_ratio=o.far_side_colour_ratio, colour_floor=o.far_side_colour_floor,
         )
         visibility[far_side] = 0
+    covered = np.zeros(visibility.shape, bool)
+    if o.max_hole_area > 0:  # 5.3 "support covering of holes" (ours)
+        covered = _covered_holes(o, depth, visibility, discontinuity, cam, views)
+        visibility[covered] = 1
     depth[visibility == 0] = 0
     arrays = [
         write_state(store, iteration, camera, "depth_interpolated", depth, step=step),
@@ -265,12 +270,32 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         "discontinuity_kept": int(np.count_nonzero(kept)),
         "discontinuity_released": int(np.count_nonzero(released)),
         "far_side_hidden": int(np.count_nonzero(far_side)),
+        "holes_covered": int(np.count_nonzero(covered)),
         "threshold": used,
         "labels": label_counts(visibility),
         "seconds": time.perf_counter() - t0,
     }
     store.commit(step, receipt, arrays=arrays)
     return receipt
+
+
+def _covered_holes(o, depth, visibility, discontinuity, cam, views):
+    """Cover the enclosed holes whose rim lies on one surface and whose colours the other cameras confirm
+    (5.3, :func:`workers.holes.cover_holes`, :func:`workers.visibility.colour_consistent`); ``depth`` takes
+    the covered pixels' fitted depths in place. Returns the covered pixels (H, W) bool."""
+    covered, fitted = holes_k.cover_holes(
+        depth, visibility, discontinuity, max_hole_area=o.max_hole_area, rim_px=o.hole_rim_px,
+        min_rim_share=o.hole_rim_share, max_fit_error=o.hole_max_fit_error, fit_quantile=o.hole_fit_quantile,
+        surface_order=o.surface_order)
+    if not covered.any():
+        return covered
+    image, others = views()
+    consistent = vis_k.colour_consistent(
+        fitted, covered, image, (cam.K, cam.R, cam.C), others,
+        colour_floor=o.hole_colour_floor, min_cameras=o.hole_colour_cameras)
+    covered = holes_k.consistent_holes(covered, consistent, min_share=o.hole_min_consistent)
+    depth[covered] = fitted[covered]
+    return covered
 
 
 def _active_pixels(store, plan: Plan, iteration: int, camera: str, solved, visibility, cams):
