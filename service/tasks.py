@@ -281,8 +281,9 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
 
 def _covered_holes(o, depth, visibility, discontinuity, cam, views):
     """Cover the enclosed holes whose rim lies on one surface and whose colours the other cameras confirm
-    (5.3, :func:`workers.holes.cover_holes`, :func:`workers.visibility.colour_consistent`); ``depth`` takes
-    the covered pixels' fitted depths in place. Returns the covered pixels (H, W) bool."""
+    (5.3, :func:`workers.holes.cover_holes`, :func:`workers.visibility.colour_consistent`) and are not
+    the hidden pixels' (the invisible colour histogram, :func:`workers.visibility.invisible_histogram`);
+    ``depth`` takes the covered pixels' fitted depths in place. Returns the covered pixels (H, W) bool."""
     covered, fitted = holes_k.cover_holes(
         depth, visibility, discontinuity, max_hole_area=o.max_hole_area, rim_px=o.hole_rim_px,
         min_rim_share=o.hole_rim_share, max_fit_error=o.hole_max_fit_error, fit_quantile=o.hole_fit_quantile,
@@ -293,6 +294,12 @@ def _covered_holes(o, depth, visibility, discontinuity, cam, views):
     consistent = vis_k.colour_consistent(
         fitted, covered, image, (cam.K, cam.R, cam.C), others,
         colour_floor=o.hole_colour_floor, min_cameras=o.hole_colour_cameras)
+    # ... and not in the colours of the other hidden pixels (3.6.3, in coarser bins): an opening onto a
+    # uniform background is colour-consistent at any depth
+    background = vis_k.invisible_histogram(
+        image, (visibility >= 1) | covered, histogram_bin_width=o.hole_histogram_bin_width,
+        histogram_threshold=o.histogram_threshold) > 0  # eq. (3.28)
+    consistent = consistent & ~background
     covered = holes_k.consistent_holes(covered, consistent, min_share=o.hole_min_consistent)
     depth[covered] = fitted[covered]
     return covered

@@ -187,3 +187,26 @@ def test_a_hole_cut_into_the_ground_is_covered_with_the_true_surface(tmp_path):
     assert sum(covered[0.05, c] >= 0.95 for c in main) >= 3
     assert all(covered[0.05, c] >= covered[0.0, c] for c in main)
     assert all(errors[0.05, c] < 0.006 for c in main if covered[0.05, c] >= 0.95)
+
+
+def test_a_hole_in_the_hidden_pixels_colours_stays_hidden(monkeypatch):
+    """The service's test (3.6.3): with every colour confirmed by the other cameras, a hole showing the
+    colour of the hidden pixels (an opening onto the background) is dropped, one of the surface's kept."""
+    from service import tasks
+    from workers import visibility as vis_k
+
+    monkeypatch.setattr(vis_k, "colour_consistent", lambda depth, candidates, *a, **k: np.asarray(candidates, bool))
+    depth = _surface(60, 80, order=1)
+    visibility = np.full(depth.shape, 2, np.uint8)
+    visibility[:, :10] = 0  # the background, at the image border
+    image = np.full(depth.shape + (3,), 180, np.uint8)
+    image[:, :10] = 5
+    for rows, cols, colour in ((slice(10, 20), slice(20, 30), 5), (slice(35, 45), slice(50, 60), 120)):
+        visibility[rows, cols] = 0
+        image[rows, cols] = colour
+    known = np.where(visibility >= 1, depth, 0).astype(np.float32)
+    cam = type("Cam", (), {"K": np.eye(3), "R": np.eye(3), "C": np.zeros(3)})()
+    options = FusionOptions(max_hole_area=0.05).check()
+    covered = tasks._covered_holes(options, known, visibility, np.zeros(depth.shape, bool), cam, lambda: (image, []))
+    assert covered.sum() == 100 and covered[35:45, 50:60].all()
+    np.testing.assert_allclose(known[covered], depth[covered], rtol=1e-5)  # the fitted depths, in place

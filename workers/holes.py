@@ -24,7 +24,10 @@ depth as their starting value and become ``v = 1``, and the depth system
 ``v = 1`` pixel. The service adds a photo-consistency test
 (:func:`workers.visibility.colour_consistent`, per hole
 :func:`consistent_holes`): a rim that fits a surface can also frame an
-opening onto the background, which the other cameras see elsewhere.
+opening onto the background, which the other cameras see elsewhere; and,
+since a uniform background is consistent at any depth, the hole's colours
+must not be those of the other hidden pixels
+(:func:`workers.visibility.invisible_histogram`, eqs. (3.27)-(3.28)).
 """
 
 from __future__ import annotations
@@ -115,31 +118,25 @@ def hole_candidates(visibility, discontinuity, *, max_hole_area=0.01, rim_px=2, 
     return holes
 
 
+def _monomials(x, y, order):
+    """Columns 1, x, y, x^2, x y, y^2 up to ``order`` (N, terms)."""
+    columns = [np.ones_like(x)]
+    if order >= 1:
+        columns += [x, y]
+    if order >= 2:
+        columns += [x * x, x * y, y * y]
+    return np.stack(columns, axis=1)
+
+
 def _fit(xx, yy, value, order):
     """Least-squares polynomial ``value(x, y)`` of ``order``; None when the rim cannot determine it."""
     cx, cy = xx.mean(), yy.mean()
     scale = max(np.ptp(xx), np.ptp(yy), 1.0)
-    u, v = (xx - cx) / scale, (yy - cy) / scale
-    columns = [np.ones_like(u)]
-    if order >= 1:
-        columns += [u, v]
-    if order >= 2:
-        columns += [u * u, u * v, v * v]
-    A = np.stack(columns, axis=1)
+    A = _monomials((xx - cx) / scale, (yy - cy) / scale, order)
     coef, _, rank, _ = np.linalg.lstsq(A, value, rcond=None)
     if rank < A.shape[1]:
         return None
-
-    def evaluate(x, y):
-        a, b = (x - cx) / scale, (y - cy) / scale
-        terms = [np.ones_like(a)]
-        if order >= 1:
-            terms += [a, b]
-        if order >= 2:
-            terms += [a * a, a * b, b * b]
-        return np.stack(terms, axis=1) @ coef
-
-    return evaluate
+    return lambda x, y: _monomials((x - cx) / scale, (y - cy) / scale, order) @ coef
 
 
 def cover_holes(depth, visibility, discontinuity, *, max_hole_area=0.01, rim_px=2, min_rim_share=0.9,

@@ -79,7 +79,10 @@ class FusionOptions:
     hole_colour_floor: float = 0.005  # ours: ... and the fitted depths explain the hole's colours in the other
     # cameras (squared colour difference, RGB in [0, 1], at most this; workers.visibility.colour_consistent) ...
     hole_colour_cameras: int = 1  # ours: ... in at least this many other cameras ...
-    hole_min_consistent: float = 0.8  # ours: ... for at least this share of the hole's pixels
+    hole_min_consistent: float = 0.8  # ours: ... for at least this share of the hole's pixels, counting
+    # only pixels whose colour is not one of the hidden pixels' (the invisible histogram of eqs. (3.27)-(3.28),
+    # h0 = histogram_threshold) in bins of this width (coarser than w_bin: a dark background's noise spreads
+    hole_histogram_bin_width: int = 8  # ours: over many of 3.6.3's bins)
 
     # --- depth system, 3.5 ------------------------------------------------------------------
     surface_order: int = 2  # O of 3.5.3, eqs. (2.31), (2.37), (2.41); order 2 in all experiments, 4.2
@@ -199,6 +202,8 @@ class FusionOptions:
             ("hole_colour_floor", self.hole_colour_floor >= 0, "must be >= 0"),
             ("hole_colour_cameras", self.hole_colour_cameras >= 1, "must be >= 1"),
             ("hole_min_consistent", 0 <= self.hole_min_consistent <= 1, "must be in [0, 1]"),
+            ("hole_histogram_bin_width", self.hole_histogram_bin_width in (1, 2, 4, 8, 16, 32),
+             "must divide 256: 1, 2, 4, ..., 32"),
             ("surface_order", self.surface_order in (0, 1, 2), "must be 0, 1 or 2"),
             ("smoothing_sigma", self.smoothing_sigma > 0, "must be > 0"),
             ("min_contrast", 0 < self.min_contrast <= 1, "must be in (0, 1]"),
