@@ -181,6 +181,8 @@ def test_a_hole_cut_into_the_ground_is_covered_with_the_true_surface(tmp_path):
             covered[area, c] = surface.sum() / hole.sum()
             errors[area, c] = float(np.median(np.abs(depth[surface] - gt[surface]) / gt[surface]))
             receipts[area, c] = s.committed(f"discontinuity-it002-{c}")["metadata"]["holes_covered"]
+        logged = s.committed("iteration-it002")["metadata"]["stages"]["discontinuity"]["holes_covered"]
+        assert logged == sum(receipts[area, c] for c in result.main)  # the iteration's log counts them
     main = result.main
     assert all(receipts[0.0, c] == 0 for c in main) and sum(receipts[0.05, c] for c in main) > 150
     assert max(covered[0.0, c] for c in main) < 0.7  # the max-flow reaches only the hole's border
