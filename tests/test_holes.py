@@ -60,6 +60,12 @@ def test_a_rim_off_the_surface_keeps_the_hole_hidden():
     assert covered.sum() == 150  # a loose enough fit tolerance admits it
 
 
+def test_a_rim_without_depths_covers_nothing(recwarn):
+    _, vis = _with_hole(_surface(), slice(10, 20), slice(15, 30))
+    covered, fitted = cover_holes(np.zeros(vis.shape), vis, np.zeros(vis.shape, bool), max_hole_area=0.1)
+    assert not covered.any() and not fitted.any() and len(recwarn) == 0
+
+
 def test_which_hidden_regions_are_holes():
     """Not the ones at the image border, larger than max_hole_area, along a line, or with much hidden rim."""
     H, W = 60, 80

@@ -196,6 +196,8 @@ def cover_holes(depth, visibility, discontinuity, *, max_hole_area=0.01, rim_px=
         rim_depth = box[ry, rx]
         ok = np.isfinite(rim_depth) & (rim_depth > 0)
         ry, rx, rim_depth = ry[ok], rx[ok], rim_depth[ok]
+        if ry.size == 0:
+            continue
         order = surface_order
         while order > 0 and ry.size < 2 * _TERMS[order]:  # too few rim pixels: a lower order (3.5.3)
             order -= 1
