@@ -245,8 +245,9 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         visibility[far_side] = 0
     covered = np.zeros(visibility.shape, bool)
     if o.max_hole_area > 0:  # 5.3 "support covering of holes" (ours)
-        covered = _covered_holes(o, depth, visibility, discontinuity, cam, views)
-        visibility[covered] = 1
+        covered, fitted = _covered_holes(o, depth, visibility, discontinuity, cam, views)
+        visibility[covered] = 1  # interpolated (v = 1), starting from the rim's fit
+        depth[covered] = fitted[covered]
     depth[visibility == 0] = 0
     arrays = [
         write_state(store, iteration, camera, "depth_interpolated", depth, step=step),
@@ -282,14 +283,14 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
 def _covered_holes(o, depth, visibility, discontinuity, cam, views):
     """Cover the enclosed holes whose rim lies on one surface and whose colours the other cameras confirm
     (5.3, :func:`workers.holes.cover_holes`, :func:`workers.visibility.colour_consistent`) and are not
-    the hidden pixels' (the invisible colour histogram, :func:`workers.visibility.invisible_histogram`);
-    ``depth`` takes the covered pixels' fitted depths in place. Returns the covered pixels (H, W) bool."""
+    the hidden pixels' (the invisible colour histogram, :func:`workers.visibility.invisible_histogram`).
+    Returns the covered pixels (H, W) bool and the depths with their fit (:func:`workers.holes.cover_holes`)."""
     covered, fitted = holes_k.cover_holes(
         depth, visibility, discontinuity, max_hole_area=o.max_hole_area, rim_px=o.hole_rim_px,
         min_rim_share=o.hole_rim_share, max_fit_error=o.hole_max_fit_error, fit_quantile=o.hole_fit_quantile,
         surface_order=o.surface_order)
     if not covered.any():
-        return covered
+        return covered, fitted
     image, others = views()
     consistent = vis_k.colour_consistent(
         fitted, covered, image, (cam.K, cam.R, cam.C), others,
@@ -300,9 +301,7 @@ def _covered_holes(o, depth, visibility, discontinuity, cam, views):
         image, (visibility >= 1) | covered, histogram_bin_width=o.hole_histogram_bin_width,
         histogram_threshold=o.histogram_threshold) > 0  # eq. (3.28)
     consistent = consistent & ~background
-    covered = holes_k.consistent_holes(covered, consistent, min_share=o.hole_min_consistent)
-    depth[covered] = fitted[covered]
-    return covered
+    return holes_k.consistent_holes(covered, consistent, min_share=o.hole_min_consistent), fitted
 
 
 def _active_pixels(store, plan: Plan, iteration: int, camera: str, solved, visibility, cams):

@@ -215,6 +215,7 @@ def test_a_hole_in_the_hidden_pixels_colours_stays_hidden(monkeypatch):
     known = np.where(visibility >= 1, depth, 0).astype(np.float32)
     cam = type("Cam", (), {"K": np.eye(3), "R": np.eye(3), "C": np.zeros(3)})()
     options = FusionOptions(max_hole_area=0.05).check()
-    covered = tasks._covered_holes(options, known, visibility, np.zeros(depth.shape, bool), cam, lambda: (image, []))
+    covered, fitted = tasks._covered_holes(options, known, visibility, np.zeros(depth.shape, bool), cam,
+                                           lambda: (image, []))
     assert covered.sum() == 100 and covered[35:45, 50:60].all()
-    np.testing.assert_allclose(known[covered], depth[covered], rtol=1e-5)  # the fitted depths, in place
+    np.testing.assert_allclose(fitted[covered], depth[covered], rtol=1e-5)  # the fitted depths

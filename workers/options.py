@@ -80,9 +80,10 @@ class FusionOptions:
     # cameras (squared colour difference, RGB in [0, 1], at most this; workers.visibility.colour_consistent) ...
     hole_colour_cameras: int = 1  # ours: ... in at least this many other cameras ...
     hole_min_consistent: float = 0.8  # ours: ... for at least this share of the hole's pixels, counting
-    # only pixels whose colour is not one of the hidden pixels' (the invisible histogram of eqs. (3.27)-(3.28),
-    # h0 = histogram_threshold) in bins of this width (coarser than w_bin: a dark background's noise spreads
-    hole_histogram_bin_width: int = 8  # ours: over many of 3.6.3's bins)
+    # only pixels whose colour is not one of the other hidden pixels' (the invisible histogram of eqs.
+    # (3.27)-(3.28), h0 = histogram_threshold, in bins of the next width)
+    hole_histogram_bin_width: int = 8  # ours: ... coarser than w_bin = 4, over which a dark background's
+    # noise spreads (on templeRing the gap between the columns passed with 4)
 
     # --- depth system, 3.5 ------------------------------------------------------------------
     surface_order: int = 2  # O of 3.5.3, eqs. (2.31), (2.37), (2.41); order 2 in all experiments, 4.2
