@@ -488,14 +488,15 @@ def centre_errors(centres, true_centres):
     return np.linalg.norm(a - b, axis=1)
 
 
-def rasterize_depth(vertices, faces, K, R, C, width, height, *, max_pairs=4_000_000):
+def rasterize_depth(vertices, faces, K, R, C, width, height):
     """z-buffer depth map of a triangle mesh seen by a camera, sampled at pixel centres.
 
     A pixel centre (integer coordinates, thesis 2.1 convention) inside a
     triangle's projection (edges included) gets the triangle's z-depth there,
     interpolated perspective-correctly (``1/lambda`` is linear in the image);
     the nearest triangle wins. Triangles with a vertex behind the camera are
-    skipped (no clipping).
+    skipped (no clipping). The triangles are drawn by a compiled loop
+    (:func:`workers.grid_kernels.rasterize_triangles`).
 
     Parameters
     ----------
@@ -503,14 +504,13 @@ def rasterize_depth(vertices, faces, K, R, C, width, height, *, max_pairs=4_000_
     faces : (F, 3) array_like of int
     K, R, C : the camera.
     width, height : int, image size.
-    max_pairs : int
-        Triangle-pixel candidates tested at once (memory bound).
 
     Returns
     -------
     depth : (height, width) float64, 0 where no triangle.
     """
     from .geometry import project
+    from .grid_kernels import rasterize_triangles
 
     v, f = check_mesh(vertices, faces, finite=False)
     W, H = int(width), int(height)
@@ -522,38 +522,7 @@ def rasterize_depth(vertices, faces, K, R, C, width, height, *, max_pairs=4_000_
     x, lam = project(K, R, C, v)
     front = np.all(lam[f] > 0, axis=1)
     f = f[front]
-    xs, ys, zs = x[f, 0], x[f, 1], lam[f]  # (F, 3) each
-    x0 = np.clip(np.ceil(xs.min(axis=1)), 0, W).astype(np.int64)
-    x1 = np.clip(np.floor(xs.max(axis=1)), -1, W - 1).astype(np.int64)
-    y0 = np.clip(np.ceil(ys.min(axis=1)), 0, H).astype(np.int64)
-    y1 = np.clip(np.floor(ys.max(axis=1)), -1, H - 1).astype(np.int64)
-    nx = np.maximum(x1 - x0 + 1, 0)
-    ny = np.maximum(y1 - y0 + 1, 0)
-    count = nx * ny
-    keep = np.flatnonzero(count > 0)
-    cum = np.cumsum(count[keep])
-    start = 0
-    while start < len(keep):
-        base = cum[start - 1] if start else 0
-        stop = max(start + 1, int(np.searchsorted(cum, base + max_pairs, side="right")))
-        t = keep[start:stop]
-        n = count[t]
-        tri = np.repeat(np.arange(len(t)), n)
-        local = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
-        px = x0[t][tri] + local % nx[t][tri]
-        py = y0[t][tri] + local // nx[t][tri]
-        X, Y, Z = xs[t][tri], ys[t][tri], zs[t][tri]
-        # screen-space barycentrics by edge functions
-        area = (X[:, 1] - X[:, 0]) * (Y[:, 2] - Y[:, 0]) - (X[:, 2] - X[:, 0]) * (Y[:, 1] - Y[:, 0])
-        w0 = (X[:, 1] - px) * (Y[:, 2] - py) - (X[:, 2] - px) * (Y[:, 1] - py)
-        w1 = (X[:, 2] - px) * (Y[:, 0] - py) - (X[:, 0] - px) * (Y[:, 2] - py)
-        w2 = area - w0 - w1
-        with np.errstate(divide="ignore", invalid="ignore"):
-            b = np.stack([w0, w1, w2], axis=1) / area[:, None]
-        eps = 1e-9
-        inside = (area != 0) & np.all(b >= -eps, axis=1)
-        inv = np.einsum("ij,ij->i", b[inside], 1.0 / Z[inside])
-        np.minimum.at(zbuf, py[inside] * W + px[inside], 1.0 / inv)
-        start = stop
+    xs, ys, zs = (np.ascontiguousarray(a[f], dtype=np.float64) for a in (x[:, 0], x[:, 1], lam))  # (F, 3) each
+    rasterize_triangles(xs, ys, zs, W, H, zbuf)
     zbuf[~np.isfinite(zbuf)] = 0.0
     return zbuf.reshape(H, W)

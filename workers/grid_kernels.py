@@ -23,6 +23,7 @@ __all__ = [
     "project_points_rounded",
     "local_depth_error_kernel",
     "penalty_sums",
+    "rasterize_triangles",
 ]
 
 
@@ -340,3 +341,37 @@ def penalty_sums(colour, hist, depth_err, data_pen):  # pragma: no cover - compi
             image_pen[y, x] = min(max(m + c + d, 0.0), 1.0)
             depth_pen[y, x] = min(max(e + d, 0.0), 1.0)
     return image_pen, depth_pen, bad
+
+
+@numba.njit(nogil=True, cache=True)
+def rasterize_triangles(xs, ys, zs, width, height, zbuf):  # pragma: no cover - compiled
+    """z-buffer of projected triangles at the pixel centres (``workers.evaluation.rasterize_depth``).
+
+    ``xs``, ``ys``, ``zs``: (F, 3) image coordinates and z-depths of the
+    corners. Per triangle and pixel centre of its bounding box: the
+    screen-space barycentrics by edge functions, inside when all are
+    ``>= -1e-9``, the depth ``1 / sum(b / z)`` (perspective-correct), the
+    nearest kept in ``zbuf`` (flat, ``height * width``, ``inf`` where none).
+    """
+    for t in range(xs.shape[0]):
+        X0, X1, X2 = xs[t, 0], xs[t, 1], xs[t, 2]
+        Y0, Y1, Y2 = ys[t, 0], ys[t, 1], ys[t, 2]
+        x0 = min(max(np.ceil(min(X0, X1, X2)), 0.0), width)
+        x1 = min(max(np.floor(max(X0, X1, X2)), -1.0), width - 1.0)
+        y0 = min(max(np.ceil(min(Y0, Y1, Y2)), 0.0), height)
+        y1 = min(max(np.floor(max(Y0, Y1, Y2)), -1.0), height - 1.0)
+        area = (X1 - X0) * (Y2 - Y0) - (X2 - X0) * (Y1 - Y0)
+        if area == 0:
+            continue
+        r0, r1, r2 = 1.0 / zs[t, 0], 1.0 / zs[t, 1], 1.0 / zs[t, 2]
+        for py in range(int(y0), int(y1) + 1):
+            for px in range(int(x0), int(x1) + 1):
+                w0 = (X1 - px) * (Y2 - py) - (X2 - px) * (Y1 - py)
+                w1 = (X2 - px) * (Y0 - py) - (X0 - px) * (Y2 - py)
+                w2 = area - w0 - w1
+                b0, b1, b2 = w0 / area, w1 / area, w2 / area
+                if b0 >= -1e-9 and b1 >= -1e-9 and b2 >= -1e-9:
+                    z = 1.0 / (b0 * r0 + b1 * r1 + b2 * r2)
+                    k = py * width + px
+                    if z < zbuf[k]:
+                        zbuf[k] = z
