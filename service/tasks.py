@@ -30,6 +30,7 @@ from workers import discontinuity as disc_k
 from workers import initialise as init_k
 from workers import repair as repair_k
 from workers import selective as sel_k
+from workers import transfer as transfer_k
 from workers import visibility as vis_k
 
 from .plan import Plan
@@ -248,6 +249,12 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         covered, fitted = _covered_holes(o, depth, visibility, discontinuity, cam, views)
         visibility[covered] = 1  # interpolated (v = 1), starting from the rim's fit
         depth[covered] = fitted[covered]
+    transferred = None
+    if 0 < o.transfer_from_iteration <= iteration:  # 5.3 "transfer of interpolated depths" (ours)
+        transferred = _transferred_depths(o, store, plan, iteration, camera, cams, depth, visibility,
+                                          discontinuity, views)
+        visibility[transferred > 0] = 1  # interpolated (v = 1), with a data row at the depth (equations)
+        depth[transferred > 0] = transferred[transferred > 0]
     depth[visibility == 0] = 0
     arrays = [
         write_state(store, iteration, camera, "depth_interpolated", depth, step=step),
@@ -255,6 +262,8 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         write_state(store, iteration, camera, "discontinuity", discontinuity.astype(np.uint8), step=step),
         write_state(store, iteration, camera, "depth_error", np.asarray(normalised, np.float32), step=step),  # Fig. 3.5
     ]
+    if transferred is not None:
+        arrays.append(write_state(store, iteration, camera, "transferred", transferred, step=step))
     frozen = 0
     if o.freeze_max_change > 0 and iteration >= 3 and not final:
         active = _active_pixels(store, plan, iteration, camera, solved, visibility, cams)
@@ -272,6 +281,7 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         "discontinuity_released": int(np.count_nonzero(released)),
         "far_side_hidden": int(np.count_nonzero(far_side)),
         "holes_covered": int(np.count_nonzero(covered)),
+        "transferred": 0 if transferred is None else int(np.count_nonzero(transferred)),
         "threshold": used,
         "labels": label_counts(visibility),
         "seconds": time.perf_counter() - t0,
@@ -302,6 +312,46 @@ def _covered_holes(o, depth, visibility, discontinuity, cam, views):
         histogram_threshold=o.histogram_threshold) > 0  # eq. (3.28)
     consistent = consistent & ~background
     return holes_k.consistent_holes(covered, consistent, min_share=o.hole_min_consistent), fitted
+
+
+def _transferred_depths(o, store, plan: Plan, iteration: int, camera: str, cams, own_depth, visibility,
+                        discontinuity, views):
+    """Depths transferred to this camera's hidden pixels from the other main cameras' surfaces (5.3,
+    :mod:`workers.transfer`): each one's surface of the last iteration (``v >= 1``) rendered into this
+    camera, kept where it explains the pixel's colour in the other cameras
+    (:func:`workers.visibility.colour_consistent`) and the colour is not the other hidden pixels' (the
+    invisible histogram, as for the holes), the nearest such surface at each pixel, and not beside a depth
+    jump to this camera's own surface (:func:`workers.transfer.off_depth_jumps`). Returns the (H, W)
+    float32 depths, 0 where none."""
+    cam = cams[camera]
+    view = (cam.K, cam.R, cam.C, cam.width, cam.height)
+    seen = []
+    for i in plan.main:
+        if i == camera:
+            continue
+        ci = cams[i]
+        lines = read_state(store, iteration - 1, i, "discontinuity") > 0 if iteration > 1 else None  # (none in it000)
+        seen.append(transfer_k.surface_seen_from(
+            read_state(store, iteration - 1, i, "depth"), read_state(store, iteration - 1, i, "visibility"),
+            (ci.K, ci.R, ci.C), view, discontinuity=lines, max_depth_jump=o.transfer_max_depth_jump))
+    candidates = transfer_k.transfer_candidates(visibility, discontinuity, seen)
+    out = np.zeros(visibility.shape, np.float32)
+    if not candidates.any():
+        return out
+    image, others = views()
+    background = vis_k.invisible_histogram(
+        image, visibility >= 1, histogram_bin_width=o.hole_histogram_bin_width,
+        histogram_threshold=o.histogram_threshold) > 0  # eq. (3.28)
+    consistent = np.stack([
+        vis_k.colour_consistent(z, c & ~background, image, (cam.K, cam.R, cam.C), others,
+                                colour_floor=o.transfer_colour_floor, min_cameras=o.transfer_colour_cameras)
+        for z, c in zip(seen, candidates)])
+    transferred, depth, _ = transfer_k.nearest_consistent(seen, consistent, visibility,
+                                                         min_region_px=o.transfer_min_region_px)
+    transferred = transfer_k.off_depth_jumps(transferred, depth, own_depth, visibility >= 1,
+                                             max_depth_jump=o.transfer_max_depth_jump)
+    out[transferred] = depth[transferred]
+    return out
 
 
 def _active_pixels(store, plan: Plan, iteration: int, camera: str, solved, visibility, cams):
@@ -422,6 +472,9 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         min_contrast=o.min_contrast,
     )
     blocks = [surface]
+    if 0 < o.transfer_from_iteration <= iteration:  # (5.3) depths transferred from the other main cameras
+        blocks.append(ds.transfer_equations(camera, read_state(store, iteration, camera, "transferred"),
+                                            sigma_lambda=o.sigma_lambda * o.transfer_sigma_factor))
     n_corr = 0
     for pair, i, j, first, last in owned:
         X, _ = pair_points(store, iteration - 1, pair.name)
@@ -823,10 +876,10 @@ def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
     for c in (i, j):
         cam = before[c]
         _, pix[c] = _project_rounded(cam, X)  # = init_k.project_points, without BLAS
-    vis_i = read_state(store, iteration, i, "visibility_discontinuity")
+    vis_i = _repair_visibility(plan, store, iteration, i)
     depth_i = read_state(store, iteration, i, "depth")
     j_main = plan.is_main(j)
-    vis_j = read_state(store, iteration, j, "visibility_discontinuity") if j_main else None
+    vis_j = _repair_visibility(plan, store, iteration, j) if j_main else None
     depth_j = read_state(store, iteration, j, "depth") if j_main else None
     result = repair_k.repair_correspondences(
         X, after_[i], after_[j], pix[i], pix[j], vis_i, vis_j, depth_i, depth_j
@@ -869,6 +922,19 @@ def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
     }
     store.commit(step, receipt, arrays=arrays)
     return receipt
+
+
+def _repair_visibility(plan: Plan, store, iteration: int, camera: str):
+    """The labels the repair (3.5.6) reads: the solve's (``visibility_discontinuity``), with the pixels
+    whose depths were transferred from another camera (5.3) hidden, as they were before the transfer: a
+    match there is one that this camera hid, and the repair would move it onto the other camera's
+    surface and make it data on both sides (measured on the castle: 3x the repairs, and the data
+    pixels' median error 0.089% -> 0.095%)."""
+    visibility = read_state(store, iteration, camera, "visibility_discontinuity")
+    if 0 < plan.options.transfer_from_iteration <= iteration:
+        visibility = np.where(read_state(store, iteration, camera, "transferred") > 0, 0, visibility).astype(
+            visibility.dtype)
+    return visibility
 
 
 def _visibility_correspondences(store, plan: Plan, iteration: int, camera: str, cams):

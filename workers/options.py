@@ -84,6 +84,20 @@ class FusionOptions:
     # (3.27)-(3.28), h0 = histogram_threshold, in bins of the next width)
     hole_histogram_bin_width: int = 8  # ours: ... coarser than w_bin = 4, over which a dark background's
     # noise spreads (on templeRing the gap between the columns passed with 4)
+    transfer_from_iteration: int = 2  # ours, 5.3 "transfer of interpolated depths to other cameras": from
+    # this iteration on, a main camera's hidden pixels off its lines take the nearest other main camera's
+    # surface (v >= 1, triangulated as for the export, rendered into it; workers.transfer) where that depth
+    # explains their colour in the other cameras, as v = 1 pixels with a data row (2.50) at that depth
+    # (0: off)
+    transfer_max_depth_jump: float = 0.02  # ours: ... the source's triangles span at most this relative
+    # depth range (export_max_depth_jump's rule) ...
+    transfer_colour_floor: float = 0.005  # ours: ... squared colour difference (RGB in [0, 1], bilinear;
+    # workers.visibility.colour_consistent) at most this ...
+    transfer_colour_cameras: int = 1  # ours: ... in at least this many other cameras, and the colour not
+    # one of the other hidden pixels' (hole_histogram_bin_width) ...
+    transfer_min_region_px: int = 4  # ours: ... in 4-connected regions of at least this many pixels unless
+    # they touch the visible surface
+    transfer_sigma_factor: float = 1.0  # ours: the transferred depths' rows have sigma_lambda times this
 
     # --- depth system, 3.5 ------------------------------------------------------------------
     surface_order: int = 2  # O of 3.5.3, eqs. (2.31), (2.37), (2.41); order 2 in all experiments, 4.2
@@ -205,6 +219,12 @@ class FusionOptions:
             ("hole_min_consistent", 0 <= self.hole_min_consistent <= 1, "must be in [0, 1]"),
             ("hole_histogram_bin_width", self.hole_histogram_bin_width in (1, 2, 4, 8, 16, 32),
              "must divide 256: 1, 2, 4, ..., 32"),
+            ("transfer_from_iteration", self.transfer_from_iteration >= 0, "must be >= 0"),
+            ("transfer_max_depth_jump", self.transfer_max_depth_jump > 0, "must be > 0"),
+            ("transfer_colour_floor", self.transfer_colour_floor >= 0, "must be >= 0"),
+            ("transfer_colour_cameras", self.transfer_colour_cameras >= 1, "must be >= 1"),
+            ("transfer_min_region_px", self.transfer_min_region_px >= 1, "must be >= 1"),
+            ("transfer_sigma_factor", self.transfer_sigma_factor > 0, "must be > 0"),
             ("surface_order", self.surface_order in (0, 1, 2), "must be 0, 1 or 2"),
             ("smoothing_sigma", self.smoothing_sigma > 0, "must be > 0"),
             ("min_contrast", 0 < self.min_contrast <= 1, "must be in (0, 1]"),
