@@ -520,9 +520,7 @@ def rasterize_depth(vertices, faces, K, R, C, width, height):
     if len(f) == 0:
         return np.zeros((H, W))
     x, lam = project(K, R, C, v)
-    front = np.all(lam[f] > 0, axis=1)
-    f = f[front]
-    xs, ys, zs = (np.ascontiguousarray(a[f], dtype=np.float64) for a in (x[:, 0], x[:, 1], lam))  # (F, 3) each
-    rasterize_triangles(xs, ys, zs, W, H, zbuf)
+    rasterize_triangles(np.ascontiguousarray(x[:, 0]), np.ascontiguousarray(x[:, 1]), np.ascontiguousarray(lam, np.float64),
+                        np.ascontiguousarray(f, np.int64), W, H, zbuf)
     zbuf[~np.isfinite(zbuf)] = 0.0
     return zbuf.reshape(H, W)

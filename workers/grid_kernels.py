@@ -24,6 +24,7 @@ __all__ = [
     "local_depth_error_kernel",
     "penalty_sums",
     "rasterize_triangles",
+    "grid_triangles",
 ]
 
 
@@ -344,18 +345,24 @@ def penalty_sums(colour, hist, depth_err, data_pen):  # pragma: no cover - compi
 
 
 @numba.njit(nogil=True, cache=True)
-def rasterize_triangles(xs, ys, zs, width, height, zbuf):  # pragma: no cover - compiled
+def rasterize_triangles(x, y, z, faces, width, height, zbuf):  # pragma: no cover - compiled
     """z-buffer of projected triangles at the pixel centres (``workers.evaluation.rasterize_depth``).
 
-    ``xs``, ``ys``, ``zs``: (F, 3) image coordinates and z-depths of the
-    corners. Per triangle and pixel centre of its bounding box: the
-    screen-space barycentrics by edge functions, inside when all are
-    ``>= -1e-9``, the depth ``1 / sum(b / z)`` (perspective-correct), the
-    nearest kept in ``zbuf`` (flat, ``height * width``, ``inf`` where none).
+    ``x``, ``y``, ``z``: (V,) image coordinates and z-depths of the
+    vertices; ``faces``: (F, 3) vertex indices. A triangle with a corner not
+    in front of the camera (``z > 0`` false, NaN included) is skipped. Per
+    triangle and pixel centre of its bounding box: the screen-space
+    barycentrics by edge functions, inside when all are ``>= -1e-9``, the
+    depth ``1 / sum(b / z)`` (perspective-correct), the nearest kept in
+    ``zbuf`` (flat, ``height * width``, ``inf`` where none).
     """
-    for t in range(xs.shape[0]):
-        X0, X1, X2 = xs[t, 0], xs[t, 1], xs[t, 2]
-        Y0, Y1, Y2 = ys[t, 0], ys[t, 1], ys[t, 2]
+    for t in range(faces.shape[0]):
+        i0, i1, i2 = faces[t, 0], faces[t, 1], faces[t, 2]
+        Z0, Z1, Z2 = z[i0], z[i1], z[i2]
+        if not (Z0 > 0 and Z1 > 0 and Z2 > 0):
+            continue
+        X0, X1, X2 = x[i0], x[i1], x[i2]
+        Y0, Y1, Y2 = y[i0], y[i1], y[i2]
         x0 = min(max(np.ceil(min(X0, X1, X2)), 0.0), width)
         x1 = min(max(np.floor(max(X0, X1, X2)), -1.0), width - 1.0)
         y0 = min(max(np.ceil(min(Y0, Y1, Y2)), 0.0), height)
@@ -363,7 +370,7 @@ def rasterize_triangles(xs, ys, zs, width, height, zbuf):  # pragma: no cover - 
         area = (X1 - X0) * (Y2 - Y0) - (X2 - X0) * (Y1 - Y0)
         if area == 0:
             continue
-        r0, r1, r2 = 1.0 / zs[t, 0], 1.0 / zs[t, 1], 1.0 / zs[t, 2]
+        r0, r1, r2 = 1.0 / Z0, 1.0 / Z1, 1.0 / Z2
         for py in range(int(y0), int(y1) + 1):
             for px in range(int(x0), int(x1) + 1):
                 w0 = (X1 - px) * (Y2 - py) - (X2 - px) * (Y1 - py)
@@ -371,7 +378,54 @@ def rasterize_triangles(xs, ys, zs, width, height, zbuf):  # pragma: no cover - 
                 w2 = area - w0 - w1
                 b0, b1, b2 = w0 / area, w1 / area, w2 / area
                 if b0 >= -1e-9 and b1 >= -1e-9 and b2 >= -1e-9:
-                    z = 1.0 / (b0 * r0 + b1 * r1 + b2 * r2)
+                    depth = 1.0 / (b0 * r0 + b1 * r1 + b2 * r2)
                     k = py * width + px
-                    if z < zbuf[k]:
-                        zbuf[k] = z
+                    if depth < zbuf[k]:
+                        zbuf[k] = depth
+
+
+@numba.njit(nogil=True, cache=True)
+def grid_triangles(mask, lam, corners, max_depth_jump, out):  # pragma: no cover - compiled
+    """The triangles of ``workers.mesh.triangulate_grid`` (Figure 3.15), square by square, row-major.
+
+    ``mask``: (H, W) bool vertices; ``lam``: (H, W) float64 depths;
+    ``corners``: (4, 3) corner numbers (l1..l4 = 0..3) of the triangle that
+    omits corner k; ``max_depth_jump`` > 0 drops a triangle whose depth range
+    exceeds that share of its smallest depth (0: off); ``out``: (F, 3) int64,
+    filled with the pixel indices of the corners, or (0, 3) to count them
+    only (then the exact size is allocated: first touches of memory are
+    slow). Returns the number of triangles.
+    """
+    write = out.shape[0] > 0
+    H, W = mask.shape
+    offset = np.array([0, 1, W, W + 1])
+    m = np.zeros(4, np.bool_)
+    d = np.zeros(4)
+    n = 0
+    for yy in range(H - 1):
+        for xx in range(W - 1):
+            m[0], m[1], m[2], m[3] = mask[yy, xx], mask[yy, xx + 1], mask[yy + 1, xx], mask[yy + 1, xx + 1]
+            count = int(m[0]) + int(m[1]) + int(m[2]) + int(m[3])
+            if count < 3:
+                continue
+            d[0], d[1], d[2], d[3] = lam[yy, xx], lam[yy, xx + 1], lam[yy + 1, xx], lam[yy + 1, xx + 1]
+            scheme_a = abs(d[0] - d[3]) < abs(d[1] - d[2])
+            p = yy * W + xx
+            for k in range(4):
+                if count == 3:
+                    use = not m[k]
+                elif scheme_a:
+                    use = k == 1 or k == 2
+                else:
+                    use = k == 0 or k == 3
+                if not use:
+                    continue
+                a, b, c = corners[k, 0], corners[k, 1], corners[k, 2]
+                if max_depth_jump > 0:
+                    lo = min(d[a], d[b], d[c])
+                    if max(d[a], d[b], d[c]) - lo > max_depth_jump * lo:
+                        continue
+                if write:
+                    out[n, 0], out[n, 1], out[n, 2] = p + offset[a], p + offset[b], p + offset[c]
+                n += 1
+    return n

@@ -42,6 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import geometry
+from .grid_kernels import grid_triangles
 
 __all__ = [
     "focal_length",
@@ -499,28 +500,13 @@ def triangulate_grid(depth, visible, *, discontinuity=None, max_depth_jump=None)
     mask = surface_mask(depth, visible, discontinuity=discontinuity)
     if H < 2 or W < 2:
         return np.empty((0, 3), dtype=np.int64)
-    m = np.stack([mask[:-1, :-1], mask[:-1, 1:], mask[1:, :-1], mask[1:, 1:]], axis=-1)  # (H-1, W-1, 4): l1..l4
-    count = m.sum(axis=-1, dtype=np.int8)
-    full = count == 4
-    lam = depth.astype(np.float64, copy=False)
-    with np.errstate(invalid="ignore"):
-        scheme_a = np.abs(lam[:-1, :-1] - lam[1:, 1:]) < np.abs(lam[:-1, 1:] - lam[1:, :-1])  # Figure 3.15 rule
-    # use[..., k]: the triangle omitting corner k is emitted -- when k is the single missing
-    # corner, or when all four are visible and the chosen scheme contains it
-    use = (count == 3)[..., None] & ~m
-    use[..., 1] |= full & scheme_a
-    use[..., 2] |= full & scheme_a
-    use[..., 0] |= full & ~scheme_a
-    use[..., 3] |= full & ~scheme_a
-    flat = np.flatnonzero(use)  # = 4 * square + k, row-major over squares
-    square, k = flat >> 2, flat & 3
-    l1 = (np.arange(H - 1, dtype=np.int64)[:, None] * W + np.arange(W - 1)).reshape(-1)  # pixel of l1
-    table = np.array([0, 1, W, W + 1], dtype=np.int64)[_CORNERS]  # (4, 3) pixel offsets per triangle
-    faces = l1.take(square)[:, None] + table.take(k, axis=0)
-    if max_depth_jump is not None and faces.size:
-        d = lam.reshape(-1)[faces]
-        lo = d.min(axis=1)
-        faces = faces[(d.max(axis=1) - lo) <= max_depth_jump * lo]
+    # square by square (row-major), the triangle omitting corner k (l1..l4 = 0..3) when k is the single
+    # missing corner, or when all four are visible and the Figure 3.15 scheme contains it (compiled)
+    args = (np.ascontiguousarray(mask), np.ascontiguousarray(depth, dtype=np.float64), _CORNERS,
+            0.0 if max_depth_jump is None else float(max_depth_jump))
+    faces = np.empty((grid_triangles(*args, np.empty((0, 3), np.int64)), 3), dtype=np.int64)  # count, then fill
+    if len(faces):
+        grid_triangles(*args, faces)
     return faces
 
 
