@@ -931,10 +931,18 @@ def _repair_visibility(plan: Plan, store, iteration: int, camera: str):
     surface and make it data on both sides (measured on the castle: 3x the repairs, and the data
     pixels' median error 0.089% -> 0.095%)."""
     visibility = read_state(store, iteration, camera, "visibility_discontinuity")
-    if 0 < plan.options.transfer_from_iteration <= iteration:
-        visibility = np.where(read_state(store, iteration, camera, "transferred") > 0, 0, visibility).astype(
-            visibility.dtype)
+    transferred = _transferred_pixels(plan, store, iteration, camera)
+    if transferred is not None:
+        visibility = np.where(transferred, 0, visibility).astype(visibility.dtype)
     return visibility
+
+
+def _transferred_pixels(plan: Plan, store, iteration: int, camera: str):
+    """The pixels of ``camera`` whose depths iteration ``iteration`` transferred from other cameras (5.3),
+    (H, W) bool, or None when the transfer is off there."""
+    if 0 < plan.options.transfer_from_iteration <= iteration:
+        return read_state(store, iteration, camera, "transferred") > 0
+    return None
 
 
 def _visibility_correspondences(store, plan: Plan, iteration: int, camera: str, cams):
