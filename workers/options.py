@@ -84,11 +84,12 @@ class FusionOptions:
     # (3.27)-(3.28), h0 = histogram_threshold, in bins of the next width)
     hole_histogram_bin_width: int = 8  # ours: ... coarser than w_bin = 4, over which a dark background's
     # noise spreads (on templeRing the gap between the columns passed with 4)
-    transfer_from_iteration: int = 2  # ours, 5.3 "transfer of interpolated depths to other cameras": from
+    transfer_from_iteration: int = 0  # ours, 5.3 "transfer of interpolated depths to other cameras": from
     # this iteration on, a main camera's hidden pixels off its lines take the nearest other main camera's
     # surface (v >= 1, triangulated as for the export, rendered into it; workers.transfer) where that depth
     # explains their colour in the other cameras, as v = 1 pixels with a data row (2.50) at that depth
-    # (0: off)
+    # (0: off, the default: each map covers 2 to 3 points more of the surface, but the mesh's F-score
+    # stays the same and thesis-scale iterations from 2 on take 27 to 39% longer; docs/fusion.md)
     transfer_max_depth_jump: float = 0.02  # ours: ... the source's triangles span at most this relative
     # depth range (export_max_depth_jump's rule) ...
     transfer_colour_floor: float = 0.005  # ours: ... squared colour difference (RGB in [0, 1], bilinear;
