@@ -858,9 +858,9 @@ def transfer_equations(camera, transferred, *, sigma_lambda=1.0):
     if not (np.isfinite(sigma_lambda) and sigma_lambda > 0):
         raise ValueError(f"sigma_lambda must be > 0, got {sigma_lambda!r}")
     flat = transferred.reshape(-1)
+    if flat.size >= 2**31:
+        raise ValueError(f"transferred: {flat.size} pixels, more than int32 indices hold")
     p = np.flatnonzero(np.isfinite(flat) & (flat > 0))
-    if p.size >= 2**31:
-        raise ValueError(f"transferred: {p.size} pixels, more than int32 indices hold")
     inv = 1.0 / sigma_lambda
     return EquationBlock(p.astype(np.int32)[:, None], np.zeros((p.size, 1), np.int8), np.full((p.size, 1), inv),
                          flat[p] * inv, (camera,), "data")

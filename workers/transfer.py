@@ -20,6 +20,9 @@ becomes a row of its own in ``j``'s system (a data row (2.50) whose depth is
 the source surface's, :func:`workers.depth_system.transfer_equations`), so
 ``j``'s surface there follows the source camera's, one iteration behind it,
 as the groups of 5.2 follow each other.
+
+Off by default (``FusionOptions.transfer_from_iteration = 0``); what it gains
+and costs is measured in docs/fusion.md.
 """
 
 from __future__ import annotations
@@ -82,7 +85,7 @@ def surface_seen_from(depth, visible, camera, view, *, discontinuity=None, max_d
 
 
 def transfer_candidates(visibility, discontinuity, seen):
-    """Pixels that may take a transferred depth, and each source's depth there.
+    """Per source, the pixels that may take its depth: hidden, off the lines, and covered by its surface.
 
     Parameters
     ----------
