@@ -178,7 +178,7 @@ def test_a_hole_cut_into_the_ground_is_covered_with_the_true_surface(tmp_path):
     for area in (0.0, 0.05):
         store = ingest(scene.root, tmp_path / f"castle_{area}.zarr")
         result = run_fusion(store, FusionOptions(num_iterations=4, max_hole_area=area, transfer_from_iteration=0),
-                            scheduler="sync")  # (the transfer of 5.3 would fill the hole from the other cameras)
+                            scheduler="sync")  # the covering alone, without the transfer of 5.3
         s = open_store(store)
         for c in result.main:
             hole, gt = _hole_pixels(scene, c, centre, radius)
