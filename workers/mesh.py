@@ -56,6 +56,7 @@ __all__ = [
     "triangulate_grid",
     "colours_from_image",
     "camera_mesh",
+    "grid_mesh",
 ]
 
 # Triangles of the grid square with corners l1 (top-left, offset 0), l2 (top-right, +1),
@@ -570,6 +571,24 @@ def camera_mesh(K, R, C, depth, visible, image, *, discontinuity=None, max_depth
     image = np.asarray(image)
     if image.shape[:2] != depth.shape:
         raise ValueError(f"image must have the depth map's size {depth.shape}, got {image.shape}")
+    vertices, faces, pixel_index = grid_mesh(K, R, C, depth, visible, discontinuity=discontinuity,
+                                             max_depth_jump=max_depth_jump, keep_isolated=keep_isolated)
+    return vertices, faces, colours_from_image(image, pixel_index)
+
+
+def grid_mesh(K, R, C, depth, visible, *, discontinuity=None, max_depth_jump=None, keep_isolated=False):
+    """The untextured mesh of a depth map, 3.8.2-3.8.3: :func:`camera_mesh` without the colours.
+
+    Returns
+    -------
+    vertices : (M, 3) ndarray, float64
+        Back-projected surface pixels (:func:`back_project_depth_map`).
+    faces : (F, 3) ndarray, int64
+        Indices into ``vertices`` (:func:`triangulate_grid`).
+    pixel_index : (M,) ndarray, int64
+        Each vertex's row-major pixel.
+    """
+    depth = _as_image_array(depth, "depth")
     mask = surface_mask(depth, visible, discontinuity=discontinuity)
     faces = triangulate_grid(depth, mask, max_depth_jump=max_depth_jump)
     if not keep_isolated:
@@ -580,6 +599,4 @@ def camera_mesh(K, R, C, depth, visible, image, *, discontinuity=None, max_depth
     # compact re-indexing: pixel index -> position in the vertex list
     lookup = np.full(mask.size, -1, dtype=np.int64)
     lookup[pixel_index] = np.arange(pixel_index.size)
-    faces = lookup[faces]
-    colours = colours_from_image(image, pixel_index)
-    return vertices, faces, colours
+    return vertices, lookup[faces], pixel_index

@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from .evaluation import rasterize_depth
-from .mesh import back_project_depth_map, surface_mask, triangulate_grid
+from .mesh import grid_mesh
 
 __all__ = ["surface_seen_from", "transfer_candidates", "nearest_consistent", "off_depth_jumps"]
 
@@ -44,9 +44,9 @@ def _camera(camera, name, size=3):
 def surface_seen_from(depth, visible, camera, view, *, discontinuity=None, max_depth_jump=0.02):
     """z-depth map of one camera's surface as another camera sees it (a z-buffer).
 
-    The surface pixels (:func:`workers.mesh.surface_mask`: visible, off the
-    discontinuity lines, with a positive depth) are back-projected (eq. (2.5))
-    and triangulated on the grid as for the export (3.8.3, Figure 3.15; no
+    The surface pixels (visible, off the discontinuity lines, with a positive
+    depth) are back-projected (eq. (2.5)) and triangulated on the grid as for
+    the export (:func:`workers.mesh.grid_mesh`; 3.8.3, Figure 3.15; no
     triangle whose depth range exceeds ``max_depth_jump`` of its nearest
     corner), and the triangles are rendered into ``view`` at its pixel
     centres, the nearest winning (:func:`workers.evaluation.rasterize_depth`).
@@ -76,12 +76,9 @@ def surface_seen_from(depth, visible, camera, view, *, discontinuity=None, max_d
     Kv, Rv, Cv, width, height = _camera(view, "view", 5)
     if not (np.isfinite(max_depth_jump) and max_depth_jump > 0):
         raise ValueError(f"max_depth_jump must be > 0, got {max_depth_jump!r}")
-    mask = surface_mask(depth, visible, discontinuity=discontinuity)
-    faces = triangulate_grid(depth, mask, max_depth_jump=max_depth_jump)
-    vertices, pixel_index = back_project_depth_map(K, R, C, depth, mask)
-    lookup = np.full(mask.size, -1, dtype=np.int64)
-    lookup[pixel_index] = np.arange(pixel_index.size)
-    return rasterize_depth(vertices, lookup[faces], Kv, Rv, Cv, width, height)
+    vertices, faces, _ = grid_mesh(K, R, C, depth, visible, discontinuity=discontinuity,
+                                   max_depth_jump=max_depth_jump)
+    return rasterize_depth(vertices, faces, Kv, Rv, Cv, width, height)
 
 
 def transfer_candidates(visibility, discontinuity, seen):
