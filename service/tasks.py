@@ -250,7 +250,7 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         visibility[covered] = 1  # interpolated (v = 1), starting from the rim's fit
         depth[covered] = fitted[covered]
     transferred = None
-    if 0 < o.transfer_from_iteration <= iteration:  # 5.3 "transfer of interpolated depths" (ours)
+    if o.transfers_at(iteration):  # 5.3 "transfer of interpolated depths" (ours)
         transferred = _transferred_depths(o, store, plan, iteration, camera, cams, depth, visibility,
                                           discontinuity, views)
         visibility[transferred > 0] = 1  # interpolated (v = 1), with a data row at the depth (equations)
@@ -472,7 +472,7 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         min_contrast=o.min_contrast,
     )
     blocks = [surface]
-    if 0 < o.transfer_from_iteration <= iteration:  # (5.3) depths transferred from the other main cameras
+    if o.transfers_at(iteration):  # (5.3) depths transferred from the other main cameras
         blocks.append(ds.transfer_equations(camera, read_state(store, iteration, camera, "transferred"),
                                             sigma_lambda=o.sigma_lambda * o.transfer_sigma_factor))
     n_corr = 0
@@ -931,18 +931,10 @@ def _repair_visibility(plan: Plan, store, iteration: int, camera: str):
     surface and make it data on both sides (measured on the castle: 3x the repairs, and the data
     pixels' median error 0.089% -> 0.095%)."""
     visibility = read_state(store, iteration, camera, "visibility_discontinuity")
-    transferred = _transferred_pixels(plan, store, iteration, camera)
-    if transferred is not None:
-        visibility = np.where(transferred, 0, visibility).astype(visibility.dtype)
+    if plan.options.transfers_at(iteration):
+        visibility = np.where(read_state(store, iteration, camera, "transferred") > 0, 0, visibility).astype(
+            visibility.dtype)
     return visibility
-
-
-def _transferred_pixels(plan: Plan, store, iteration: int, camera: str):
-    """The pixels of ``camera`` whose depths iteration ``iteration`` transferred from other cameras (5.3),
-    (H, W) bool, or None when the transfer is off there."""
-    if 0 < plan.options.transfer_from_iteration <= iteration:
-        return read_state(store, iteration, camera, "transferred") > 0
-    return None
 
 
 def _visibility_correspondences(store, plan: Plan, iteration: int, camera: str, cams):

@@ -169,6 +169,10 @@ class FusionOptions:
         """Centres are constants in the solve and resected after it (ours, 3.5.5)."""
         return self.estimate_centres and self.centre_update == "resection"
 
+    def transfers_at(self, iteration: int) -> bool:
+        """Whether ``iteration`` transfers depths between the main cameras (5.3, ``transfer_from_iteration``)."""
+        return 0 < self.transfer_from_iteration <= iteration
+
     def solver_tolerance_at(self, iteration: int, *, final: bool = False) -> float:
         """The depth solve's relative residual in ``iteration`` (1, 2, ...), after 5.3 "Dynamic parameters".
 
