@@ -305,13 +305,19 @@ def _covered_holes(o, depth, visibility, discontinuity, cam, views):
     consistent = vis_k.colour_consistent(
         fitted, covered, image, (cam.K, cam.R, cam.C), others,
         colour_floor=o.hole_colour_floor, min_cameras=o.hole_colour_cameras)
-    # ... and not in the colours of the other hidden pixels (3.6.3, in coarser bins): an opening onto a
-    # uniform background is colour-consistent at any depth
-    background = vis_k.invisible_histogram(
-        image, (visibility >= 1) | covered, histogram_bin_width=o.hole_histogram_bin_width,
-        histogram_threshold=o.histogram_threshold) > 0  # eq. (3.28)
-    consistent = consistent & ~background
+    # ... and not in the colours of the other hidden pixels: an opening onto a uniform background is
+    # colour-consistent at any depth
+    consistent = consistent & ~_background_colours(o, image, (visibility >= 1) | covered)
     return holes_k.consistent_holes(covered, consistent, min_share=o.hole_min_consistent), fitted
+
+
+def _background_colours(o, image, visible):
+    """(H, W) bool: the pixels whose colour is one of the hidden pixels' (not ``visible``): the invisible
+    histogram of eqs. (3.27)-(3.28), its h0, in bins of ``hole_histogram_bin_width`` (coarser than w_bin:
+    a dark background's noise spreads over many fine bins). The holes and the transfer (5.3) take no
+    pixel of that colour, which the other cameras confirm at any depth when the background is uniform."""
+    return vis_k.invisible_histogram(image, visible, histogram_bin_width=o.hole_histogram_bin_width,
+                                     histogram_threshold=o.histogram_threshold) > 0  # eq. (3.28)
 
 
 def _transferred_depths(o, store, plan: Plan, iteration: int, camera: str, cams, own_depth, visibility,
@@ -339,9 +345,7 @@ def _transferred_depths(o, store, plan: Plan, iteration: int, camera: str, cams,
     if not candidates.any():
         return out
     image, others = views()
-    background = vis_k.invisible_histogram(
-        image, visibility >= 1, histogram_bin_width=o.hole_histogram_bin_width,
-        histogram_threshold=o.histogram_threshold) > 0  # eq. (3.28)
+    background = _background_colours(o, image, visibility >= 1)
     consistent = np.stack([
         vis_k.colour_consistent(z, c & ~background, image, (cam.K, cam.R, cam.C), others,
                                 colour_floor=o.transfer_colour_floor, min_cameras=o.transfer_colour_cameras)
