@@ -466,6 +466,9 @@ def main(argv=None) -> int:
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
+    from service.memory import small_pages
+
+    small_pages()  # this process' arrays too (export, in-process schedulers): see service/memory.py
     try:
         return args.func(args)
     except InputError as exc:

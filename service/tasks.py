@@ -9,11 +9,9 @@ travel through the scheduler.
 
 from __future__ import annotations
 
-import ctypes
 import functools
 import logging
 import os
-import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -33,6 +31,7 @@ from workers import selective as sel_k
 from workers import transfer as transfer_k
 from workers import visibility as vis_k
 
+from . import memory
 from .plan import Plan
 from .state import cameras_at, moved_pixels, pair_points, read_state, step_name, write_state
 
@@ -51,8 +50,10 @@ __all__ = [
 
 
 def _task_resources(task):
-    """Run ``task`` with numpy's BLAS on one thread (threadpoolctl), and hand the
-    memory it freed back to the OS when it ends in a worker (:func:`_trim_in_worker`).
+    """Run ``task`` with numpy's BLAS on one thread (threadpoolctl), new arrays
+    without transparent huge pages (:func:`service.memory.small_pages`), and
+    hand the memory it freed back to the OS when it ends in a worker
+    (:func:`service.memory.trim_in_worker`).
 
     The kernels' BLAS calls are thin products such as ``(N, 3) @ (3, 3)``; a
     multithreaded OpenBLAS busy-waits its threads in them and spent 10 to 25
@@ -63,10 +64,11 @@ def _task_resources(task):
     @functools.wraps(task)
     def run(*args, **kwargs):
         try:
+            memory.small_pages()
             with threadpool_limits(1, user_api="blas"):
                 return task(*args, **kwargs)
         finally:
-            _trim_in_worker()
+            memory.trim_in_worker()
 
     return run
 
@@ -77,41 +79,6 @@ def _cores() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
         return os.cpu_count() or 1
-
-
-def _trim_in_worker() -> None:
-    """In a distributed worker process, hand the memory the task freed back to the OS (glibc ``malloc_trim``).
-
-    The local cluster's workers run without the nanny's
-    ``MALLOC_TRIM_THRESHOLD_`` (service/cluster.py: it pins the mmap threshold
-    and every camera-sized array page-faults in), so glibc keeps freed heap
-    pages: an idle worker held the memory of its last task (an equations
-    task, about 1 GB at thesis scale) while the other ran the depth task,
-    and the cluster's processes together peaked at 3.9 GB. One trim when a
-    task ends costs a few ms; the next task faults its pages in afresh. In
-    dask's in-process schedulers the process is shared by the running
-    tasks, and nothing is done.
-    """
-    distributed = sys.modules.get("distributed")
-    if distributed is None or _LIBC is None:
-        return
-    try:
-        distributed.get_worker()
-    except ValueError:  # not in a worker
-        return
-    _LIBC.malloc_trim(0)
-
-
-def _load_libc():
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        libc.malloc_trim.argtypes = [ctypes.c_size_t]
-        return libc
-    except (OSError, AttributeError):  # not glibc
-        return None
-
-
-_LIBC = _load_libc()
 
 
 def label_counts(visibility: np.ndarray) -> list[int]:

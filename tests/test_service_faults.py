@@ -183,10 +183,25 @@ def test_scheduler_restart_then_resume(ingested, reference, procs, tmp_path, cap
     assert_same_maps(final_maps(store), reference)
 
 
+def test_tasks_run_without_numpys_huge_page_advice():
+    from service import memory, tasks
+
+    switch = memory._SET_HUGEPAGE  # numpy's flag behind NUMPY_MADVISE_HUGEPAGE; returns its previous state
+    before = switch(True)  # on, as numpy starts on Linux
+    try:
+        seen = []
+        tasks._task_resources(lambda: seen.append(switch(True)))()  # inside the task: the advice was off
+        assert seen == [False]
+        assert memory.small_pages() is True  # (the probe above turned it on again)
+        assert memory.small_pages() is False
+    finally:
+        switch(before)
+
+
 def test_tasks_trim_freed_memory_only_in_distributed_workers(monkeypatch):
     import distributed
 
-    from service import tasks
+    from service import memory, tasks
 
     calls = []
 
@@ -195,7 +210,7 @@ def test_tasks_trim_freed_memory_only_in_distributed_workers(monkeypatch):
             calls.append(pad)
             return 1
 
-    monkeypatch.setattr(tasks, "_LIBC", FakeLibc())
+    monkeypatch.setattr(memory, "_LIBC", FakeLibc())
     task = tasks._task_resources(lambda x: x + 1)
     assert task(1) == 2 and calls == []  # in-process: the process is shared, nothing trimmed
 
