@@ -5,11 +5,11 @@ the command line:
 
 - :func:`small_pages`: numpy asks the kernel to back every array of 4 MB or
   more with transparent huge pages (``madvise(MADV_HUGEPAGE)``). A huge page
-  needs 2 MB of free physical memory in one piece; on a virtual machine that
-  reports its free memory to the host (virtio-balloon free page reporting,
-  on by default in Firecracker and QEMU guests) those pieces are exactly the
-  ones the host has taken back, so each first touch waits for the host to
-  supply 512 pages. Measured on this project's 2-core VM
+  needs 2 MB of free physical memory in one piece. A virtual machine with
+  virtio-balloon free page reporting (this project's Firecracker VM reports
+  free blocks of 2 MB and more, ``page_reporting_order`` 9) hands exactly
+  such blocks back to its host once they have stayed free for a moment, so
+  each huge page's first touch waits for the host to supply 512 pages. Measured on this project's 2-core VM
   (docs/fusion.md, "Session 14"): a fresh 400 MB array took 3.4 to 3.9 s to
   fill with huge pages and 0.15 s without; the thesis-scale iteration 1 on
   the local cluster took 28.5 / 28.9 s with them and 21.5 / 23.6 s without.
