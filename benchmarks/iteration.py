@@ -45,7 +45,10 @@ iteration_s is the wall time of iteration 1 (a complete iteration; with
 (``freeze_max_change``; ``--set freeze_max_change=0`` turns it off): a line
 before the last gives their median wall time and share of unknowns. With
 ``--scheduler local`` the table's ``rss_MB`` is each iteration's own peak of
-the cluster's summed RSS.
+the cluster's summed RSS, and a second table gives each iteration's user and
+system CPU seconds summed over the cluster's processes (the system share shows
+the page faults of fresh memory, which vary with the host: docs/fusion.md,
+"Session 14").
 
     .venv/bin/python benchmarks/iteration.py --scales 1 --iterations 6   # 3 selective iterations
 """
@@ -213,6 +216,19 @@ class _TreeMemory:
             if pss is not None:
                 self.pss_peak = pss / 2**20 if self.pss_peak != self.pss_peak else max(self.pss_peak, pss / 2**20)
 
+    def cpu(self) -> tuple[float, float]:
+        """User and system CPU seconds so far, summed over this process and its descendants alive now."""
+        import psutil
+
+        user = system = 0.0
+        for p in [self._me, *self._me.children(recursive=True)]:
+            try:
+                t = p.cpu_times()
+            except psutil.Error:  # a process that just ended
+                continue
+            user, system = user + t.user, system + t.system
+        return user, system
+
     def lap(self) -> float:
         """The peak summed RSS since the last call (or the start), in MB."""
         peak, self._lap = self._lap, 0.0
@@ -284,11 +300,13 @@ def child(args, scale) -> dict:
     load = [os.getloadavg()[0]]
 
     laps = []
+    tree_cpu = []  # (user, system) of the process tree before the run and after each iteration
 
     def progress(entry):
         entries.append(entry)
         if tree is not None:
             laps.append(tree.lap())
+            tree_cpu.append(tree.cpu())
         process_cpu.append(time.process_time())
         load.append(os.getloadavg()[0])
         print(json.dumps({"iteration": entry["iteration"], "seconds": entry["seconds"]}), file=sys.stderr, flush=True)
@@ -296,6 +314,8 @@ def child(args, scale) -> dict:
     main = None if args.main_cameras is None else args.main_cameras.split(",")
     options = FusionOptions.from_assignments(args.set, num_iterations=args.iterations)
     tree = _TreeMemory() if args.scheduler == "local" else None
+    if tree is not None:
+        tree_cpu.append(tree.cpu())
     t0 = time.perf_counter()
     if args.scheduler == "local":  # the product's default (depfusion run): a LocalCluster of 1-thread processes
         from service.cluster import ClusterSpec, connect
@@ -324,6 +344,8 @@ def child(args, scale) -> dict:
         its.append({"iteration": k, "seconds": sec, "cpu": cpu.get(k, {}),
                     "process_cpu": process_cpu[n + 1] - process_cpu[n], "load": load[n + 1], "unknowns": e["unknowns"], "fixed": e.get("fixed", 0),
                     "tree_peak_mb": laps[n] if len(laps) > n else float("nan"),
+                    "tree_cpu": ([b - a for a, b in zip(tree_cpu[n], tree_cpu[n + 1])]
+                                 if len(tree_cpu) > n + 1 else None),
                     "correspondences": e["correspondences"],
                     "visible": e["labels"][1] + e["labels"][2], "labels": e["labels"],
                     "equations": depth_rec["equations"], "nonzeros": depth_rec["nonzeros"],
@@ -378,6 +400,14 @@ def fmt_table(results) -> list[str]:
                 + " ".join(f"{s.get(k, 0.0):>7.1f}" for k in STAGES) + f" {rss_of(r, it):>7.0f} {it['load']:>5.1f}")
     if results and results[0].get("scheduler") in ("processes", "local"):
         lines.append("(CPU seconds per stage are not measured here: the tasks run in worker processes)")
+        if any(it.get("tree_cpu") for r in results for it in r["iterations"]):
+            # the host's state shows in the system CPU: page faults of fresh memory (docs/fusion.md, session 14)
+            lines.append("CPU seconds of the process tree per iteration (client, scheduler, nannies, workers)")
+            lines.append(f"{'scale':>5} {'it':>2} {'user':>7} {'system':>7} {'load':>5}")
+            for r in results:
+                for it in r["iterations"]:
+                    user, system = it.get("tree_cpu") or (float("nan"), float("nan"))
+                    lines.append(f"{r['scale']:>5g} {it['iteration']:>2} {user:>7.1f} {system:>7.1f} {it['load']:>5.1f}")
         return lines
     lines.append("CPU seconds (process_time; stages: task thread CPU, depth: process CPU incl. its thread pool)")
     lines.append(f"{'scale':>5} {'it':>2} {'init':>6} " + " ".join(f"{s[:6]:>7}" for s in CPU_STAGES)
