@@ -13,7 +13,7 @@ the command line:
   (docs/fusion.md, "Session 14"): a fresh 400 MB array took 3.4 to 3.9 s to
   fill with huge pages and 0.15 s without; the thesis-scale iteration 1 on
   the local cluster took 28.5 / 28.9 s with them and 21.5 / 23.6 s without
-  (a 10-iteration run: 5% less time in all).
+  (two 10-iteration runs: 5% and 24% less time in all).
   On machines without that reporting, huge pages save TLB misses in large
   scans; the fusion's hot loops (the solver's sweeps) measured the same with
   and without them (session 9), and their buffers never had them
