@@ -220,8 +220,9 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
     if o.transfers_at(iteration):  # 5.3 "transfer of interpolated depths" (ours)
         transferred = _transferred_depths(o, store, plan, iteration, camera, cams, depth, visibility,
                                           discontinuity, views)
-        visibility[transferred > 0] = 1  # interpolated (v = 1), with a data row at the depth (equations)
-        depth[transferred > 0] = transferred[transferred > 0]
+        moved = transferred > 0
+        visibility[moved] = 1  # interpolated (v = 1), with a data row at the depth (equations)
+        depth[moved] = transferred[moved]
     depth[visibility == 0] = 0
     arrays = [
         write_state(store, iteration, camera, "depth_interpolated", depth, step=step),
