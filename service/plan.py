@@ -15,6 +15,7 @@ from workers.options import FusionOptions
 __all__ = ["Plan", "make_plan", "balanced_owners", "grouped_owners"]
 
 MIN_SHARE = 0.05  # the least share of a pair that balanced_owners moves to its other main camera
+LEVEL_TOLERANCE = 0.02  # balanced_owners levels the loads until they differ by at most this share of the mean
 
 
 @dataclass(frozen=True)
@@ -138,14 +139,22 @@ def balanced_owners(pairs, main, sizes: dict) -> tuple[tuple[str, str, float, fl
     builds: a main-main pair has twice the rows per match of a main-supporting
     one (two projective rows and two data rows, 2.49-2.50). Pairs with one
     main camera go to it; then the others, largest first, to the one of their
-    two main cameras with the least so far (ties: the first in ``main``);
-    last, the most loaded camera shares one of its main-main pairs with the
-    partner that has the least, so that both end equal (a share under
-    ``MIN_SHARE`` of the pair is not split off: it stays, or the whole pair
-    moves). On the thesis-size castle (9 pairs, 4 main cameras) the
-    first-main-camera rule gave the four tasks 5 : 5 : 3 : 1 units of rows
-    (two at a time: 8 units on one core, 6 on the other); this gives
-    4 : 4 : 3 : 3 (7 and 7).
+    two main cameras with the least so far (ties: the first in ``main``).
+    Last, the loads are levelled: while some camera has more than
+    ``LEVEL_TOLERANCE`` of the mean above a camera it shares a main-main pair
+    with, the pair of largest difference moves half of it (at most what the
+    busier camera still builds of that pair) to the other, so load travels
+    along chains of pairs. Each pair ends split at most once between its two
+    cameras, and a share under ``MIN_SHARE`` of the pair is not split off (it
+    stays, or the whole pair moves).
+
+    Equal tasks make the stage's time the same whichever tasks the scheduler
+    puts on the same worker. On the thesis-size castle (9 pairs, 4 main
+    cameras) the first-main-camera rule gave the four tasks 5 : 5 : 3 : 1
+    units of rows; whole pairs give 4 : 4 : 3 : 3, which is balanced only when
+    each worker gets a 4 and a 3 (the local cluster gave one worker both 4s:
+    the stage took 7.5 s, the other worker idle for the last 2.6 s); levelled,
+    3.5 each.
 
     Returns ``(pair, camera, first, last)``: the camera builds the rows of the
     correspondences from ``first`` to ``last`` (fractions of the pair's count).
@@ -165,15 +174,27 @@ def balanced_owners(pairs, main, sizes: dict) -> tuple[tuple[str, str, float, fl
         owner = min(mains, key=lambda c: load[c])
         load[owner] += weight[p.name]
         whole[p.name] = owner
-    shares = {p.name: [(whole[p.name], 0.0, 1.0)] for p in pairs}
-    top = max(main, key=lambda c: load[c]) if main else None
-    options = [(load[other], p) for p, mains in flexible if whole[p.name] == top
-               for other in mains if other != top]
-    if options:
-        low, p = min(options, key=lambda o: o[0])
-        other = next(c for c in p.cameras if c != top)
-        moved = min((load[top] - low) / 2.0, weight[p.name])
-        if moved >= MIN_SHARE * weight[p.name]:  # (a smaller share is not worth a second pass over the pair)
-            keep = 1.0 - moved / weight[p.name]
-            shares[p.name] = [(top, 0.0, keep), (other, keep, 1.0)] if keep >= MIN_SHARE else [(other, 0.0, 1.0)]
+    held = {p.name: {whole[p.name]: 1.0} for p, _ in flexible}  # per flexible pair: camera -> share of it
+    mean = sum(load.values()) / max(len(load), 1)
+    for _ in range(64 * len(flexible)):  # a few steps per pair; a chain of pairs levels geometrically
+        moves = [(load[top] - load[other], p, top, other) for p, mains in flexible for top in mains
+                 if held[p.name].get(top, 0.0) > 0.0 for other in mains if other != top]
+        if not moves:
+            break
+        gap, p, top, other = max(moves, key=lambda m: m[0])  # (ties: the first pair, the first camera)
+        if gap <= LEVEL_TOLERANCE * mean:
+            break
+        moved = min(gap / 2.0, held[p.name][top] * weight[p.name])
+        held[p.name][top] -= moved / weight[p.name]
+        held[p.name][other] = held[p.name].get(other, 0.0) + moved / weight[p.name]
+        load[top] -= moved
+        load[other] += moved
+    shares = {p.name: [(whole[p.name], 0.0, 1.0)] for p in pairs if p.name in whole and p.name not in held}
+    for p, _ in flexible:
+        parts = {c: f for c, f in held[p.name].items() if f > 0.0}
+        if len(parts) > 1 and min(parts.values()) < MIN_SHARE:  # (not worth a second pass over the pair)
+            parts = {max(parts, key=parts.get): 1.0}
+        first, second = sorted(parts, key=lambda c: c != whole[p.name]) + [None] * (2 - len(parts))
+        keep = parts[first] if second is not None else 1.0
+        shares[p.name] = [(first, 0.0, keep), (second, keep, 1.0)] if second is not None else [(first, 0.0, 1.0)]
     return tuple((p.name, c, lo, hi) for p in pairs for c, lo, hi in shares[p.name])

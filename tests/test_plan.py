@@ -30,19 +30,34 @@ def _units(owners, pairs, main, sizes):
     return [load[c] / 100.0 for c in main]
 
 
-def test_the_thesis_case_is_balanced_to_4_4_3_3():
+def test_the_thesis_case_is_levelled_to_equal_tasks():
     # 6 cameras, pairs (i, i+1) and (i, i+2), cam01..cam04 main (benchmarks/iteration.py --case thesis):
-    # 5 main-main pairs (2 units each), 4 main-supporting (1 unit); the first-main-camera rule gives 5 5 3 1
+    # 5 main-main pairs (2 units each), 4 main-supporting (1 unit), 14 units; the first-main-camera rule
+    # gives 5 5 3 1, whole pairs 4 4 3 3 (unequal when one worker runs both 4s)
     pairs, cams = _ring(6, (1, 2))
     main = cams[1:5]
     sizes = {p.name: 100 for p in pairs}
     owners = balanced_owners(pairs, main, sizes)
-    assert sorted(_units(owners, pairs, main, sizes)) == [3.0, 3.0, 4.0, 4.0]
+    assert _units(owners, pairs, main, sizes) == [3.5, 3.5, 3.5, 3.5]
+    assert sum(1 for p in pairs if sum(name == p.name for name, *_ in owners) > 1) <= 3  # few pairs split
     for p in pairs:  # every correspondence once, by one of the pair's main cameras
         shares = sorted((lo, hi, cam) for name, cam, lo, hi in owners if name == p.name)
         assert shares[0][0] == 0.0 and shares[-1][1] == 1.0
         assert all(a[1] == b[0] for a, b in zip(shares, shares[1:]))
         assert all(cam in main and cam in p.cameras for _, _, cam in shares)
+        assert len(shares) <= 2 and all(hi - lo >= 0.05 for lo, hi, _ in shares)  # split once, no slivers
+
+
+def test_levelling_follows_the_pairs_between_cameras():
+    # a chain cam00 - cam01 - cam02 - cam03, all main: whole pairs give 6 6 6 0; cam03 can take load
+    # only from cam02, which passes on load from cam01, and cam01 from cam00
+    pairs, cams = _ring(4, (1,))
+    sizes = {p.name: 300 for p in pairs}
+    owners = balanced_owners(pairs, cams, sizes)
+    units = _units(owners, pairs, cams, sizes)
+    assert abs(sum(units) - 18.0) < 1e-9, units
+    assert all(abs(a - b) <= 0.02 * 4.5 + 1e-9 for a, b in zip(units, units[1:])), units  # each pair levelled
+    assert max(units) - min(units) <= 3 * 0.02 * 4.5, units  # so the chain of 3 pairs to within 3 steps
 
 
 def test_pairs_with_one_main_camera_go_to_it_whole():
