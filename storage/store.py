@@ -62,8 +62,13 @@ log = logging.getLogger(__name__)
 LAYOUT = 1
 ATTRS_KEY = "depfusion"
 COMMIT_KEY = "depfusion_commit"
-IMAGE_CHUNK = 256  # image and per-pixel state tiles are IMAGE_CHUNK x IMAGE_CHUNK
-MATCH_CHUNK = 65536  # rows per chunk of match lists
+# Chunks: every array is written whole by one task and read whole, so an image or map of up to
+# IMAGE_CHUNK pixels a side is one chunk, a match list of up to MATCH_CHUNK rows too. zarr's cost per
+# chunk dominated the tasks' I/O with 256 x 256 tiles (a thesis-scale map read in 15 to 18 ms, whole
+# in 3 to 8 ms, the same bytes; docs/fusion.md, session 15); the limits keep a chunk of a large photo or
+# match list at tens of MB for object stores.
+IMAGE_CHUNK = 4096  # image and per-pixel state tiles are at most IMAGE_CHUNK x IMAGE_CHUNK
+MATCH_CHUNK = 1 << 20  # rows per chunk of match lists
 TRIANGULATE_BLOCK = 262144  # matches triangulated at once during ingest
 _RESERVED = ("_staging", "commits", "_job")
 _URL_RE = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
@@ -129,7 +134,7 @@ def _json_ready(value, what: str):
 
 
 def _tile_chunks(shape: tuple[int, ...], dims: Sequence[str]) -> tuple[int, ...]:
-    """Default chunks: 256x256 tiles over ("y", "x"), MATCH_CHUNK rows along other first axes."""
+    """Default chunks: IMAGE_CHUNK tiles over ("y", "x"), MATCH_CHUNK rows along other first axes."""
     chunks = []
     for i, (n, d) in enumerate(zip(shape, dims)):
         if d in ("y", "x"):
@@ -139,6 +144,19 @@ def _tile_chunks(shape: tuple[int, ...], dims: Sequence[str]) -> tuple[int, ...]
         else:
             chunks.append(n)
     return tuple(max(1, c) for c in chunks)
+
+
+def _compressors(dtype: np.dtype):
+    """Blosc LZ4 with byte shuffle for floating-point arrays, zarr's default (Zstandard) for the rest.
+
+    On thesis-scale arrays (session 15, docs/fusion.md) a float32 depth map
+    wrote in 12 instead of 25 ms and took 0.81 instead of 1.14 MB, the float64
+    points of a pair 26 instead of 65 ms (7.2 instead of 8.0 MB); Zstandard
+    keeps images and label maps smaller (an RGB image 1.43 MB, 2.00 with LZ4).
+    """
+    if np.dtype(dtype).kind == "f":
+        return (zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"),)
+    return "auto"
 
 
 def _put_array(group: zarr.Group, name: str, data: np.ndarray, dims: Sequence[str], chunks=None, attrs=None):
@@ -154,6 +172,7 @@ def _put_array(group: zarr.Group, name: str, data: np.ndarray, dims: Sequence[st
         shape=data.shape,
         dtype=data.dtype,
         chunks=chunks,
+        compressors=_compressors(data.dtype),
         dimension_names=dims,
         attributes=attrs or {},
         overwrite=True,

@@ -164,6 +164,23 @@ def test_every_array_has_dimension_names(store_path):
     assert sorted(root["state"].keys()) == []
 
 
+def test_arrays_are_one_chunk_each_and_floats_lz4(tmp_path, store_path):
+    """Every array of a small store is one chunk (tasks read and write them whole); floating-point
+    arrays use Blosc LZ4 with shuffle, the others zarr's default codec; a large map is tiled."""
+    root = zarr.open_group(store_path, mode="r")
+    for name, arr in root.members(max_depth=None):
+        if isinstance(arr, zarr.Array):
+            assert arr.chunks == arr.shape or arr.size == 0, name
+            codecs = [type(c).__name__ for c in arr.compressors]
+            assert codecs == (["BloscCodec"] if arr.dtype.kind == "f" else ["ZstdCodec"]), (name, codecs)
+    s = st.open_store(store_path, mode="r+")
+    big = np.zeros((st.IMAGE_CHUNK + 1, 3), np.float32)
+    s.write_array("state/it000/a/big", big, dims=("y", "x"))
+    assert s.open_array("state/it000/a/big").chunks == (st.IMAGE_CHUNK, 3)
+    blosc = s.open_array("state/it000/a/big").compressors[0]
+    assert blosc.cname.value == "lz4" and blosc.shuffle.value == "shuffle"
+
+
 def test_layout_version_mismatch(store_path):
     meta_file = store_path / "zarr.json"
     meta = json.loads(meta_file.read_text())
