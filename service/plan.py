@@ -15,7 +15,7 @@ from workers.options import FusionOptions
 __all__ = ["Plan", "make_plan", "balanced_owners", "grouped_owners"]
 
 MIN_SHARE = 0.05  # the least share of a pair that balanced_owners moves to its other main camera
-LEVEL_TOLERANCE = 0.02  # balanced_owners levels the loads until they differ by at most this share of the mean
+LEVEL_TOLERANCE = 0.02  # balanced_owners levels until no two cameras sharing a pair differ by more (share of the mean)
 
 
 @dataclass(frozen=True)
@@ -178,7 +178,7 @@ def balanced_owners(pairs, main, sizes: dict) -> tuple[tuple[str, str, float, fl
     mean = sum(load.values()) / max(len(load), 1)
     for _ in range(64 * len(flexible)):  # a few steps per pair; a chain of pairs levels geometrically
         moves = [(load[top] - load[other], p, top, other) for p, mains in flexible for top in mains
-                 if held[p.name].get(top, 0.0) > 0.0 for other in mains if other != top]
+                 if weight[p.name] > 0 and held[p.name].get(top, 0.0) > 0.0 for other in mains if other != top]
         if not moves:
             break
         gap, p, top, other = max(moves, key=lambda m: m[0])  # (ties: the first pair, the first camera)
@@ -189,7 +189,7 @@ def balanced_owners(pairs, main, sizes: dict) -> tuple[tuple[str, str, float, fl
         held[p.name][other] = held[p.name].get(other, 0.0) + moved / weight[p.name]
         load[top] -= moved
         load[other] += moved
-    shares = {p.name: [(whole[p.name], 0.0, 1.0)] for p in pairs if p.name in whole and p.name not in held}
+    shares = {p.name: [(whole[p.name], 0.0, 1.0)] for p in pairs if p.name not in held}
     for p, _ in flexible:
         parts = {c: f for c, f in held[p.name].items() if f > 0.0}
         if len(parts) > 1 and min(parts.values()) < MIN_SHARE:  # (not worth a second pass over the pair)

@@ -60,6 +60,14 @@ def test_levelling_follows_the_pairs_between_cameras():
     assert max(units) - min(units) <= 3 * 0.02 * 4.5, units  # so the chain of 3 pairs to within 3 steps
 
 
+def test_a_pair_without_matches_is_never_split():
+    pairs, cams = _ring(3, (1,))  # cam00 - cam01 - cam02, all main; cam01-cam02 has no matches
+    sizes = {"cam00-cam01": 100, "cam01-cam02": 0}
+    owners = balanced_owners(pairs, cams, sizes)
+    assert [(n, c) for n, c, *_ in owners if n == "cam01-cam02"] == [("cam01-cam02", "cam01")]
+    assert _units(owners, pairs, cams, sizes) == [1.0, 1.0, 0.0]  # cam00-cam01 halved
+
+
 def test_pairs_with_one_main_camera_go_to_it_whole():
     pairs, cams = _ring(4, (1,))
     main = ["cam01"]

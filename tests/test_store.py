@@ -164,7 +164,7 @@ def test_every_array_has_dimension_names(store_path):
     assert sorted(root["state"].keys()) == []
 
 
-def test_arrays_are_one_chunk_each_and_floats_lz4(tmp_path, store_path):
+def test_arrays_are_one_chunk_each_and_floats_lz4(store_path):
     """Every array of a small store is one chunk (tasks read and write them whole); floating-point
     arrays use Blosc LZ4 with shuffle, the others zarr's default codec; a large map is tiled."""
     root = zarr.open_group(store_path, mode="r")
