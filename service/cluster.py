@@ -31,7 +31,21 @@ DASHBOARD = "127.0.0.1:8787"  # taken -> distributed picks a free port and says 
 #: also pins the mmap threshold, so every camera-sized numpy array is a fresh mmap
 #: that page-faults in (an allocation-heavy numpy loop ran 24% slower with it here).
 #: Our tasks allocate such arrays all the time, so local workers run without it.
-LOCAL_WORKER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+#: glibc then raises its mmap threshold as it frees mmapped chunks, up to 32 MB, and
+#: the arrays below it come from the heap, which fragments: the workers' resident
+#: memory grew by about 40 MB an iteration in free pieces malloc_trim cannot return
+#: (the final whole solve of a thesis-scale 10-iteration run peaked at 2.9 GB summed).
+#: A fixed threshold of 4 MB (MALLOC_MMAP_THRESHOLD_, which also stops the adjustment)
+#: keeps the float32 maps of a thesis-size camera (1100 x 850) on the heap and maps
+#: every larger array on its own, returned when freed: the peaks were 2.0 to 2.3 GB
+#: and that final iteration 2.3 GB, at the same speed (docs/fusion.md, session 15).
+#: Numpy's huge-page advice is off in the tasks (service.memory.small_pages), so an
+#: mmapped array faults in 4 KB pages.
+MMAP_THRESHOLD = 4 << 20
+LOCAL_WORKER_CONFIG = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": str(MMAP_THRESHOLD),
+}
 
 
 class ClusterError(InputError):

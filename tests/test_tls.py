@@ -327,9 +327,12 @@ def test_the_service_local_cluster_listens_on_loopback_only(certs, tls):
         served = _served_hosts(client)
         worker_sockets = {pid: _listening(pid) for pid in served["pids"]}
         assert client.submit(pow, 2, 10).result(timeout=START_TIMEOUT) == 1024
-        # the workers run without the nanny's MALLOC_TRIM_THRESHOLD_ (service.cluster.LOCAL_WORKER_CONFIG)
+        # the workers run without the nanny's MALLOC_TRIM_THRESHOLD_ and with a fixed mmap threshold
+        # (service.cluster.LOCAL_WORKER_CONFIG)
         env = client.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_")
         assert list(env.values()) == [None], env
+        env = client.run(os.environ.get, "MALLOC_MMAP_THRESHOLD_")
+        assert list(env.values()) == [str(4 << 20)], env
     scheme = "tls" if tls else "tcp"
     assert len(served["addresses"]) == 3 and all(a.startswith(f"{scheme}://127.0.0.1:") for a in served["addresses"])
     assert served["http"] and set(served["http"]) == {"127.0.0.1"}  # dashboard / health endpoint
