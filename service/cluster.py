@@ -37,8 +37,9 @@ DASHBOARD = "127.0.0.1:8787"  # taken -> distributed picks a free port and says 
 #: (the final whole solve of a thesis-scale 10-iteration run peaked at 2.9 GB summed).
 #: A fixed threshold of 4 MB (MALLOC_MMAP_THRESHOLD_, which also stops the adjustment)
 #: keeps the float32 maps of a thesis-size camera (1100 x 850) on the heap and maps
-#: every larger array on its own, returned when freed: the peaks were 2.0 to 2.3 GB
-#: and that final iteration 2.3 GB, at the same speed (docs/fusion.md, session 15).
+#: every larger array on its own, returned when freed: the peaks were 2.0 to 2.3 GB in
+#: iterations 1 and 2 and 2.2 to 2.4 GB in that final iteration, at the same speed
+#: (docs/fusion.md, session 15).
 #: Numpy's huge-page advice is off in the tasks (service.memory.small_pages), so an
 #: mmapped array faults in 4 KB pages.
 MMAP_THRESHOLD = 4 << 20
