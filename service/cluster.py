@@ -28,11 +28,12 @@ DASHBOARD = "127.0.0.1:8787"  # taken -> distributed picks a free port and says 
 
 #: dask config for the local cluster's worker processes. distributed's nanny sets
 #: MALLOC_TRIM_THRESHOLD_=65536 so freed memory returns to the OS; with glibc that
-#: also pins the mmap threshold, so every camera-sized numpy array is a fresh mmap
-#: that page-faults in (an allocation-heavy numpy loop ran 24% slower with it here).
-#: Our tasks allocate such arrays all the time, so local workers run without it.
-#: glibc then raises its mmap threshold as it frees mmapped chunks, up to 32 MB, and
-#: the arrays below it come from the heap, which fragments: the workers' resident
+#: also pins the mmap threshold at its 128 KB default, so every camera-sized numpy
+#: array is a fresh mmap that page-faults in (an allocation-heavy numpy loop ran 24%
+#: slower with it here, with numpy's huge pages still on). Local workers run without
+#: it (the tasks trim instead, service.memory.trim_in_worker). Left alone, glibc then
+#: raises its mmap threshold as it frees mmapped chunks, up to 32 MB, and the arrays
+#: below it come from the heap, which fragments: the workers' resident
 #: memory grew by about 40 MB an iteration in free pieces malloc_trim cannot return
 #: (the final whole solve of a thesis-scale 10-iteration run peaked at 2.9 GB summed).
 #: A fixed threshold of 4 MB (MALLOC_MMAP_THRESHOLD_, which also stops the adjustment)

@@ -57,14 +57,15 @@ def trim_in_worker() -> None:
     """In a distributed worker process, hand the memory the task freed back to the OS (glibc ``malloc_trim``).
 
     The local cluster's workers run without the nanny's
-    ``MALLOC_TRIM_THRESHOLD_`` (service/cluster.py: it pins the mmap threshold
-    and every camera-sized array page-faults in), so glibc keeps freed heap
-    pages: an idle worker held the memory of its last task (an equations
-    task, about 1 GB at thesis scale) while the other ran the depth task,
-    and the cluster's processes together peaked at 3.9 GB. One trim when a
-    task ends costs a few ms; the next task faults its pages in afresh. In
-    dask's in-process schedulers the process is shared by the running
-    tasks, and nothing is done.
+    ``MALLOC_TRIM_THRESHOLD_`` (its 64 KB pinned glibc's mmap threshold there,
+    so every camera-sized array page-faulted in) and with a 4 MB mmap
+    threshold instead (``service.cluster.MMAP_THRESHOLD``), so glibc keeps
+    freed heap pages below it: before the trim, an idle worker held the
+    memory of its last task (an equations task, about 1 GB at thesis scale)
+    while the other ran the depth task, and the cluster's processes together
+    peaked at 3.9 GB. One trim when a task ends costs a few ms; the next task
+    faults its pages in afresh. In dask's in-process schedulers the process
+    is shared by the running tasks, and nothing is done.
     """
     distributed = sys.modules.get("distributed")
     if distributed is None or _LIBC is None:

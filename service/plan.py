@@ -191,10 +191,11 @@ def balanced_owners(pairs, main, sizes: dict) -> tuple[tuple[str, str, float, fl
         load[other] += moved
     shares = {p.name: [(whole[p.name], 0.0, 1.0)] for p in pairs if p.name not in held}
     for p, _ in flexible:
-        parts = {c: f for c, f in held[p.name].items() if f > 0.0}
-        if len(parts) > 1 and min(parts.values()) < MIN_SHARE:  # (not worth a second pass over the pair)
-            parts = {max(parts, key=parts.get): 1.0}
-        first, second = sorted(parts, key=lambda c: c != whole[p.name]) + [None] * (2 - len(parts))
-        keep = parts[first] if second is not None else 1.0
-        shares[p.name] = [(first, 0.0, keep), (second, keep, 1.0)] if second is not None else [(first, 0.0, 1.0)]
+        parts = {c: f for c, f in held[p.name].items() if f > 0.0}  # (two parts include the first owner)
+        if len(parts) == 1 or min(parts.values()) < MIN_SHARE:  # (a sliver is not worth a second pass)
+            shares[p.name] = [(max(parts, key=parts.get), 0.0, 1.0)]
+        else:
+            first = whole[p.name]
+            (second,) = set(parts) - {first}
+            shares[p.name] = [(first, 0.0, parts[first]), (second, parts[first], 1.0)]
     return tuple((p.name, c, lo, hi) for p in pairs for c, lo, hi in shares[p.name])
