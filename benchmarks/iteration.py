@@ -51,6 +51,15 @@ the page faults of fresh memory, which vary with the host: docs/fusion.md,
 "Session 14").
 
     .venv/bin/python benchmarks/iteration.py --scales 1 --iterations 6   # 3 selective iterations
+
+Each timed run prints the kernel's page cache at its start. On this project's
+2-core VM, guest memory beyond what the host keeps ready costs 14 to 19 times
+more to touch first, and the page cache takes its share: two alternated pairs
+at scale 1 took 17.7 / 18.7 s for iteration 1 after emptying the cache and
+25.5 / 20.9 s beside 1.9 GB of it (docs/fusion.md, session 16).
+``--drop-caches`` (root) empties it before each timed fusion:
+
+    sudo .venv/bin/python benchmarks/iteration.py --scales 1 --drop-caches
 """
 
 from __future__ import annotations
@@ -421,6 +430,30 @@ def fmt_table(results) -> list[str]:
     return lines
 
 
+def page_cache_mb() -> float:
+    """The kernel's page cache (``Cached`` of /proc/meminfo) in MB, or NaN where there is none."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("Cached:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
+
+
+def drop_caches() -> None:
+    """Write back dirty pages and empty the page cache (``/proc/sys/vm/drop_caches``; root on Linux)."""
+    os.sync()
+    try:
+        with open("/proc/sys/vm/drop_caches", "w") as f:
+            f.write("3\n")
+    except OSError as exc:
+        print(f"--drop-caches: cannot write /proc/sys/vm/drop_caches ({exc.strerror}); "
+              "run as root on Linux, or leave the flag out", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scales", type=float, nargs="+", default=[0.25, 0.5, 1.0, 2.0])
@@ -446,6 +479,10 @@ def main(argv=None):
                     help="cProfile this stage's tasks (with --scheduler threads or sync) and print the top functions")
     ap.add_argument("--profile-top", type=int, default=15)
     ap.add_argument("--keep-runs", action="store_true", help="keep the fused store copies")
+    ap.add_argument("--drop-caches", action="store_true",
+                    help="empty the kernel's page cache before each timed fusion (Linux, root): on a VM whose host "
+                         "keeps little memory ready, the cache slows the fusion's fresh memory (docs/fusion.md, "
+                         "session 16)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
                     help="a FusionOptions field (repeatable), e.g. --set freeze_max_change=1e-4")
     ap.add_argument("--child", type=float, help=argparse.SUPPRESS)
@@ -478,6 +515,9 @@ def main(argv=None):
     for scale in args.scales:
         for prep in (True, False):
             cmd = [sys.executable, __file__, "--child", str(scale)] + (["--prepare"] if prep else []) + passthrough
+            if args.drop_caches and not prep:
+                drop_caches()
+            cache_mb = page_cache_mb()
             t0 = time.perf_counter()
             try:
                 proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, timeout=args.timeout)
@@ -494,11 +534,13 @@ def main(argv=None):
                 print(f"scale {scale:g}: scene {res['width']}x{res['height']}, matches per pair {res['matches']} "
                       f"(prepared in {time.perf_counter() - t0:.0f} s)", flush=True)
                 continue
+            res["page_cache_mb"] = cache_mb
             results.append(res)
             its = res["iterations"]
             print(f"scale {scale:g}: main {res['main']}, matches {res['matches']}, init visible {res['init_visible']}, "
                   f"solver {[it['solver'] for it in its]}, equations {[it['equations'] for it in its]}, "
                   f"nnz {[it['nonzeros'] for it in its]}, total {res['total_seconds']:.1f} s, "
+                  f"page cache at the start {cache_mb:.0f} MB, "
                   f"rss self {res['rss_self_mb']:.0f} MB children {res['rss_children_mb']:.0f} MB"
                   + (f" process tree {res['tree_peak_mb']:.0f} MB (summed PSS {res.get('tree_pss_mb', float('nan')):.0f} MB)"
                      if res.get("tree_peak_mb") == res.get("tree_peak_mb") else ""), flush=True)
@@ -518,7 +560,8 @@ def main(argv=None):
         cpu = ("" if args.scheduler in ("processes", "local")  # (this process only schedules then)
                else f"process CPU {it1.get('process_cpu', float('nan')):.1f} s, ")
         print(f"# scale 1 iteration 1: {cpu}load average {it1['load']:.1f} "
-              f"(wall times grow with the load of this shared machine)")
+              f"(wall times grow with the load of this shared machine), page cache at the start "
+              f"{full['page_cache_mb']:.0f} MB{' (emptied)' if args.drop_caches else ''}")
     for line in selective_lines(results):
         print(line)
     if full is not None:
