@@ -515,9 +515,10 @@ def main(argv=None):
     for scale in args.scales:
         for prep in (True, False):
             cmd = [sys.executable, __file__, "--child", str(scale)] + (["--prepare"] if prep else []) + passthrough
-            if args.drop_caches and not prep:
-                drop_caches()
-            cache_mb = page_cache_mb()
+            if not prep:  # (the timed runs: their page cache at the start, emptied first with --drop-caches)
+                if args.drop_caches:
+                    drop_caches()
+                cache_mb = page_cache_mb()
             t0 = time.perf_counter()
             try:
                 proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, timeout=args.timeout)
