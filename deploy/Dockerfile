@@ -1,5 +1,5 @@
-# depfusion image: the package with exactly the pinned requirements of pyproject.toml
-# ([project].dependencies, resolved by `pip install .`), bokeh (for the dask dashboard) among them.
+# depfusion image: the package with the exact versions of constraints.txt (the lock `make test` uses;
+# `make lock` refreshes it from pyproject.toml's ranges), bokeh (for the dask dashboard) among them.
 # The same image runs the scheduler, the workers and `depfusion run`.
 #
 # Build from the repository root (the context must hold pyproject.toml):
@@ -12,14 +12,14 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md constraints.txt ./
 COPY storage/ storage/
 COPY workers/ workers/
 COPY service/ service/
 
-# `.` installs depfusion and its [project].dependencies as pinned in pyproject.toml
+# `.` installs depfusion and its [project].dependencies at the versions of constraints.txt
 # (bokeh among them: it serves the dashboard on port 8787).
-RUN pip install . \
+RUN pip install -c constraints.txt . \
     && useradd --create-home --uid 1000 depfusion \
     && mkdir -p /data \
     && chown depfusion:depfusion /data

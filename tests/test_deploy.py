@@ -1,5 +1,5 @@
 """deploy/ (issue 4, section 7): every YAML parses, compose and the DaskCluster have the parts a
-cluster needs, the Dockerfile installs pyproject's pinned requirements, and the SLURM example
+cluster needs, the Dockerfile installs the package at the locked versions, and the SLURM example
 renders a job script of single-threaded workers. No container engine or sbatch is needed."""
 
 from __future__ import annotations
@@ -171,38 +171,23 @@ def _pip_installs(lines: list[str]) -> list[list[str]]:
     return out
 
 
-def test_dockerfile_installs_the_package_with_pyprojects_pinned_requirements():
+def test_dockerfile_installs_the_package_at_the_locked_versions():
     lines = _dockerfile()
     assert lines[0] == "FROM python:3.11-slim"
     assert SpecifierSet(PYPROJECT["project"]["requires-python"]).contains("3.11")
     copied = {w.rstrip("/") for ln in lines if ln.startswith("COPY ") for w in shlex.split(ln)[1:-1]}
-    needed = {"pyproject.toml", PYPROJECT["project"]["readme"], *PYPROJECT["tool"]["setuptools"]["packages"]}
+    needed = {"pyproject.toml", "constraints.txt", PYPROJECT["project"]["readme"], *PYPROJECT["tool"]["setuptools"]["packages"]}
     assert needed <= copied
     workdir_before_install = [ln for ln in lines if ln.startswith("WORKDIR ")][0]
     assert workdir_before_install == "WORKDIR /src"
 
     installs = _pip_installs(lines)
     assert len(installs) == 1
-    (args,) = installs
-    assert not any(a.startswith("-") for a in args)  # no --no-deps, no -r/-c overriding the pins
-    pinned = {canonicalize_name(Requirement(r).name): Requirement(r).specifier for r in PYPROJECT["project"]["dependencies"]}
-    extras = {
-        canonicalize_name(Requirement(r).name): Requirement(r).specifier
-        for group in PYPROJECT["project"].get("optional-dependencies", {}).values()
-        for r in group
-    }
-    assert "." in args  # the package itself: pip resolves exactly [project].dependencies
-    for token in args:
-        if token == ".":
-            continue
-        req = Requirement(token)
-        name = canonicalize_name(req.name)
-        assert name not in pinned, f"{token} re-pins a dependency of pyproject.toml"
-        if name in extras:
-            assert req.specifier == extras[name], f"{token} differs from pyproject's {extras[name]}"
-        assert str(req.specifier), f"{token} has no version range"
-    assert args == ["."]  # exactly pyproject's pins, bokeh (the dashboard) among them
-    assert "bokeh" in pinned
+    # the package itself with the lock as constraints: pyproject's dependencies at the versions make test
+    # installs (tests/test_lock.py checks the lock against pyproject's ranges); nothing else re-pinned
+    assert installs[0] == ["-c", "constraints.txt", "."]
+    pinned = {canonicalize_name(Requirement(r).name) for r in PYPROJECT["project"]["dependencies"]}
+    assert "bokeh" in pinned  # the dashboard
     assert "USER depfusion" in lines and "WORKDIR /data" in lines
 
 
