@@ -366,7 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("input", type=_location, help="scene folder or depfusion store (path or fsspec URL)")
         p.add_argument("--out", type=_location, required=True, help="output store, a path or URL (a scene is ingested into it)")
         p.add_argument("--iterations", type=int, default=None, help="iterations (default 10, thesis 3.7); stops earlier on convergence")
-        p.add_argument("--main-cameras", type=_camera_list, default=None, help="main cameras a,b,c (default: automatic, thesis 3.2)")
+        p.add_argument("--main-cameras", type=_camera_list, default=None, help="main cameras a,b,c (default: every camera with a pair; see the camera_selection and max_main_cameras options)")
         p.add_argument("--order", type=int, choices=(0, 1, 2), default=None, help="surface model order (default 2)")
         p.add_argument("--config", type=Path, default=None, help="JSON file of options (see docs/fusion.md)")
         p.add_argument("--overwrite", action="store_true", help="replace an existing --out store")

@@ -266,7 +266,7 @@ def committed_history(store) -> list[dict]:
 
 
 def _plan_record(plan: Plan, options: FusionOptions) -> dict:
-    return {"main_cameras": list(plan.main), "options": options.to_dict()}
+    return {"main_cameras": list(plan.main), "options": options.to_dict(), "coverage": plan.coverage}
 
 
 def _resume_state(store, plan: Plan, options: FusionOptions):
@@ -347,7 +347,9 @@ def run_fusion(
     plan = make_plan(store, options, main_cameras=main_cameras)
     final_plan = (make_plan(store, options, main_cameras=plan.main, grouped=False)  # (5.2) the last solve coupled
                   if plan.grouped and options.coupled_final_solve else plan)
-    log.info("fusion of %s: main cameras %s, %d pairs", store.location, ", ".join(plan.main), len(plan.pairs))
+    log.info("fusion of %s: main cameras %s (%d of %d), %d pairs; the main cameras' pairs hold %.1f%% of the "
+             "correspondences", store.location, ", ".join(plan.main), len(plan.main), len(plan.camera_ids),
+             len(plan.pairs), 100 * plan.coverage)
 
     if resume:
         history, thresholds = _resume_state(store, plan, options)

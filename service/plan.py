@@ -9,8 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from storage.store import Store, StoreError
-from workers.cameras import camera_groups, select_main_cameras
-from workers.options import FusionOptions
+from workers.cameras import camera_groups, covering_main_cameras, pair_coverage, select_main_cameras
+from workers.options import CameraSelection, FusionOptions
 
 __all__ = ["Plan", "make_plan", "balanced_owners", "grouped_owners"]
 
@@ -36,6 +36,7 @@ class Plan:
     owners: tuple[tuple[str, str, float, float], ...] = ()
     # the main cameras' solve groups (5.2, FusionOptions.max_cameras_per_solve); () or one group: one system
     groups: tuple[tuple[str, ...], ...] = ()
+    coverage: float = 1.0  # share of all correspondences in pairs with a main camera (the data fused)
 
     @property
     def grouped(self) -> bool:
@@ -92,32 +93,36 @@ class Plan:
 
 
 def make_plan(store: Store, options: FusionOptions, *, main_cameras=None, grouped=True) -> Plan:
-    """Choose the main cameras (3.2) from the store's pairs, or check the given ones; with
-    ``grouped=False`` one system of all main cameras whatever ``max_cameras_per_solve`` says."""
+    """Choose the main cameras from the store's pairs (``FusionOptions.camera_selection``: all of
+    them, a covering set of ``max_main_cameras``, or the thesis' rule of 3.2), or check the given
+    ones; with ``grouped=False`` one system of all main cameras whatever ``max_cameras_per_solve`` says."""
     options.check()
     pairs = []
     for name in store.pair_names():
         pairs.append(PairRef(name, store.pair_cameras(name)))
     given = main_cameras if main_cameras is not None else store.main_cameras
+    cameras = [p.cameras for p in pairs]
+    sizes = {p.name: store.pair_size(p.name) for p in pairs}
+    weights = [sizes[p.name] for p in pairs]
     try:
-        main = select_main_cameras(
-            store.camera_ids,
-            [p.cameras for p in pairs],
-            min_pairs_per_main_camera=options.min_pairs_per_main_camera,
-            given=given,
-        )
+        if given is None and options.camera_selection == CameraSelection.ALL:
+            main = covering_main_cameras(store.camera_ids, cameras, weights, max_cameras=options.max_main_cameras)
+        else:
+            main = select_main_cameras(store.camera_ids, cameras,
+                                       min_pairs_per_main_camera=options.min_pairs_per_main_camera, given=given)
     except ValueError as exc:
         field = "main_cameras" if given is not None else "pairs"
         value = list(given) if given is not None else list(store.pair_names())
         raise StoreError(f"{store.path}: {field} = {value}: {exc}") from None
+    coverage = pair_coverage(main, cameras, weights)
     used = tuple(p for p in pairs if p.cameras[0] in main or p.cameras[1] in main)
-    sizes = {p.name: store.pair_size(p.name) for p in used}
     groups = camera_groups(main, [p.cameras for p in used],
                            max_cameras_per_solve=options.max_cameras_per_solve if grouped else 0)
     if len(groups) <= 1:
-        return Plan(str(store.path), tuple(store.camera_ids), main, used, options, balanced_owners(used, main, sizes))
+        return Plan(str(store.path), tuple(store.camera_ids), main, used, options, balanced_owners(used, main, sizes),
+                    coverage=coverage)
     return Plan(str(store.path), tuple(store.camera_ids), main, used, options, grouped_owners(used, groups, sizes),
-                groups)
+                groups, coverage)
 
 
 def grouped_owners(pairs, groups, sizes: dict) -> tuple[tuple[str, str, float, float], ...]:

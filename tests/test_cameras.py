@@ -1,6 +1,6 @@
 import pytest
 
-from workers.cameras import camera_groups, select_main_cameras
+from workers.cameras import camera_groups, covering_main_cameras, pair_coverage, select_main_cameras
 
 IDS = [f"c{i}" for i in range(6)]
 
@@ -71,3 +71,28 @@ def test_groups_follow_components_and_reject_a_negative_size():
     assert camera_groups(main, pairs, max_cameras_per_solve=2) == (("c0", "c2"), ("c1", "c3"))
     with pytest.raises(ValueError, match="max_cameras_per_solve must be >= 0, got -1"):
         camera_groups(main, pairs, max_cameras_per_solve=-1)
+
+
+def test_every_camera_with_a_pair_is_main_by_default():
+    pairs = [("c0", "c1"), ("c1", "c2"), ("c2", "c3"), ("c3", "c4")]  # c5 has no pair
+    assert covering_main_cameras(IDS, pairs) == ("c0", "c1", "c2", "c3", "c4")
+    assert pair_coverage(("c0", "c1", "c2", "c3", "c4"), pairs) == 1.0
+    with pytest.raises(ValueError, match="no camera is in a pair"):
+        covering_main_cameras(IDS, [])
+
+
+def test_a_budget_of_main_cameras_covers_the_most_correspondences():
+    chain = [("c0", "c1"), ("c1", "c2"), ("c2", "c3"), ("c3", "c4"), ("c4", "c5")]
+    weights = [10, 10, 10, 10, 10]
+    # every other camera of a chain holds every pair: c1, c3 and one of c4/c5 for the last pair
+    main = covering_main_cameras(IDS, chain, weights, max_cameras=3)
+    assert len(main) == 3 and pair_coverage(main, chain, weights) == 1.0
+    assert main == ("c1", "c3", "c4")  # c4 before c5: it has the data of two pairs
+    two = covering_main_cameras(IDS, chain, weights, max_cameras=2)
+    assert pair_coverage(two, chain, weights) == pytest.approx(0.8)  # 4 of 5 pairs, the best two can do
+    # weights decide: a heavy pair is covered first
+    heavy = covering_main_cameras(IDS, chain, [1, 1, 1, 1, 100], max_cameras=1)
+    assert heavy in (("c4",), ("c5",)) and pair_coverage(heavy, chain, [1, 1, 1, 1, 100]) >= 100 / 104
+    assert pair_coverage(("c5",), chain, weights) == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="max_cameras must be >= 0"):
+        covering_main_cameras(IDS, chain, max_cameras=-1)

@@ -236,7 +236,7 @@ def test_run_without_usable_pairs_is_a_clear_error(tmp_path, capsys):
     scene = make_synthetic("castle", tmp_path / "c", width=96, height=72, num_cameras=3, match=False)
     assert main(["run", str(scene.root), "--out", str(tmp_path / "o.zarr")]) == 2
     err = capsys.readouterr().err
-    assert "pairs = []" in err and "no camera is in 2 or more pairs" in err
+    assert "pairs = []" in err and "no camera is in a pair" in err
     assert main(["run", str(tmp_path / "o.zarr"), "--out", str(tmp_path / "o.zarr"), "--main-cameras", "camX"]) == 2
     assert "main_cameras = ['camX']" in capsys.readouterr().err
 

@@ -1,11 +1,103 @@
-"""Camera selection, thesis 3.2: main cameras and supporting cameras."""
+"""Camera selection, thesis 3.2: main cameras and supporting cameras.
+
+By default every camera with data is main (:func:`covering_main_cameras`):
+a main camera's depths come only from its own pairs (3.3.1), so a pair
+between two supporting cameras is data the fusion never sees, and a
+supporting camera's centre is held by the main ones instead of holding
+them. The thesis' rule (:func:`select_main_cameras`: in at least two pairs,
+connected) stays available; it leaves the ends of a chain of pairs out.
+"""
 
 from __future__ import annotations
 
 from collections import defaultdict, deque
-from typing import Iterable, Sequence
+from typing import Iterable, Mapping, Sequence
 
-__all__ = ["select_main_cameras", "camera_groups"]
+__all__ = ["select_main_cameras", "covering_main_cameras", "pair_coverage", "camera_groups"]
+
+
+def pair_coverage(main: Sequence[str], pairs: Sequence[tuple[str, str]], weights: Sequence[float] | None = None) -> float:
+    """Share of the correspondences (``weights``: matches per pair) whose pair has a main camera.
+
+    Those are the data the fusion uses (3.3.1: a main camera takes the data
+    of its own pairs; a pair of two supporting cameras feeds nobody). 1.0
+    when there are no pairs.
+    """
+    weights = [1.0] * len(pairs) if weights is None else [float(w) for w in weights]
+    total = sum(weights)
+    if total <= 0:
+        return 1.0
+    main = set(main)
+    return sum(w for (a, b), w in zip(pairs, weights) if a in main or b in main) / total
+
+
+def covering_main_cameras(
+    camera_ids: Sequence[str],
+    pairs: Sequence[tuple[str, str]],
+    weights: Sequence[float] | None = None,
+    *,
+    max_cameras: int = 0,
+) -> tuple[str, ...]:
+    """Main cameras that cover the scene's data: all of them, or at most ``max_cameras``.
+
+    Every camera in at least one pair is main when ``max_cameras`` is 0 or
+    at least their number. Otherwise the set is grown greedily: first the
+    camera whose pairs hold the most correspondences not yet in a main
+    camera's pair (a weighted vertex cover of the pair graph, so the chosen
+    cameras use as much of the data as the budget allows), then, once every
+    pair has a main camera, the cameras with the most correspondences (more
+    main cameras fuse more). Ties go to the earlier camera.
+
+    Parameters
+    ----------
+    camera_ids : sequence of str
+        All cameras, in scene order.
+    pairs : sequence of (str, str)
+        The stereo pairs.
+    weights : sequence of float, optional
+        Correspondences per pair (default 1 each).
+    max_cameras : int, optional
+        The budget of main cameras; 0: no limit.
+
+    Returns
+    -------
+    main : tuple of str
+        Main camera ids in scene order.
+
+    Raises
+    ------
+    ValueError
+        If no camera is in a pair, or ``max_cameras`` is negative.
+    """
+    if max_cameras < 0:
+        raise ValueError(f"max_cameras must be >= 0, got {max_cameras}")
+    order = {c: i for i, c in enumerate(camera_ids)}
+    pairs = [tuple(p) for p in pairs]
+    weights = [1.0] * len(pairs) if weights is None else [float(w) for w in weights]
+    incident: dict[str, list[int]] = defaultdict(list)
+    for k, (a, b) in enumerate(pairs):
+        for c in (a, b):
+            if c not in order:
+                raise ValueError(f"pairs: pair ({a}, {b}) names a camera not in camera_ids")
+        incident[a].append(k)
+        if b != a:
+            incident[b].append(k)
+    candidates = [c for c in camera_ids if incident[c]]
+    if not candidates:
+        raise ValueError("no camera is in a pair, so none can be main; match pairs first (depfusion match)")
+    if max_cameras == 0 or max_cameras >= len(candidates):
+        return tuple(candidates)
+    covered = [False] * len(pairs)
+    chosen: list[str] = []
+    while len(chosen) < max_cameras:
+        rest = [c for c in candidates if c not in chosen]
+        gain = {c: sum(weights[k] for k in incident[c] if not covered[k]) for c in rest}
+        data = {c: sum(weights[k] for k in incident[c]) for c in rest}
+        best = max(rest, key=lambda c: (gain[c], data[c], -order[c]))
+        chosen.append(best)
+        for k in incident[best]:
+            covered[k] = True
+    return tuple(sorted(chosen, key=order.__getitem__))
 
 
 def select_main_cameras(

@@ -10,8 +10,16 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, fields, replace
+from enum import Enum
 
-__all__ = ["FusionOptions"]
+__all__ = ["FusionOptions", "CameraSelection"]
+
+
+class CameraSelection(str, Enum):
+    """Which cameras are main when the user names none (3.2)."""
+
+    ALL = "all"  # every camera with a pair (or a covering set of max_main_cameras, workers.cameras)
+    THESIS = "thesis"  # 3.2: in at least min_pairs_per_main_camera pairs, connected through main-main pairs
 
 
 @dataclass(frozen=True)
@@ -27,7 +35,12 @@ class FusionOptions:
     # the changed labels are counted against the nearest of their visibility maps (2: a 2-cycle settles)
 
     # --- camera selection, 3.2 --------------------------------------------------------------
-    min_pairs_per_main_camera: int = 2  # 3.2: a main camera is in at least two disparity maps
+    camera_selection: CameraSelection = CameraSelection.ALL  # ours: every camera main (its pairs are data the
+    # fusion otherwise drops, and its centre is estimated); "thesis": the rule of 3.2
+    max_main_cameras: int = 0  # ours: with camera_selection "all", at most this many main cameras, chosen to
+    # cover the most correspondences (workers.cameras.covering_main_cameras); 0: no limit
+    min_pairs_per_main_camera: int = 2  # 3.2 (camera_selection "thesis"): a main camera is in at least two
+    # disparity maps
     max_cameras_per_solve: int = 0  # ours, 5.2 "Scenes with high complexity" ("decompose the problem to
     # subsets of cameras"): with more main cameras than this, they are split into groups of at most this
     # many neighbours (workers.cameras.camera_groups), each group's depths one coupled system and one depth
@@ -196,6 +209,9 @@ class FusionOptions:
             ("max_changed_fraction", 0 <= self.max_changed_fraction < 1, "must be in [0, 1)"),
             ("convergence_tolerance", 0 <= self.convergence_tolerance < 1, "must be in [0, 1)"),
             ("convergence_lag", self.convergence_lag >= 1, "must be >= 1"),
+            ("camera_selection", self.camera_selection in tuple(CameraSelection),
+             f"must be one of {', '.join(m.value for m in CameraSelection)}"),
+            ("max_main_cameras", self.max_main_cameras >= 0, "must be >= 0 (0: no limit)"),
             ("min_pairs_per_main_camera", self.min_pairs_per_main_camera >= 1, "must be >= 1"),
             ("max_cameras_per_solve", self.max_cameras_per_solve >= 0, "must be >= 0 (0: one system)"),
             ("alpha", 0 <= self.alpha <= 1, "must be in [0, 1]"),
@@ -293,7 +309,13 @@ class FusionOptions:
         for name, value in values.items():
             default = getattr(cls(), name)
             kind = type(default)
-            if kind is bool:
+            if issubclass(kind, Enum):
+                try:
+                    value = kind(value)
+                except ValueError:
+                    raise ValueError(f"{source}: {name} = {value!r}: must be one of "
+                                     f"{', '.join(m.value for m in kind)}") from None
+            elif kind is bool:
                 if not isinstance(value, bool):
                     raise ValueError(f"{source}: {name} = {value!r}: must be true or false")
             elif kind is int:
