@@ -588,21 +588,39 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict], final: bool = 
         io.shutdown(wait=True)
 
 
-def _resection_inputs(plan: Plan, iteration: int, cameras):
-    """What the resection of ``cameras`` reads besides their new depths: each pair's measured pixels,
-    ``{pair: (xa, xb)}`` as float64 (N, 2), and, for the main partners outside ``cameras`` (5.2: other
-    solve groups), their depths (float64) and labels at the iteration's start, ``{camera: (depth, v)}``."""
-    store = open_store(plan.store, "r")
+def _supporting(plan: Plan) -> list[str]:
+    """The supporting cameras with a main partner: their centres are resected from the main cameras' surface."""
+    return [c for c in plan.camera_ids if not plan.is_main(c) and plan.pairs_of(c)]
+
+
+def _keep_gauge(store, plan: Plan, centres, estimated) -> None:
+    """Apply to the rows ``estimated`` of ``centres`` (all cameras, in place) the translation and scale
+    that fit them to the input centres (workers.centres.keep_gauge: no image fixes those)."""
+    rows = [plan.camera_number(c) for c in estimated]
+    reference = np.stack([c.C for c in store.cameras()])[rows]
+    centres[rows], _ = centres_k.keep_gauge(centres[rows], reference)
+
+
+def _measured_pixels(store, plan: Plan, cameras) -> dict:
+    """Each pair of ``cameras``' measured pixels, ``{pair: (xa, xb)}`` as float64 (N, 2)."""
     matches = {}
     for i in cameras:
         for pair, _, _ in plan.pairs_of(i):
             if pair.name not in matches:
                 _, xa, xb = store.read_matches(pair.name)
                 matches[pair.name] = (np.ascontiguousarray(xa, np.float64), np.ascontiguousarray(xb, np.float64))
+    return matches
+
+
+def _resection_inputs(plan: Plan, iteration: int, cameras):
+    """What the resection of ``cameras`` reads besides their new depths: :func:`_measured_pixels`,
+    and, for the main partners outside ``cameras`` (5.2: other solve groups), their depths (float64)
+    and labels at the iteration's start, ``{camera: (depth, v)}``."""
+    store = open_store(plan.store, "r")
     others = sorted({j for i in cameras for j in plan.partners(i) if plan.is_main(j)} - set(cameras))
     maps = {c: (read_state(store, iteration, c, "depth_interpolated").astype(np.float64),
                 read_state(store, iteration, c, "visibility_discontinuity")) for c in others}
-    return matches, maps
+    return _measured_pixels(store, plan, cameras), maps
 
 
 def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, matches, t0, whole=True):
@@ -675,9 +693,14 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
         pairs, others = matches.result()  # (5.2: other groups' cameras at their depths of the iteration's start)
         depths = {**dict(zip(main, solution.depths)), **{c: d for c, (d, _) in others.items()}}
         labels = {**dict(zip(main, visibilities)), **{c: v for c, (_, v) in others.items()}}
-        new, resection = _resect_centres(plan, cams, depths, labels, pairs, main)
+        estimated = main + (_supporting(plan) if whole else [])  # (5.2: centres_task resects the supporting ones)
+        new, resection = _resect_centres(plan, cams, depths, labels, pairs, estimated)
+        for c in estimated:
+            centres[plan.camera_number(c)] = cams[c].C + o.centre_step * (new[c] - cams[c].C)
+        if whole:
+            _keep_gauge(store, plan, centres, estimated)
         for k, c in enumerate(main):
-            solution.centres[k] = cams[c].C + o.centre_step * (new[c] - cams[c].C)
+            solution.centres[k] = centres[plan.camera_number(c)]
         solution.centre_shift[:] = np.linalg.norm(solution.centres - layout.centres, axis=1)
     for k, c in enumerate(main):
         centres[plan.camera_number(c)] = solution.centres[k]
@@ -736,8 +759,14 @@ def centres_task(plan: Plan, iteration: int, groups: list[dict]) -> dict:
     centres = np.stack([cams[c].C for c in plan.camera_ids])
     for c in plan.main:
         centres[plan.camera_number(c)] = new[c]
+    supporting = _supporting(plan) if plan.options.centres_resected else []
+    resected = {}
+    if supporting:  # (3.5.5) from the groups' new surfaces, as the whole system's depth task does
+        resected = _resect_supporting(plan, store, iteration, cams, supporting, centres)
+    if plan.options.centres_resected:
+        _keep_gauge(store, plan, centres, list(plan.main) + supporting)
     arrays = [write_state(store, iteration, None, "centres", centres, step=step)]
-    shifts = {c: shift for r in groups for c, shift in r["centre_shift"].items()}
+    shifts = {c: float(np.linalg.norm(centres[plan.camera_number(c)] - cams[c].C)) for c in plan.main}
     total = lambda key: sum(r[key] for r in groups)  # noqa: E731
     receipt = {
         "unknowns": total("unknowns"),
@@ -745,8 +774,8 @@ def centres_task(plan: Plan, iteration: int, groups: list[dict]) -> dict:
         "equations": total("equations"),
         "nonzeros": total("nonzeros"),
         "solver": _merged_solver([r["solver"] for r in groups]),
-        "centre_shift": {c: shifts[c] for c in plan.main},  # (as each group measured it)
-        "resection": {c: info for r in groups for c, info in r["resection"].items()},
+        "centre_shift": {c: shifts[c] for c in plan.main},
+        "resection": {**{c: info for r in groups for c, info in r["resection"].items()}, **resected},
         "build_seconds": total("build_seconds"),
         "centres_seconds": time.perf_counter() - t0,
         "seconds": total("seconds") + time.perf_counter() - t0,
@@ -756,19 +785,34 @@ def centres_task(plan: Plan, iteration: int, groups: list[dict]) -> dict:
     return receipt
 
 
+def _resect_supporting(plan: Plan, store, iteration: int, cams, supporting, centres) -> dict:
+    """Resect the ``supporting`` cameras' centres into ``centres`` (in place) from the main partners'
+    depths of ``iteration`` (5.2: solved by the groups' depth tasks); returns the resection receipts."""
+    partners = sorted({j for c in supporting for j in plan.partners(c)}, key=plan.camera_number)
+    depths = {j: read_state(store, iteration, j, "depth").astype(np.float64) for j in partners}
+    labels = {j: read_state(store, iteration, j, "visibility_discontinuity") for j in partners}
+    matches = _measured_pixels(store, plan, supporting)
+    new, info = _resect_centres(plan, cams, depths, labels, matches, supporting)
+    for c in supporting:
+        centres[plan.camera_number(c)] = cams[c].C + plan.options.centre_step * (new[c] - cams[c].C)
+    return info
+
+
 def _resect_centres(plan: Plan, cams, depths, visibilities, matches, cameras):
-    """The centres of the main cameras ``cameras`` from the lines their matches put them on (3.5.5,
-    workers/centres.py); ``depths`` and ``visibilities`` hold those cameras and their main partners.
+    """The centres of ``cameras`` from the lines their matches put them on (3.5.5,
+    workers/centres.py); ``depths`` and ``visibilities`` hold the main ones among them and their main
+    partners.
 
     For a match of a pair (i, j) with measured pixels x_i, x_j and the fused
     depths (data pixels only, v = 2) with the centres fixed:
 
-    * i's own surface point ``C_i + o`` (``o = lambda_i R_i^T K_i^-1 x_i``)
+    * when i is main, i's own surface point ``C_i + o`` (``o = lambda_i R_i^T K_i^-1 x_i``)
       must lie on j's ray through x_j: ``C_i`` on the line through
       ``C_j - o`` along that ray (every partner; the only one for a
       supporting j);
     * when j is main, j's surface point at x_j must lie on i's ray through
-      x_i: ``C_i`` on the line through that point along i's ray (resection).
+      x_i: ``C_i`` on the line through that point along i's ray (resection;
+      the only one for a supporting i, whose centre the main cameras' surface holds).
 
     ``matches`` is ``{pair: (x_a, x_b)}`` (:func:`_resection_inputs`; read once, the threads only compute).
     """
@@ -783,7 +827,7 @@ def _resect_centres(plan: Plan, cams, depths, visibilities, matches, cameras):
         return ZU[0, :n], ZU[1, :n]
 
     def size(i):
-        return sum(len(matches[pair.name][side]) * (2 if plan.is_main(j) else 1) for pair, side, j in plan.pairs_of(i))
+        return sum(len(matches[pair.name][side]) * (plan.is_main(i) + plan.is_main(j)) for pair, side, j in plan.pairs_of(i))
 
     n_most = max(size(i) for i in cameras) if cameras else 0
 
@@ -797,11 +841,12 @@ def _resect_centres(plan: Plan, cams, depths, visibilities, matches, cameras):
         r0 = 0
         for j, (xi, xj) in parts:
             cj = cams[j]
-            r1 = r0 + len(xi)
-            o = centres_k.surface_points(ci.K, ci.R, zero, depths[i], valid[i], xi, out=Z[r0:r1])
-            np.subtract(np.asarray(cj.C, np.float64), o, out=o)
-            centres_k.rays(cj.K, cj.R, xj, out=U[r0:r1])
-            r0 = r1
+            if plan.is_main(i):
+                r1 = r0 + len(xi)
+                o = centres_k.surface_points(ci.K, ci.R, zero, depths[i], valid[i], xi, out=Z[r0:r1])
+                np.subtract(np.asarray(cj.C, np.float64), o, out=o)
+                centres_k.rays(cj.K, cj.R, xj, out=U[r0:r1])
+                r0 = r1
             if plan.is_main(j):
                 r1 = r0 + len(xi)
                 centres_k.surface_points(cj.K, cj.R, cj.C, depths[j], valid[j], xj, out=Z[r0:r1])

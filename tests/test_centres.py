@@ -231,3 +231,21 @@ def test_compiled_selection_reproduces_the_numpy_expressions():
     use = np.empty(1001, bool)
     assert ck._cut(angle, ok, 0.5, use) == np.count_nonzero(ok & (angle <= 0.5))
     np.testing.assert_array_equal(use, ok & (angle <= 0.5))
+
+
+def test_keep_gauge_undoes_a_common_translation_and_scale():
+    rng = np.random.default_rng(3)
+    reference = rng.normal(size=(6, 3)) * 4
+    moved = 1.3 * reference + np.array([0.5, -2.0, 1.0])
+    out, scale = ck.keep_gauge(moved, reference)
+    assert np.allclose(out, reference, atol=1e-12) and scale == pytest.approx(1 / 1.3)
+    # other motions are kept: the input's mean stays, the relative configuration changes as estimated
+    noisy = reference + rng.normal(size=(6, 3)) * 0.01
+    out, _ = ck.keep_gauge(noisy, reference)
+    assert np.allclose(out.mean(axis=0), reference.mean(axis=0), atol=1e-12)
+    assert not np.allclose(out, reference, atol=1e-4)
+    assert np.linalg.norm(out - reference) <= np.linalg.norm(noisy - reference)  # the best s, t: never worse
+    one, s1 = ck.keep_gauge(reference[:1] + 1.0, reference[:1])
+    assert np.array_equal(one, reference[:1]) and s1 == 1.0
+    with pytest.raises(ValueError, match="one shape"):
+        ck.keep_gauge(reference, reference[:3])

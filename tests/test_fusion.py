@@ -266,3 +266,36 @@ def test_convergence_criterion_of_5_2():
     assert has_converged([it0, entry(4000, 1500), entry(4100, 1480)], o)  # both counts stopped changing
     assert not has_converged([it0, entry(2700, 1500), entry(4700, 1480)], o)  # labels oscillate
     assert not has_converged([it0, entry(4000, 700), entry(4000, 1800)], o)  # repairs still growing
+
+
+def test_supporting_centres_are_resected_and_the_gauge_is_the_inputs(tmp_path):
+    """Main cameras named by the user (cam01, cam02): the supporting cam00 and cam03 are resected from
+    the main cameras' surface too (3.5.5), and the estimated centres keep the input's mean (the gauge
+    no image fixes, workers.centres.keep_gauge). Every centre perturbed by 0.3% of the mean depth."""
+    from service.fusion import run_fusion
+    from storage.synth import read_cameras_true
+    from workers.centres import keep_gauge
+
+    scene = make_synthetic("castle", tmp_path / "castle", width=160, height=120, num_cameras=4,
+                           perturb_centres=0.003)
+    true = read_cameras_true(scene.root)
+    store = ingest(scene.root, tmp_path / "castle.zarr")
+    result = run_fusion(store, FusionOptions(num_iterations=3, min_iterations=3), main_cameras=["cam01", "cam02"],
+                        scheduler="sync")
+    assert result.main == ("cam01", "cam02")
+    s = open_store(store)
+    ids = list(s.camera_ids)
+    before = np.stack([c.C for c in s.cameras()])
+    after = s.read_array("state/it003/centres")
+    truth = np.stack([true[c] for c in ids])
+    assert np.all(np.linalg.norm(after - before, axis=1) > 0)  # every camera moved, supporting ones too
+    assert np.allclose(after.mean(axis=0), before.mean(axis=0), rtol=0, atol=1e-9)
+
+    def aligned_error(C):  # after the translation and scale that fit C to the truth
+        fitted, _ = keep_gauge(C, truth)
+        return np.linalg.norm(fitted - truth, axis=1)
+
+    err_before, err_after = aligned_error(before), aligned_error(after)
+    assert err_after.mean() < 0.8 * err_before.mean()
+    supporting = [ids.index("cam00"), ids.index("cam03")]
+    assert err_after[supporting].mean() < err_before[supporting].mean()

@@ -17,7 +17,9 @@ update of each main centre):
   robust by trimming);
 * :func:`retriangulate` -- re-triangulate the correspondences that still
   sit at their triangulated position after the centres moved (the repaired
-  ones, 3.5.6, are left to the repair).
+  ones, 3.5.6, are left to the repair);
+* :func:`keep_gauge` -- the common translation and scale of the estimated
+  centres, which no image determines, taken from the input centres.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["rays", "closest_points_on_rays", "centre_from_lines", "resect_centre", "retriangulate", "surface_points"]
+__all__ = ["rays", "closest_points_on_rays", "centre_from_lines", "resect_centre", "retriangulate", "surface_points",
+           "keep_gauge"]
 
 
 def _pixels(pixels, name="pixels"):
@@ -465,3 +468,40 @@ def surface_points(K, R, C, depth, valid, pixels, *, out=None):
     M = np.linalg.inv(np.asarray(K, dtype=np.float64)).T @ np.asarray(R, dtype=np.float64)
     _surface_points_kernel(x, depth, valid, M, np.asarray(C, dtype=np.float64).reshape(3), out)  # one pass
     return out
+
+
+def keep_gauge(centres, reference):
+    """``centres`` moved by the common translation and scale that fit them best to ``reference``.
+
+    With the rotations and internal parameters given, images fix the camera
+    centres (and the surface with them) only up to one translation and one
+    scale: the data of 2.1.2 are the same for ``s C + t``. When every centre
+    is estimated (3.5.5), nothing else holds that gauge, so it is taken from
+    the input: the ``s, t`` minimising ``sum_k ||s C_k + t - C0_k||^2`` (the
+    mean centre of the input kept, and the scale that agrees with it best)
+    are applied. One camera keeps its reference centre.
+
+    Parameters
+    ----------
+    centres : (N, 3) array_like
+        The estimated centres.
+    reference : (N, 3) array_like
+        The input centres of the same cameras.
+
+    Returns
+    -------
+    centres : (N, 3) ndarray
+    scale : float
+        ``s`` (1 for one camera).
+    """
+    C = np.asarray(centres, dtype=np.float64)
+    C0 = np.asarray(reference, dtype=np.float64)
+    if C.ndim != 2 or C.shape[1] != 3 or C0.shape != C.shape:
+        raise ValueError(f"centres and reference must have one shape (N, 3), got {C.shape}, {C0.shape}")
+    if len(C) == 0:
+        return C.copy(), 1.0
+    a = C - C.mean(axis=0)
+    b = C0 - C0.mean(axis=0)
+    spread = float(np.sum(a * a))
+    scale = float(np.sum(a * b)) / spread if spread > 0 else 1.0
+    return C0.mean(axis=0) + scale * a, scale
