@@ -23,14 +23,14 @@ from __future__ import annotations
 import logging
 import struct
 from dataclasses import dataclass
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from . import images
 from .errors import InputError
-from .importing import copy_image, read_any_image, staged_scene_dir, unique_camera_ids
+from .importing import copy_image, header_size, read_any_image, source_file, staged_scene_dir, unique_camera_ids
 from .scene import Camera, Scene, load_scene, write_scene
 
 __all__ = [
@@ -172,8 +172,9 @@ def _check_camera(cam_id, model, width, height, params, where, path) -> ColmapCa
     n = _MODEL_BY_NAME[model][1]
     if len(params) != n:
         raise ColmapError(f"{where}: camera {cam_id}: params = {list(params)}: model {model} takes {n} parameters, got {len(params)}")
-    if width <= 0 or height <= 0:
-        raise ColmapError(f"{where}: camera {cam_id}: width/height = {width}x{height}: must be positive")
+    if width <= 0 or height <= 0 or width * height > images.MAX_IMAGE_PIXELS:
+        raise ColmapError(f"{where}: camera {cam_id}: width/height = {width}x{height}: must be positive, "
+                          f"at most {images.MAX_IMAGE_PIXELS} pixels")
     params = np.asarray(params, dtype=np.float64)
     if not np.all(np.isfinite(params)):
         raise ColmapError(f"{where}: camera {cam_id}: params = {params.tolist()}: not finite")
@@ -318,6 +319,17 @@ class _Reader:
         except UnicodeDecodeError:
             raise ColmapError(f"{self.path}: {what} = {raw[:60]!r}: not UTF-8") from None
 
+    def count(self, fmt: str, min_record: int, what: str) -> int:
+        """A record count, refused when ``min_record`` bytes per record exceed what the file still holds
+        (checked before anything the count sizes is allocated)."""
+        (n,) = self.take(fmt, what)
+        left = len(self.data) - self.pos
+        if n * min_record > left:
+            raise ColmapError(
+                f"{self.path}: {what} = {n}: needs at least {n * min_record} bytes, the file holds {left} more"
+            )
+        return n
+
     def finish(self):
         if self.pos != len(self.data):
             raise ColmapError(f"{self.path}: {len(self.data) - self.pos} unexpected byte(s) after the last record at byte {self.pos}")
@@ -325,7 +337,7 @@ class _Reader:
 
 def _read_cameras_binary(path: Path) -> dict[int, ColmapCamera]:
     r = _Reader(path)
-    (n,) = r.take("Q", "number of cameras")
+    n = r.count("Q", struct.calcsize("<iiQQ"), "number of cameras")
     cams: dict[int, ColmapCamera] = {}
     for k in range(n):
         cid, model_id, width, height = r.take("iiQQ", f"camera record {k}")
@@ -348,7 +360,7 @@ _POINT2D = np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
 
 def _read_images_binary(path: Path) -> dict[int, ColmapImage]:
     r = _Reader(path)
-    (n,) = r.take("Q", "number of images")
+    n = r.count("Q", struct.calcsize("<idddddddi") + 1 + 8, "number of images")  # (name: at least its NUL)
     imgs: dict[int, ColmapImage] = {}
     for k in range(n):
         rec = r.take("idddddddi", f"image record {k}")
@@ -371,7 +383,7 @@ def _read_images_binary(path: Path) -> dict[int, ColmapImage]:
 
 def _read_points_binary(path: Path) -> tuple[np.ndarray, np.ndarray]:
     r = _Reader(path)
-    (n,) = r.take("Q", "number of points")
+    n = r.count("Q", struct.calcsize("<QdddBBBdQ"), "number of points")
     xyz = np.empty((n, 3))
     ids = np.empty(n, np.int64)
     for k in range(n):
@@ -471,6 +483,7 @@ def _undistorter(cam: ColmapCamera) -> _Undistorter:
 
 
 def _bounds(points: np.ndarray) -> np.ndarray | None:
+    points = points[np.all(np.isfinite(points), axis=1)]
     if points.shape[0] == 0:
         return None
     lo, hi = np.percentile(points, BOUNDS_PERCENTILES, axis=0)
@@ -480,6 +493,30 @@ def _bounds(points: np.ndarray) -> np.ndarray | None:
         log.info("3D points span a flat box %s..%s; no bounds written", lo.tolist(), hi.tolist())
         return None
     return np.stack([lo, hi])
+
+
+def _check_images(model: ColmapModel, images_dir: Path) -> None:
+    """Every image's camera, name (inside ``images_dir``), quaternion and, from the file's header
+    alone, size, before anything is decoded or an undistortion map is built for its camera."""
+    for img in model.images.values():
+        if img.camera_id not in model.cameras:
+            raise ColmapError(f"{img.where}: image {img.id} ({img.name}): CAMERA_ID = {img.camera_id}: no such camera")
+        if not img.name:
+            raise ColmapError(f"{img.where}: image {img.id}: NAME = '': must be a path relative to --images")
+        src = source_file(images_dir, img.name, f"{img.where}: image {img.id}: NAME", error=ColmapError)
+        n = float(np.linalg.norm(img.qvec))
+        if not n > 1e-12:
+            raise ColmapError(f"{img.where}: image {img.id} ({img.name}): qvec = {img.qvec.tolist()}: zero quaternion")
+        cam = model.cameras[img.camera_id]
+        size = header_size(src)
+        if size is None:  # not PNG or JPEG (TIFF, BMP, ...): decoded to learn its size
+            rgb = read_any_image(src, img.name, error=ColmapError)
+            size = (rgb.shape[1], rgb.shape[0])
+        if size not in ((cam.width, cam.height), (cam.height, cam.width)):
+            raise ColmapError(
+                f"{src}: image {img.id} ({img.name}): size = {size[0]}x{size[1]}: camera {cam.id} "
+                f"({cam.where}) is {cam.width}x{cam.height}"
+            )
 
 
 def import_colmap(model_dir, images_dir, out_dir, *, overwrite: bool = False) -> Scene:
@@ -523,16 +560,9 @@ def import_colmap(model_dir, images_dir, out_dir, *, overwrite: bool = False) ->
         raise ColmapError(f"{model_dir}: images: the model has no registered image")
     if not images_dir.is_dir():
         raise ColmapError(f"{images_dir}: --images: folder is missing")
-    for img in model.images.values():
-        if img.camera_id not in model.cameras:
-            raise ColmapError(f"{img.where}: image {img.id} ({img.name}): CAMERA_ID = {img.camera_id}: no such camera")
-        if not img.name or PurePosixPath(img.name.replace("\\", "/")).is_absolute() or ".." in PurePosixPath(img.name).parts:
-            raise ColmapError(f"{img.where}: image {img.id}: NAME = {img.name!r}: must be a path relative to --images")
-        n = float(np.linalg.norm(img.qvec))
-        if not n > 1e-12:
-            raise ColmapError(f"{img.where}: image {img.id} ({img.name}): qvec = {img.qvec.tolist()}: zero quaternion")
+    _check_images(model, images_dir)
     used = sorted({img.camera_id for img in model.images.values()})
-    undist = {cid: _undistorter(model.cameras[cid]) for cid in used}
+    undist = {cid: _undistorter(model.cameras[cid]) for cid in used}  # (sizes checked against the images)
     ordered = sorted(model.images.values(), key=lambda im: (im.name, im.id))
     ids = unique_camera_ids([im.name for im in ordered])
     bounds = _bounds(model.points)

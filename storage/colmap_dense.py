@@ -168,6 +168,11 @@ def write_sparse_model(model_dir, cameras, points, tracks) -> None:
     atomic_write_bytes(model_dir / "points3D.bin", pts)
 
 
+def _is_workspace(root: Path) -> bool:
+    """A folder :func:`write_dense_workspace` wrote (its ``stereo/fusion.cfg``): the only kind it replaces."""
+    return (Path(root) / "stereo" / "fusion.cfg").is_file()
+
+
 def write_dense_workspace(root, cameras, images, depth_maps, normal_maps, points, tracks, *, overwrite=False) -> Path:
     """Write a COLMAP dense workspace (layout in the module docstring), built beside ``root`` and renamed.
 
@@ -196,7 +201,7 @@ def write_dense_workspace(root, cameras, images, depth_maps, normal_maps, points
     missing = [c for c in list(depth_maps) + ids if c not in images]
     if missing or any(c not in ids for c in depth_maps):
         raise ValueError(f"images must hold every camera and depth_maps only known cameras; missing {missing}")
-    with staged_directory(root, overwrite=overwrite) as tmp:
+    with staged_directory(root, overwrite=overwrite, replaceable=_is_workspace) as tmp:
         for c in cameras:
             write_image(tmp / "images" / f"{c.id}.png", images[c.id])
         write_sparse_model(tmp / "sparse", cameras, points, tracks)

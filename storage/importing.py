@@ -13,12 +13,12 @@ import shutil
 import tempfile
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from . import images
 from .errors import InputError
-from .scene import load_scene
+from .scene import FORMAT as SCENE_FORMAT
+from .scene import is_scene_folder, load_scene, path_problem
 
 class ImportOutputError(InputError):
     """The output folder of an import cannot be written (e.g. exists and is not empty)."""
@@ -51,57 +51,68 @@ def unique_camera_ids(names) -> list[str]:
     return out
 
 
+def source_file(folder, name: str, where: str, error=InputError) -> Path:
+    """``folder/name`` for an image an importer's input names, refused (``error``, naming
+    ``where``) when it is absolute, holds ``..`` or resolves (symbolic links followed)
+    outside ``folder``."""
+    problem = path_problem(folder, name)
+    if problem is not None:
+        raise error(f"{where} = {name!r}: {problem} (the images folder {folder})")
+    return Path(folder) / name
+
+
 def copy_image(src, dest_dir, camera_id: str, error=InputError) -> tuple[str, int, int]:
     """Put image ``src`` into ``dest_dir/images/`` as camera ``camera_id``.
 
     PNG and JPEG files are copied byte for byte (as ``<id>.png`` / ``<id>.jpg``);
     any other 8-bit format OpenCV decodes (TIFF, BMP, ...) is written as PNG.
+    The file is decoded once, to check it.
 
     Returns
     -------
     (relative path, width, height)
     """
     src = Path(src)
-    if not src.is_file():
-        raise error(f"{src}: image (camera {camera_id}): file is missing")
-    head = src.read_bytes()[:8]
-    if head.startswith(images._PNG_MAGIC) or head.startswith(images._JPEG_MAGIC):
-        problem = images.image_problem(src)
-        if problem is not None:
-            raise error(f"{src}: image (camera {camera_id}): {problem}")
-        suffix = ".png" if head.startswith(images._PNG_MAGIC) else ".jpg"
-        rel = f"images/{camera_id}{suffix}"
-        (Path(dest_dir) / "images").mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(src, Path(dest_dir) / rel)
-        width, height = _image_size(src)
-        return rel, width, height
-    rgb = read_any_image(src, camera_id, error=error)
-    rel = f"images/{camera_id}.png"
-    images.write_image(Path(dest_dir) / rel, rgb)
+    data = _source_bytes(src, camera_id, error)
+    problem, rgb = images.decode_any(src, data)
+    if problem is not None:
+        raise error(f"{src}: image (camera {camera_id}) = {src.name!r}: {problem}")
+    (Path(dest_dir) / "images").mkdir(parents=True, exist_ok=True)
+    if data.startswith((images._PNG_MAGIC, images._JPEG_MAGIC)):
+        rel = f"images/{camera_id}{'.png' if data.startswith(images._PNG_MAGIC) else '.jpg'}"
+        images.atomic_write_bytes(Path(dest_dir) / rel, data)
+    else:
+        rel = f"images/{camera_id}.png"
+        images.write_image(Path(dest_dir) / rel, rgb)
     return rel, rgb.shape[1], rgb.shape[0]
 
 
-def read_any_image(src, camera_id: str, error=InputError) -> np.ndarray:
-    """Read any 8-bit image OpenCV decodes as ``(H, W, 3) uint8`` RGB."""
-    src = Path(src)
+def _source_bytes(src: Path, camera_id: str, error) -> bytes:
     if not src.is_file():
-        raise error(f"{src}: image (camera {camera_id}): file is missing")
-    data = np.frombuffer(src.read_bytes(), np.uint8)
-    raw = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise error(f"{src}: image (camera {camera_id}): not an image OpenCV can decode")
-    if raw.dtype != np.uint8:
-        raise error(f"{src}: image (camera {camera_id}): not 8-bit (dtype {raw.dtype})")
-    problem = images.image_problem(src)
-    if problem is not None and problem != "not a PNG or JPEG file":
-        raise error(f"{src}: image (camera {camera_id}): {problem}")
-    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
-    return np.ascontiguousarray(bgr[:, :, ::-1])
+        raise error(f"{src}: image (camera {camera_id}) = {src.name!r}: file is missing")
+    try:
+        return src.read_bytes()
+    except OSError as exc:
+        raise error(f"{src}: image (camera {camera_id}) = {src.name!r}: cannot read: {exc.strerror}") from None
 
 
-def _image_size(path: Path) -> tuple[int, int]:
-    img = cv2.imdecode(np.frombuffer(path.read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
-    return int(img.shape[1]), int(img.shape[0])
+def read_any_image(src, camera_id: str, error=InputError) -> np.ndarray:
+    """Read any 8-bit image OpenCV decodes as ``(H, W, 3) uint8`` RGB (one decode)."""
+    src = Path(src)
+    problem, rgb = images.decode_any(src, _source_bytes(src, camera_id, error))
+    if problem is not None:
+        raise error(f"{src}: image (camera {camera_id}) = {src.name!r}: {problem}")
+    return rgb
+
+
+def header_size(src) -> tuple[int, int] | None:
+    """(width, height) a PNG or JPEG file's header gives (no decoding), None for other files."""
+    try:
+        with open(src, "rb") as f:
+            head = f.read(1 << 16)
+    except OSError:
+        return None
+    return images.header_size(head)
 
 
 @contextlib.contextmanager
@@ -111,14 +122,11 @@ def staged_scene_dir(out_dir, *, overwrite: bool = False):
     Yields the temporary folder. On normal exit the folder is validated with
     :func:`storage.scene.load_scene` (every file checked) and renamed to
     ``out_dir``; on any error it is removed and ``out_dir`` is left as it was.
-    A non-empty ``out_dir`` is refused unless ``overwrite``.
+    A non-empty ``out_dir`` is refused unless ``overwrite``, and even then
+    unless it is a depfusion scene (:func:`storage.scene.is_scene_folder`).
     """
     out_dir = Path(out_dir)
-    if out_dir.exists():
-        if not out_dir.is_dir():
-            raise ImportOutputError(f"{out_dir}: --out: exists and is not a folder")
-        if any(out_dir.iterdir()) and not overwrite:
-            raise ImportOutputError(f"{out_dir}: --out: folder exists and is not empty; remove it or choose another folder (overwrite=True replaces it)")
+    _check_out_dir(out_dir, overwrite)
     parent = out_dir.absolute().parent
     parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=parent))
@@ -126,6 +134,7 @@ def staged_scene_dir(out_dir, *, overwrite: bool = False):
     try:
         yield tmp
         load_scene(tmp)  # validate before anything is moved into place
+        _check_out_dir(out_dir, overwrite)
         old = None
         if out_dir.exists():
             if any(out_dir.iterdir()):
@@ -139,6 +148,28 @@ def staged_scene_dir(out_dir, *, overwrite: bool = False):
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _check_out_dir(out_dir: Path, overwrite: bool) -> None:
+    check_out_folder(out_dir, overwrite, ImportOutputError)
+
+
+def check_out_folder(out: Path, overwrite: bool, error, replaceable=is_scene_folder) -> None:
+    """Refuse (``error``) an ``--out`` that is a file, or a non-empty folder without ``overwrite``
+    or that ``replaceable`` (by default :func:`storage.scene.is_scene_folder`) does not accept."""
+    if not (out.exists() or out.is_symlink()):
+        return
+    where = f"{out}: --out = {str(out)!r}"
+    if not out.is_dir():
+        raise error(f"{where}: exists and is not a folder")
+    if not any(out.iterdir()):
+        return
+    if not overwrite:
+        raise error(f"{where}: folder exists and is not empty; remove it or choose another "
+                    "folder (--overwrite replaces a folder depfusion wrote)")
+    if not replaceable(out):
+        raise error(f"{where}: folder is not empty and is not one depfusion wrote (for a scene: scene.json "
+                    f"of format {SCENE_FORMAT!r}); refusing to replace it")
 
 
 def orthonormalise(R: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ from .importing import (
     _rotation_error,
     copy_image,
     orthonormalise,
+    source_file,
     staged_scene_dir,
     unique_camera_ids,
 )
@@ -263,6 +264,8 @@ def import_middlebury(par_file, images_dir, out_dir, *, views=None, overwrite: b
     rows = read_par_file(par_file)
     if not images_dir.is_dir():
         raise MiddleburyError(f"{images_dir}: --images: folder is missing")
+    for row in rows:  # every name, before any is looked at: none may leave the images folder
+        source_file(images_dir, row["name"], f"{par_file}: line {row['line']}: image", error=MiddleburyError)
     if views is not None:
         wanted = list(dict.fromkeys(int(v) for v in views))
         if not wanted:

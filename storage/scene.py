@@ -15,6 +15,7 @@ problem, each naming the file, the field and the value.
 from __future__ import annotations
 
 import json
+import reprlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path, PurePosixPath
 from typing import Iterable
@@ -22,6 +23,7 @@ from typing import Iterable
 import numpy as np
 
 from . import images
+from .arrays import ArrayFileError, load_npz
 from .errors import InputError
 
 __all__ = [
@@ -36,10 +38,18 @@ __all__ = [
     "read_matches",
     "write_matches",
     "read_pair_disparity",
+    "path_problem",
+    "is_scene_folder",
 ]
 
 FORMAT = "depfusion-scene/1"
 ROTATION_TOLERANCE = 1e-6
+MAX_IMAGE_SIDE = 1 << 16  # pixels; an image has at most images.MAX_IMAGE_PIXELS in all
+MAX_SCENE_JSON_BYTES = 64 << 20  # a scene.json of 100 000 cameras is about 60 MB
+
+
+_SHORT = reprlib.Repr()  # a value as a message shows it: bounded in depth and length, whatever the input
+_SHORT.maxlevel, _SHORT.maxlist, _SHORT.maxdict, _SHORT.maxstring, _SHORT.maxother = 4, 8, 8, 160, 160
 
 
 @dataclass(frozen=True)
@@ -53,7 +63,7 @@ class Problem:
 
     def __str__(self) -> str:
         value = self.value
-        text = repr(value) if not isinstance(value, str) else value
+        text = _SHORT.repr(value) if not isinstance(value, str) else value
         if len(text) > 120:
             text = text[:117] + "..."
         return f"{self.file}: {self.field} = {text}: {self.message}"
@@ -152,6 +162,10 @@ class Scene:
         return tuple(c.id for c in self.cameras)
 
     def path(self, relative: str) -> Path:
+        """``root / relative``, refused (:class:`SceneError`) when it leaves the scene folder."""
+        problem = path_problem(self.root, relative)
+        if problem is not None:
+            raise SceneError([Problem(str(self.root / relative), "(file)", relative, problem)])
         return self.root / relative
 
     def with_pairs(self, pairs: Iterable[Pair]) -> "Scene":
@@ -190,19 +204,16 @@ class _Checker:
         if not isinstance(value, str) or not value:
             self.add(file, field_, value, "must be a non-empty relative path string")
             return None
-        p = PurePosixPath(value.replace("\\", "/"))
-        if p.is_absolute() or value.startswith(("/", "\\")) or (len(value) > 1 and value[1] == ":"):
-            self.add(file, field_, value, "path must be relative to the scene folder")
+        problem = path_problem(self.root, value)
+        if problem is not None:
+            self.add(file, field_, value, problem)
             return None
-        if ".." in p.parts:
-            self.add(file, field_, value, "path escapes the scene folder ('..')")
-            return None
-        return str(p)
+        return str(PurePosixPath(value.replace("\\", "/")))
 
     def matrix(self, file, field_, value, shape) -> np.ndarray | None:
         try:
             arr = np.array(value, dtype=np.float64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError, RecursionError):
             self.add(file, field_, value, f"must be a numeric array of shape {shape}")
             return None
         if arr.shape != shape:
@@ -212,6 +223,40 @@ class _Checker:
             self.add(file, field_, value, "contains a non-finite number")
             return None
         return arr
+
+
+def path_problem(folder, value: str) -> str | None:
+    """Why ``value`` is not a path of a file inside ``folder``, or None.
+
+    Refused: an absolute path (also ``C:...`` and ``\\...``), a ``..``
+    component, a NUL character, and a path that leaves ``folder`` once
+    symbolic links are resolved (``images/cam00.png`` linked to a file
+    elsewhere). ``folder`` itself may be a link.
+    """
+    if "\x00" in value:
+        return "path holds a NUL character"
+    p = PurePosixPath(value.replace("\\", "/"))
+    if p.is_absolute() or value.startswith(("/", "\\")) or (len(value) > 1 and value[1] == ":"):
+        return "path must be relative to the scene folder"
+    if ".." in p.parts:
+        return "path escapes the scene folder ('..')"
+    try:
+        base = Path(folder).resolve()
+        real = (base / p).resolve()
+    except (OSError, RuntimeError) as exc:  # a loop of links
+        return f"path cannot be resolved ({exc})"
+    if real != base and base not in real.parents:
+        return f"path leaves the scene folder through a symbolic link (it resolves to {real})"
+    return None
+
+
+def is_scene_folder(path) -> bool:
+    """Whether ``path`` holds a ``scene.json`` of this format: a folder depfusion may replace."""
+    try:
+        raw = json.loads((Path(path) / "scene.json").read_text())
+    except (OSError, ValueError, RecursionError):
+        return False
+    return isinstance(raw, dict) and raw.get("format") == FORMAT
 
 
 def _check_K(chk: _Checker, file, fld, K):
@@ -260,8 +305,11 @@ def _parse_camera(chk: _Checker, i: int, raw) -> Camera | None:
     dims = []
     for key in ("width", "height"):
         v = raw.get(key)
-        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-            chk.add(file, f"{where}.{key}", v, "must be a positive integer")
+        if isinstance(v, str):
+            chk.add(file, f"{where}.{key}", repr(v), "is a string; must be a positive integer (no quotes)")
+            dims.append(None)
+        elif isinstance(v, bool) or not isinstance(v, int) or v <= 0 or v > MAX_IMAGE_SIDE:
+            chk.add(file, f"{where}.{key}", v, f"must be a positive integer of at most {MAX_IMAGE_SIDE}")
             dims.append(None)
         else:
             dims.append(v)
@@ -324,8 +372,8 @@ def _parse_pair(chk: _Checker, i: int, raw, known: set[str]) -> Pair | None:
 def _check_matches_file(chk: _Checker, scene_root: Path, pair: Pair, cams: dict[str, Camera]):
     try:
         xi, xj = read_matches(scene_root, pair)
-    except SceneError as exc:
-        chk.problems.extend(exc.problems)
+    except SceneError as exc:  # (files relative to the scene folder, as every problem here)
+        chk.problems.extend(replace(p, file=pair.matches) for p in exc.problems)
         return
     for name, x, cid in (("xi", xi, pair.cameras[0]), ("xj", xj, pair.cameras[1])):
         cam = cams[cid]
@@ -359,16 +407,8 @@ def load_scene(root, *, check_files: bool = True) -> Scene:
         Listing every problem found, each naming file, field and value.
     """
     root = Path(root)
-    file = root / "scene.json"
-    if not file.is_file():
-        raise SceneError([Problem(str(file), "(file)", str(file), "scene.json is missing")])
-    try:
-        raw = json.loads(file.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise SceneError([Problem(str(file), "(file)", str(file), f"not valid JSON: {exc}")]) from None
+    raw = _read_scene_json(root)
     chk = _Checker(root)
-    if not isinstance(raw, dict):
-        raise SceneError([Problem(str(file), "(top level)", type(raw).__name__, "must be a JSON object")])
     fmt = raw.get("format")
     if fmt != FORMAT:
         chk.add("scene.json", "format", fmt, f"unknown format version, expected {FORMAT!r}")
@@ -432,32 +472,53 @@ def load_scene(root, *, check_files: bool = True) -> Scene:
         if key not in ("format", "cameras", "pairs", "main_cameras", "bounds", "comment", "credit", "source"):
             chk.add("scene.json", key, "...", "unknown top-level field")
     if check_files:
-        by_id = {c.id: c for c in cameras}
-        for cam in cameras:
-            path = root / cam.image
-            problem = images.image_problem(path)
-            if problem is not None:
-                chk.add(cam.image, f"cameras ({cam.id}).image", cam.image, problem)
-                continue
-            img = images.read_image(path)
-            if img.shape[1] != cam.width or img.shape[0] != cam.height:
-                chk.add(
-                    cam.image,
-                    f"cameras ({cam.id}).width/height",
-                    f"{cam.width}x{cam.height}",
-                    f"image is {img.shape[1]}x{img.shape[0]}",
-                )
-        for pair in pairs:
+        _check_files(chk, root, raw_cams, cameras, pairs)
+    if chk.problems:
+        raise SceneError(_prefix(root, chk.problems))
+    extra = {k: raw[k] for k in ("comment", "credit", "source") if k in raw}
+    return Scene(root, tuple(cameras), tuple(pairs), main, bounds, extra)
+
+
+def _read_scene_json(root: Path):
+    """The parsed ``scene.json`` of ``root``: a JSON object, else a SceneError naming the file."""
+    file = root / "scene.json"
+    if not file.is_file():
+        raise SceneError([Problem(str(file), "(file)", str(file), "scene.json is missing")])
+    problem = path_problem(root, "scene.json")
+    if problem is not None:
+        raise SceneError([Problem(str(file), "(file)", str(file), problem)])
+    if file.stat().st_size > MAX_SCENE_JSON_BYTES:
+        raise SceneError([Problem(str(file), "(file)", f"{file.stat().st_size} bytes",
+                                  f"larger than {MAX_SCENE_JSON_BYTES} bytes; not a scene description")])
+    try:
+        raw = json.loads(file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise SceneError([Problem(str(file), "(file)", str(file), f"not valid JSON: {exc}")]) from None
+    except RecursionError:
+        raise SceneError([Problem(str(file), "(file)", str(file), "not valid JSON: nested too deeply")]) from None
+    if not isinstance(raw, dict):
+        raise SceneError([Problem(str(file), "(top level)", type(raw).__name__, "must be a JSON object")])
+    return raw
+
+
+def _check_files(chk: _Checker, root: Path, raw_cams, cameras, pairs) -> None:
+    """Check every image (decoded once, its size against the camera's) and pair file."""
+    by_id = {c.id: c for c in cameras}
+    index = {rc.get("id"): i for i, rc in enumerate(raw_cams) if isinstance(rc, dict) and isinstance(rc.get("id"), str)}
+    for cam in cameras:
+        where = f"cameras[{index[cam.id]}] ({cam.id})"
+        problem, _ = images.inspect_image(root / cam.image, size=(cam.width, cam.height))
+        if problem is not None and problem.startswith("image is "):
+            chk.add(cam.image, f"{where}.width/height", f"{cam.width}x{cam.height}", problem)
+        elif problem is not None:
+            chk.add(cam.image, f"{where}.image", cam.image, problem)
+    for pair in pairs:
             if any(c not in by_id for c in pair.cameras):
                 continue
             if pair.matches is not None:
                 _check_matches_file(chk, root, pair, by_id)
             else:
                 _check_disparity_file(chk, root, pair, by_id)
-    if chk.problems:
-        raise SceneError(_prefix(root, chk.problems))
-    extra = {k: raw[k] for k in ("comment", "credit", "source") if k in raw}
-    return Scene(root, tuple(cameras), tuple(pairs), main, bounds, extra)
 
 
 def _prefix(root: Path, problems: list[Problem]) -> list[Problem]:
@@ -477,12 +538,14 @@ def read_matches(root, pair: Pair) -> tuple[np.ndarray, np.ndarray]:
     root = Path(root)
     rel = pair.matches
     path = root / rel
+    problem = path_problem(root, rel)
+    if problem is not None:
+        raise SceneError([Problem(str(path), "(file)", rel, problem)])
     if not path.is_file():
         raise SceneError([Problem(str(path), "(file)", rel, "matches file is missing")])
     try:
-        with np.load(path, allow_pickle=False) as npz:
-            data = {k: npz[k] for k in npz.files}
-    except (ValueError, OSError, EOFError) as exc:
+        data = load_npz(path, kinds="fiu")
+    except ArrayFileError as exc:
         raise SceneError([Problem(str(path), "(file)", rel, f"not a readable .npz without pickles: {exc}")]) from None
     problems = []
     for key in ("xi", "xj"):
@@ -507,6 +570,9 @@ def read_matches(root, pair: Pair) -> tuple[np.ndarray, np.ndarray]:
 
 def read_pair_disparity(root, pair: Pair) -> np.ndarray:
     """Load a disparity pair's map (float32, rectified coordinates of camera 0)."""
+    problem = path_problem(root, pair.disparity)
+    if problem is not None:
+        raise images.ImageFileError(f"{Path(root) / pair.disparity}: {problem}")
     return images.read_raster(Path(root) / pair.disparity)
 
 

@@ -26,9 +26,10 @@ import numpy as np
 
 from .errors import InputError
 from .jsonfile import read_json
+from .importing import check_out_folder
 from .images import ImageFileError, atomic_write_bytes, read_raster, write_image
 from .mesh import MeshPart, write_ply
-from .scene import Scene, write_scene
+from .scene import Scene, is_scene_folder, write_scene
 
 __all__ = [
     "OutputExistsError",
@@ -50,23 +51,20 @@ class GroundTruthError(InputError):
     """A ground-truth file that cannot be used; the message names file, field and value."""
 
 
-def _check_out(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise OutputExistsError(f"{out}: --out = {str(out)!r}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise OutputExistsError(f"{out}: --out = {str(out)!r}: folder exists and is not empty; "
-                                 "remove it or choose a new folder")
+def _check_out(out: Path, overwrite: bool, replaceable) -> None:
+    check_out_folder(out, overwrite, OutputExistsError, replaceable)
 
 
 @contextmanager
-def staged_directory(out, *, overwrite: bool = False):
+def staged_directory(out, *, overwrite: bool = False, replaceable=is_scene_folder):
     """Yield a fresh temporary folder beside ``out``; on success rename it to ``out``.
 
-    Refuses a non-empty ``out`` unless ``overwrite``. On an exception the
-    temporary folder is removed and ``out`` is left untouched.
+    Refuses a non-empty ``out`` unless ``overwrite``, and even then unless
+    ``replaceable(out)`` (by default: it is a depfusion scene). On an
+    exception the temporary folder is removed and ``out`` is left untouched.
     """
     out = Path(out)
-    _check_out(out, overwrite)
+    _check_out(out, overwrite, replaceable)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.tmp{os.getpid()}"
     if tmp.exists():
@@ -74,7 +72,7 @@ def staged_directory(out, *, overwrite: bool = False):
     tmp.mkdir()
     try:
         yield tmp
-        _check_out(out, overwrite)
+        _check_out(out, overwrite, replaceable)
         if out.exists():
             old = out.parent / f".{out.name}.old{os.getpid()}"
             os.replace(out, old)

@@ -364,8 +364,13 @@ def test_refuses_non_empty_out_dir_unless_overwrite(pinhole_model):
         import_colmap(tmp / "m", tmp / "imgs", tmp / "out")
     assert isinstance(e.value, InputError)
     assert (tmp / "out" / "keep.txt").read_text() == "x"
-    scene = import_colmap(tmp / "m", tmp / "imgs", tmp / "out", overwrite=True)
-    assert not (tmp / "out" / "keep.txt").exists() and len(scene.cameras) == 3
+    with pytest.raises(ImportOutputError, match="is not one depfusion wrote"):  # a user's folder is never replaced
+        import_colmap(tmp / "m", tmp / "imgs", tmp / "out", overwrite=True)
+    assert (tmp / "out" / "keep.txt").read_text() == "x"
+    (tmp / "out" / "keep.txt").unlink()
+    import_colmap(tmp / "m", tmp / "imgs", tmp / "out")
+    scene = import_colmap(tmp / "m", tmp / "imgs", tmp / "out", overwrite=True)  # a scene folder is
+    assert len(scene.cameras) == 3
     (tmp / "empty").mkdir()
     assert len(import_colmap(tmp / "m", tmp / "imgs", tmp / "empty").cameras) == 3
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from service.cli import main
 from storage.errors import InputError
 from storage.images import write_image
 from storage.middlebury import ImportOutputError, MiddleburyError, import_middlebury, read_bounding_box
@@ -134,8 +135,15 @@ def test_out_dir_refused_unless_overwrite(small_set, tmp_path):
     with pytest.raises(ImportOutputError, match="not empty") as e:
         import_middlebury(d / "toy_par.txt", d, out)
     assert isinstance(e.value, InputError) and (out / "old.txt").exists()
+    # --overwrite replaces a depfusion scene only: a folder of the user's is never deleted
+    assert main(["import", "middlebury", str(d / "toy_par.txt"), "--images", str(d), "--out", str(out),
+                 "--overwrite"]) == 2
+    assert (out / "old.txt").read_text() == "keep" and sorted(p.name for p in out.iterdir()) == ["old.txt"]
+    (out / "old.txt").unlink()
+    import_middlebury(d / "toy_par.txt", d, out)
+    (out / "notes.txt").write_text("inside the scene")
     scene = import_middlebury(d / "toy_par.txt", d, out, overwrite=True)
-    assert not (out / "old.txt").exists() and len(scene.cameras) == 3
+    assert not (out / "notes.txt").exists() and len(scene.cameras) == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene", "toy"]  # no temp folders left
 
 

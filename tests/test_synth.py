@@ -290,8 +290,13 @@ def test_refuses_non_empty_out_and_overwrites_on_request(tmp_path):
         make_synthetic("castle", out, width=32, height=24, num_cameras=2, match=False)
     assert str(out) in str(info.value)
     assert (out / "keep.txt").is_file()
+    with pytest.raises(OutputExistsError, match="refusing to replace"):  # overwrite replaces a scene only
+        make_synthetic("castle", out, width=32, height=24, num_cameras=2, match=False, overwrite=True)
+    assert (out / "keep.txt").is_file()
+    (out / "keep.txt").unlink()
+    make_synthetic("castle", out, width=32, height=24, num_cameras=2, match=False)
     scene = make_synthetic("castle", out, width=32, height=24, num_cameras=2, match=False, overwrite=True)
-    assert not (out / "keep.txt").exists() and len(scene.cameras) == 2
+    assert len(scene.cameras) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["busy"]
 
 
