@@ -130,7 +130,7 @@ def run_depfusion(scene, work, out, *, iterations=5, config=None):
     ingest(scene, store, overwrite=True)
     options = FusionOptions.from_dict({**(config or {}), "num_iterations": int(iterations)}, source="peers")
     result = run_fusion(store, options, scheduler="threads")
-    summary = export_mesh(store, out, format="ply")
+    summary = export_mesh(store, out, format="ply", overwrite=True)  # (this benchmark's own output)
     return {"vertices": summary.vertices, "faces": summary.faces, "iterations": result.iterations,
             "main": list(result.main), "store": str(store)}
 

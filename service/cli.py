@@ -272,11 +272,12 @@ def _keep_ratio(text: str) -> float:
 def cmd_export(args) -> int:
     from service.export import export_mesh
 
-    out = args.output or Path(args.store).with_suffix(f".{args.format}")
+    out = args.output or Path(args.store).with_suffix(f".{args.format or 'ply'}")
     summary = export_mesh(
         args.store,
         out,
         format=args.format,
+        overwrite=args.overwrite,
         redundancy_removal=not args.no_redundancy_removal,
         cameras=args.cameras,
         simplify=args.simplify,
@@ -400,11 +401,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("export", help="write the fused surface as a mesh (PLY, glTF binary, OBJ or VRML)")
     p.add_argument("store", type=Path, help="a fused store")
-    p.add_argument("--format", choices=("ply", "glb", "obj", "wrl"), default="ply", help="mesh format (default ply)")
+    p.add_argument("--format", choices=("ply", "glb", "obj", "wrl"), default=None,
+                   help="mesh format (default: the suffix of -o; ply without -o); must agree with -o's suffix")
     p.add_argument("--simplify", type=_keep_ratio, default=None, metavar="RATIO",
                    help="quadric decimation per camera keeping this fraction of the triangles, 0 < RATIO <= 1")
     p.add_argument("--y-up", action="store_true", help="glb: rotate the root node so the cameras' mean up is +y")
     p.add_argument("-o", "--output", type=Path, default=None, help="file to write (default: STORE with the format's suffix)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.add_argument("--cameras", type=_camera_list, default=None, help="only these main cameras")
     p.add_argument("--no-redundancy-removal", action="store_true", help="keep every camera's full surface (skip thesis 3.8.1)")
     p.set_defaults(func=cmd_export)

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from storage.mesh import MeshPart, up_rotation, write_glb, write_obj, write_ply, write_vrml
+from storage.errors import InputError
 from storage.store import StoreError, open_store
 from workers import initialise as init_k
 from workers import mesh as mesh_k
@@ -31,9 +32,13 @@ from .state import cameras_at, pair_points, read_state
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FORMATS", "ExportSummary", "FusedMesh", "final_state", "fused_mesh", "export_mesh"]
+__all__ = ["FORMATS", "ExportError", "ExportSummary", "output_format", "FusedMesh", "final_state", "fused_mesh", "export_mesh"]
 
 FORMATS = ("ply", "glb", "obj", "wrl")
+
+
+class ExportError(InputError):
+    """An output file or format that ``depfusion export`` cannot write."""
 
 
 @dataclass(frozen=True)
@@ -216,11 +221,40 @@ def fused_mesh(store_path, *, redundancy_removal: bool = True, cameras=None, sim
     return FusedMesh(iteration, plan, cams, states, parts, faces_before)
 
 
+def output_format(out, format: str | None = None, *, overwrite: bool = False) -> str:
+    """The format of the mesh file ``out``: its suffix's (``.ply``, ``.glb``, ``.obj``, ``.wrl``).
+
+    With ``format`` given, the suffix must be that format's. An existing
+    ``out`` is refused unless ``overwrite`` (and a folder always).
+
+    Raises
+    ------
+    ExportError
+        Naming the file, the option and the value.
+    """
+    out = Path(out)
+    suffix = out.suffix.lower().lstrip(".")
+    if format is not None and format not in FORMATS:
+        raise ExportError(f"{out}: --format = {format!r}: must be one of {', '.join(FORMATS)}")
+    if suffix not in FORMATS:
+        raise ExportError(f"{out}: -o = {str(out)!r}: the suffix {out.suffix or '(none)'!r} names no mesh format; "
+                          f"use {', '.join('.' + f for f in FORMATS)}")
+    if format is not None and format != suffix:
+        raise ExportError(f"{out}: --format = {format!r}: the file's suffix {out.suffix!r} says {suffix}; "
+                          f"name the file *.{format} or drop --format")
+    if out.is_dir():
+        raise ExportError(f"{out}: -o = {str(out)!r}: is a folder")
+    if (out.exists() or out.is_symlink()) and not overwrite:
+        raise ExportError(f"{out}: -o = {str(out)!r}: exists; pass --overwrite to replace it")
+    return suffix
+
+
 def export_mesh(
     store_path,
     out,
     *,
-    format: str = "ply",
+    format: str | None = None,
+    overwrite: bool = False,
     redundancy_removal: bool = True,
     cameras=None,
     simplify: float | None = None,
@@ -233,10 +267,13 @@ def export_mesh(
     store_path : str or Path
         A fused store (``commits/fusion`` present).
     out : str or Path
-        File to write (atomically).
-    format : {"ply", "glb", "obj", "wrl"}
+        File to write (atomically); its suffix gives the format.
+    format : {"ply", "glb", "obj", "wrl"}, optional
         Binary PLY, glTF 2.0 binary, Wavefront OBJ with ``v x y z r g b``
-        colours, or VRML 2.0 (see ``storage.mesh``).
+        colours, or VRML 2.0 (see ``storage.mesh``); when given, the suffix
+        of ``out`` must agree (:func:`output_format`).
+    overwrite : bool
+        Replace an existing ``out`` (else it is refused, before any work).
     redundancy_removal : bool
         Thesis 3.8.1 (default True).
     cameras : sequence of str, optional
@@ -249,8 +286,7 @@ def export_mesh(
         cameras' mean up vector to +y (glTF's up); vertices stay in the
         world frame. Ignored for the other formats (they have no transform).
     """
-    if format not in FORMATS:
-        raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
+    format = output_format(out, format, overwrite=overwrite)
     simplify = check_simplify(simplify)
     mesh = fused_mesh(store_path, redundancy_removal=redundancy_removal, cameras=cameras, simplify=simplify)
     iteration, cams, parts, faces_before = mesh.iteration, mesh.cameras, mesh.parts, mesh.faces_before

@@ -262,6 +262,26 @@ def test_cli_export_every_format(fused_store, tmp_path, capsys):
     assert pygltflib.GLTF2().load(str(tmp_path / "s.glb")).nodes[0].matrix is not None
 
 
+def test_cli_export_takes_the_format_from_the_suffix_and_keeps_existing_files(fused_store, tmp_path, capsys):
+    store, _ = fused_store
+    glb = tmp_path / "mesh.glb"
+    assert main(["export", str(store), "-o", str(glb)]) == 0
+    assert glb.read_bytes()[:4] == b"glTF" and pygltflib.GLTF2().load(str(glb)).nodes
+    before = glb.read_bytes()
+    assert main(["export", str(store), "-o", str(glb)]) == 2  # an existing file is kept ...
+    assert "exists; pass --overwrite" in capsys.readouterr().err and glb.read_bytes() == before
+    mine = tmp_path / "notes.ply"
+    mine.write_text("my notes")
+    assert main(["export", str(store), "--format", "ply", "-o", str(mine)]) == 2 and mine.read_text() == "my notes"
+    assert main(["export", str(store), "-o", str(mine), "--overwrite"]) == 0  # ... unless asked
+    assert mine.read_bytes().startswith(b"ply\n")
+    assert main(["export", str(store), "--format", "ply", "-o", str(tmp_path / "m.glb")]) == 2
+    assert "--format = 'ply': the file's suffix '.glb' says glb" in capsys.readouterr().err
+    assert main(["export", str(store), "-o", str(tmp_path / "m.txt")]) == 2
+    assert "names no mesh format" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mesh.glb", "notes.ply"]
+
+
 @pytest.mark.parametrize("value", ["0", "2", "-0.5", "abc"])
 def test_cli_rejects_a_bad_simplify_ratio(fused_store, tmp_path, capsys, value):
     store, _ = fused_store
