@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -183,7 +184,7 @@ EXIT_FAILED, EXIT_CANCELLED = 1, 3
 def _drive(store, **kwargs) -> int:
     """Run a job in this process (run, resume, or a detached driver), reporting how it ended."""
     from service.fusion import FusionStopped, SchedulerLost
-    from service.jobs import run_job
+    from service.jobs import LeaseLost, run_job
 
     def started(record):
         print(f"job {record['job_id']} on {record['store']}", flush=True)
@@ -200,6 +201,9 @@ def _drive(store, **kwargs) -> int:
         print(f"depfusion: {exc}; the committed iterations are kept: `depfusion resume {store}` continues",
               file=sys.stderr)
         return EXIT_FAILED
+    except LeaseLost as exc:
+        print(f"depfusion: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     state = "converged" if result.converged else "stopped"
     resumed = f" (resumed after iteration {result.resumed_from})" if result.resumed_from is not None else ""
     print(f"fused {store}: main cameras {', '.join(result.main)}; {state} after {result.iterations} iterations"
@@ -208,8 +212,9 @@ def _drive(store, **kwargs) -> int:
 
 
 def cmd_run(args) -> int:
-    if args.job_id is not None:  # the detached driver started by `depfusion submit`
-        return _drive(args.out, job_id=args.job_id, adopt=True, cluster=_cluster_spec(args))
+    if args.job_id is not None:  # the detached driver started by `depfusion submit`, with its lock's token
+        token = os.environ.pop("DEPFUSION_LOCK_TOKEN", None)
+        return _drive(args.out, job_id=args.job_id, adopt=True, adopt_token=token, cluster=_cluster_spec(args))
     options = _fusion_options(args)
     cluster = _cluster_spec(args).check()  # before the store is made: bad flags leave nothing behind
     store = _prepare_store(args)
@@ -233,12 +238,18 @@ def cmd_resume(args) -> int:
     if args.detach:
         from service.jobs import submit_job
 
-        record = submit_job(args.store, cluster=_cluster_spec(args), resume=True, break_lock=args.break_lock,
-                            verbose=args.verbose)
+        record = submit_job(args.store, cluster=_cluster_spec(args), resume=True, verbose=args.verbose)
         print(record["job_id"])
         return 0
-    return _drive(args.store, resume=True, break_lock=args.break_lock, cluster=_cluster_spec(args),
-                  progress_bar=True)
+    return _drive(args.store, resume=True, cluster=_cluster_spec(args), progress_bar=True)
+
+
+def cmd_unlock(args) -> int:
+    from service.lease import unlock
+    from storage.store import open_store
+
+    print(unlock(open_store(args.store, "r+"), confirmed=args.yes))
+    return 0
 
 
 def cmd_status(args) -> int:
@@ -395,9 +406,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("resume", help="continue a killed or cancelled job from its last committed iteration")
     p.add_argument("store", type=_location, help="the job's store (path or URL)")
     p.add_argument("--detach", action="store_true", help="run detached, like submit")
-    p.add_argument("--break-lock", action="store_true", help="also break a lock held by a job on another host")
     cluster_options(p)
     p.set_defaults(func=cmd_resume)
+
+    p = sub.add_parser("unlock", help="remove a store's stale or damaged lock, saying whose it was")
+    p.add_argument("store", type=_location, help="the store (path or URL)")
+    p.add_argument("--yes", action="store_true", help="really remove it (a live lock is never removed)")
+    p.set_defaults(func=cmd_unlock)
 
     p = sub.add_parser("export", help="write the fused surface as a mesh (PLY, glTF binary, OBJ or VRML)")
     p.add_argument("store", type=Path, help="a fused store")

@@ -29,6 +29,7 @@ job state) and may stop the run between tasks (cancel).
 
 from __future__ import annotations
 
+import functools
 import logging
 import re
 import time
@@ -40,6 +41,7 @@ from dask import delayed
 from dask.callbacks import Callback
 from dask.utils import key_split
 
+from storage import jobstate
 from storage.store import StoreError, open_store
 from workers.options import FusionOptions
 
@@ -301,6 +303,51 @@ def _stage_record(receipts: list[dict], seconds_key="seconds", counts=()) -> dic
     return rec
 
 
+class _LeaseMonitor(FusionMonitor):
+    """``monitor``, and a stop (:class:`service.lease.LeaseLost`) once the store's lock is lost."""
+
+    def __init__(self, monitor: FusionMonitor, lease):
+        self.monitor, self.lease = monitor, lease
+
+    def begin_iteration(self, iteration, totals):
+        self.monitor.begin_iteration(iteration, totals)
+
+    def task_done(self, key):
+        self.monitor.task_done(key)
+
+    def end_iteration(self, entry):
+        self.monitor.end_iteration(entry)
+
+    def check(self):
+        self.lease.check()
+        self.monitor.check()
+
+
+def _holding_the_lock(fuse):
+    """:func:`run_fusion` holds the store's lock (:mod:`service.lease`) for its whole run, as every
+    command does: the caller's ``lease``, or its own, taken here (a stale one only with ``resume``)."""
+
+    @functools.wraps(fuse)
+    def run(store_path, *args, lease=None, **kwargs):
+        from .lease import acquire, new_job_id
+
+        own = None
+        if lease is None:
+            store = open_store(store_path, "r+")
+            resume = bool(kwargs.get("resume"))
+            job_id = (jobstate.read_job(store) or {}).get("job_id") if resume else None
+            own = lease = acquire(store, job_id or new_job_id(), take_stale=resume)
+        kwargs["monitor"] = _LeaseMonitor(kwargs.get("monitor") or FusionMonitor(), lease)
+        try:
+            return fuse(store_path, *args, **kwargs)
+        finally:
+            if own is not None:
+                own.release()
+
+    return run
+
+
+@_holding_the_lock
 def run_fusion(
     store_path,
     options: FusionOptions | None = None,
@@ -331,6 +378,10 @@ def run_fusion(
     resume : bool
         Continue after the last committed iteration instead of starting over
         (a new run first uncommits every fusion step of an earlier one).
+    lease : service.lease.Lease, optional
+        The store's lock, already held by the caller (a job); without it the
+        lock is taken for the run (:class:`service.lease.JobLockedError` when
+        another job holds it; with ``resume``, a stale lock is taken over).
     """
     t_start = time.perf_counter()
     monitor = monitor or FusionMonitor()

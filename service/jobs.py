@@ -1,7 +1,7 @@
 """Fusion jobs: one at a time per store, their state in the store, detached runs, cancel, resume.
 
-A job is one fusion run on one store. It holds the store's lock
-(``_job/lock.json``: job id, pid, host, start time) for its whole run, keeps
+A job is one fusion run on one store. It holds the store's lock, a lease it
+renews (``_job/lock.json``, :mod:`service.lease`), for its whole run, keeps
 its record (``_job/job.json``: state, iteration, stage, per-stage progress,
 error) up to date, and appends each stage's duration and counts to
 ``_job/log.jsonl``. All of it is in the store (:mod:`storage.jobstate`), so
@@ -9,28 +9,27 @@ error) up to date, and appends each stage's duration and counts to
 
 States: ``queued`` (submitted, driver not started), ``running``, ``done``,
 ``failed``, ``cancelled``. A driver that died without saying so (SIGKILL,
-lost machine) leaves ``running`` and its lock behind; :func:`job_status`
-reports such a job as ``failed`` when its pid is dead on this host, and
-:func:`run_job` with ``resume=True`` breaks that stale lock and continues
-from the last committed iteration.
+lost machine) leaves ``running`` and its lock behind; once the lock's lease
+has run out, :func:`job_status` reports such a job as ``failed`` and
+:func:`run_job` with ``resume=True`` takes the stale lock and continues from
+the last committed iteration.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import socket
 import subprocess
 import sys
 import time
-import uuid
 from datetime import datetime, timezone
 
 from storage import jobstate
-from storage.store import StoreError, open_store
+from storage.store import open_store
 from workers.options import FusionOptions
 
 from .cluster import ClusterSpec, connect
+from .lease import JobError, JobLockedError, LeaseLost, acquire, host_name, lock_info, new_job_id
 from .plan import make_plan
 from .fusion import STAGES, FusionMonitor, FusionStopped, committed_history, run_fusion, stage_of
 from .progress import Monitors, ProgressBar
@@ -41,10 +40,8 @@ __all__ = [
     "JOB_STATES",
     "JobLockedError",
     "JobError",
+    "LeaseLost",
     "new_job_id",
-    "acquire_lock",
-    "release_lock",
-    "lock_state",
     "JobMonitor",
     "run_job",
     "submit_job",
@@ -59,115 +56,15 @@ HEARTBEAT_S = 1.0  # job record rewritten at most this often while tasks finish
 CANCEL_POLL_S = 0.5  # cancel request looked for at most this often
 
 
-class JobError(StoreError):
-    """A job request that cannot be honoured; the message names the store, the field and the value."""
-
-
-class JobLockedError(JobError):
-    """Another job holds the store's lock."""
-
-
 def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-def new_job_id() -> str:
-    """``20260105T101502-3fa9c1``: UTC start time and a random suffix."""
-    return datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
-
-
-def _process_created(pid: int) -> float | None:
-    import psutil
-
-    try:
-        p = psutil.Process(pid)
-        if p.status() == psutil.STATUS_ZOMBIE:
-            return None
-        return p.create_time()
-    except (psutil.NoSuchProcess, psutil.AccessDenied, ProcessLookupError):
-        return None
-
-
-def lock_state(lock: dict | None) -> str:
-    """``"none"``, ``"alive"``, ``"dead"`` (its pid is gone on this host) or ``"unknown"`` (another host)."""
-    if lock is None:
-        return "none"
-    if lock.get("host") != socket.gethostname():
-        return "unknown"
-    pid = lock.get("pid")
-    created = _process_created(pid) if isinstance(pid, int) else None
-    if created is None:
-        return "dead"
-    want = lock.get("pid_created")
-    if want is not None and abs(created - want) > 1.0:
-        return "dead"  # the pid was reused by another process
-    return "alive"
-
-
-def _lock_record(job_id: str, pid: int | None = None) -> dict:
-    pid = os.getpid() if pid is None else pid
-    return {"job_id": job_id, "pid": pid, "pid_created": _process_created(pid), "host": socket.gethostname(),
-            "started": _now()}
-
-
-def _locked_message(store, lock: dict, state: str) -> str:
-    who = f"job {lock.get('job_id')} (pid {lock.get('pid')} on {lock.get('host')}, started {lock.get('started')})"
-    if state == "dead":
-        hint = "its driver is no longer running: `depfusion resume STORE` continues it (and breaks the stale lock)"
-    elif state == "unknown":
-        hint = ("it runs on another host, or died there: `depfusion status STORE`; `depfusion resume STORE "
-                "--break-lock` if you know it is dead")
-    else:
-        hint = "wait for it, or stop it with `depfusion cancel STORE`"
-    return f"{store.location}: {jobstate.LOCK} = {who}: another job holds this store; {hint}".replace("STORE", store.location)
-
-
-def acquire_lock(store, job_id: str, *, adopt: bool = False, break_stale: bool = False, break_any: bool = False) -> dict:
-    """Take the store's lock for ``job_id``.
-
-    ``adopt``: the lock already names ``job_id`` (made by ``submit`` for this
-    detached driver); record this process as its holder. ``break_stale``: a
-    lock whose pid is dead on this host is removed first (``resume``);
-    ``break_any`` also removes a lock from another host.
-
-    Raises
-    ------
-    JobLockedError
-        Another job holds the lock (its job id, pid, host and start time in the message).
-    """
-    record = _lock_record(job_id)
-    for _ in range(3):
-        if jobstate.create_lock(store, record):
-            return record
-        lock = jobstate.read_lock(store)
-        if lock is None:
-            continue  # released meanwhile
-        if lock.get("job_id") == job_id and (adopt or lock_state(lock) != "alive"):
-            jobstate.write_lock(store, record)
-            return record
-        state = lock_state(lock)
-        if (break_stale and state == "dead") or (break_any and state != "alive"):
-            log.warning("breaking the stale lock of job %s (pid %s on %s)", lock.get("job_id"), lock.get("pid"), lock.get("host"))
-            jobstate.delete_lock(store)
-            continue
-        raise JobLockedError(_locked_message(store, lock, state))
-    raise JobLockedError(f"{store.location}: {jobstate.LOCK} = (contended): could not take the lock")
-
-
-def release_lock(store, job_id: str) -> bool:
-    """Remove the lock if ``job_id`` holds it."""
-    lock = jobstate.read_lock(store)
-    if lock is not None and lock.get("job_id") == job_id:
-        jobstate.delete_lock(store)
-        return True
-    return False
 
 
 class JobMonitor(FusionMonitor):
     """Keeps ``_job/job.json`` current, writes ``_job/log.jsonl``, and stops the run on a cancel request."""
 
-    def __init__(self, store, record: dict):
-        self.store, self.record = store, record
+    def __init__(self, store, record: dict, lease=None):
+        self.store, self.record, self.lease = store, record, lease
         self.job_id = record["job_id"]
         self._last_write = 0.0
         self._last_cancel = 0.0
@@ -177,6 +74,8 @@ class JobMonitor(FusionMonitor):
         self.done: dict[str, int] = {}
 
     def write(self, **fields) -> None:
+        if self.lease is not None and self.lease.lost:
+            return  # the store is another job's now
         self.record.update(fields)
         self.record["updated"] = _now()
         self.record["elapsed_s"] = round(time.time() - self.record["started_ts"], 3)
@@ -223,6 +122,8 @@ class JobMonitor(FusionMonitor):
         self.write(iteration=k, stage=None, progress=self._progress(), committed_iterations=committed)
 
     def check(self):
+        if self.lease is not None:
+            self.lease.check()
         now = time.monotonic()
         if now - self._last_cancel < CANCEL_POLL_S:
             return
@@ -245,12 +146,12 @@ def run_job(
     job_id: str | None = None,
     resume: bool = False,
     adopt: bool = False,
-    break_lock: bool = False,
+    adopt_token: str | None = None,
     progress=None,
     progress_bar: bool = False,
     on_start=None,
 ):
-    """Run (or resume) the fusion on ``location`` as a job holding the store's lock.
+    """Run (or resume) the fusion on ``location`` as a job holding the store's lock (a lease).
 
     Parameters
     ----------
@@ -264,8 +165,11 @@ def run_job(
     job_id : str, optional
         With ``adopt``: the id ``submit_job`` gave this detached driver.
     resume : bool
-        Continue the store's job from its last committed iteration; a lock
-        left by a dead driver on this host is broken (``break_lock``: from any host).
+        Continue the store's job from its last committed iteration; a stale
+        lock (its lease ran out) is taken over, a live one refused.
+    adopt, adopt_token
+        This is the detached driver of ``submit_job``: take over the lock it
+        handed over with ``adopt_token`` (never a lock another process holds).
     progress : callable, optional
         Called with each iteration's log entry.
     progress_bar : bool
@@ -280,18 +184,8 @@ def run_job(
     cluster = cluster or ClusterSpec()
     store = open_store(location, "r+")
     previous = jobstate.read_job(store)
-    if adopt:
-        if previous is None or previous.get("job_id") != job_id:
-            raise JobError(f"{store.location}: {jobstate.JOB}.job_id = {(previous or {}).get('job_id')!r}: "
-                           f"not the submitted job {job_id!r}")
-        resume = previous.get("command") == "resume"
-    if resume and not adopt:
-        if previous is None and not committed_history(store):
-            raise JobError(f"{store.location}: {jobstate.JOB} = missing: no job to resume on this store; "
-                           "start one with `depfusion run`")
-        job_id = (previous or {}).get("job_id") or new_job_id()
-    job_id = job_id or new_job_id()
-    acquire_lock(store, job_id, adopt=adopt, break_stale=resume, break_any=break_lock)
+    job_id, resume = _job_identity(store, previous, job_id, resume, adopt)
+    lease = acquire(store, job_id, take_stale=resume and not adopt, adopt_token=adopt_token if adopt else None)
     try:
         if adopt or resume:
             spec = previous or {}
@@ -300,40 +194,74 @@ def run_job(
             main_cameras = spec.get("main_cameras", main_cameras)
         options = (options or FusionOptions()).check()
         make_plan(store, options, main_cameras=main_cameras)  # bad cameras or pairs: an error before any cluster
-        record = {
-            "job_id": job_id,
-            "state": "running",
-            "store": store.location,
-            "command": "resume" if resume else "run",
-            "host": socket.gethostname(),
-            "pid": os.getpid(),
-            "created": (previous or {}).get("created") if (adopt or resume) and previous else _now(),
-            "started": _now(),
-            "started_ts": time.time(),
-            "finished": None,
-            "scheduler": cluster.scheduler or "local",
-            "dashboard": None,
-            "options": options.to_dict(),
-            "main_cameras": None if main_cameras is None else list(main_cameras),
-            "num_iterations": options.num_iterations,
-            "iteration": None,
-            "stage": None,
-            "progress": {},
-            "committed_iterations": [int(e["iteration"]) for e in committed_history(store)] if resume else [],
-            "error": None,
-            "log_file": (previous or {}).get("log_file") if adopt else None,
-            "resumes": ((previous or {}).get("resumes", 0) + 1) if resume and not adopt else (previous or {}).get("resumes", 0) if adopt else 0,
-        }
+        record = _running_record(store, job_id, previous, options, main_cameras, cluster, resume, adopt)
         cancel = jobstate.read_cancel(store)
         if cancel is not None and cancel.get("job_id") != job_id or (cancel is not None and resume and not adopt):
             jobstate.delete_cancel(store)  # a request for an earlier job (or run) of this store
         store.clear_staging()
-        monitor = JobMonitor(store, record)
+        monitor = JobMonitor(store, record, lease)
         monitor.write()
         _log_event(store, job_id, state="running", command=record["command"], pid=record["pid"], host=record["host"])
     except BaseException:
-        release_lock(store, job_id)
+        lease.release()
         raise
+    try:
+        return _drive_fusion(store, monitor, lease, cluster, options, main_cameras, resume, progress, progress_bar,
+                             on_start)
+    finally:
+        lease.release()
+
+
+def _job_identity(store, previous, job_id, resume, adopt):
+    """The job id and whether this run resumes, checked against the store's job record."""
+    if adopt:
+        if previous is None or previous.get("job_id") != job_id:
+            raise JobError(f"{store.location}: {jobstate.JOB}.job_id = {(previous or {}).get('job_id')!r}: "
+                           f"not the submitted job {job_id!r}")
+        return job_id, previous.get("command") == "resume"
+    if resume:
+        if previous is None and not committed_history(store):
+            raise JobError(f"{store.location}: {jobstate.JOB} = missing: no job to resume on this store; "
+                           "start one with `depfusion run`")
+        return (previous or {}).get("job_id") or new_job_id(), True
+    return job_id or new_job_id(), False
+
+
+def _running_record(store, job_id, previous, options, main_cameras, cluster, resume, adopt) -> dict:
+    earlier = previous or {}
+    if adopt:
+        resumes = earlier.get("resumes", 0)
+    else:
+        resumes = earlier.get("resumes", 0) + 1 if resume else 0
+    return {
+        "job_id": job_id,
+        "state": "running",
+        "store": store.location,
+        "command": "resume" if resume else "run",
+        "host": host_name(),
+        "pid": os.getpid(),
+        "created": earlier.get("created") if (adopt or resume) and previous else _now(),
+        "started": _now(),
+        "started_ts": time.time(),
+        "finished": None,
+        "scheduler": cluster.scheduler or "local",
+        "dashboard": None,
+        "options": options.to_dict(),
+        "main_cameras": None if main_cameras is None else list(main_cameras),
+        "num_iterations": options.num_iterations,
+        "iteration": None,
+        "stage": None,
+        "progress": {},
+        "committed_iterations": [int(e["iteration"]) for e in committed_history(store)] if resume else [],
+        "error": None,
+        "log_file": earlier.get("log_file") if adopt else None,
+        "resumes": resumes,
+    }
+
+
+def _drive_fusion(store, monitor, lease, cluster, options, main_cameras, resume, progress, progress_bar, on_start):
+    """Connect, fuse and record how the job ended (nothing once the lease is lost: the store is another's)."""
+    job_id, record = monitor.job_id, monitor.record
     try:
         with connect(cluster, location=store.location) as (scheduler, dashboard):
             monitor.write(dashboard=dashboard)
@@ -341,13 +269,15 @@ def run_job(
                 on_start(record)
             monitors = Monitors(monitor, ProgressBar() if progress_bar else None)
             result = run_fusion(store.location, options, main_cameras=main_cameras, scheduler=scheduler,
-                                progress=progress, monitor=monitors, resume=resume)
+                                progress=progress, monitor=monitors, resume=resume, lease=lease)
         store.clear_staging()
         monitor.write(state="done", finished=_now(), stage=None, iteration=result.iterations,
                       converged=result.converged)
         _log_event(store, job_id, state="done", iterations=result.iterations, converged=result.converged,
                    seconds=round(result.seconds, 3))
         return result, record
+    except LeaseLost:
+        raise
     except FusionStopped as exc:
         monitor.write(state="cancelled", finished=_now(), error=str(exc))
         _log_event(store, job_id, state="cancelled", reason=str(exc))
@@ -357,11 +287,10 @@ def run_job(
         _log_event(store, job_id, state="cancelled", reason="interrupted")
         raise
     except BaseException as exc:
-        monitor.write(state="failed", finished=_now(), error=f"{type(exc).__name__}: {exc}")
-        _log_event(store, job_id, state="failed", error=f"{type(exc).__name__}: {exc}")
+        if not lease.lost:
+            monitor.write(state="failed", finished=_now(), error=f"{type(exc).__name__}: {exc}")
+            _log_event(store, job_id, state="failed", error=f"{type(exc).__name__}: {exc}")
         raise
-    finally:
-        release_lock(store, job_id)
 
 
 def submit_job(
@@ -371,14 +300,15 @@ def submit_job(
     main_cameras=None,
     cluster: ClusterSpec | None = None,
     resume: bool = False,
-    break_lock: bool = False,
     verbose: bool = False,
 ) -> dict:
     """Start a detached driver (``python -m service.cli run STORE --out STORE --job-id ID``) and return at once.
 
-    The lock is taken here (so a second submit is refused at once) and handed
-    to the driver, whose output goes to ``_job/<id>.log`` in the store (or the
-    temporary directory for a URL store). Returns the queued job record.
+    The lock is taken here (so a second submit is refused at once; with
+    ``resume`` a stale lock is taken over) as a handover lease, and the driver
+    adopts it with the token it gets in ``$DEPFUSION_LOCK_TOKEN``. Its output
+    goes to ``_job/<id>.log`` in the store (or the temporary directory for a
+    URL store). Returns the queued job record.
     """
     cluster = cluster or ClusterSpec()
     store = open_store(location, "r+")
@@ -392,7 +322,7 @@ def submit_job(
     else:
         job_id = new_job_id()
     options = (options or FusionOptions()).check()
-    acquire_lock(store, job_id, break_stale=resume, break_any=break_lock)
+    lease = acquire(store, job_id, take_stale=resume, handover=True)
     try:
         out, log_path = jobstate.open_driver_log(store, job_id)
         record = {
@@ -409,15 +339,15 @@ def submit_job(
             jobstate.delete_cancel(store)
         argv = [sys.executable, "-m", "service.cli"] + (["-v"] if verbose else []) + [
             "run", store.location, "--out", store.location, "--job-id", job_id] + cluster.to_args()
+        env = dict(os.environ, DEPFUSION_LOCK_TOKEN=lease.record["token"])
         with out:
             proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                                    start_new_session=True, close_fds=True)
-        lock = _lock_record(job_id, proc.pid)
-        jobstate.write_lock(store, lock)  # the driver holds it from now on (it re-adopts it on start)
+                                    start_new_session=True, close_fds=True, env=env)
+        lease.handed_to(proc.pid)  # the driver adopts the lock with the token (service.lease)
         record["pid"] = proc.pid
         return record
     except BaseException:
-        release_lock(store, job_id)
+        lease.release()
         raise
 
 
@@ -427,12 +357,15 @@ def job_status(location) -> dict:
     Keys: ``state`` (one of :data:`JOB_STATES`, or ``"none"`` when the store
     never ran a job), ``job_id``, ``iteration``, ``stage``, ``progress``,
     ``committed_iterations`` (from the commits), ``elapsed_s``, ``error``,
-    ``lock`` (the lock record or None), ``lock_state``, ``store``, ``log_file``.
+    ``lock`` (the lock record without its holder token, or None), ``lock_state``
+    (``none``, ``live``, ``stale`` or ``corrupt``, :func:`service.lease.lock_info`),
+    ``lock_age_s`` (seconds since its holder renewed it), ``store``, ``log_file``.
     """
     store = open_store(location, "r")
     record = jobstate.read_job(store) or {}
-    lock = jobstate.read_lock(store)
-    lstate = lock_state(lock)
+    info = lock_info(store)
+    lock = None if info.record is None else {k: v for k, v in info.record.items() if k != "token"}
+    lstate = info.state
     history = committed_history(store)
     out = {
         "store": store.location,
@@ -453,6 +386,7 @@ def job_status(location) -> dict:
         "log_file": record.get("log_file"),
         "lock": lock,
         "lock_state": lstate,
+        "lock_age_s": None if info.age_s is None else round(info.age_s, 1),
         "fused": store.committed("fusion") is not None,
     }
     t0 = record.get("started_ts")
@@ -463,10 +397,11 @@ def job_status(location) -> dict:
             out["elapsed_s"] = round(time.time() - t0, 1)
     else:
         out["elapsed_s"] = None
-    if out["state"] in ("queued", "running") and lstate in ("dead", "none"):
+    if out["state"] in ("queued", "running") and lstate in ("stale", "none"):
         who = f"pid {(lock or record).get('pid')} on {(lock or record).get('host')}"
+        why = "has stopped renewing its lock (killed, stopped or cut off)" if lstate == "stale" else "released its lock"
         out["state"] = "failed"
-        out["error"] = (f"the driver ({who}) is no longer running (killed?); committed iterations "
+        out["error"] = (f"the driver ({who}) {why} without finishing; committed iterations "
                         f"{out['committed_iterations']}; `depfusion resume {store.location}` continues the job")
     return out
 
@@ -476,8 +411,8 @@ def cancel_job(location, *, wait: float = 60.0) -> dict:
 
     The request is ``_job/cancel.json``; the driver looks for it between tasks,
     cancels its futures, marks the job ``cancelled`` and releases the lock. A
-    job whose driver is dead on this host (or a queued job) is marked
-    cancelled here and its lock removed. Returns :func:`job_status` after.
+    job whose lock is stale or gone (its driver is not running) is marked
+    cancelled here and its stale lock removed. Returns :func:`job_status` after.
     """
     store = open_store(location, "r+")
     record = jobstate.read_job(store)
@@ -485,12 +420,13 @@ def cancel_job(location, *, wait: float = 60.0) -> dict:
         state = (record or {}).get("state", "none")
         raise JobError(f"{store.location}: {jobstate.JOB}.state = {state!r}: no queued or running job to cancel")
     job_id = record["job_id"]
-    jobstate.write_cancel(store, {"job_id": job_id, "requested": _now(), "by": f"{socket.gethostname()}:{os.getpid()}"})
-    lock = jobstate.read_lock(store)
-    if lock_state(lock) in ("dead", "none"):
+    jobstate.write_cancel(store, {"job_id": job_id, "requested": _now(), "by": f"{host_name()}:{os.getpid()}"})
+    info = lock_info(store)
+    if info.state in ("stale", "none"):
         record.update(state="cancelled", finished=_now(), error="cancelled (its driver was not running)")
         jobstate.write_job(store, record)
-        if lock is not None and lock.get("job_id") == job_id:
+        if info.record is not None and info.record.get("job_id") == job_id \
+                and jobstate.read_lock_bytes(store) == info.raw:
             jobstate.delete_lock(store)
         return job_status(location)
     deadline = time.monotonic() + wait
@@ -521,7 +457,11 @@ def format_status(s: dict) -> str:
         lines.append(f"  dashboard  {s['dashboard']}")
     if s.get("lock"):
         lk = s["lock"]
-        lines.append(f"  lock       job {lk.get('job_id')}, pid {lk.get('pid')} on {lk.get('host')} since {lk.get('started')} ({s['lock_state']})")
+        age = "" if s.get("lock_age_s") is None else f", renewed {s['lock_age_s']:.0f} s ago"
+        lines.append(f"  lock       job {lk.get('job_id')}, pid {lk.get('pid')} on {lk.get('host')} since "
+                     f"{lk.get('started')} ({s['lock_state']}{age})")
+    elif s.get("lock_state") == "corrupt":
+        lines.append(f"  lock       damaged: `depfusion unlock {s['store']} --yes` removes it")
     if s.get("log_file"):
         lines.append(f"  log        {s['log_file']}")
     if s.get("error"):

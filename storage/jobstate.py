@@ -6,7 +6,8 @@ store, whatever the store is (a local directory, a shared filesystem, an
 fsspec URL):
 
 ===================  ==========================================================
-``_job/lock.json``   held while a job runs: job id, pid, host, start time (created exclusively)
+``_job/lock.json``   held while a job runs: job id, holder token, pid, host, lease (created exclusively)
+``_job/clock``       rewritten to read the store's clock (its mtime) when a lease is judged
 ``_job/job.json``    the job record: state, stage, iteration, progress, error (rewritten whole)
 ``_job/cancel.json`` a cancel request for a job id (written by ``depfusion cancel``)
 ``_job/log.jsonl``   one JSON object per line: each stage's duration and counts
@@ -14,7 +15,7 @@ fsspec URL):
 ===================  ==========================================================
 
 These functions only read and write; deciding whether a lock is stale or a
-job may start is :mod:`service.jobs`' business.
+job may start is :mod:`service.lease`'s and :mod:`service.jobs`' business.
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ __all__ = [
     "CANCEL",
     "LOG",
     "read_lock",
+    "read_lock_bytes",
+    "lock_written",
+    "store_clock",
     "create_lock",
     "write_lock",
     "delete_lock",
@@ -46,6 +50,7 @@ __all__ = [
 ]
 
 LOCK = "_job/lock.json"
+CLOCK = "_job/clock"
 JOB = "_job/job.json"
 CANCEL = "_job/cancel.json"
 LOG = "_job/log.jsonl"
@@ -72,6 +77,27 @@ def _ensure_group(store: Store) -> None:
 
 def read_lock(store: Store) -> dict | None:
     return _load(store.kv.get(LOCK))
+
+
+def read_lock_bytes(store: Store) -> bytes | None:
+    """The lock file as it is (None when there is none), to tell a damaged lock from no lock."""
+    return store.kv.get(LOCK)
+
+
+def lock_written(store: Store) -> float | None:
+    """When the lock was last written, by the store's clock (its file's mtime), or None."""
+    return store.kv.mtime(LOCK)
+
+
+def store_clock(store: Store) -> float | None:
+    """The store's clock now: the mtime the store gives ``_job/clock`` written just now.
+
+    None when the store is open read-only or reports no modification times."""
+    if store.mode == "r":
+        return None
+    _ensure_group(store)
+    store.kv.put(CLOCK, b"depfusion: the store's clock, written to read its time\n")
+    return store.kv.mtime(CLOCK)
 
 
 def create_lock(store: Store, record: dict) -> bool:

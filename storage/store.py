@@ -285,6 +285,13 @@ class _LocalKeys:
     def delete(self, key: str) -> None:
         (self.root / key).unlink(missing_ok=True)
 
+    def mtime(self, key: str) -> float | None:
+        """When ``key`` was last written, by the clock of the filesystem that holds it."""
+        try:
+            return (self.root / key).stat().st_mtime
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+
     def delete_dir(self, prefix: str) -> None:
         shutil.rmtree(self.root / prefix, ignore_errors=True)
 
@@ -341,6 +348,30 @@ class _ZarrKeys:
 
     def delete_dir(self, prefix: str) -> None:
         self._sync(self.zs.delete_dir(prefix))
+
+    def mtime(self, key: str) -> float | None:
+        """When ``key`` was last written, as the store's filesystem reports it (fsspec's ``info``:
+        ``mtime``, ``LastModified``, ``updated`` or ``created``); None where it reports none
+        (e.g. zarr's MemoryStore)."""
+        fs, base = getattr(self.zs, "fs", None), getattr(self.zs, "path", "")
+        if fs is None or not hasattr(fs, "_info"):
+            return None
+        try:
+            info = self._sync(fs._info(f"{base.rstrip('/')}/{key}" if base else key))
+        except (FileNotFoundError, OSError, KeyError, ValueError):
+            return None
+        for name in ("mtime", "LastModified", "last_modified", "updated", "created"):
+            value = info.get(name)
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                return float(value)
+            if isinstance(value, str):
+                try:
+                    value = datetime.fromisoformat(value.replace("Z", "+00:00"))
+                except ValueError:
+                    continue
+            if isinstance(value, datetime):
+                return (value if value.tzinfo else value.replace(tzinfo=timezone.utc)).timestamp()
+        return None
 
     def list_dir(self, prefix: str) -> list[str]:
         async def listing():

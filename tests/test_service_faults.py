@@ -110,7 +110,8 @@ def submit(store, address, capsys):
     return job_id, lock["pid"]
 
 
-def test_driver_sigkill_mid_iteration_then_resume(ingested, reference, procs, tmp_path, capsys):
+def test_driver_sigkill_mid_iteration_then_resume(ingested, reference, procs, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("DEPFUSION_LOCK_LEASE_S", "3")  # the detached driver's lease: stale 3 s after the kill
     _, address = procs.scheduler()
     procs.worker(address, "w1")
     workers_up(address, 1)
@@ -123,7 +124,7 @@ def test_driver_sigkill_mid_iteration_then_resume(ingested, reference, procs, tm
     os.kill(pid, signal.SIGKILL)
     wait_for(lambda: jobs.job_status(store)["state"] == "failed", what="the dead driver seen", timeout=30)
     status = jobs.job_status(store)
-    assert status["lock_state"] == "dead" and "resume" in status["error"] and status["committed_iterations"] == [0]
+    assert status["lock_state"] == "stale" and "resume" in status["error"] and status["committed_iterations"] == [0]
     assert main(["run", str(store), "--out", str(store), "--scheduler", address]) == 2  # stale lock: resume only
     assert "resume" in capsys.readouterr().err
     assert main(["resume", str(store), "--scheduler", address]) == 0

@@ -5,20 +5,18 @@ from __future__ import annotations
 import json
 import os
 import socket
-import subprocess
-import sys
 import threading
 import time
 
 import pytest
 from dask.utils import key_split
 
-from service import jobs
+from service import jobs, lease
 from service.cli import main
 from service.fusion import FusionMonitor, STAGES, run_fusion
 from service.state import step_name
 from storage import jobstate
-from storage.store import copy_store, open_store
+from storage.store import StoreError, copy_store, open_store
 from workers.options import FusionOptions
 
 from tests.fusion_runs import OPTIONS, assert_same_maps, final_maps, ingested, reference  # noqa: F401
@@ -37,42 +35,59 @@ def test_task_keys_name_their_stage():
 
 def test_lock_refuses_a_second_job_and_names_the_first(store, capsys):
     s = open_store(store, "r+")
-    lock = jobs.acquire_lock(s, "job-a")
+    held = lease.acquire(s, "job-a")
+    lock = jobstate.read_lock(s)
     assert lock["pid"] == os.getpid() and lock["host"] == socket.gethostname() and lock["started"]
+    assert lock["lease_s"] == lease.LEASE_S and lease.lock_info(s).state == "live"
     with pytest.raises(jobs.JobLockedError) as exc:
-        jobs.acquire_lock(s, "job-b")
+        lease.acquire(s, "job-b")
     msg = str(exc.value)
     assert "job-a" in msg and f"pid {os.getpid()}" in msg and socket.gethostname() in msg and lock["started"] in msg
     with pytest.raises(jobs.JobLockedError):  # a live holder is never broken
-        jobs.acquire_lock(s, "job-b", break_stale=True)
+        lease.acquire(s, "job-b", take_stale=True)
     # the command line refuses too (exit 2), naming the holder, and leaves the lock alone
     assert main(["run", str(store), "--out", str(store), "--scheduler", "sync", "--iterations", "1"]) == 2
     assert "job-a" in capsys.readouterr().err
     assert jobstate.read_lock(s)["job_id"] == "job-a"
-    assert jobs.release_lock(s, "job-b") is False and jobs.release_lock(s, "job-a") is True
-    assert jobstate.read_lock(s) is None
+    assert held.release() is True and jobstate.read_lock(s) is None
 
 
-def _dead_pid() -> int:
-    proc = subprocess.Popen([sys.executable, "-c", "pass"])
-    proc.wait(30)
-    return proc.pid
+def age_lock(s, seconds):
+    """Make the store's lock look last written ``seconds`` ago (its file's mtime)."""
+    path = s.path / jobstate.LOCK
+    t = path.stat().st_mtime - seconds
+    os.utime(path, (t, t))
 
 
-def test_stale_lock_is_broken_by_resume_only(store):
+def test_stale_lock_is_taken_by_resume_only(store):
     s = open_store(store, "r+")
-    dead = {"job_id": "old", "pid": _dead_pid(), "pid_created": None, "host": socket.gethostname(), "started": "x"}
-    assert jobstate.create_lock(s, dead)
-    assert jobs.lock_state(jobstate.read_lock(s)) == "dead"
+    old = {"job_id": "old", "token": "t", "pid": 1, "host": "elsewhere.example", "started": "x", "lease_s": 5}
+    assert jobstate.create_lock(s, old)
+    with pytest.raises(jobs.JobLockedError, match="another job holds"):  # renewed just now: live, any host
+        lease.acquire(s, "new", take_stale=True)
+    age_lock(s, 6)
+    assert lease.lock_info(s).state == "stale"
     with pytest.raises(jobs.JobLockedError, match="resume"):
-        jobs.acquire_lock(s, "new")
-    other_host = dict(dead, host="elsewhere.example")
-    jobstate.write_lock(s, other_host)
-    assert jobs.lock_state(other_host) == "unknown"
-    with pytest.raises(jobs.JobLockedError, match="another host"):
-        jobs.acquire_lock(s, "new", break_stale=True)
-    jobstate.write_lock(s, dead)
-    assert jobs.acquire_lock(s, "new", break_stale=True)["job_id"] == "new"
+        lease.acquire(s, "new")
+    held = lease.acquire(s, "new", take_stale=True)
+    assert jobstate.read_lock(s)["job_id"] == "new" and held.release()
+
+
+def test_run_fusion_holds_the_lock_as_the_command_line_does(store):
+    s = open_store(store, "r+")
+    held = lease.acquire(s, "job-a")
+    with pytest.raises(jobs.JobLockedError, match="job job-a"):
+        run_fusion(store, OPTIONS, scheduler="sync")
+    assert s.committed("iteration-it000") is None  # refused before any work
+    held.release()
+    seen = []
+
+    class Watch(FusionMonitor):
+        def begin_iteration(self, iteration, totals):
+            seen.append(lease.lock_info(open_store(store, "r+")).state)
+
+    run_fusion(store, FusionOptions(num_iterations=1, min_iterations=1), scheduler="sync", monitor=Watch())
+    assert seen == ["live", "live"] and jobstate.read_lock(s) is None
 
 
 def test_run_records_state_log_and_status(store, reference, capsys):
@@ -167,7 +182,7 @@ def test_resume_of_a_store_fused_before_an_option_existed(store, reference):
 def test_resume_refuses_other_options(store):
     with pytest.raises(SystemExit):
         run_fusion(store, OPTIONS, scheduler="sync", monitor=_Crash(1, 2))
-    with pytest.raises(jobs.StoreError, match="other main cameras or options"):
+    with pytest.raises(StoreError, match="other main cameras or options"):
         run_fusion(store, FusionOptions(num_iterations=2, min_iterations=2, beta=0.06), scheduler="sync", resume=True)
 
 
@@ -201,12 +216,13 @@ def test_cancel_stops_the_job_and_resume_finishes_it(store, reference):
 
 def test_status_of_a_killed_driver_says_failed_and_how_to_resume(store, capsys):
     s = open_store(store, "r+")
-    dead = _dead_pid()
     jobstate.write_job(s, {"job_id": "j1", "state": "running", "iteration": 1, "stage": "depth", "started_ts": time.time(),
-                           "pid": dead, "host": socket.gethostname()})
-    jobstate.create_lock(s, {"job_id": "j1", "pid": dead, "host": socket.gethostname(), "started": "t"})
+                           "pid": 12345, "host": socket.gethostname()})
+    jobstate.create_lock(s, {"job_id": "j1", "pid": 12345, "host": socket.gethostname(), "started": "t", "lease_s": 5})
+    assert jobs.job_status(store)["state"] == "running"  # its lease has not run out
+    age_lock(s, 6)
     status = jobs.job_status(store)
-    assert status["state"] == "failed" and "resume" in status["error"] and status["lock_state"] == "dead"
+    assert status["state"] == "failed" and "resume" in status["error"] and status["lock_state"] == "stale"
     assert main(["status", str(store)]) == 0
     assert "failed" in capsys.readouterr().out
 
