@@ -5,9 +5,11 @@ renders a job script of single-threaded workers. No container engine or sbatch i
 from __future__ import annotations
 
 import importlib.util
+import json
 import re
 import shlex
 import subprocess
+import tempfile
 import tomllib
 from pathlib import Path
 
@@ -232,7 +234,7 @@ def test_slurm_cluster_renders_a_job_script_of_single_threaded_workers():
     slurm = _slurm_module()
     s = slurm.SETTINGS
     assert s["cores"] == s["processes"]  # one thread per worker process
-    cluster = slurm.make_cluster(scheduler_options=LOOPBACK)
+    cluster = slurm.make_cluster(security=False, scheduler_options=LOOPBACK)  # plain TCP, explicitly
     try:
         script = cluster.job_script()
         address = cluster.scheduler_address
@@ -274,15 +276,48 @@ def test_slurm_cluster_with_tls_puts_the_certificates_in_the_job_script(tmp_path
     cmd = slurm.run_command("scene", "out.zarr", address, tls_config=config, extra=["--iterations", "3"])
     assert cmd[-4:] == ["--tls-config", str(config), "--iterations", "3"]
     with pytest.raises(ValueError, match="multiple of processes"):
-        slurm.make_cluster(cores=3, processes=2)
+        slurm.make_cluster(security=False, cores=3, processes=2)
 
 
-def test_slurm_print_job_script_submits_nothing(capsys, monkeypatch):
+def test_slurm_print_job_script_submits_nothing(capsys, monkeypatch, tmp_path):
     slurm = _slurm_module()
     monkeypatch.setitem(slurm.SETTINGS, "scheduler_options", LOOPBACK)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     assert slurm.main(["--print-job-script", "--cores", "4", "--walltime", "00:10:00"]) == 0
     out = capsys.readouterr().out
     assert "#SBATCH --cpus-per-task=4" in out and "#SBATCH -t 00:10:00" in out and "--nworkers 4 " in out
+    (worker_line,) = [ln for ln in out.splitlines() if "--nworkers" in ln]
+    assert " tls://127.0.0.1:" in worker_line  # TLS unless asked otherwise, with the worker's own certificate
+    assert "/worker-cert.pem" in worker_line and "/worker-key.pem" in worker_line and "/ca.pem" in worker_line
+    assert not list(tmp_path.glob(".depfusion-tls-*"))  # the run's certificates are gone with it
+    assert slurm.main(["--print-job-script", "--no-tls"]) == 0
+    assert " tcp://127.0.0.1:" in capsys.readouterr().out
+
+
+def test_slurm_defaults_to_tls_with_a_certificate_per_role_and_a_loopback_dashboard(tmp_path):
+    from distributed import Client
+
+    slurm = _slurm_module()
+    assert slurm.SETTINGS["scheduler_options"]["dashboard_address"].startswith("127.0.0.1:")
+    security, client_config = slurm.run_certificates(tmp_path / "tls")
+    assert not (tmp_path / "tls" / "ca-key.pem").exists()  # nothing can sign another certificate
+    certs = {role: (tmp_path / "tls" / f"{role}-cert.pem").read_bytes() for role in ("scheduler", "worker", "client")}
+    assert len(set(certs.values())) == 3
+    for role in certs:
+        subprocess.run(["openssl", "verify", "-CAfile", str(tmp_path / "tls" / "ca.pem"),
+                        str(tmp_path / "tls" / f"{role}-cert.pem")], check=True, capture_output=True)
+    assert security.tls_worker_cert.endswith("worker-cert.pem") and security.tls_client_key.endswith("client-key.pem")
+    assert json.loads(client_config.read_text())["cert"] == "client-cert.pem"
+    cluster = slurm.make_cluster(security=security, scheduler_options={"host": "127.0.0.1",
+                                                                       "dashboard_address": "127.0.0.1:0"})
+    try:
+        assert cluster.scheduler_address.startswith("tls://127.0.0.1:")
+        with Client(cluster.scheduler_address, security=security, timeout=30) as client:
+            assert client.scheduler_info()["address"] == cluster.scheduler_address
+        with pytest.raises(OSError):  # plain TCP is refused
+            Client(cluster.scheduler_address.replace("tls://", "tcp://"), timeout=3)
+    finally:
+        cluster.close()
 
 
 # ------------------------------------------------------- commands in deploy/ are valid CLI

@@ -247,23 +247,26 @@ def test_depfusion_run_fuses_on_the_tls_cluster(certs, tls_cluster, tmp_path):
 
 
 def test_storage_loads_numpy_files_without_pickles():
-    """Every np.load in storage/ passes allow_pickle=False; storage/ never unpickles."""
-    calls = 0
+    """Every np.load in storage/ passes allow_pickle=False; storage/ never unpickles; pair files and
+    .npy rasters are read by storage/arrays.py (headers first, then raw bytes, never an object dtype)."""
+    readers = set()
     for path in sorted((REPO / "storage").glob("*.py")):
+        if "load_npz(" in path.read_text() or "load_npy(" in path.read_text():
+            readers.add(path.name)
         tree = ast.parse(path.read_text(), filename=str(path))
         for node in ast.walk(tree):
             if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
                 owner = node.func.value
                 name = owner.id if isinstance(owner, ast.Name) else None
                 if node.func.attr == "load" and name in ("np", "numpy"):
-                    calls += 1
                     kw = {k.arg: k.value for k in node.keywords}
                     assert isinstance(kw.get("allow_pickle"), ast.Constant) and kw["allow_pickle"].value is False, (
                         f"{path.name}:{node.lineno}: np.load without allow_pickle=False"
                     )
                 if name in ("pickle", "cPickle", "dill", "joblib") and node.func.attr in ("load", "loads"):
                     raise AssertionError(f"{path.name}:{node.lineno}: {name}.{node.func.attr}")
-    assert calls >= 2  # scene pairs and .npy rasters
+    assert {"scene.py", "images.py"} <= readers  # scene pairs and .npy rasters
+    assert "hasobject" in (REPO / "storage" / "arrays.py").read_text()
 
 
 class _Payload:
@@ -290,7 +293,7 @@ def test_a_pickled_object_array_in_a_pairs_file_is_rejected_unrun(tmp_path):
     msg = str(err.value)
     assert str(scene.root / pair.matches) in msg and "without pickles" in msg
     assert not sentinel.exists()
-    with pytest.raises(SceneError, match="Object arrays cannot be loaded when allow_pickle=False"):
+    with pytest.raises(SceneError, match="dtype object: holds Python objects"):
         load_scene(scene.root)  # validating the scene reads the pair file the same way
     assert not sentinel.exists()
 
