@@ -183,8 +183,9 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
     cam = cams[camera]
 
     @functools.cache
-    def views():  # this camera's image and the others' (K, R, C, image): read once, and only if a test needs them
-        others = [(oc.K, oc.R, oc.C, store.read_image(j)) for j, oc in cams.items() if j != camera]
+    def views():  # this camera's image and its partners' (K, R, C, image): read once, and only if a test needs them
+        partners = colour_partners(plan, camera)
+        others = [(oc.K, oc.R, oc.C, store.read_image(j)) for j, oc in cams.items() if j in partners]
         return store.read_image(camera), others
 
     if 0 < o.keep_discontinuity_from <= iteration - 1:  # the lines do not vanish (ours, 3.4.3, 5.2)
@@ -256,6 +257,13 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
     }
     store.commit(step, receipt, arrays=arrays)
     return receipt
+
+
+def colour_partners(plan: Plan, camera: str) -> set[str]:
+    """The cameras whose images the colour tests of ``camera``'s discontinuity task compare with (the far
+    side, the released lines, the holes, the transfer): the cameras it shares a pair with. A task so holds
+    its own image and its partners', never every camera's (docs/service.md)."""
+    return set(plan.partners(camera))
 
 
 def _covered_holes(o, depth, visibility, discontinuity, cam, views):
