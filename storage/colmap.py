@@ -236,7 +236,12 @@ def _read_images_text(path: Path) -> dict[int, ColmapImage]:
             raise ColmapError(f"{path}: line {pts_no}: POINTS2D[] of image {iid}: value {bad!r}: not a number") from None
         if iid in imgs:
             raise ColmapError(f"{path}: line {line_no}: IMAGE_ID = {iid}: duplicate")
-        imgs[iid] = ColmapImage(iid, q, t, cam_id, name, arr[:, :2], arr[:, 2].astype(np.int64), f"{path}: line {line_no}")
+        ids = arr[:, 2]
+        bad = ~(np.isfinite(ids) & (ids == np.round(ids)) & (ids >= -1) & (ids < 2.0**63))
+        if bad.any():
+            raise ColmapError(f"{path}: line {pts_no}: POINTS2D[] of image {iid}: POINT3D_ID = {ids[bad][0]!r}: "
+                              "not an integer of -1 (none) or more")
+        imgs[iid] = ColmapImage(iid, q, t, cam_id, name, arr[:, :2], ids.astype(np.int64), f"{path}: line {line_no}")
     return imgs
 
 
@@ -248,6 +253,13 @@ def _is_float(tok: str) -> bool:
         return False
 
 
+def _point_id(value: int, where: str) -> int:
+    """A POINT3D_ID, refused beyond the 64-bit signed range the points are kept in."""
+    if not 0 <= value < 1 << 63:
+        raise ColmapError(f"{where}: POINT3D_ID = {value}: out of range (0 to 2^63 - 1)")
+    return value
+
+
 def _read_points_text(path: Path) -> tuple[np.ndarray, np.ndarray]:
     xyz, ids = [], []
     for line_no, ln in _data_lines(path):
@@ -256,7 +268,7 @@ def _read_points_text(path: Path) -> tuple[np.ndarray, np.ndarray]:
         f = ln.split()
         if len(f) < 8:
             raise ColmapError(f"{path}: line {line_no}: {ln[:80]!r}: expected POINT3D_ID X Y Z R G B ERROR TRACK[]")
-        ids.append(_num(f[0], int, path, line_no, "POINT3D_ID"))
+        ids.append(_point_id(_num(f[0], int, path, line_no, "POINT3D_ID"), f"{path}: line {line_no}"))
         xyz.append([_num(t, float, path, line_no, n) for t, n in zip(f[1:4], "XYZ")])
     return np.array(xyz, dtype=np.float64).reshape(-1, 3), np.array(ids, dtype=np.int64)
 
@@ -388,7 +400,7 @@ def _read_points_binary(path: Path) -> tuple[np.ndarray, np.ndarray]:
     ids = np.empty(n, np.int64)
     for k in range(n):
         rec = r.take("QdddBBBdQ", f"point record {k}")
-        ids[k] = rec[0]
+        ids[k] = _point_id(rec[0], f"{path}: point record {k}")
         xyz[k] = rec[1:4]
         r.array("<u4", 2 * rec[8], f"track of point {rec[0]}")
     r.finish()

@@ -278,8 +278,9 @@ def _check_K(chk: _Checker, file, fld, K):
 def _check_R(chk: _Checker, file, fld, R):
     if R is None:
         return False
-    err = float(np.max(np.abs(R.T @ R - np.eye(3))))
-    if err > ROTATION_TOLERANCE:
+    with np.errstate(over="ignore", invalid="ignore"):  # (huge entries: err is inf, and said so)
+        err = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    if not err <= ROTATION_TOLERANCE:
         chk.add(file, fld, R.tolist(), f"not a rotation: |R^T R - I| = {err:.2e} > {ROTATION_TOLERANCE:g}")
         return False
     det = float(np.linalg.det(R))
