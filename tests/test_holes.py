@@ -194,7 +194,8 @@ def test_a_hole_cut_into_the_ground_is_covered_with_the_true_surface(tmp_path):
     assert all(receipts[0.0, c] == 0 for c in main) and sum(receipts[0.05, c] for c in main) > 150
     assert max(covered[0.0, c] for c in main) < 0.7  # the max-flow reaches only the hole's border
     assert sum(covered[0.05, c] >= 0.95 for c in main) >= 3
-    assert all(covered[0.05, c] >= covered[0.0, c] for c in main)
+    # a camera whose partners do not confirm its hole keeps about its border interpolation (a tenth of the hole)
+    assert all(covered[0.05, c] >= covered[0.0, c] - 0.1 for c in main)
     assert all(errors[0.05, c] < 0.006 for c in main if covered[0.05, c] >= 0.95)
 
 
