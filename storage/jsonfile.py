@@ -18,3 +18,5 @@ def read_json(path, error: type[Exception], what: str = "file"):
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise error(f"{path}: (file) = {str(path)!r}: not valid JSON: {exc}") from None
+    except RecursionError:
+        raise error(f"{path}: (file) = {str(path)!r}: not valid JSON: nested too deeply") from None

@@ -758,6 +758,8 @@ def _store_info(meta_file, raw) -> dict:
         meta = json.loads(raw)
     except (ValueError, UnicodeDecodeError) as exc:
         raise StoreError(f"{meta_file}: (file) = {str(meta_file)!r}: not valid JSON: {exc}") from None
+    except RecursionError:
+        raise StoreError(f"{meta_file}: (file) = {str(meta_file)!r}: not valid JSON: nested too deeply") from None
     if not isinstance(meta, dict) or meta.get("node_type") != "group":
         kind = meta.get("node_type") if isinstance(meta, dict) else type(meta).__name__
         raise StoreError(f"{meta_file}: node_type = {kind!r}: a depfusion store is a zarr v3 group")

@@ -138,6 +138,18 @@ def test_deeply_nested_json(scene, capsys):
     assert "scene.json: (file)" in (err := _error(capsys)) and "nested too deeply" in err
 
 
+def test_deeply_nested_config_and_store_metadata(scene, tmp_path, capsys):
+    (tmp_path / "config.json").write_text("[" * 100000 + "]" * 100000)
+    store = tmp_path / "s.zarr"
+    assert main(["ingest", str(scene), "--out", str(store)]) == 0
+    argv = ["run", str(store), "--out", str(store), "--scheduler", "sync", "--config", str(tmp_path / "config.json")]
+    assert main(argv) == 2
+    assert "config.json: (file)" in (err := _error(capsys)) and "nested too deeply" in err
+    (store / "zarr.json").write_text('{"a": ' + "[" * 100000 + "]" * 100000 + "}")
+    assert main(["validate", str(store)]) == 2
+    assert "zarr.json: (file)" in _error(capsys)
+
+
 def test_numbers_too_large_for_a_float_or_an_image(scene, capsys):
     text = (scene / "scene.json").read_text()
     raw = json.loads(text)
