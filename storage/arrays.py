@@ -23,8 +23,8 @@ from .errors import InputError
 
 __all__ = ["ArrayFileError", "MAX_ARRAY_BYTES", "load_npy", "load_npz"]
 
-#: The largest array read from one file (or zip member): 2 GiB.
-MAX_ARRAY_BYTES = 1 << 31
+#: The largest array read from one file (or zip member): 1 GiB, e.g. 134 million matches of a pair.
+MAX_ARRAY_BYTES = 1 << 30
 _MAX_HEADER = 10000  # numpy's own limit for a trusted header
 
 
@@ -33,7 +33,7 @@ class ArrayFileError(InputError):
 
 
 def _header(fp, available: int, kinds: str):
-    """Shape, dtype and Fortran order of the ``.npy`` stream ``fp`` holding ``available`` bytes."""
+    """Shape, dtype, Fortran order and data bytes of the ``.npy`` stream ``fp`` holding ``available`` bytes."""
     try:
         version = npformat.read_magic(fp)
         if version == (1, 0):
@@ -48,16 +48,15 @@ def _header(fp, available: int, kinds: str):
         raise ArrayFileError(f"dtype {dtype}: holds Python objects (pickles)")
     if dtype.kind not in kinds or dtype.fields is not None or dtype.subdtype is not None:
         raise ArrayFileError(f"dtype {dtype}: must be {_kind_names(kinds)}")
-    count = 1
-    for n in shape:
-        count *= int(n)
-    size = count * dtype.itemsize
+    if any(int(n) < 0 for n in shape):
+        raise ArrayFileError(f"shape {shape}: a negative side")
+    size = int(np.prod(shape, dtype=object)) * dtype.itemsize
     if size > MAX_ARRAY_BYTES:
         raise ArrayFileError(f"shape {shape}: {size} bytes, more than the {MAX_ARRAY_BYTES} read from one file")
     data = available - fp.tell()
     if size != data:
         raise ArrayFileError(f"shape {shape} {dtype}: needs {size} bytes of data, the file holds {data}")
-    return shape, dtype, fortran
+    return shape, dtype, fortran, size
 
 
 def _kind_names(kinds: str) -> str:
@@ -67,13 +66,22 @@ def _kind_names(kinds: str) -> str:
     return " or ".join(names[k] for k in kinds)
 
 
-def _read(fp, shape, dtype, fortran) -> np.ndarray:
-    count = 1
-    for n in shape:
-        count *= int(n)
-    buf = fp.read(count * dtype.itemsize)
-    arr = np.frombuffer(buf, dtype=dtype, count=count).copy()
+def _array(buf: bytearray, shape, dtype, fortran) -> np.ndarray:
+    arr = np.frombuffer(buf, dtype=dtype)  # (writable, and no copy: the buffer is the array's)
     return arr.reshape(shape[::-1]).transpose() if fortran else arr.reshape(shape)
+
+
+def _fill(fp, buf: bytearray, start: int = 0) -> None:
+    """Read exactly the rest of ``buf`` from ``fp``, and refuse a stream holding more."""
+    view = memoryview(buf)
+    pos = start
+    while pos < len(buf):
+        n = fp.readinto(view[pos:])
+        if not n:
+            raise ArrayFileError(f"the data ends after {pos} of {len(buf)} bytes")
+        pos += n
+    if fp.read(1):
+        raise ArrayFileError(f"more than the {len(buf)} bytes of data the header says")
 
 
 def load_npy(path, *, kinds: str = "fiu") -> np.ndarray:
@@ -82,8 +90,10 @@ def load_npy(path, *, kinds: str = "fiu") -> np.ndarray:
     try:
         size = path.stat().st_size
         with open(path, "rb") as fp:
-            shape, dtype, fortran = _header(fp, size, kinds)
-            return _read(fp, shape, dtype, fortran)
+            shape, dtype, fortran, nbytes = _header(fp, size, kinds)
+            buf = bytearray(nbytes)
+            _fill(fp, buf)
+            return _array(buf, shape, dtype, fortran)
     except OSError as exc:
         raise ArrayFileError(f"cannot read ({exc.strerror or exc})") from None
 
@@ -92,8 +102,9 @@ def load_npz(path, *, kinds: str = "fiu") -> dict[str, np.ndarray]:
     """Every array of a ``.npz`` file (stored or deflated members), each checked as :func:`load_npy`.
 
     A member's declared size is compared with the uncompressed size the zip
-    directory gives and then with the bytes it really inflates to, so neither
-    a lying header nor a lying directory makes it read more than it holds.
+    directory gives, and its data is read into an array of that size that
+    refuses a byte more, so neither a lying header nor a lying directory
+    makes it hold more than the header's array.
     """
     path = Path(path)
     out: dict[str, np.ndarray] = {}
@@ -102,20 +113,7 @@ def load_npz(path, *, kinds: str = "fiu") -> dict[str, np.ndarray]:
             for info in zf.infolist():
                 if not info.filename.endswith(".npy") or info.is_dir():
                     continue
-                name = info.filename[:-4]
-                if info.file_size > MAX_ARRAY_BYTES + _MAX_HEADER:
-                    raise ArrayFileError(f"array {name!r}: {info.file_size} bytes, more than {MAX_ARRAY_BYTES}")
-                with zf.open(info) as member:
-                    head = io.BytesIO(member.read(min(info.file_size, _MAX_HEADER + 16)))
-                    try:
-                        shape, dtype, fortran = _header(head, info.file_size, kinds)
-                    except ArrayFileError as exc:
-                        raise ArrayFileError(f"array {name!r}: {exc}") from None
-                    rest = member.read(info.file_size - len(head.getvalue()) + 1)
-                data = io.BytesIO(head.getvalue()[head.tell():] + rest)
-                if len(data.getvalue()) != info.file_size - head.tell():
-                    raise ArrayFileError(f"array {name!r}: the member does not hold the bytes its zip entry says")
-                out[name] = _read(data, shape, dtype, fortran)
+                out[info.filename[:-4]] = _member(zf, info, kinds)
     except ArrayFileError:
         raise
     except OSError as exc:
@@ -124,3 +122,18 @@ def load_npz(path, *, kinds: str = "fiu") -> dict[str, np.ndarray]:
             zlib.error) as exc:
         raise ArrayFileError(f"damaged zip: {exc}") from None
     return out
+
+
+def _member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, kinds: str) -> np.ndarray:
+    name = info.filename[:-4]
+    with zf.open(info) as member:
+        head = io.BytesIO(member.read(min(info.file_size, _MAX_HEADER + 16)))
+        try:
+            shape, dtype, fortran, nbytes = _header(head, info.file_size, kinds)
+            buf = bytearray(nbytes)
+            rest = head.getvalue()[head.tell():]
+            buf[: len(rest)] = rest
+            _fill(member, buf, len(rest))
+        except ArrayFileError as exc:
+            raise ArrayFileError(f"array {name!r}: {exc}") from None
+    return _array(buf, shape, dtype, fortran)
