@@ -31,7 +31,7 @@ import numpy as np
 from . import images
 from .errors import InputError
 from .importing import copy_image, header_size, read_any_image, source_file, staged_scene_dir, unique_camera_ids
-from .scene import Camera, Scene, load_scene, write_scene
+from .scene import MAX_MAGNITUDE, Camera, Scene, load_scene, write_scene
 
 __all__ = [
     "ColmapError",
@@ -158,8 +158,8 @@ def _num(tok: str, kind, path: Path, line_no: int, field: str):
         v = kind(tok)
     except ValueError:
         raise ColmapError(f"{path}: line {line_no}: {field} = {tok!r}: not {'an integer' if kind is int else 'a number'}") from None
-    if kind is float and not np.isfinite(v):
-        raise ColmapError(f"{path}: line {line_no}: {field} = {tok!r}: not a finite number")
+    if kind is float and not (np.isfinite(v) and abs(v) <= MAX_MAGNITUDE):
+        raise ColmapError(f"{path}: line {line_no}: {field} = {tok!r}: not a finite number within +-{MAX_MAGNITUDE:g}")
     return v
 
 
@@ -176,8 +176,8 @@ def _check_camera(cam_id, model, width, height, params, where, path) -> ColmapCa
         raise ColmapError(f"{where}: camera {cam_id}: width/height = {width}x{height}: must be positive, "
                           f"at most {images.MAX_IMAGE_PIXELS} pixels")
     params = np.asarray(params, dtype=np.float64)
-    if not np.all(np.isfinite(params)):
-        raise ColmapError(f"{where}: camera {cam_id}: params = {params.tolist()}: not finite")
+    if not np.all(np.isfinite(params) & (np.abs(params) <= MAX_MAGNITUDE)):
+        raise ColmapError(f"{where}: camera {cam_id}: params = {params.tolist()}: not finite within +-{MAX_MAGNITUDE:g}")
     return ColmapCamera(int(cam_id), model, int(width), int(height), params, where)
 
 
@@ -385,8 +385,9 @@ def _read_images_binary(path: Path) -> dict[int, ColmapImage]:
         q = np.array(rec[1:5])
         t = np.array(rec[5:8])
         for label, v in (("qvec", q), ("tvec", t)):
-            if not np.all(np.isfinite(v)):
-                raise ColmapError(f"{path}: image {iid} ({name}): {label} = {v.tolist()}: not finite")
+            if not np.all(np.isfinite(v) & (np.abs(v) <= MAX_MAGNITUDE)):
+                raise ColmapError(f"{path}: image {iid} ({name}): {label} = {v.tolist()}: "
+                                  f"not finite within +-{MAX_MAGNITUDE:g}")
         xys = np.stack([pts["x"], pts["y"]], axis=1).astype(np.float64)
         imgs[iid] = ColmapImage(iid, q, t, rec[8], name, xys, pts["id"].astype(np.int64), f"{path}: image {iid}")
     r.finish()
@@ -495,7 +496,7 @@ def _undistorter(cam: ColmapCamera) -> _Undistorter:
 
 
 def _bounds(points: np.ndarray) -> np.ndarray | None:
-    points = points[np.all(np.isfinite(points), axis=1)]
+    points = points[np.all(np.isfinite(points) & (np.abs(points) <= MAX_MAGNITUDE), axis=1)]
     if points.shape[0] == 0:
         return None
     lo, hi = np.percentile(points, BOUNDS_PERCENTILES, axis=0)

@@ -34,7 +34,7 @@ from .importing import (
     staged_scene_dir,
     unique_camera_ids,
 )
-from .scene import Camera, Scene, load_scene, write_scene
+from .scene import MAX_MAGNITUDE, Camera, Scene, load_scene, write_scene
 
 __all__ = [
     "MiddleburyError",
@@ -131,8 +131,8 @@ def read_par_file(par_file) -> list[dict]:
                 v = float(tok)
             except ValueError:
                 raise MiddleburyError(f"{where}: field {k} = {tok!r}: not a number") from None
-            if not np.isfinite(v):
-                raise MiddleburyError(f"{where}: field {k} = {tok!r}: not a finite number")
+            if not (np.isfinite(v) and abs(v) <= MAX_MAGNITUDE):
+                raise MiddleburyError(f"{where}: field {k} = {tok!r}: not a finite number within +-{MAX_MAGNITUDE:g}")
             values.append(v)
         v = np.array(values)
         K = v[0:9].reshape(3, 3)

@@ -46,6 +46,9 @@ FORMAT = "depfusion-scene/1"
 ROTATION_TOLERANCE = 1e-6
 MAX_IMAGE_SIDE = 1 << 16  # pixels; an image has at most images.MAX_IMAGE_PIXELS in all
 MAX_SCENE_JSON_BYTES = 64 << 20  # a scene.json of 100 000 cameras is about 60 MB
+#: The largest magnitude of a calibration number (K, R, C, homographies, bounds): far beyond any real
+#: one, and small enough that the geometry's products of a few such numbers stay finite.
+MAX_MAGNITUDE = 1e15
 
 
 _SHORT = reprlib.Repr()  # a value as a message shows it: bounded in depth and length, whatever the input
@@ -221,6 +224,9 @@ class _Checker:
             return None
         if not np.all(np.isfinite(arr)):
             self.add(file, field_, value, "contains a non-finite number")
+            return None
+        if np.any(np.abs(arr) > MAX_MAGNITUDE):
+            self.add(file, field_, value, f"contains a number beyond +-{MAX_MAGNITUDE:g}")
             return None
         return arr
 

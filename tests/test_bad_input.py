@@ -165,6 +165,22 @@ def test_numbers_too_large_for_a_float_or_an_image(scene, capsys):
     assert "Traceback" not in err
 
 
+def test_calibration_numbers_beyond_1e15_are_refused_before_the_geometry_overflows(scene, tmp_path, capsys):
+    _edit(scene, lambda r: r["cameras"][1]["C"].__setitem__(2, 1e300))
+    assert main(["ingest", str(scene), "--out", str(tmp_path / "s.zarr")]) == 2
+    assert "cameras[1] (cam01).C = [" in (err := _error(capsys)) and "a number beyond +-1e+15" in err
+    model, imgs = inputs.colmap(tmp_path / "in", "text")
+    lines = (model / "images.txt").read_text().splitlines()
+    k = next(i for i, ln in enumerate(lines) if ln and not ln.startswith("#"))
+    toks = lines[k].split()
+    toks[1] = "1e300"  # QW
+    lines[k] = " ".join(toks)
+    (model / "images.txt").write_text("\n".join(lines) + "\n")
+    assert main(["import", "colmap", str(model), "--images", str(imgs), "--out", str(tmp_path / "out")]) == 2
+    assert "images.txt: line" in (err := _error(capsys)) and "QW = '1e300': not a finite number within" in err
+    assert "Warning" not in err
+
+
 @pytest.mark.parametrize("importer", ["colmap", "middlebury"])
 def test_empty_image_in_an_importer(tmp_path, importer, capsys):
     if importer == "colmap":
