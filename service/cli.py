@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -183,7 +184,7 @@ EXIT_FAILED, EXIT_CANCELLED = 1, 3
 def _drive(store, **kwargs) -> int:
     """Run a job in this process (run, resume, or a detached driver), reporting how it ended."""
     from service.fusion import FusionStopped, SchedulerLost
-    from service.jobs import run_job
+    from service.jobs import LeaseLost, run_job
 
     def started(record):
         print(f"job {record['job_id']} on {record['store']}", flush=True)
@@ -200,6 +201,9 @@ def _drive(store, **kwargs) -> int:
         print(f"depfusion: {exc}; the committed iterations are kept: `depfusion resume {store}` continues",
               file=sys.stderr)
         return EXIT_FAILED
+    except LeaseLost as exc:
+        print(f"depfusion: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     state = "converged" if result.converged else "stopped"
     resumed = f" (resumed after iteration {result.resumed_from})" if result.resumed_from is not None else ""
     print(f"fused {store}: main cameras {', '.join(result.main)}; {state} after {result.iterations} iterations"
@@ -208,8 +212,9 @@ def _drive(store, **kwargs) -> int:
 
 
 def cmd_run(args) -> int:
-    if args.job_id is not None:  # the detached driver started by `depfusion submit`
-        return _drive(args.out, job_id=args.job_id, adopt=True, cluster=_cluster_spec(args))
+    if args.job_id is not None:  # the detached driver started by `depfusion submit`, with its lock's token
+        token = os.environ.pop("DEPFUSION_LOCK_TOKEN", None)
+        return _drive(args.out, job_id=args.job_id, adopt=True, adopt_token=token, cluster=_cluster_spec(args))
     options = _fusion_options(args)
     cluster = _cluster_spec(args).check()  # before the store is made: bad flags leave nothing behind
     store = _prepare_store(args)
@@ -233,12 +238,18 @@ def cmd_resume(args) -> int:
     if args.detach:
         from service.jobs import submit_job
 
-        record = submit_job(args.store, cluster=_cluster_spec(args), resume=True, break_lock=args.break_lock,
-                            verbose=args.verbose)
+        record = submit_job(args.store, cluster=_cluster_spec(args), resume=True, verbose=args.verbose)
         print(record["job_id"])
         return 0
-    return _drive(args.store, resume=True, break_lock=args.break_lock, cluster=_cluster_spec(args),
-                  progress_bar=True)
+    return _drive(args.store, resume=True, cluster=_cluster_spec(args), progress_bar=True)
+
+
+def cmd_unlock(args) -> int:
+    from service.lease import unlock
+    from storage.store import open_store
+
+    print(unlock(open_store(args.store, "r+"), confirmed=args.yes))
+    return 0
 
 
 def cmd_status(args) -> int:
@@ -272,11 +283,12 @@ def _keep_ratio(text: str) -> float:
 def cmd_export(args) -> int:
     from service.export import export_mesh
 
-    out = args.output or Path(args.store).with_suffix(f".{args.format}")
+    out = args.output or Path(args.store).with_suffix(f".{args.format or 'ply'}")
     summary = export_mesh(
         args.store,
         out,
         format=args.format,
+        overwrite=args.overwrite,
         redundancy_removal=not args.no_redundancy_removal,
         cameras=args.cameras,
         simplify=args.simplify,
@@ -332,13 +344,13 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--images", type=Path, required=True, help="folder holding the images it names")
     q.add_argument("--out", type=Path, required=True, help="scene folder to create")
     q.add_argument("--views", type=_views, default=None, help="view numbers to keep, e.g. 13-31 (default: all with images)")
-    q.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+    q.add_argument("--overwrite", action="store_true", help="replace a depfusion scene at --out (never another folder)")
     q.set_defaults(func=cmd_import_middlebury)
     q = isub.add_parser("colmap", help="a COLMAP sparse model (text or binary)")
     q.add_argument("model_dir", type=Path, help="folder with cameras/images/points3D .txt or .bin")
     q.add_argument("--images", type=Path, required=True, help="folder holding the images")
     q.add_argument("--out", type=Path, required=True, help="scene folder to create")
-    q.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+    q.add_argument("--overwrite", action="store_true", help="replace a depfusion scene at --out (never another folder)")
     q.set_defaults(func=cmd_import_colmap)
 
     p = sub.add_parser("match", help="choose pairs and run dense stereo matching (SGBM) into the scene")
@@ -394,17 +406,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("resume", help="continue a killed or cancelled job from its last committed iteration")
     p.add_argument("store", type=_location, help="the job's store (path or URL)")
     p.add_argument("--detach", action="store_true", help="run detached, like submit")
-    p.add_argument("--break-lock", action="store_true", help="also break a lock held by a job on another host")
     cluster_options(p)
     p.set_defaults(func=cmd_resume)
 
+    p = sub.add_parser("unlock", help="remove a store's stale or damaged lock, saying whose it was")
+    p.add_argument("store", type=_location, help="the store (path or URL)")
+    p.add_argument("--yes", action="store_true", help="really remove it (a live lock is never removed)")
+    p.set_defaults(func=cmd_unlock)
+
     p = sub.add_parser("export", help="write the fused surface as a mesh (PLY, glTF binary, OBJ or VRML)")
     p.add_argument("store", type=Path, help="a fused store")
-    p.add_argument("--format", choices=("ply", "glb", "obj", "wrl"), default="ply", help="mesh format (default ply)")
+    p.add_argument("--format", choices=("ply", "glb", "obj", "wrl"), default=None,
+                   help="mesh format (default: the suffix of -o; ply without -o); must agree with -o's suffix")
     p.add_argument("--simplify", type=_keep_ratio, default=None, metavar="RATIO",
                    help="quadric decimation per camera keeping this fraction of the triangles, 0 < RATIO <= 1")
     p.add_argument("--y-up", action="store_true", help="glb: rotate the root node so the cameras' mean up is +y")
     p.add_argument("-o", "--output", type=Path, default=None, help="file to write (default: STORE with the format's suffix)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.add_argument("--cameras", type=_camera_list, default=None, help="only these main cameras")
     p.add_argument("--no-redundancy-removal", action="store_true", help="keep every camera's full surface (skip thesis 3.8.1)")
     p.set_defaults(func=cmd_export)
@@ -430,7 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
     p.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")
     p.add_argument("--num-cameras", type=int, default=6, help="cameras on the arc (default 6)")
-    p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+    p.add_argument("--overwrite", action="store_true", help="replace a depfusion scene at --out (never another folder)")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("evaluate", help="score a mesh or fused store against the true surface (docs/evaluation.md)")

@@ -30,10 +30,11 @@ from .importing import (
     _rotation_error,
     copy_image,
     orthonormalise,
+    source_file,
     staged_scene_dir,
     unique_camera_ids,
 )
-from .scene import Camera, Scene, load_scene, write_scene
+from .scene import MAX_MAGNITUDE, Camera, Scene, load_scene, write_scene
 
 __all__ = [
     "MiddleburyError",
@@ -130,8 +131,8 @@ def read_par_file(par_file) -> list[dict]:
                 v = float(tok)
             except ValueError:
                 raise MiddleburyError(f"{where}: field {k} = {tok!r}: not a number") from None
-            if not np.isfinite(v):
-                raise MiddleburyError(f"{where}: field {k} = {tok!r}: not a finite number")
+            if not (np.isfinite(v) and abs(v) <= MAX_MAGNITUDE):
+                raise MiddleburyError(f"{where}: field {k} = {tok!r}: not a finite number within +-{MAX_MAGNITUDE:g}")
             values.append(v)
         v = np.array(values)
         K = v[0:9].reshape(3, 3)
@@ -263,6 +264,8 @@ def import_middlebury(par_file, images_dir, out_dir, *, views=None, overwrite: b
     rows = read_par_file(par_file)
     if not images_dir.is_dir():
         raise MiddleburyError(f"{images_dir}: --images: folder is missing")
+    for row in rows:  # every name, before any is looked at: none may leave the images folder
+        source_file(images_dir, row["name"], f"{par_file}: line {row['line']}: image", error=MiddleburyError)
     if views is not None:
         wanted = list(dict.fromkeys(int(v) for v in views))
         if not wanted:
