@@ -515,7 +515,30 @@ def test_normal_system_equals_normal_equations_of_the_rows(estimate_centres):
         assert system.coupling_t.nnz > 0
 
 
+def _inverse_norms(system):
+    """Spectral norms of ``N^-1`` (``1 / lambda_min(N)``) and of its pixel rows: an ``x`` with
+    ``N x - A^T b = r`` is within ``||r||`` times them of the exact solution (all unknowns; the depths)."""
+    N = system.to_csr().tocsc()
+    n = system.layout.n_pixels
+    lu = ds.spla.splu(N)
+
+    def pixel_rows_gram(v):  # N^-1 E E^T N^-1 v, E^T keeping the pixel unknowns
+        y = lu.solve(v)
+        y[n:] = 0.0
+        return lu.solve(y)
+
+    lam_min = ds.spla.eigsh(N, k=1, sigma=0, which="LM", return_eigenvectors=False)[0]
+    op = ds.spla.LinearOperator(N.shape, matvec=pixel_rows_gram, dtype=np.float64)
+    pixel_sq = ds.spla.eigsh(op, k=1, which="LM", return_eigenvectors=False)[0]
+    assert lam_min > 0 and pixel_sq > 0
+    return 1.0 / lam_min, float(np.sqrt(pixel_sq))
+
+
 def test_solve_normal_matches_solve_on_rows():
+    """solve_normal on the summed normal blocks and solve on the rows: each solution meets the other's
+    equations to the tolerance, and the two are within the distance those residuals allow (each is
+    within ||N^-1|| ||r|| of the one exact solution). The iteration counts are not compared: the two
+    products round differently, so CG's path, and where it crosses the tolerance, differs by machine."""
     cams, vis, groups, layout = three_camera_blocks()
     all_blocks = [blk for _, blocks in groups for blk in blocks]
     A, b = ds.assemble(all_blocks + [ds.centre_prior(layout, all_blocks)], layout)
@@ -523,15 +546,19 @@ def test_solve_normal_matches_solve_on_rows():
     x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
     x_rows, info_rows = ds.solve(A, b, x0, method="cg_jacobi", tol=1e-6, maxiter=20000)
     x, info = ds.solve_normal(system, x0, method="cg_jacobi", tol=1e-6, maxiter=20000)
-    assert info["converged"] and info["relative_residual"] <= 1e-6
-    _, rel = ds.normal_residual(A, x, b)  # the tolerance holds for the rows too
-    assert rel <= 1.01e-6
-    assert abs(info["iterations"] - info_rows["iterations"]) <= 2
-    scale = np.abs(x_rows).max()
-    assert np.abs(x - x_rows).max() < 1e-4 * scale
     x_lu, info_lu = ds.solve_normal(system, x0, method="splu", tol=1e-6)
-    n = layout.n_pixels  # a direct solve: same depths to the accuracy 1e-6 gives (centres are weakly fixed)
-    assert info_lu["converged"] and np.abs(x_lu - x_rows)[:n].max() < 1e-3 * scale
+    for i in (info_rows, info, info_lu):
+        assert i["converged"] and i["relative_residual"] <= 1e-6
+    # the tolerance holds for the other formulation too (1%: the rounding of the other product)
+    assert ds.normal_residual(A, x, b)[1] <= 1.01e-6
+    residuals = {name: system.residual(v)[0] for name, v in (("rows", x_rows), ("normal", x), ("lu", x_lu))}
+    assert np.linalg.norm(residuals["rows"]) <= 1.01e-6 * np.linalg.norm(system.rhs)
+    inv_all, inv_pixels = _inverse_norms(system)
+    n = layout.n_pixels  # centres are weakly fixed (prior weight 1e-3): the depths' bound is far tighter
+    for name, v in (("normal", x), ("lu", x_lu)):
+        allowed = np.linalg.norm(residuals[name]) + np.linalg.norm(residuals["rows"])
+        assert np.linalg.norm(v - x_rows) <= 1.01 * inv_all * allowed, name
+        assert np.linalg.norm((v - x_rows)[:n]) <= 1.01 * inv_pixels * allowed, name
     maps, rel_map = ds.normal_residual_map(system, x)
     maps_rows, rel_rows = ds.residual_map(A, x, b, layout)
     assert np.isclose(rel_map, rel_rows, rtol=1e-6)
