@@ -759,6 +759,35 @@ def _same_csr(a, b):
             and np.array_equal(a.indices, b.indices) and np.array_equal(a.data, b.data))
 
 
+def _rounding_slack(A, b):
+    """How far two evaluations of ``A^T A`` and ``A^T b`` from the same products may differ: each sum of ``m``
+    products is within ``gamma_m sum |products|`` of the exact one in any order, with or without fused
+    multiply-adds (Higham, Accuracy and Stability of Numerical Algorithms, 3.1), so two are within twice that.
+    (A compiled kernel and scipy's compiled loops round alike only where neither fuses multiply-adds.)
+    ``A``: CSR, a column may repeat in a row. Returns ``slack(rows, cols)`` for entries of ``A^T A`` and the
+    slack of ``A^T b``."""
+    u = np.finfo(np.float64).eps / 2
+    gamma2 = lambda m: 2 * m * u / (1 - m * u)  # noqa: E731
+    absA = sp.csr_matrix((np.abs(A.data), A.indices, A.indptr), shape=A.shape)  # |v| before any repeat is summed
+    ones = sp.csr_matrix((np.ones(A.data.size), A.indices, A.indptr), shape=A.shape)
+    S, count = (absA.T @ absA).tocsr(), (ones.T @ ones).tocsr()  # sum |products|, number of products
+
+    def slack(rows, cols):
+        return gamma2(np.asarray(count[rows, cols]).ravel()) * np.asarray(S[rows, cols]).ravel()
+
+    return slack, gamma2(ones.T @ np.ones(A.shape[0])) * (absA.T @ np.abs(b))
+
+
+def _same_csr_to_rounding(got, ref, slack):
+    """The same pattern, values within ``slack(rows, cols)``. (Only a sum that is exactly 0 in one rounding
+    could change the pattern; the exact cancellations of these tests are exact in any.)"""
+    if not (got.shape == ref.shape and np.array_equal(np.asarray(got.indptr, np.int64), np.asarray(ref.indptr, np.int64))
+            and np.array_equal(got.indices, ref.indices)):
+        return False
+    rows = np.repeat(np.arange(got.shape[0]), np.diff(got.indptr))
+    return bool(np.all(np.abs(got.data - ref.data) <= slack(rows, got.indices)))
+
+
 def _camera_blocks_and_layouts():
     """Per camera of :func:`three_camera_blocks` (constant centres): its equation blocks and the
     sub-layout of the cameras they touch, as the equations task builds them."""
@@ -770,14 +799,16 @@ def _camera_blocks_and_layouts():
                                                        estimate_centres=False)
 
 
-def test_compiled_normal_block_is_bit_identical_to_scipy(monkeypatch):
+def test_compiled_normal_block_equals_scipy_to_rounding(monkeypatch):
     """Surface rows (zero padding), projective rows main-main and supporting (bilinear, nearest-pixel
-    fallback rows with weights 1, 0, 0, 0) and data rows, constant centres: the same CSR, bit for bit."""
+    fallback rows with weights 1, 0, 0, 0) and data rows, constant centres: the same CSR pattern, the
+    values within the rounding of their sums (bit for bit where scipy's loops fuse no multiply-adds)."""
     for blocks, local in _camera_blocks_and_layouts():
         assert ds._pixel_gram([b for b in blocks if b.n_rows], local) is not None  # the compiled path is taken
         new, old = ds.normal_block(blocks, local), _scipy_normal_block(blocks, local, monkeypatch)
-        assert _same_csr(new.pixel, old.pixel) and new.pixel.has_sorted_indices
-        assert np.array_equal(new.rhs_pixel, old.rhs_pixel)
+        slack, rhs_slack = _rounding_slack(*ds._pixel_rows([b for b in blocks if b.n_rows], local))
+        assert _same_csr_to_rounding(new.pixel, old.pixel, slack) and new.pixel.has_sorted_indices
+        assert np.all(np.abs(new.rhs_pixel - old.rhs_pixel) <= rhs_slack)
         assert new.n_rows == old.n_rows and new.centre_rows == old.centre_rows and new.pixel_counts == old.pixel_counts
 
 
@@ -792,7 +823,8 @@ def test_compiled_normal_block_repeated_columns_in_a_row(monkeypatch):
     blk = ds.EquationBlock(cols, np.zeros(cols.shape, np.int8), vals, np.array([1.0, -2.0, 0.5, 3.0]), ("a",),
                            "surface")
     new, old = ds.normal_block([blk], layout), _scipy_normal_block([blk], layout, monkeypatch)
-    assert _same_csr(new.pixel, old.pixel) and np.array_equal(new.rhs_pixel, old.rhs_pixel)
+    slack, rhs_slack = _rounding_slack(*ds._pixel_rows([blk], layout))
+    assert _same_csr_to_rounding(new.pixel, old.pixel, slack) and np.all(np.abs(new.rhs_pixel - old.rhs_pixel) <= rhs_slack)
     A = ds.assemble([blk], layout)[0].toarray()
     assert np.allclose(new.pixel.toarray(), A.T @ A, rtol=0, atol=1e-15)
 
@@ -844,8 +876,9 @@ def _random_rows(rng, n_rows, n_cols, max_len, *, duplicates, zeros, sort, dtype
 @pytest.mark.parametrize("sort", [False, True])
 @pytest.mark.parametrize("dtype", [np.int32, np.int64])
 def test_gram_against_scipy(duplicates, sort, dtype):
-    """nk.gram = scipy's sorted A.T @ A and A.T @ b: the same pattern (exact zeros dropped), symmetric, bit for bit
-    without repeated columns in a row, else within 1e-12 of the row's largest entry; A^T b bit for bit."""
+    """nk.gram = scipy's sorted A.T @ A and A.T @ b: the same pattern (exact zeros dropped), exactly symmetric,
+    the values within the rounding of their sums (bit for bit without repeated columns in a row where scipy's
+    loops fuse no multiply-adds)."""
     from workers import normal_kernels as nk
 
     rng = np.random.default_rng(11 + 2 * duplicates + sort)
@@ -863,14 +896,10 @@ def test_gram_against_scipy(duplicates, sort, dtype):
     assert got.has_sorted_indices and not np.any(data == 0)
     # the same pattern up to entries whose sum is exactly 0 in one summation order only (none occur here)
     assert np.array_equal(indptr, ref.indptr) and np.array_equal(indices, ref.indices)
-    rowmax = np.repeat(np.maximum.reduceat(np.abs(ref.data), ref.indptr[:-1]), np.diff(ref.indptr))
-    rel = np.max(np.abs(data - ref.data) / rowmax)
-    if duplicates:
-        assert rel <= 1e-12
-    else:
-        assert rel == 0.0 and np.array_equal(data, ref.data)
+    slack, rhs_slack = _rounding_slack(A, b)
+    assert _same_csr_to_rounding(got, ref, slack)
     assert np.array_equal(got.T.tocsr().data, data)  # exactly symmetric
-    assert np.array_equal(Atb, At @ b)
+    assert np.all(np.abs(Atb - At @ b) <= rhs_slack)
     assert np.allclose(got.toarray(), A.toarray().T @ A.toarray(), rtol=0, atol=1e-12)
 
 
@@ -897,7 +926,7 @@ def test_gram_consume_empties_the_list_and_handles_long_rows():
     scale = (absA.T.tocsr() @ absA).toarray()[np.repeat(np.arange(10), np.diff(indptr)), indices]
     # 700 occurrences of every column in the long row: its 500 000 products per entry summed in another order
     assert np.all(np.abs(data - ref.data) <= 1e-12 * scale)
-    assert np.array_equal(Atb, A.T.tocsr() @ b)
+    assert np.all(np.abs(Atb - A.T.tocsr() @ b) <= _rounding_slack(A, b)[1])
     assert indices.tolist()[indptr[8] : indptr[9]] == [8] and indptr[10] == indptr[9]  # (9, 9): 0 * 0 dropped
 
 
@@ -972,7 +1001,8 @@ def test_merge_rows_is_scipys_chained_sum_bit_for_bit(n_parts):
     assert e - 7 == ref.nnz
     np.testing.assert_array_equal(indptr[3:] - 7, ref.indptr[1:])
     np.testing.assert_array_equal(indices[7:e], ref.indices)
-    assert np.array_equal(data[7:e].view(np.int64), ref.data.view(np.int64))  # bit for bit
+    # bit for bit on any machine: the same additions in the same order, each rounded correctly (IEEE 754)
+    assert np.array_equal(data[7:e].view(np.int64), ref.data.view(np.int64))
     assert ((data[7:e] == 0).sum() == 1) == (n_parts == 1)
     with pytest.raises(ValueError, match="indptr"):
         merge_rows([(mats[0].data, mats[0].indices, mats[0].indptr[:5], cmaps[0])], n_rows, data, indices, indptr, 0, 0)
@@ -1034,8 +1064,9 @@ def test_normal_block_consume_empties_the_list_and_gives_the_same_block():
 
 
 def test_upper_normal_blocks_sum_to_the_same_system(monkeypatch):
-    """Blocks kept as upper triangles (compiled, and through scipy): the summed system is the one of the
-    whole blocks, bit for bit, and each block is the upper triangle of its whole block."""
+    """Blocks kept as upper triangles: the summed system is the one of the whole blocks, bit for bit (the
+    same additions, mirrored), and each block is the upper triangle of its whole block (through scipy:
+    to the rounding of the products' sums)."""
     cams, vis, groups, layout = three_camera_blocks(False)
     whole, upper = [], []
     for blocks, local in _camera_blocks_and_layouts():
@@ -1050,7 +1081,8 @@ def test_upper_normal_blocks_sum_to_the_same_system(monkeypatch):
     with monkeypatch.context() as m:  # the scipy path keeps the same triangle
         m.setattr(ds, "_pixel_gram", lambda *a, **k: None)
         scipy_half = ds.normal_block(list(blocks), local, upper=True)
-    assert scipy_half.upper and _same_csr(scipy_half.pixel, upper[0].pixel)
+    slack, _ = _rounding_slack(*ds._pixel_rows([b for b in blocks if b.n_rows], local))
+    assert scipy_half.upper and _same_csr_to_rounding(scipy_half.pixel, upper[0].pixel, slack)
     prior = ds.centre_prior(layout, [ds.CentreRowCounts({c.id: 10 for c in cams})])
     want = ds.normal_system(whole, layout, rows=[prior])
     got = ds.normal_system(upper, layout, rows=[prior])
