@@ -692,10 +692,13 @@ def test_cg_sgs_sweep_threads_share_the_sweep_without_changing_the_depths():
     x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
     assert layout.tile_rows().size > 2
     (x1, i1), (x2, i2) = (ds.solve_normal(system, x0, tol=1e-8, maxiter=20000, sweep_threads=t) for t in (1, 2))
+    # by construction on any machine: every row computed as in the one-thread sweep, p . q summed per segment
+    # either way, and whichever count _SweepPace picks per iteration (it reads the clock) changes no number
     assert i1["converged"] and np.array_equal(x1, x2) and i1["iterations"] == i2["iterations"]
     assert i1["sweep_threads"] == {"1": i1["iterations"]}
     assert sum(i2["sweep_threads"].values()) == i2["iterations"] and set(i2["sweep_threads"]) <= {"1", "2"}
-    assert set(i2["sweep_ms"]) == set(i2["sweep_threads"]) and all(v > 0 for v in i2["sweep_ms"].values())
+    # (median milliseconds rounded to 0.01: 0.0 is a true reading of a sweep under 5 us on a fast core)
+    assert set(i2["sweep_ms"]) == set(i2["sweep_threads"]) and all(v >= 0 for v in i2["sweep_ms"].values())
 
 
 def test_sgs_cg_solves_a_random_spd_system():
