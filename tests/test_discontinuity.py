@@ -269,6 +269,8 @@ def test_compiled_morphology_equals_lookup_tables(shape):
 
 
 def test_compiled_interpolation_and_depth_error_equal_their_definitions():
+    """Bit for bit on any machine: the kernels do the definitions' IEEE operations in their order, with no
+    BLAS or libm call (numba fuses no multiply-adds without fastmath)."""
     rng = np.random.default_rng(8)
     for shape in ((1, 7), (17, 13)):
         depth = (rng.random(shape) * 5 + 1).astype(np.float32)

@@ -314,6 +314,8 @@ def _depth_error_8_reference(depth, visible, sig, planar):
 
 @pytest.mark.parametrize("shape", [(1, 5), (5, 1), (19, 23)])
 def test_compiled_penalties_equal_their_definitions(shape):
+    """Bit for bit on any machine: the kernels do the definitions' IEEE operations in their order, with no
+    BLAS or libm call (numba fuses no multiply-adds without fastmath)."""
     from scipy import ndimage
 
     rng = np.random.default_rng(11)
@@ -367,6 +369,8 @@ def test_compiled_projection_equals_project_points():
     cam = Camera("c", "c.png", 320, 240, K, R, C)
     xy, got = _project_rounded(cam, X)
     ref, _ = project_points(K, R, C, X, 320, 240)
+    # (the reference projects through BLAS, whose rounding differs by CPU; the pixels still agree: no projection
+    # of these points lies within 5e-7 px of a rounding boundary, far above either's 1e-12 px error)
     np.testing.assert_array_equal(got, ref)
     assert np.all(got[:21] == -1) and np.count_nonzero(got >= 0) > 1000
     with np.errstate(divide="ignore", invalid="ignore"):
