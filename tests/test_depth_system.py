@@ -5,6 +5,7 @@ import warnings
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from numba.core.errors import NumbaWarning
 
 from storage.scene import Camera
 from workers import depth_system as ds
@@ -353,6 +354,7 @@ def test_empty_columns_keep_x0():
     for method in ("cg_jacobi", "cg_sgs", "lsmr", "splu"):
         with warnings.catch_warnings():
             warnings.simplefilter("error")
+            warnings.simplefilter("ignore", NumbaWarning)  # the solver's warnings, not a first compile's
             x, info = ds.solve(M, b, x0, method=method)
         assert np.allclose(x[:3], 2.0) and x[3] == 7.0
 
@@ -608,6 +610,7 @@ def test_solve_normal_empty_unknowns_keep_x0():
     for method in ("cg_jacobi", "cg_sgs", "splu"):
         with warnings.catch_warnings():
             warnings.simplefilter("error")
+            warnings.simplefilter("ignore", NumbaWarning)  # the solver's warnings, not a first compile's
             x, info = ds.solve_normal(system, x0, method=method)
         assert np.allclose(x[:3], 2.0) and x[3] == 7.0
 
