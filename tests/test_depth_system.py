@@ -5,6 +5,7 @@ import warnings
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from numba.core.errors import NumbaWarning
 
 from storage.scene import Camera
 from workers import depth_system as ds
@@ -353,6 +354,7 @@ def test_empty_columns_keep_x0():
     for method in ("cg_jacobi", "cg_sgs", "lsmr", "splu"):
         with warnings.catch_warnings():
             warnings.simplefilter("error")
+            warnings.simplefilter("ignore", NumbaWarning)  # the solver's warnings, not a first compile's
             x, info = ds.solve(M, b, x0, method=method)
         assert np.allclose(x[:3], 2.0) and x[3] == 7.0
 
@@ -515,7 +517,30 @@ def test_normal_system_equals_normal_equations_of_the_rows(estimate_centres):
         assert system.coupling_t.nnz > 0
 
 
+def _inverse_norms(system):
+    """Spectral norms of ``N^-1`` (``1 / lambda_min(N)``) and of its pixel rows: an ``x`` with
+    ``N x - A^T b = r`` is within ``||r||`` times them of the exact solution (all unknowns; the depths)."""
+    N = system.to_csr().tocsc()
+    n = system.layout.n_pixels
+    lu = ds.spla.splu(N)
+
+    def pixel_rows_gram(v):  # N^-1 E E^T N^-1 v, E^T keeping the pixel unknowns
+        y = lu.solve(v)
+        y[n:] = 0.0
+        return lu.solve(y)
+
+    lam_min = ds.spla.eigsh(N, k=1, sigma=0, which="LM", return_eigenvectors=False)[0]
+    op = ds.spla.LinearOperator(N.shape, matvec=pixel_rows_gram, dtype=np.float64)
+    pixel_sq = ds.spla.eigsh(op, k=1, which="LM", return_eigenvectors=False)[0]
+    assert lam_min > 0 and pixel_sq > 0
+    return 1.0 / lam_min, float(np.sqrt(pixel_sq))
+
+
 def test_solve_normal_matches_solve_on_rows():
+    """solve_normal on the summed normal blocks and solve on the rows: each solution meets the other's
+    equations to the tolerance, and the two are within the distance those residuals allow (each is
+    within ||N^-1|| ||r|| of the one exact solution). The iteration counts are not compared: the two
+    products round differently, so CG's path, and where it crosses the tolerance, differs by machine."""
     cams, vis, groups, layout = three_camera_blocks()
     all_blocks = [blk for _, blocks in groups for blk in blocks]
     A, b = ds.assemble(all_blocks + [ds.centre_prior(layout, all_blocks)], layout)
@@ -523,15 +548,19 @@ def test_solve_normal_matches_solve_on_rows():
     x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
     x_rows, info_rows = ds.solve(A, b, x0, method="cg_jacobi", tol=1e-6, maxiter=20000)
     x, info = ds.solve_normal(system, x0, method="cg_jacobi", tol=1e-6, maxiter=20000)
-    assert info["converged"] and info["relative_residual"] <= 1e-6
-    _, rel = ds.normal_residual(A, x, b)  # the tolerance holds for the rows too
-    assert rel <= 1.01e-6
-    assert abs(info["iterations"] - info_rows["iterations"]) <= 2
-    scale = np.abs(x_rows).max()
-    assert np.abs(x - x_rows).max() < 1e-4 * scale
     x_lu, info_lu = ds.solve_normal(system, x0, method="splu", tol=1e-6)
-    n = layout.n_pixels  # a direct solve: same depths to the accuracy 1e-6 gives (centres are weakly fixed)
-    assert info_lu["converged"] and np.abs(x_lu - x_rows)[:n].max() < 1e-3 * scale
+    for i in (info_rows, info, info_lu):
+        assert i["converged"] and i["relative_residual"] <= 1e-6
+    # the tolerance holds for the other formulation too (1%: the rounding of the other product)
+    assert ds.normal_residual(A, x, b)[1] <= 1.01e-6
+    residuals = {name: system.residual(v)[0] for name, v in (("rows", x_rows), ("normal", x), ("lu", x_lu))}
+    assert np.linalg.norm(residuals["rows"]) <= 1.01e-6 * np.linalg.norm(system.rhs)
+    inv_all, inv_pixels = _inverse_norms(system)
+    n = layout.n_pixels  # centres are weakly fixed (prior weight 1e-3): the depths' bound is far tighter
+    for name, v in (("normal", x), ("lu", x_lu)):
+        allowed = np.linalg.norm(residuals[name]) + np.linalg.norm(residuals["rows"])
+        assert np.linalg.norm(v - x_rows) <= 1.01 * inv_all * allowed, name
+        assert np.linalg.norm((v - x_rows)[:n]) <= 1.01 * inv_pixels * allowed, name
     maps, rel_map = ds.normal_residual_map(system, x)
     maps_rows, rel_rows = ds.residual_map(A, x, b, layout)
     assert np.isclose(rel_map, rel_rows, rtol=1e-6)
@@ -581,6 +610,7 @@ def test_solve_normal_empty_unknowns_keep_x0():
     for method in ("cg_jacobi", "cg_sgs", "splu"):
         with warnings.catch_warnings():
             warnings.simplefilter("error")
+            warnings.simplefilter("ignore", NumbaWarning)  # the solver's warnings, not a first compile's
             x, info = ds.solve_normal(system, x0, method=method)
         assert np.allclose(x[:3], 2.0) and x[3] == 7.0
 
@@ -665,10 +695,13 @@ def test_cg_sgs_sweep_threads_share_the_sweep_without_changing_the_depths():
     x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
     assert layout.tile_rows().size > 2
     (x1, i1), (x2, i2) = (ds.solve_normal(system, x0, tol=1e-8, maxiter=20000, sweep_threads=t) for t in (1, 2))
+    # by construction on any machine: every row computed as in the one-thread sweep, p . q summed per segment
+    # either way, and whichever count _SweepPace picks per iteration (it reads the clock) changes no number
     assert i1["converged"] and np.array_equal(x1, x2) and i1["iterations"] == i2["iterations"]
     assert i1["sweep_threads"] == {"1": i1["iterations"]}
     assert sum(i2["sweep_threads"].values()) == i2["iterations"] and set(i2["sweep_threads"]) <= {"1", "2"}
-    assert set(i2["sweep_ms"]) == set(i2["sweep_threads"]) and all(v > 0 for v in i2["sweep_ms"].values())
+    # (median milliseconds rounded to 0.01: 0.0 is a true reading of a sweep under 5 us on a fast core)
+    assert set(i2["sweep_ms"]) == set(i2["sweep_threads"]) and all(v >= 0 for v in i2["sweep_ms"].values())
 
 
 def test_sgs_cg_solves_a_random_spd_system():
@@ -732,6 +765,35 @@ def _same_csr(a, b):
             and np.array_equal(a.indices, b.indices) and np.array_equal(a.data, b.data))
 
 
+def _rounding_slack(A, b):
+    """How far two evaluations of ``A^T A`` and ``A^T b`` from the same products may differ: each sum of ``m``
+    products is within ``gamma_m sum |products|`` of the exact one in any order, with or without fused
+    multiply-adds (Higham, Accuracy and Stability of Numerical Algorithms, 3.1), so two are within twice that.
+    (A compiled kernel and scipy's compiled loops round alike only where neither fuses multiply-adds.)
+    ``A``: CSR, a column may repeat in a row. Returns ``slack(rows, cols)`` for entries of ``A^T A`` and the
+    slack of ``A^T b``."""
+    u = np.finfo(np.float64).eps / 2
+    gamma2 = lambda m: 2 * m * u / (1 - m * u)  # noqa: E731
+    absA = sp.csr_matrix((np.abs(A.data), A.indices, A.indptr), shape=A.shape)  # |v| before any repeat is summed
+    ones = sp.csr_matrix((np.ones(A.data.size), A.indices, A.indptr), shape=A.shape)
+    S, count = (absA.T @ absA).tocsr(), (ones.T @ ones).tocsr()  # sum |products|, number of products
+
+    def slack(rows, cols):
+        return gamma2(np.asarray(count[rows, cols]).ravel()) * np.asarray(S[rows, cols]).ravel()
+
+    return slack, gamma2(ones.T @ np.ones(A.shape[0])) * (absA.T @ np.abs(b))
+
+
+def _same_csr_to_rounding(got, ref, slack):
+    """The same pattern, values within ``slack(rows, cols)``. (Only a sum that is exactly 0 in one rounding
+    could change the pattern; the exact cancellations of these tests are exact in any.)"""
+    if not (got.shape == ref.shape and np.array_equal(np.asarray(got.indptr, np.int64), np.asarray(ref.indptr, np.int64))
+            and np.array_equal(got.indices, ref.indices)):
+        return False
+    rows = np.repeat(np.arange(got.shape[0]), np.diff(got.indptr))
+    return bool(np.all(np.abs(got.data - ref.data) <= slack(rows, got.indices)))
+
+
 def _camera_blocks_and_layouts():
     """Per camera of :func:`three_camera_blocks` (constant centres): its equation blocks and the
     sub-layout of the cameras they touch, as the equations task builds them."""
@@ -743,14 +805,16 @@ def _camera_blocks_and_layouts():
                                                        estimate_centres=False)
 
 
-def test_compiled_normal_block_is_bit_identical_to_scipy(monkeypatch):
+def test_compiled_normal_block_equals_scipy_to_rounding(monkeypatch):
     """Surface rows (zero padding), projective rows main-main and supporting (bilinear, nearest-pixel
-    fallback rows with weights 1, 0, 0, 0) and data rows, constant centres: the same CSR, bit for bit."""
+    fallback rows with weights 1, 0, 0, 0) and data rows, constant centres: the same CSR pattern, the
+    values within the rounding of their sums (bit for bit where scipy's loops fuse no multiply-adds)."""
     for blocks, local in _camera_blocks_and_layouts():
         assert ds._pixel_gram([b for b in blocks if b.n_rows], local) is not None  # the compiled path is taken
         new, old = ds.normal_block(blocks, local), _scipy_normal_block(blocks, local, monkeypatch)
-        assert _same_csr(new.pixel, old.pixel) and new.pixel.has_sorted_indices
-        assert np.array_equal(new.rhs_pixel, old.rhs_pixel)
+        slack, rhs_slack = _rounding_slack(*ds._pixel_rows([b for b in blocks if b.n_rows], local))
+        assert _same_csr_to_rounding(new.pixel, old.pixel, slack) and new.pixel.has_sorted_indices
+        assert np.all(np.abs(new.rhs_pixel - old.rhs_pixel) <= rhs_slack)
         assert new.n_rows == old.n_rows and new.centre_rows == old.centre_rows and new.pixel_counts == old.pixel_counts
 
 
@@ -765,7 +829,8 @@ def test_compiled_normal_block_repeated_columns_in_a_row(monkeypatch):
     blk = ds.EquationBlock(cols, np.zeros(cols.shape, np.int8), vals, np.array([1.0, -2.0, 0.5, 3.0]), ("a",),
                            "surface")
     new, old = ds.normal_block([blk], layout), _scipy_normal_block([blk], layout, monkeypatch)
-    assert _same_csr(new.pixel, old.pixel) and np.array_equal(new.rhs_pixel, old.rhs_pixel)
+    slack, rhs_slack = _rounding_slack(*ds._pixel_rows([blk], layout))
+    assert _same_csr_to_rounding(new.pixel, old.pixel, slack) and np.all(np.abs(new.rhs_pixel - old.rhs_pixel) <= rhs_slack)
     A = ds.assemble([blk], layout)[0].toarray()
     assert np.allclose(new.pixel.toarray(), A.T @ A, rtol=0, atol=1e-15)
 
@@ -817,8 +882,9 @@ def _random_rows(rng, n_rows, n_cols, max_len, *, duplicates, zeros, sort, dtype
 @pytest.mark.parametrize("sort", [False, True])
 @pytest.mark.parametrize("dtype", [np.int32, np.int64])
 def test_gram_against_scipy(duplicates, sort, dtype):
-    """nk.gram = scipy's sorted A.T @ A and A.T @ b: the same pattern (exact zeros dropped), symmetric, bit for bit
-    without repeated columns in a row, else within 1e-12 of the row's largest entry; A^T b bit for bit."""
+    """nk.gram = scipy's sorted A.T @ A and A.T @ b: the same pattern (exact zeros dropped), exactly symmetric,
+    the values within the rounding of their sums (bit for bit without repeated columns in a row where scipy's
+    loops fuse no multiply-adds)."""
     from workers import normal_kernels as nk
 
     rng = np.random.default_rng(11 + 2 * duplicates + sort)
@@ -836,14 +902,10 @@ def test_gram_against_scipy(duplicates, sort, dtype):
     assert got.has_sorted_indices and not np.any(data == 0)
     # the same pattern up to entries whose sum is exactly 0 in one summation order only (none occur here)
     assert np.array_equal(indptr, ref.indptr) and np.array_equal(indices, ref.indices)
-    rowmax = np.repeat(np.maximum.reduceat(np.abs(ref.data), ref.indptr[:-1]), np.diff(ref.indptr))
-    rel = np.max(np.abs(data - ref.data) / rowmax)
-    if duplicates:
-        assert rel <= 1e-12
-    else:
-        assert rel == 0.0 and np.array_equal(data, ref.data)
+    slack, rhs_slack = _rounding_slack(A, b)
+    assert _same_csr_to_rounding(got, ref, slack)
     assert np.array_equal(got.T.tocsr().data, data)  # exactly symmetric
-    assert np.array_equal(Atb, At @ b)
+    assert np.all(np.abs(Atb - At @ b) <= rhs_slack)
     assert np.allclose(got.toarray(), A.toarray().T @ A.toarray(), rtol=0, atol=1e-12)
 
 
@@ -870,7 +932,7 @@ def test_gram_consume_empties_the_list_and_handles_long_rows():
     scale = (absA.T.tocsr() @ absA).toarray()[np.repeat(np.arange(10), np.diff(indptr)), indices]
     # 700 occurrences of every column in the long row: its 500 000 products per entry summed in another order
     assert np.all(np.abs(data - ref.data) <= 1e-12 * scale)
-    assert np.array_equal(Atb, A.T.tocsr() @ b)
+    assert np.all(np.abs(Atb - A.T.tocsr() @ b) <= _rounding_slack(A, b)[1])
     assert indices.tolist()[indptr[8] : indptr[9]] == [8] and indptr[10] == indptr[9]  # (9, 9): 0 * 0 dropped
 
 
@@ -945,7 +1007,8 @@ def test_merge_rows_is_scipys_chained_sum_bit_for_bit(n_parts):
     assert e - 7 == ref.nnz
     np.testing.assert_array_equal(indptr[3:] - 7, ref.indptr[1:])
     np.testing.assert_array_equal(indices[7:e], ref.indices)
-    assert np.array_equal(data[7:e].view(np.int64), ref.data.view(np.int64))  # bit for bit
+    # bit for bit on any machine: the same additions in the same order, each rounded correctly (IEEE 754)
+    assert np.array_equal(data[7:e].view(np.int64), ref.data.view(np.int64))
     assert ((data[7:e] == 0).sum() == 1) == (n_parts == 1)
     with pytest.raises(ValueError, match="indptr"):
         merge_rows([(mats[0].data, mats[0].indices, mats[0].indptr[:5], cmaps[0])], n_rows, data, indices, indptr, 0, 0)
@@ -1007,8 +1070,9 @@ def test_normal_block_consume_empties_the_list_and_gives_the_same_block():
 
 
 def test_upper_normal_blocks_sum_to_the_same_system(monkeypatch):
-    """Blocks kept as upper triangles (compiled, and through scipy): the summed system is the one of the
-    whole blocks, bit for bit, and each block is the upper triangle of its whole block."""
+    """Blocks kept as upper triangles: the summed system is the one of the whole blocks, bit for bit (the
+    same additions, mirrored), and each block is the upper triangle of its whole block (through scipy:
+    to the rounding of the products' sums)."""
     cams, vis, groups, layout = three_camera_blocks(False)
     whole, upper = [], []
     for blocks, local in _camera_blocks_and_layouts():
@@ -1023,7 +1087,8 @@ def test_upper_normal_blocks_sum_to_the_same_system(monkeypatch):
     with monkeypatch.context() as m:  # the scipy path keeps the same triangle
         m.setattr(ds, "_pixel_gram", lambda *a, **k: None)
         scipy_half = ds.normal_block(list(blocks), local, upper=True)
-    assert scipy_half.upper and _same_csr(scipy_half.pixel, upper[0].pixel)
+    slack, _ = _rounding_slack(*ds._pixel_rows([b for b in blocks if b.n_rows], local))
+    assert scipy_half.upper and _same_csr_to_rounding(scipy_half.pixel, upper[0].pixel, slack)
     prior = ds.centre_prior(layout, [ds.CentreRowCounts({c.id: 10 for c in cams})])
     want = ds.normal_system(whole, layout, rows=[prior])
     got = ds.normal_system(upper, layout, rows=[prior])
