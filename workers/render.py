@@ -1,4 +1,4 @@
-"""Ray casting of analytic primitives, procedural texture and shading.
+"""Ray casting of analytic primitives, procedural and photo texture, and shading.
 
 Pure numpy kernels for synthetic scenes with exact ground truth: arrays in,
 arrays out, no I/O. Conventions follow the thesis, section 2.1.1: a camera is
@@ -30,8 +30,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from workers.texture import PhotoMaterial, photo_albedo
+
 __all__ = [
     "Material",
+    "PhotoMaterial",
     "Polyhedron",
     "Sphere",
     "HeightField",
@@ -42,6 +45,7 @@ __all__ = [
     "pyramid_roof",
     "look_at",
     "arc_cameras",
+    "orbit_cameras",
     "pixel_rays",
     "cast",
     "surface_normals",
@@ -49,6 +53,7 @@ __all__ = [
     "albedo",
     "shade",
     "render",
+    "sample_footprint",
     "depth_map",
     "scene_mesh",
 ]
@@ -127,12 +132,14 @@ def value_noise(points, *, frequency=1.0, seed=0):
     return out
 
 
-def albedo(points, material_index, materials, *, seed=0):
-    """Procedural surface colour at world points.
+def albedo(points, material_index, materials, *, seed=0, normals=None, footprint=None):
+    """Surface colour at world points: procedural, or from a photograph.
 
-    Three octaves of :func:`value_noise` (cells of 1, 2.7 and 7 times the
-    material's ``scale``) modulate the base colour; the coarsest also shifts
-    the hue a little.
+    A :class:`Material`: three octaves of :func:`value_noise` (cells of 1,
+    2.7 and 7 times the material's ``scale``) modulate the base colour; the
+    coarsest also shifts the hue a little. A :class:`PhotoMaterial`:
+    :func:`workers.texture.photo_albedo` (the photo mapped by world
+    position, mip-mapped at ``footprint``).
 
     Parameters
     ----------
@@ -140,8 +147,12 @@ def albedo(points, material_index, materials, *, seed=0):
         World points on surfaces.
     material_index : (N,) array_like of int
         Index into ``materials`` per point.
-    materials : sequence of Material
+    materials : sequence of Material or PhotoMaterial
     seed : int
+    normals : (N, 3) array_like, optional
+        Unit surface normals (needed by tri-planar photo materials only).
+    footprint : (N,) array_like, optional
+        World size of an image sample on the surface (photo materials only).
 
     Returns
     -------
@@ -157,6 +168,10 @@ def albedo(points, material_index, materials, *, seed=0):
         if sel.size == 0:
             continue
         X = points[sel]
+        if isinstance(mat, PhotoMaterial):
+            out[sel] = photo_albedo(X, mat, normals=None if normals is None else np.asarray(normals)[sel],
+                                    footprint=None if footprint is None else np.asarray(footprint)[sel])
+            continue
         base = 1.0 / mat.scale
         coarse = value_noise(X, frequency=base / 7.0, seed=seed + 11 * m + 2)
         n = (
@@ -851,10 +866,7 @@ def arc_cameras(target, distance, elevation_deg, num_cameras, *, width=640, heig
     """
     if num_cameras < 1:
         raise ValueError(f"num_cameras must be >= 1, got {num_cameras}")
-    if width < 2 or height < 2:
-        raise ValueError(f"width and height must be >= 2, got {width}x{height}")
-    focal = 1.2 * width if focal is None else float(focal)
-    K = np.array([[focal, 0.0, (width - 1) / 2.0], [0.0, focal, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+    K = _intrinsics(width, height, focal)
     e = math.radians(elevation_deg)
     half = math.sin(math.radians(baseline_angle_deg) / 2) / math.cos(e)
     if half >= 1:
@@ -865,6 +877,42 @@ def arc_cameras(target, distance, elevation_deg, num_cameras, *, width=640, heig
     for i in range(num_cameras):
         az = math.radians(centre_azimuth_deg) + (i - (num_cameras - 1) / 2) * step
         C = target + distance * np.array([math.cos(e) * math.cos(az), math.cos(e) * math.sin(az), math.sin(e)])
+        out.append((K.copy(), look_at(C, target), C))
+    return out
+
+
+def _intrinsics(width, height, focal):
+    """``K`` with the principal point at the image centre; focal length ``1.2 * width`` by default."""
+    if width < 2 or height < 2:
+        raise ValueError(f"width and height must be >= 2, got {width}x{height}")
+    focal = 1.2 * width if focal is None else float(focal)
+    return np.array([[focal, 0.0, (width - 1) / 2.0], [0.0, focal, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+def orbit_cameras(target, views, *, width=640, height=480, focal=None):
+    """Cameras at given azimuths, elevations and distances around ``target``, all looking at it.
+
+    Parameters
+    ----------
+    target : (3,) point every camera looks at.
+    views : sequence of (azimuth_deg, elevation_deg, distance)
+        Camera ``i`` sits at ``target + distance (cos e cos a, cos e sin a, sin e)``.
+    width, height : int, image size.
+    focal : float, focal length in pixels (default ``1.2 * width``).
+
+    Returns
+    -------
+    cameras : list of (K, R, C), as :func:`arc_cameras`
+    """
+    views = np.asarray(views, dtype=np.float64).reshape(-1, 3)
+    if len(views) < 1 or np.any(views[:, 2] <= 0) or np.any(np.abs(views[:, 1]) >= 90):
+        raise ValueError(f"views must be rows (azimuth, elevation in (-90, 90), distance > 0), got {views.tolist()}")
+    K = _intrinsics(width, height, focal)
+    target = np.asarray(target, float)
+    out = []
+    for a, e, dist in views.tolist():
+        az, el = math.radians(a), math.radians(e)
+        C = target + dist * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
         out.append((K.copy(), look_at(C, target), C))
     return out
 
@@ -1045,11 +1093,15 @@ def shade(albedo_rgb, normals, *, light=(0.45, -0.35, 0.82), ambient=0.3):
 
 def render(primitives, materials, K, R, C, width, height, *, samples=2, seed=0, noise_seed=None, noise_sigma=2.0 / 255.0,
            background=(0.55, 0.65, 0.8), light=(0.45, -0.35, 0.82), ambient=0.3):
-    """Render an RGB image: ray casting, procedural texture, Lambertian shading, supersampling, noise.
+    """Render an RGB image: ray casting, texture, Lambertian shading, supersampling, noise.
+
+    Photo materials (:class:`PhotoMaterial`) are sampled at the footprint of
+    one sub-sample (:func:`sample_footprint`), i.e. pre-filtered against
+    aliasing before the ``samples x samples`` average.
 
     Parameters
     ----------
-    primitives, materials : the scene.
+    primitives, materials : the scene (materials: :class:`Material` or :class:`PhotoMaterial`).
     K, R, C : camera (eq. (2.10)).
     width, height : int, image size in pixels.
     samples : int, sub-samples per pixel side (2 = 2x2 supersampling).
@@ -1068,15 +1120,46 @@ def render(primitives, materials, K, R, C, width, height, *, samples=2, seed=0, 
     rgb[:] = np.asarray(background, float)
     hits = np.nonzero(idx >= 0)[0]
     mats = np.array([p.material for p in primitives])
+    photo = any(isinstance(m, PhotoMaterial) for m in materials)
     for c0 in range(0, len(hits), _CHUNK):
         hit = hits[c0 : c0 + _CHUNK]
         X = C + t[hit, None] * dirs[hit]
         nrm = surface_normals(primitives, X, idx[hit])
-        rgb[hit] = shade(albedo(X, mats[idx[hit]], materials, seed=seed), nrm, light=light, ambient=ambient)
+        extra = {"normals": nrm, "footprint": sample_footprint(K, t[hit], dirs[hit], nrm, samples=samples)} if photo else {}
+        rgb[hit] = shade(albedo(X, mats[idx[hit]], materials, seed=seed, **extra), nrm, light=light, ambient=ambient)
     rgb = rgb.reshape(height, samples, width, samples, 3).mean(axis=(1, 3))
     rng = np.random.default_rng(seed if noise_seed is None else noise_seed)
     rgb = rgb + rng.normal(0.0, noise_sigma, rgb.shape)
     return np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8)
+
+
+def sample_footprint(K, depth, dirs, normals, *, samples=1, max_stretch=4.0):
+    """World size of one image sample on the surface, for texture pre-filtering.
+
+    The sample grid's spacing on the plane at z-depth ``depth`` is
+    ``depth / (f * samples)`` (``f`` the geometric mean of the focal
+    lengths); a surface inclined to the ray stretches it by ``1 / |n . d|``
+    (``d`` the unit ray), at most ``max_stretch`` times: the longer axis of
+    the footprint, as an isotropic mip-map filter uses.
+
+    Parameters
+    ----------
+    K : (3, 3) intrinsics.
+    depth : (N,) z-depths of the hits.
+    dirs : (N, 3) ray directions (any length).
+    normals : (N, 3) unit surface normals.
+    samples : int, sub-samples per pixel side.
+    max_stretch : float >= 1.
+
+    Returns
+    -------
+    footprint : (N,) ndarray
+    """
+    K = np.asarray(K, float)
+    f = math.sqrt(abs(K[0, 0] * K[1, 1]))
+    d = np.asarray(dirs, float)
+    cos = np.abs(np.einsum("ij,ij->i", np.asarray(normals, float), d)) / np.linalg.norm(d, axis=1)
+    return np.asarray(depth, float) / (f * samples) / np.maximum(cos, 1.0 / max_stretch)
 
 
 def depth_map(primitives, K, R, C, width, height):
@@ -1110,5 +1193,8 @@ def scene_mesh(primitives, materials, *, tolerance, seed=0):
         Ms.append(np.full(len(V), p.material))
         n += len(V)
     V = np.vstack(Vs)
-    cols = albedo(V, np.concatenate(Ms), materials, seed=seed)
+    normals = None
+    if any(isinstance(m, PhotoMaterial) for m in materials):  # tri-planar photos need the normals
+        normals = np.vstack([p.normal(v) for p, v in zip(primitives, Vs)])
+    cols = albedo(V, np.concatenate(Ms), materials, seed=seed, normals=normals)
     return V, np.vstack(Fs), np.clip(np.rint(cols * 255), 0, 255).astype(np.uint8)
