@@ -40,7 +40,18 @@ class SynthError(InputError):
 
 @dataclass(frozen=True)
 class SyntheticSpec:
-    """An analytic scene and the arc of cameras that looks at it."""
+    """An analytic scene and the cameras that look at it.
+
+    Without ``views`` the cameras sit on a horizontal arc at ``distance`` and
+    ``elevation_deg`` (:func:`workers.render.arc_cameras`, ``num_cameras`` of
+    :func:`make_synthetic`); with ``views`` (rows ``(azimuth_deg,
+    elevation_deg, distance)``) one camera per row
+    (:func:`workers.render.orbit_cameras`). ``distance`` also sets the mesh
+    tolerance (``mesh_tolerance`` times it). ``match_dark_threshold`` is the
+    matcher's dark mask: 0.06 masks a black background, 0 masks nothing (for
+    scenes whose background or surfaces may be dark). ``materials`` may mix
+    :class:`workers.render.Material` and :class:`workers.render.PhotoMaterial`.
+    """
 
     name: str
     primitives: tuple
@@ -52,6 +63,11 @@ class SyntheticSpec:
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)  # black: "nothing", masked by the matcher
     light: tuple[float, float, float] = (0.45, -0.35, 0.82)
     ambient: float = 0.4
+    views: tuple | None = None
+    focal_factor: float | None = None
+    match_dark_threshold: float = MATCH_DARK_THRESHOLD
+    mesh_tolerance: float = MESH_TOLERANCE
+    description: str = ""
 
 
 def _castle(seed: int) -> SyntheticSpec:
@@ -123,7 +139,7 @@ def scene_spec(name: str, *, seed: int = 0) -> SyntheticSpec:
 
 
 def _check_args(name, seed, perturb_centres, width, height, num_cameras, samples, threads, focal_factor=None):
-    if name not in _BUILDERS:
+    if not isinstance(name, SyntheticSpec) and name not in _BUILDERS:
         raise SynthError(f"synth: name = {name!r}: unknown scene, choose one of {', '.join(SCENES)}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise SynthError(f"synth: seed = {seed!r}: must be a non-negative integer")
@@ -138,14 +154,81 @@ def _check_args(name, seed, perturb_centres, width, height, num_cameras, samples
         raise SynthError(f"synth: focal_factor = {focal_factor!r}: must be a number in [0.1, 10] (focal length / width)")
 
 
-def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=480, num_cameras=6,
+def _spec_and_count(name, seed, num_cameras):
+    """The scene spec of ``name`` (a name or a :class:`SyntheticSpec`) and its number of cameras."""
+    spec = name if isinstance(name, SyntheticSpec) else None
+    if spec is not None and spec.views is not None:
+        if num_cameras is not None and num_cameras != len(spec.views):
+            raise SynthError(f"synth: num_cameras = {num_cameras!r}: scene {spec.name!r} places its own "
+                             f"{len(spec.views)} cameras (give None)")
+        return spec, len(spec.views)
+    count = 6 if num_cameras is None else num_cameras
+    _check_args(name, seed, 0.0, 16, 16, count, 1, 1)
+    return (spec if spec is not None else scene_spec(name, seed=seed)), count
+
+
+def _rig(spec, num_cameras, width, height, focal_factor):
+    """(K, R, C) of every camera of ``spec`` (its ``views``, else its arc)."""
+    factor = spec.focal_factor if focal_factor is None else focal_factor
+    focal = None if factor is None else float(factor) * width
+    if spec.views is not None:
+        return rd.orbit_cameras(spec.target, spec.views, width=width, height=height, focal=focal)
+    return rd.arc_cameras(spec.target, spec.distance, spec.elevation_deg, num_cameras, width=width, height=height,
+                          baseline_angle_deg=spec.baseline_angle_deg, focal=focal)
+
+
+def _render_views(spec, rig, width, height, samples, seed, threads):
+    """Images (uint8) and exact depth maps (float32) of every camera, rendered in ``threads`` threads."""
+
+    def one(i):
+        K, R, C = rig[i]
+        img = rd.render(spec.primitives, spec.materials, K, R, C, width, height, samples=samples, seed=seed,
+                        noise_seed=[seed, 3, i], background=spec.background, light=spec.light, ambient=spec.ambient)
+        depth = rd.depth_map(spec.primitives, K, R, C, width, height)
+        return img, depth
+
+    with ThreadPoolExecutor(int(threads)) as pool:
+        results = list(pool.map(one, range(len(rig))))
+    return [r[0] for r in results], [r[1].astype(np.float32) for r in results]
+
+
+def _match(root, spec):
+    """Run the project's matcher on the written scene (with the spec's dark mask)."""
+    try:
+        from service.match import match_scene
+    except ImportError as exc:
+        raise RuntimeError("service.match.match_scene is not available; "
+                           "make_synthetic(..., match=False) skips matching") from exc
+    t1 = time.perf_counter()
+    kwargs = {}
+    if "dark_threshold" in inspect.signature(match_scene).parameters:
+        kwargs["dark_threshold"] = spec.match_dark_threshold
+    report = match_scene(root, **kwargs)
+    log.info("synth %s: matched in %.2f s: %s", spec.name, time.perf_counter() - t1, report)
+
+
+def _perturb(root, seed, fraction, length, perturb_cameras):
+    """Move every written camera centre (or those of ``perturb_cameras``) by a seeded vector of ``length``."""
+    written = load_scene(root, check_files=False)
+    rng = np.random.default_rng([int(seed), 2])
+    moved = []
+    for cam in written.cameras:
+        v = rng.normal(size=3)
+        v *= length / np.linalg.norm(v)
+        if perturb_cameras is not None and cam.id not in perturb_cameras:
+            v[:] = 0.0
+        moved.append(Camera(cam.id, cam.image, cam.width, cam.height, cam.K, cam.R, cam.C + v))
+    write_scene(Scene(root, tuple(moved), written.pairs, written.main_cameras, written.bounds, written.extra), root)
+
+
+def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=480, num_cameras=None,
                    match=True, overwrite=False, samples=2, threads=2, perturb_cameras=None, focal_factor=None) -> Scene:
     """Render the synthetic scene ``name`` with exact ground truth into the folder ``out``.
 
     Steps: build the analytic scene; render every camera (2x2 supersampled,
     textured, Lambertian, noise sigma 2/255) and its exact depth at pixel
     centres; triangulate the surfaces (chord deviation below
-    ``MESH_TOLERANCE * distance``); write scene and ground truth; run
+    ``spec.mesh_tolerance * spec.distance``); write scene and ground truth; run
     :func:`service.match.match_scene` (unless ``match=False``); then move each
     written camera centre by a seeded random vector of length
     ``perturb_centres * mean depth``. Everything is built in a temporary folder
@@ -153,12 +236,16 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
 
     Parameters
     ----------
-    name : {"castle", "relief", "vase"}
+    name : {"castle", "relief", "vase"} or SyntheticSpec
+        A named scene of :data:`SCENES`, or a scene spec of the caller's
+        (e.g. ``benchmarks/testbed_scenes.py``).
     out : path of the scene folder to create (must be absent or empty unless ``overwrite``).
     seed : int, selects texture, image noise, relief geometry and the perturbation.
     perturb_centres : float in [0, 1), fraction of the mean depth.
     width, height : image size in pixels.
-    num_cameras : int, cameras on the arc.
+    num_cameras : int, optional
+        Cameras on the arc (default 6). A spec with ``views`` places its own
+        cameras: leave this ``None`` (or give ``len(spec.views)``).
     match : bool, run the matcher (``False`` only for tests of the renderer).
     overwrite : bool, replace a non-empty ``out``.
     samples : int, supersampling per pixel side.
@@ -169,81 +256,54 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
         measure of 3.5.5; the random vectors are drawn for every camera in
         order either way, so a camera's perturbation does not depend on this.
     focal_factor : float in [0.1, 10], optional
-        Focal length in pixels / ``width`` (default ``None``: 1.2, the
-        default of :func:`workers.render.arc_cameras`). Smaller shows the
-        object smaller in the frame, with more black background.
+        Focal length in pixels / ``width`` (default: the spec's
+        ``focal_factor``, else 1.2, the default of
+        :func:`workers.render.arc_cameras`). Smaller shows the object smaller
+        in the frame, with more background.
 
     Returns
     -------
     Scene, as loaded back from ``out``.
     """
-    _check_args(name, seed, perturb_centres, width, height, num_cameras, samples, threads, focal_factor)
+    spec, num_cameras = _spec_and_count(name, seed, num_cameras)
+    _check_args(spec if isinstance(name, SyntheticSpec) else name, seed, perturb_centres, width, height, num_cameras,
+                samples, threads, focal_factor)
     out = Path(out)
     ids = [f"cam{i:02d}" for i in range(num_cameras)]
     if perturb_cameras is not None:
         unknown = sorted(set(perturb_cameras) - set(ids))
         if unknown:
             raise SynthError(f"synth: perturb_cameras = {list(perturb_cameras)!r}: unknown camera(s) {', '.join(unknown)}")
-    spec = scene_spec(name, seed=seed)
-    rig = rd.arc_cameras(spec.target, spec.distance, spec.elevation_deg, num_cameras, width=width, height=height,
-                         baseline_angle_deg=spec.baseline_angle_deg,
-                         focal=None if focal_factor is None else float(focal_factor) * width)
+    rig = _rig(spec, num_cameras, width, height, focal_factor)
     t0 = time.perf_counter()
-
-    def one(i):
-        K, R, C = rig[i]
-        img = rd.render(spec.primitives, spec.materials, K, R, C, width, height, samples=samples, seed=seed,
-                        noise_seed=[seed, 3, i], background=spec.background, light=spec.light, ambient=spec.ambient)
-        depth = rd.depth_map(spec.primitives, K, R, C, width, height)
-        return img, depth
-
-    with ThreadPoolExecutor(int(threads)) as pool:
-        results = list(pool.map(one, range(num_cameras)))
-    images = {cid: r[0] for cid, r in zip(ids, results)}
-    depths = {cid: r[1].astype(np.float32) for cid, r in zip(ids, results)}
+    rendered, depth_list = _render_views(spec, rig, width, height, samples, seed, threads)
+    images = dict(zip(ids, rendered))
+    depths = dict(zip(ids, depth_list))
     t_render = time.perf_counter() - t0
-    tolerance = MESH_TOLERANCE * spec.distance
+    tolerance = spec.mesh_tolerance * spec.distance
     mesh = rd.scene_mesh(spec.primitives, spec.materials, tolerance=tolerance, seed=seed)
-    t_mesh = time.perf_counter() - t0 - t_render
-    log.info("synth %s: rendered %d cameras in %.2f s, mesh %d faces in %.2f s", name, num_cameras, t_render,
-             len(mesh[1]), t_mesh)
+    log.info("synth %s: rendered %d cameras in %.2f s, mesh %d faces in %.2f s", spec.name, num_cameras, t_render,
+             len(mesh[1]), time.perf_counter() - t0 - t_render)
     valid = np.concatenate([d[d > 0] for d in depths.values()])
     if valid.size == 0:
-        raise RuntimeError(f"synthetic scene {name!r}: no camera sees any surface")
+        raise RuntimeError(f"synthetic scene {spec.name!r}: no camera sees any surface")
     mean_depth = float(valid.astype(np.float64).mean())
     box = np.array([p.bounds() for p in spec.primitives])
     bounds = np.stack([box[:, 0].min(axis=0), box[:, 1].max(axis=0)])
     cameras = tuple(Camera(cid, f"images/{cid}.png", width, height, K, R, C) for cid, (K, R, C) in zip(ids, rig))
     info = {
-        "name": name, "seed": int(seed), "width": int(width), "height": int(height), "num_cameras": int(num_cameras),
+        "name": spec.name, "seed": int(seed), "width": int(width), "height": int(height), "num_cameras": int(num_cameras),
         "supersampling": int(samples), "noise_sigma": 2.0 / 255.0, "mesh_tolerance": tolerance,
         "mean_depth": mean_depth, "perturb_centres": float(perturb_centres),
         "perturb_length": float(perturb_centres) * mean_depth,
     }
+    if spec.description:
+        info["description"] = spec.description
     with staged_directory(out, overwrite=overwrite) as tmp:
-        scene = Scene(tmp, cameras, (), None, bounds, {"comment": f"synthetic scene {name!r}, seed {seed}"})
+        scene = Scene(tmp, cameras, (), None, bounds, {"comment": f"synthetic scene {spec.name!r}, seed {seed}"})
         write_synthetic_scene(tmp, scene, images, depths, mesh, {c.id: c.C for c in cameras}, info)
         if match:
-            try:
-                from service.match import match_scene
-            except ImportError as exc:
-                raise RuntimeError("service.match.match_scene is not available; "
-                                   "make_synthetic(..., match=False) skips matching") from exc
-            t1 = time.perf_counter()
-            kwargs = {}
-            if "dark_threshold" in inspect.signature(match_scene).parameters:
-                kwargs["dark_threshold"] = MATCH_DARK_THRESHOLD
-            report = match_scene(tmp, **kwargs)
-            log.info("synth %s: matched in %.2f s: %s", name, time.perf_counter() - t1, report)
+            _match(tmp, spec)
         if perturb_centres > 0:
-            written = load_scene(tmp, check_files=False)
-            rng = np.random.default_rng([int(seed), 2])
-            moved = []
-            for cam in written.cameras:
-                v = rng.normal(size=3)
-                v *= perturb_centres * mean_depth / np.linalg.norm(v)
-                if perturb_cameras is not None and cam.id not in perturb_cameras:
-                    v[:] = 0.0
-                moved.append(Camera(cam.id, cam.image, cam.width, cam.height, cam.K, cam.R, cam.C + v))
-            write_scene(Scene(tmp, tuple(moved), written.pairs, written.main_cameras, written.bounds, written.extra), tmp)
+            _perturb(tmp, seed, perturb_centres, perturb_centres * mean_depth, perturb_cameras)
     return load_scene(out)
