@@ -26,7 +26,7 @@ from workers import render as rd
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SCENES", "SyntheticSpec", "SynthError", "scene_spec", "make_synthetic"]
+__all__ = ["SCENES", "SyntheticSpec", "SynthError", "scene_spec", "make_synthetic", "perturb_written_centres"]
 
 SCENES = ("castle", "relief", "vase")
 MESH_TOLERANCE = 1e-4  # chord deviation of gt/mesh.ply, as a fraction of the camera distance
@@ -207,8 +207,15 @@ def _match(root, spec):
     log.info("synth %s: matched in %.2f s: %s", spec.name, time.perf_counter() - t1, report)
 
 
-def _perturb(root, seed, fraction, length, perturb_cameras):
-    """Move every written camera centre (or those of ``perturb_cameras``) by a seeded vector of ``length``."""
+def perturb_written_centres(root, *, seed, length, perturb_cameras=None):
+    """Move every camera centre of the scene written in ``root`` (or those of ``perturb_cameras``) by a
+    seeded random vector of ``length`` (uniform direction), rewriting ``scene.json``.
+
+    The vectors are drawn in camera order from ``default_rng([seed, 2])``, as
+    :func:`make_synthetic` does after matching: applied to the unperturbed
+    scene of the same seed, this gives the scene ``make_synthetic(...,
+    perturb_centres=length / mean_depth)`` writes (``gt/info.json`` aside).
+    """
     written = load_scene(root, check_files=False)
     rng = np.random.default_rng([int(seed), 2])
     moved = []
@@ -305,5 +312,5 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
         if match:
             _match(tmp, spec)
         if perturb_centres > 0:
-            _perturb(tmp, seed, perturb_centres, perturb_centres * mean_depth, perturb_cameras)
+            perturb_written_centres(tmp, seed=seed, length=perturb_centres * mean_depth, perturb_cameras=perturb_cameras)
     return load_scene(out)
