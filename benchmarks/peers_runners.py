@@ -4,8 +4,11 @@ Every peer gets the same input, read from depfusion's store after its run:
 the input cameras (perturbed centres stay perturbed), the images, the
 correspondences' triangulated points and, for the depth-map peers, the
 per-pixel mean depth maps of the main cameras (thesis 3.3.3, eq. (3.8),
-stored as ``state/it000/<cam>/depth``). Each runner writes one PLY (mesh or
-point cloud, through ``storage.mesh.write_ply``) and returns a small dict.
+stored as ``state/it000/<cam>/depth``). With the setting ``cameras="all"``
+(``benchmarks/testbed.py``) the depth-map peers instead use the mean depth
+maps of every camera, computed from the correspondences of an ingested store
+(:func:`mean_depth_maps`). Each runner writes one PLY (mesh or point cloud,
+through ``storage.mesh.write_ply``) and returns a small dict.
 
 Runners: ``depfusion`` (ingest, ``run_fusion`` with the threads scheduler,
 ``export_mesh``), ``mean_depth`` (the mean depth maps back-projected),
@@ -34,24 +37,56 @@ __all__ = ["RUNNERS", "load_input", "normal_map", "run"]
 
 # -- the shared input ---------------------------------------------------------
 
-def load_input(store_path, *, depth=True):
-    """Input shared by the peers: cameras (dict id -> Camera, input centres), main camera ids,
-    images, mean depth maps (main cameras; 0 where no data) and the pairs' points."""
+def mean_depth_maps(cams, pairs, ids):
+    """The per-pixel mean depth (thesis eq. (3.8)) of every camera in ``ids`` from the points of all
+    its pairs, projected and rounded as in 3.3.1 (``workers.initialise``); 0 where no point falls."""
+    from workers import initialise as init_k
+
+    parts = {c: ([], []) for c in ids}
+    for a, b, _, X in pairs:
+        for c in {a, b} & set(parts):
+            cam = cams[c]
+            idx, z = init_k.project_points(cam.K, cam.R, cam.C, X, cam.width, cam.height)
+            parts[c][0].append(idx)
+            parts[c][1].append(z)
+    out = {}
+    for c, (idx, z) in parts.items():
+        cam = cams[c]
+        idx = np.concatenate(idx) if idx else np.zeros(0, np.int64)
+        z = np.concatenate(z) if z else np.zeros(0)
+        out[c] = init_k.mean_depth(idx, np.where(idx >= 0, z, 0.0), (cam.height, cam.width))
+    return out
+
+
+def load_input(store_path, *, depth=True, cameras="main"):
+    """Input shared by the peers: cameras (dict id -> Camera, input centres), the ids of the cameras
+    with depth maps, images, mean depth maps (0 where no data) and the pairs' points.
+
+    ``cameras="main"``: depfusion's main cameras and their initial depths
+    (``state/it000``, needs a fused store); ``"all"``: every camera, its
+    mean depth computed here from the correspondences (:func:`mean_depth_maps`;
+    any store, e.g. one just ingested).
+    """
+    if cameras not in ("main", "all"):
+        raise ValueError(f"cameras must be 'main' or 'all', got {cameras!r}")
     store = open_store(store_path, "r")
     cams = {c.id: c for c in store.cameras()}
+    images = {c: store.read_image(c) for c in cams}
+    pairs = []
+    for name in store.pair_names():
+        (a, b), xi, _, X = store.read_pair(name)
+        pairs.append((a, b, np.asarray(xi), np.asarray(X)))
+    if cameras == "all":
+        main = tuple(cams)
+        return cams, main, images, mean_depth_maps(cams, pairs, main) if depth else {}, pairs
     record = store.committed("fusion")
     main = tuple(record["metadata"]["main_cameras"]) if record else tuple(store.main_cameras or cams)
-    images = {c: store.read_image(c) for c in cams}
     depths = {}
     if depth:
         for c in main:
             d = store.read_array(f"state/it000/{c}/depth").astype(np.float32)
             v = store.read_array(f"state/it000/{c}/visibility")
             depths[c] = np.where((v >= 1) & np.isfinite(d) & (d > 0), d, 0).astype(np.float32)
-    pairs = []
-    for name in store.pair_names():
-        (a, b), xi, _, X = store.read_pair(name)
-        pairs.append((a, b, np.asarray(xi), np.asarray(X)))
     return cams, main, images, depths, pairs
 
 
@@ -135,9 +170,9 @@ def run_depfusion(scene, work, out, *, iterations=5, config=None):
             "main": list(result.main), "store": str(store)}
 
 
-def run_mean_depth(store, work, out):
-    """The per-pixel mean depth maps (3.8) of the main cameras, back-projected (2.5): a point cloud."""
-    cams, main, images, depths, _ = load_input(store)
+def run_mean_depth(store, work, out, *, cameras="main"):
+    """The per-pixel mean depth maps (3.8) of the main (or all) cameras, back-projected (2.5): a point cloud."""
+    cams, main, images, depths, _ = load_input(store, cameras=cameras)
     parts = []
     for c in main:
         cam = cams[c]
@@ -157,18 +192,19 @@ def run_raw_points(store, work, out):
     return {"vertices": _write_points(out, parts), "faces": 0}
 
 
-def run_tsdf(store, work, out, *, voxel_px=1.0, trunc_voxels=4.0, weight_threshold=1.0, block_resolution=16):
+def run_tsdf(store, work, out, *, voxel_px=1.0, trunc_voxels=4.0, weight_threshold=1.0, block_resolution=16,
+             cameras="main"):
     """Open3D TSDF integration (``t.geometry.VoxelBlockGrid``) of the mean depth maps, marching cubes mesh.
 
     ``voxel_px``: voxel size in pixel footprints at the median depth of the
     maps (depth / focal length); ``trunc_voxels``: truncation in voxels;
     ``weight_threshold``: minimum integrated weight (views) of a voxel kept by
-    the mesh extraction.
+    the mesh extraction; ``cameras``: whose mean depth maps (:func:`load_input`).
     """
     import open3d as o3d
     import open3d.core as o3c
 
-    cams, main, images, depths, _ = load_input(store)
+    cams, main, images, depths, _ = load_input(store, cameras=cameras)
     all_d = np.concatenate([depths[c][depths[c] > 0] for c in main])
     focal = np.mean([mesh_k.focal_length(cams[c].K) for c in main])
     voxel = float(voxel_px * np.median(all_d) / focal)
@@ -217,7 +253,7 @@ def run_tsdf(store, work, out, *, voxel_px=1.0, trunc_voxels=4.0, weight_thresho
 
 
 def run_colmap(store, work, out, *, min_num_pixels=2, max_depth_error=0.01, max_reproj_error=2.0,
-               max_normal_error=10.0, track_points=4000, check=True):
+               max_normal_error=10.0, track_points=4000, check=True, cameras="main"):
     """COLMAP stereo fusion (pycolmap) of the mean depth maps written as a dense workspace.
 
     The sparse model carries up to ``track_points`` of each pair's triangulated
@@ -225,12 +261,13 @@ def run_colmap(store, work, out, *, min_num_pixels=2, max_depth_error=0.01, max_
     pair. Normals (required by COLMAP) come from the depth maps by central
     differences (:func:`normal_map`). With ``check``, the written depth and
     normal maps are read back with pycolmap's readers and compared.
+    ``cameras``: whose mean depth maps (:func:`load_input`).
     """
     import pycolmap
 
     from storage.colmap_dense import write_dense_workspace
 
-    cams, main, images, depths, pairs = load_input(store)
+    cams, main, images, depths, pairs = load_input(store, cameras=cameras)
     order = list(cams)
     rng = np.random.default_rng(0)
     pts, tracks = [], []
