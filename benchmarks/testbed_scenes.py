@@ -30,7 +30,7 @@ from ``skimage.data``; ``grace_hopper.jpg`` from matplotlib's
 ``mpl-data/sample_data``. ``wood`` is the wooden table top of ``coffee``
 (its right edge, rows 0-400, columns 480-600, beside the cup). Low-texture
 plaster is ``moon`` (already a faint photo, grey-level standard deviation
-13 of 255) with its contrast further reduced to 0.35 or 0.5
+13 of 255) with its contrast further reduced to 0.5 or 0.6
 (``PhotoMaterial.contrast``) and tinted cream; window glass is ``moon`` at
 contrast 0.3, tinted dark blue.
 
@@ -180,20 +180,20 @@ def _blob(seed):
     M = (
         _mat("gravel", 0.006, contrast=0.8, tint=(0.75, 0.72, 0.66)),  # 0 floor
         _mat("brick", 0.005, tint=(0.9, 0.85, 0.8)),  # 1 plinth: pale brick
-        _mat("moon", 0.006, contrast=0.35, tint=(1.8, 1.75, 1.65)),  # 2 plaster, low texture
+        _mat("moon", 0.006, contrast=0.5, tint=(1.8, 1.75, 1.65)),  # 2 plaster, low texture
         _mat("chelsea", 0.0035),  # 3 fur
         _mat("ihc", 0.004),  # 4 stained colour pattern
     )
     egg = rd.Revolution((0.0, 0.0), 0.8, 2.0, 0.22, [(1.2, 0.28, 0.26), (1.75, 0.16, 0.08)], material=2)
     P = (
-        rd.box((-3.0, -3.0, -0.1), (3.0, 3.0, 0.0), material=0),
+        rd.box((-4.5, -4.5, -0.1), (4.5, 4.5, 0.0), material=0),
         rd.box((-0.6, -0.6, 0.0), (0.6, 0.6, 0.8), material=1),
         egg,
         rd.Sphere((0.28, -0.18, 1.35), 0.3, material=3),
         rd.Sphere((-0.25, 0.2, 1.05), 0.27, material=4),
     )
     return SyntheticSpec("blob", P, M, (0.0, 0.0, 1.1), 4.2, 25.0, background=SKY,
-                         views=_zigzag(-194.5, 14.5, 12, 18.0, 32.0, 4.2), match_dark_threshold=0.0,
+                         views=_zigzag(-194.5, 14.5, 12, 26.0, 40.0, 4.2), match_dark_threshold=0.0,
                          description="blob: an egg of revolution with two spheres grown into it, on a brick plinth")
 
 
@@ -242,7 +242,7 @@ def _facade(seed):
 def _interior(seed):
     M = (
         _mat("wood", 0.0035, projection="z", angle_deg=90.0),  # 0 floor boards
-        _mat("moon", 0.006, contrast=0.35, tint=(1.75, 1.65, 1.5)),  # 1 plaster walls, low texture
+        _mat("moon", 0.006, contrast=0.6, tint=(1.75, 1.65, 1.5)),  # 1 plaster walls, low texture
         _decal("hopper", 0.0014, 0, (0.04, 1.2, 1.85)),  # 2 the portrait (512 x 600 texels: 0.72 x 0.84 m)
         _mat("wood", 0.003, tint=(0.8, 0.7, 0.6)),  # 3 dark wood furniture
         _mat("chelsea", 0.002),  # 4 ball
