@@ -205,6 +205,7 @@ def run_tsdf(store, work, out, *, voxel_px=1.0, trunc_voxels=4.0, weight_thresho
     import open3d.core as o3c
 
     cams, main, images, depths, _ = load_input(store, cameras=cameras)
+    main = tuple(c for c in main if np.any(depths[c] > 0))  # a camera in no pair has no depth: Open3D refuses it
     all_d = np.concatenate([depths[c][depths[c] > 0] for c in main])
     focal = np.mean([mesh_k.focal_length(cams[c].K) for c in main])
     voxel = float(voxel_px * np.median(all_d) / focal)
