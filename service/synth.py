@@ -228,6 +228,23 @@ def perturb_written_centres(root, *, seed, length, perturb_cameras=None):
     write_scene(Scene(root, tuple(moved), written.pairs, written.main_cameras, written.bounds, written.extra), root)
 
 
+def _info(spec, depths, *, seed, width, height, samples, tolerance, perturb_centres):
+    """The ``gt/info.json`` record of a rendered scene (``mean_depth`` over all gt pixels of all cameras)."""
+    valid = np.concatenate([d[d > 0] for d in depths.values()])
+    if valid.size == 0:
+        raise RuntimeError(f"synthetic scene {spec.name!r}: no camera sees any surface")
+    mean_depth = float(valid.astype(np.float64).mean())
+    info = {
+        "name": spec.name, "seed": int(seed), "width": int(width), "height": int(height), "num_cameras": len(depths),
+        "supersampling": int(samples), "noise_sigma": 2.0 / 255.0, "mesh_tolerance": tolerance,
+        "mean_depth": mean_depth, "perturb_centres": float(perturb_centres),
+        "perturb_length": float(perturb_centres) * mean_depth,
+    }
+    if spec.description:
+        info["description"] = spec.description
+    return info
+
+
 def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=480, num_cameras=None,
                    match=True, overwrite=False, samples=2, threads=2, perturb_cameras=None, focal_factor=None) -> Scene:
     """Render the synthetic scene ``name`` with exact ground truth into the folder ``out``.
@@ -291,21 +308,12 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
     mesh = rd.scene_mesh(spec.primitives, spec.materials, tolerance=tolerance, seed=seed)
     log.info("synth %s: rendered %d cameras in %.2f s, mesh %d faces in %.2f s", spec.name, num_cameras, t_render,
              len(mesh[1]), time.perf_counter() - t0 - t_render)
-    valid = np.concatenate([d[d > 0] for d in depths.values()])
-    if valid.size == 0:
-        raise RuntimeError(f"synthetic scene {spec.name!r}: no camera sees any surface")
-    mean_depth = float(valid.astype(np.float64).mean())
+    info = _info(spec, depths, seed=seed, width=width, height=height, samples=samples, tolerance=tolerance,
+                 perturb_centres=perturb_centres)
+    mean_depth = info["mean_depth"]
     box = np.array([p.bounds() for p in spec.primitives])
     bounds = np.stack([box[:, 0].min(axis=0), box[:, 1].max(axis=0)])
     cameras = tuple(Camera(cid, f"images/{cid}.png", width, height, K, R, C) for cid, (K, R, C) in zip(ids, rig))
-    info = {
-        "name": spec.name, "seed": int(seed), "width": int(width), "height": int(height), "num_cameras": int(num_cameras),
-        "supersampling": int(samples), "noise_sigma": 2.0 / 255.0, "mesh_tolerance": tolerance,
-        "mean_depth": mean_depth, "perturb_centres": float(perturb_centres),
-        "perturb_length": float(perturb_centres) * mean_depth,
-    }
-    if spec.description:
-        info["description"] = spec.description
     with staged_directory(out, overwrite=overwrite) as tmp:
         scene = Scene(tmp, cameras, (), None, bounds, {"comment": f"synthetic scene {spec.name!r}, seed {seed}"})
         write_synthetic_scene(tmp, scene, images, depths, mesh, {c.id: c.C for c in cameras}, info)
