@@ -13,7 +13,12 @@ into the true camera and compared there with the true depth map. A pixel is
 pixels of each label, how many of them are correct, and how many hidden
 pixels have a correct depth estimate (the depth they would get if shown:
 the interpolated depth of 3.4.1, else the data depth), i.e. true surface the
-visibility hid.
+visibility hid. The data depth of a pixel is the mean (3.8) of all its
+correspondences' depths, hidden ones included: "hid.data" counts hidden
+pixels whose data are correct, "worse" shown pixels whose data are correct
+but not the fused depth, and of the pixels whose data are wrong (outliers of
+the matcher), "bad.shown" are shown with a wrong depth, "bad.hid" hidden and
+"bad.fixed" shown with a correct fused depth.
 """
 
 from __future__ import annotations
@@ -89,6 +94,7 @@ def audit(store_path, scene, *, tau=0.005):
                 continue
             tot = {lab: [0, 0] for lab in LABELS}
             hidden_correct = hidden_data_correct = shown_data_correct = 0
+            outliers_shown = outliers_hidden = improved = 0
             surface = 0
             for c in main:
                 if not store.exists(state_path(k, state, c)):
@@ -109,16 +115,23 @@ def audit(store_path, scene, *, tau=0.005):
                     tot[lab][0] += int(m.sum())
                     tot[lab][1] += int((m & correct).sum())
                 hidden_correct += int(((vis == 0) & correct).sum())
-                data_ok = np.nan_to_num(true_relative_error(data_depth(store, k, c, cam), cam, cam_true, gt), nan=1.0) < tau
+                dd = data_depth(store, k, c, cam)
+                data_ok = np.nan_to_num(true_relative_error(dd, cam, cam_true, gt), nan=1.0) < tau
                 hidden_data_correct += int(((vis == 0) & data_ok).sum())
                 shown_data_correct += int(((vis >= 1) & data_ok & ~correct).sum())
+                wrong_data = (dd > 0) & ~data_ok & (gt > 0)
+                outliers_shown += int(((vis >= 1) & wrong_data & ~correct).sum())
+                outliers_hidden += int(((vis == 0) & wrong_data).sum())
+                improved += int(((vis >= 1) & wrong_data & correct).sum())
             rows.append({"iteration": k, "state": state, "surface_pixels": surface,
                          **{f"{lab}": tot[lab][0] for lab in LABELS},
                          **{f"{lab}_correct": tot[lab][1] for lab in LABELS},
                          "shown_correct": tot["interpolated"][1] + tot["data"][1],
                          "hidden_with_correct_depth": hidden_correct,
                          "hidden_with_correct_data": hidden_data_correct,
-                         "shown_wrong_with_correct_data": shown_data_correct})
+                         "shown_wrong_with_correct_data": shown_data_correct,
+                         "wrong_data_shown_wrong": outliers_shown, "wrong_data_hidden": outliers_hidden,
+                         "wrong_data_fused_correct": improved})
     return rows
 
 
@@ -131,12 +144,14 @@ def main(argv=None):
     a = ap.parse_args(argv)
     rows = audit(a.store, a.scene, tau=a.tau)
     print(f"{'it':>3} {'state':<24} {'data':>9} {'(ok)':>9} {'interp':>9} {'(ok)':>9} {'hidden':>9} "
-          f"{'hid.ok':>8} {'hid.data':>9} {'shown ok':>9} {'worse':>8} {'of surface':>10}")
+          f"{'hid.ok':>8} {'hid.data':>9} {'shown ok':>9} {'worse':>8} {'of surface':>10} {'bad.shown':>9} "
+          f"{'bad.hid':>9} {'bad.fixed':>9}")
     for r in rows:
         print(f"{r['iteration']:>3} {r['state']:<24} {r['data']:>9,} {r['data_correct']:>9,} {r['interpolated']:>9,} "
               f"{r['interpolated_correct']:>9,} {r['hidden']:>9,} {r['hidden_with_correct_depth']:>8,} "
               f"{r['hidden_with_correct_data']:>9,} {r['shown_correct']:>9,} {r['shown_wrong_with_correct_data']:>8,} "
-              f"{r['shown_correct'] / max(1, r['surface_pixels']):>10.3f}")
+              f"{r['shown_correct'] / max(1, r['surface_pixels']):>10.3f} {r['wrong_data_shown_wrong']:>9,} "
+              f"{r['wrong_data_hidden']:>9,} {r['wrong_data_fused_correct']:>9,}")
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
     return 0

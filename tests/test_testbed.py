@@ -16,13 +16,12 @@ from workers import geometry
 from workers import render as rd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-testbed = pytest.importorskip("testbed")
-testbed_scenes = pytest.importorskip("testbed_scenes")
+import testbed  # noqa: E402
+import testbed_scenes  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def specs():
-    pytest.importorskip("skimage")  # the sample photos
     return {name: testbed_scenes.testbed_spec(name) for name in testbed_scenes.SCENES}
 
 
