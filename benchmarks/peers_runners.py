@@ -26,6 +26,7 @@ import numpy as np
 from storage.mesh import MeshPart, write_ply
 from storage.store import open_store
 from workers import mesh as mesh_k
+from workers.depth_maps import normal_map
 
 log = logging.getLogger(__name__)
 
@@ -62,59 +63,6 @@ def _colours(image, pixel_index):
 def _write_points(out, parts):
     write_ply(out, [MeshPart(cid, k, v, np.zeros((0, 3), np.int64), c) for k, (cid, v, c) in enumerate(parts)])
     return sum(len(p[1]) for p in parts)
-
-
-def normal_map(K, depth, *, max_relative_step=0.05):
-    """Unit normals (camera frame, facing the camera) of a depth map, by central differences.
-
-    Parameters
-    ----------
-    K : (3, 3) intrinsics.
-    depth : (H, W) z-depths, 0 where none.
-    max_relative_step : float
-        Neighbours whose depth differs by more than this share are not used
-        (depth edges); where no usable neighbour pair exists the normal is
-        the reversed viewing ray.
-
-    Returns
-    -------
-    normals : (H, W, 3) float32
-    """
-    depth = np.asarray(depth, dtype=np.float64)
-    H, W = depth.shape
-    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
-    rays = np.stack([x, y, np.ones_like(x)], axis=-1) @ np.linalg.inv(np.asarray(K, dtype=np.float64)).T
-    P = depth[..., None] * rays
-    valid = depth > 0
-
-    def diff(axis):
-        fwd = np.roll(P, -1, axis=axis) - P
-        bwd = P - np.roll(P, 1, axis=axis)
-        vf = np.roll(valid, -1, axis=axis)
-        vb = np.roll(valid, 1, axis=axis)
-        if axis == 0:
-            vf[-1, :] = False
-            vb[0, :] = False
-        else:
-            vf[:, -1] = False
-            vb[:, 0] = False
-        with np.errstate(divide="ignore", invalid="ignore"):
-            okf = valid & vf & (np.abs(fwd[..., 2]) <= max_relative_step * np.maximum(depth, 1e-12))
-            okb = valid & vb & (np.abs(bwd[..., 2]) <= max_relative_step * np.maximum(depth, 1e-12))
-        d = np.where((okf & okb)[..., None], 0.5 * (fwd + bwd), np.where(okf[..., None], fwd, bwd))
-        return d, okf | okb
-
-    dx, okx = diff(1)
-    dy, oky = diff(0)
-    n = np.cross(dx, dy)
-    norm = np.linalg.norm(n, axis=-1)
-    good = okx & oky & (norm > 0)
-    fallback = -rays / np.linalg.norm(rays, axis=-1, keepdims=True)
-    n = np.where(good[..., None], n / np.where(norm > 0, norm, 1)[..., None], fallback)
-    flip = np.sum(n * rays, axis=-1) > 0
-    n[flip] *= -1
-    n[~valid] = 0
-    return n.astype(np.float32)
 
 
 # -- the methods --------------------------------------------------------------
@@ -223,27 +171,22 @@ def run_colmap(store, work, out, *, min_num_pixels=2, max_depth_error=0.01, max_
     The sparse model carries up to ``track_points`` of each pair's triangulated
     points as two-view tracks, so the fusion walks between the images of every
     pair. Normals (required by COLMAP) come from the depth maps by central
-    differences (:func:`normal_map`). With ``check``, the written depth and
+    differences (:func:`workers.depth_maps.normal_map`). With ``check``, the written depth and
     normal maps are read back with pycolmap's readers and compared.
     """
     import pycolmap
 
-    from storage.colmap_dense import write_dense_workspace
+    from storage.colmap_dense import pair_tracks, write_dense_workspace
 
     cams, main, images, depths, pairs = load_input(store)
     order = list(cams)
-    rng = np.random.default_rng(0)
-    pts, tracks = [], []
-    for a, b, _, X in pairs:
-        take = rng.permutation(len(X))[: int(track_points)]
-        pts.append(X[take])
-        tracks.append(np.tile([order.index(a), order.index(b)], (len(take), 1)))
+    points, tracks = pair_tracks([(order.index(a), order.index(b), X) for a, b, _, X in pairs],
+                                 per_pair=int(track_points), seed=0)
     normals = {c: normal_map(cams[c].K, depths[c]) for c in main}
     ws = Path(work) / "colmap_workspace"
     if ws.exists():
         shutil.rmtree(ws)
-    write_dense_workspace(ws, [cams[c] for c in order], images, depths, normals, np.concatenate(pts),
-                          np.concatenate(tracks))
+    write_dense_workspace(ws, [cams[c] for c in order], images, depths, normals, points, tracks)
     if check:
         for c in main:
             dm = pycolmap.DepthMap()
@@ -256,7 +199,7 @@ def run_colmap(store, work, out, *, min_num_pixels=2, max_depth_error=0.01, max_
             assert (nm.width, nm.height) == (cams[c].width, cams[c].height), f"{c}: normal map size"
             assert np.array_equal(nm.to_array().reshape(-1), planar), f"{c}: normal map is not channel-planar"
         rec = pycolmap.Reconstruction(str(ws / "sparse"))
-        assert rec.num_images() == len(order) and rec.num_points3D() == sum(len(p) for p in pts), "sparse model"
+        assert rec.num_images() == len(order) and rec.num_points3D() == len(points), "sparse model"
     options = pycolmap.StereoFusionOptions()
     options.min_num_pixels = int(min_num_pixels)
     options.max_depth_error = float(max_depth_error)

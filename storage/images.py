@@ -245,7 +245,11 @@ def read_pfm(path) -> np.ndarray:
         channels = 3 if header == b"PF" else 1
         dtype = "<f4" if scale < 0 else ">f4"
         count = width * height * channels
-        data = f.read(4 * count + 1)
+        held = os.fstat(f.fileno()).st_size - f.tell()
+        if held != 4 * count:  # before anything the header sizes is allocated
+            raise ImageFileError(f"{path}: PFM header = {width} {height}: needs {4 * count} bytes of data, "
+                                 f"the file holds {held}")
+        data = f.read(4 * count)
     if len(data) != 4 * count:
         raise ImageFileError(f"{path}: PFM holds {len(data) // 4} values, header says {count}")
     data = np.frombuffer(data, dtype=dtype).reshape(height, width, channels)[::-1]  # PFM rows run bottom to top

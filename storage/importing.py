@@ -154,12 +154,13 @@ def _check_out_dir(out_dir: Path, overwrite: bool) -> None:
     check_out_folder(out_dir, overwrite, ImportOutputError)
 
 
-def check_out_folder(out: Path, overwrite: bool, error, replaceable=is_scene_folder) -> None:
-    """Refuse (``error``) an ``--out`` that is a file, or a non-empty folder without ``overwrite``
-    or that ``replaceable`` (by default :func:`storage.scene.is_scene_folder`) does not accept."""
+def check_out_folder(out: Path, overwrite: bool, error, replaceable=is_scene_folder, flag: str = "--out") -> None:
+    """Refuse (``error``) an output folder (the option ``flag``) that is a file, or a non-empty folder
+    without ``overwrite`` or that ``replaceable`` (by default :func:`storage.scene.is_scene_folder`) does
+    not accept."""
     if not (out.exists() or out.is_symlink()):
         return
-    where = f"{out}: --out = {str(out)!r}"
+    where = f"{out}: {flag} = {str(out)!r}"
     if not out.is_dir():
         raise error(f"{where}: exists and is not a folder")
     if not any(out.iterdir()):
