@@ -57,10 +57,17 @@ def cmd_validate(args) -> int:
     return 0
 
 
+def _ingest_bar(items, what):
+    """``storage.store.ingest``'s ``each``: a progress bar of the images, then of the pairs, on a terminal."""
+    from service.bars import progress
+
+    return progress(items, desc=f"ingest {what}", unit="pair" if what == "pairs" else "image")
+
+
 def cmd_ingest(args) -> int:
     from storage.store import ingest
 
-    store = ingest(args.scene, args.out, overwrite=args.overwrite)
+    store = ingest(args.scene, args.out, overwrite=args.overwrite, each=_ingest_bar)
     print(f"wrote store {store}")
     return 0
 
@@ -81,6 +88,25 @@ def cmd_import_colmap(args) -> int:
     return 0
 
 
+def cmd_import_colmap_dense(args) -> int:
+    from service.depth_import import import_colmap_dense
+
+    print(import_colmap_dense(args.workspace, args.out, depth_kind=args.depth_kind, **_depth_import_kwargs(args)))
+    return 0
+
+
+def cmd_import_depth_maps(args) -> int:
+    from service.depth_import import import_depth_maps
+
+    print(import_depth_maps(args.folder, args.out, **_depth_import_kwargs(args)))
+    return 0
+
+
+def _depth_import_kwargs(args) -> dict:
+    return {"max_pairs_per_camera": args.max_pairs_per_camera, "depth_tolerance": args.depth_tolerance,
+            "max_reprojection": args.max_reprojection, "overwrite": args.overwrite}
+
+
 def cmd_match(args) -> int:
     from service.match import match_scene
 
@@ -95,8 +121,17 @@ def cmd_match(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    from service.synth import make_synthetic
+    from service.synth import SynthError, make_synthetic, write_colmap_copies
+    from storage.colmap_dense import check_workspace_out
 
+    outs = {"--colmap": args.colmap, "--colmap-dense": args.colmap_dense}
+    for flag, folder in outs.items():  # before anything is rendered: bad outputs leave nothing behind
+        if folder is not None:
+            check_workspace_out(folder, args.overwrite, flag)
+            if Path(folder).absolute() == Path(args.out).absolute():
+                raise SynthError(f"{folder}: {flag} = {str(folder)!r}: the same folder as --out")
+    if not 0.0 <= args.depth_noise < 0.1:
+        raise SynthError(f"synth: --depth-noise = {args.depth_noise!r}: must be a fraction in [0, 0.1)")
     scene = make_synthetic(
         args.name,
         args.out,
@@ -109,6 +144,10 @@ def cmd_synth(args) -> int:
         overwrite=args.overwrite,
     )
     print(f"wrote scene {scene.root}: {len(scene.cameras)} cameras, {len(scene.pairs)} pairs")
+    if args.colmap is not None or args.colmap_dense is not None:
+        for folder in write_colmap_copies(scene.root, colmap=args.colmap, colmap_dense=args.colmap_dense,
+                                          depth_noise=args.depth_noise, seed=args.seed, overwrite=args.overwrite):
+            print(f"wrote {'COLMAP dense workspace' if folder == args.colmap_dense else 'COLMAP sparse model'} {folder}")
     return 0
 
 
@@ -157,7 +196,7 @@ def _prepare_store(args):
 
     kind, _ = open_input(args.input)
     if kind == "scene":
-        return ingest(args.input, args.out, overwrite=args.overwrite)
+        return ingest(args.input, args.out, overwrite=args.overwrite, each=_ingest_bar)
     if not same_location(args.input, args.out):
         return copy_store(args.input, args.out, overwrite=args.overwrite)
     return args.out
@@ -280,19 +319,28 @@ def _keep_ratio(text: str) -> float:
     return value
 
 
-def cmd_export(args) -> int:
-    from service.export import export_mesh
+def _default_export(store, format) -> Path:
+    """STORE with the format's suffix (a folder ``STORE-colmap-dense`` for colmap-dense), beside a local
+    store; in the current folder for a URL store."""
+    path = Path(str(store).rstrip("/").rsplit("/", 1)[-1]) if isinstance(store, str) else Path(store)
+    if format == "colmap-dense":
+        return path.with_name(f"{path.stem}-colmap-dense")
+    return path.with_suffix(f".{format or 'ply'}")
 
-    out = args.output or Path(args.store).with_suffix(f".{args.format or 'ply'}")
-    summary = export_mesh(
+
+def cmd_export(args) -> int:
+    from service.export import export
+
+    summary = export(
         args.store,
-        out,
+        args.out or _default_export(args.store, args.format),
         format=args.format,
         overwrite=args.overwrite,
-        redundancy_removal=not args.no_redundancy_removal,
+        redundancy_removal=False if args.no_redundancy_removal else None,
         cameras=args.cameras,
         simplify=args.simplify,
         y_up=args.y_up,
+        points=args.points,
     )
     print(summary)
     return 0
@@ -312,148 +360,190 @@ def cmd_report(args) -> int:
     from service.report import build_report
 
     summary = build_report(
-        args.store, args.output, cameras=args.cameras, dpi=args.dpi, processes=args.processes,
+        args.store, args.out, cameras=args.cameras, dpi=args.dpi, processes=args.processes,
         model=not args.no_3d, simplify=args.simplify,
     )
     print(summary)
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="depfusion",
-        description="Fuse pairwise stereo matches into consistent depth maps and a textured mesh (Tylecek 2008).",
-    )
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+class _Parser(argparse.ArgumentParser):
+    """argparse, with ``--output`` read as ``--out`` (the spelling ``export`` and ``report`` used before)."""
 
-    p = sub.add_parser("validate", help="check a scene (or a store) and print a one-screen summary")
-    p.add_argument("scene", type=Path, help="scene folder (with scene.json) or a depfusion zarr store")
-    p.set_defaults(func=cmd_validate)
+    def parse_known_args(self, args=None, namespace=None):
+        args = sys.argv[1:] if args is None else list(args)
+        args = ["--out" if a == "--output" else "--out=" + a[9:] if a.startswith("--output=") else a for a in args]
+        return super().parse_known_args(args, namespace)
 
-    p = sub.add_parser("ingest", help="write a scene into a zarr v3 store")
-    p.add_argument("scene", type=Path, help="scene folder")
-    p.add_argument("--out", type=Path, required=True, help="store to create, e.g. OUT.zarr")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing store")
-    p.set_defaults(func=cmd_ingest)
 
-    p = sub.add_parser("import", help="make a scene from another tool's calibration")
+_COMMON = argparse.ArgumentParser(add_help=False)
+_COMMON.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                     help="log progress to stderr (also accepted before the command)")
+
+
+def _command(sub, name, help, func=None):
+    p = sub.add_parser(name, help=help, description=help, parents=[_COMMON])
+    if func is not None:
+        p.set_defaults(func=func)
+    return p
+
+
+def _out(p, help, *, type=Path, required=True):
+    p.add_argument("-o", "--out", type=type, required=required, default=None, help=help)
+
+
+def _overwrite(p, what="a depfusion scene at --out (never another folder)"):
+    p.add_argument("--overwrite", action="store_true", help=f"replace {what}")
+
+
+def _add_import(sub):
+    p = _command(sub, "import", "make a scene from another tool's calibration or depth maps")
     isub = p.add_subparsers(dest="source", required=True, metavar="SOURCE")
-    q = isub.add_parser("middlebury", help="a Middlebury multi-view *_par.txt")
+    q = _command(isub, "middlebury", "a Middlebury multi-view *_par.txt", cmd_import_middlebury)
     q.add_argument("par_file", type=Path, help="the *_par.txt camera file")
     q.add_argument("--images", type=Path, required=True, help="folder holding the images it names")
-    q.add_argument("--out", type=Path, required=True, help="scene folder to create")
+    _out(q, "scene folder to create")
     q.add_argument("--views", type=_views, default=None, help="view numbers to keep, e.g. 13-31 (default: all with images)")
-    q.add_argument("--overwrite", action="store_true", help="replace a depfusion scene at --out (never another folder)")
-    q.set_defaults(func=cmd_import_middlebury)
-    q = isub.add_parser("colmap", help="a COLMAP sparse model (text or binary)")
+    _overwrite(q)
+    q = _command(isub, "colmap", "a COLMAP sparse model (text or binary)", cmd_import_colmap)
     q.add_argument("model_dir", type=Path, help="folder with cameras/images/points3D .txt or .bin")
     q.add_argument("--images", type=Path, required=True, help="folder holding the images")
-    q.add_argument("--out", type=Path, required=True, help="scene folder to create")
-    q.add_argument("--overwrite", action="store_true", help="replace a depfusion scene at --out (never another folder)")
-    q.set_defaults(func=cmd_import_colmap)
+    _out(q, "scene folder to create")
+    _overwrite(q)
+    q = _command(isub, "colmap-dense", "a COLMAP dense workspace: its depth maps become the pairs' matches",
+                 cmd_import_colmap_dense)
+    q.add_argument("workspace", type=Path, help="folder with images/, sparse/ and stereo/depth_maps/")
+    q.add_argument("--depth-kind", choices=("geometric", "photometric"), default=None,
+                   help="depth maps to read (default: each image's geometric map, else its photometric one)")
+    _depth_import_options(q)
+    q = _command(isub, "depth-maps", "a folder of images, MVSNet cameras (cams/*_cam.txt) and PFM/NPY depth maps",
+                 cmd_import_depth_maps)
+    q.add_argument("folder", type=Path, help="folder with images/, cams/ and depths/ (docs/importers.md)")
+    _depth_import_options(q)
 
-    p = sub.add_parser("match", help="choose pairs and run dense stereo matching (SGBM) into the scene")
+
+def _depth_import_options(q):
+    _out(q, "scene folder to create")
+    q.add_argument("--max-pairs-per-camera", type=int, default=2, help="pairs chosen per camera (default 2)")
+    q.add_argument("--depth-tolerance", type=float, default=0.01,
+                   help="largest relative difference of the two depth maps at a kept correspondence (default 0.01)")
+    q.add_argument("--max-reprojection", type=float, default=1.0,
+                   help="largest forward-backward reprojection distance in pixels (default 1)")
+    _overwrite(q)
+
+
+def _dark_threshold(text: str):
+    if text == "auto":
+        return text
+    try:
+        return _fraction(text)
+    except argparse.ArgumentTypeError as exc:
+        raise argparse.ArgumentTypeError(f"{exc}, or 'auto'") from None
+
+
+def _add_match(sub):
+    p = _command(sub, "match", "choose pairs and run dense stereo matching (SGBM) into the scene", cmd_match)
     p.add_argument("scene", type=Path, help="scene folder")
-    p.add_argument("--pairs", default="auto", help="'auto' or a file of 'camA camB' lines")
+    p.add_argument("--pairs", default="auto", help="'auto' or a file of 'camA camB' lines (default auto)")
     p.add_argument("--max-pairs-per-camera", type=int, default=2, help="pairs chosen per camera with --pairs auto (default 2)")
-    p.add_argument(
-        "--dark-threshold",
-        type=float,
-        default=0.22,
-        help="ignore pixels whose brightest channel is below this share of white (near-black backgrounds); 0 = off",
-    )
-    p.set_defaults(func=cmd_match)
+    p.add_argument("--dark-threshold", type=_dark_threshold, default="auto", metavar="auto|F",
+                   help="never match pixels whose brightest channel is below this share of white; 'auto' (default) "
+                        "applies 0.22 only to images whose border is a uniform near-black backdrop (as Middlebury's) "
+                        "and says so; 0 = off")
 
-    def cluster_options(p):
-        p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                       help="tcp://HOST:PORT or tls://HOST:PORT of a running dask scheduler; threads, processes or "
-                            "sync for dask's in-process schedulers (default: a local cluster of processes on 127.0.0.1)")
-        p.add_argument("--workers", type=int, default=None, help="local cluster: worker processes (default: one per core)")
-        p.add_argument("--threads-per-worker", type=int, default=None, help="local cluster: threads per worker (default 1)")
-        p.add_argument("--memory-limit", default=None, help="local cluster: memory per worker, e.g. 2GiB (default: auto)")
-        p.add_argument("--tls-config", type=Path, default=None, help="JSON file naming ca_file, cert, key (see docs/service.md)")
 
-    def fusion_options(p):
-        p.add_argument("input", type=_location, help="scene folder or depfusion store (path or fsspec URL)")
-        p.add_argument("--out", type=_location, required=True, help="output store, a path or URL (a scene is ingested into it)")
-        p.add_argument("--iterations", type=int, default=None, help="iterations (default 10, thesis 3.7); stops earlier on convergence")
-        p.add_argument("--main-cameras", type=_camera_list, default=None, help="main cameras a,b,c (default: every camera with a pair; see the camera_selection and max_main_cameras options)")
-        p.add_argument("--order", type=int, choices=(0, 1, 2), default=None, help="surface model order (default 2)")
-        p.add_argument("--config", type=Path, default=None, help="JSON file of options (see docs/fusion.md)")
-        p.add_argument("--overwrite", action="store_true", help="replace an existing --out store")
-        cluster_options(p)
+def _cluster_options(p):
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="tcp://HOST:PORT or tls://HOST:PORT of a running dask scheduler; threads, processes or "
+                        "sync for dask's in-process schedulers (default: a local cluster of processes on 127.0.0.1)")
+    p.add_argument("--workers", type=int, default=None, help="local cluster: worker processes (default: one per core)")
+    p.add_argument("--threads-per-worker", type=int, default=None, help="local cluster: threads per worker (default 1)")
+    p.add_argument("--memory-limit", default=None, help="local cluster: memory per worker, e.g. 2GiB (default: auto)")
+    p.add_argument("--tls-config", type=Path, default=None, help="JSON file naming ca_file, cert, key (see docs/service.md)")
 
-    p = sub.add_parser("run", help="fuse a scene or store into depth and visibility maps (thesis ch. 3)")
-    fusion_options(p)
+
+_ORDER_HELP = ("surface model of the depth equations (thesis 2.3): 0 constant (fronto-parallel planes), 1 planar "
+               "(slanted planes), 2 quadratic surface (default 2)")
+
+
+def _fusion_options_args(p):
+    p.add_argument("input", type=_location, help="scene folder or depfusion store (path or fsspec URL)")
+    _out(p, "output store, a path or URL (a scene is ingested into it)", type=_location)
+    p.add_argument("--iterations", type=int, default=None, help="iterations (default 10, thesis 3.7); stops earlier on convergence")
+    p.add_argument("--main-cameras", type=_camera_list, default=None, help="main cameras a,b,c (default: every camera with a pair; see the camera_selection and max_main_cameras options)")
+    p.add_argument("--order", type=int, choices=(0, 1, 2), default=None, help=_ORDER_HELP)
+    p.add_argument("--config", type=Path, default=None, help="JSON file of options (see docs/fusion.md)")
+    _overwrite(p, "an existing --out store")
+    _cluster_options(p)
+
+
+def _add_jobs(sub):
+    p = _command(sub, "run", "fuse a scene or store into depth and visibility maps (thesis ch. 3)", cmd_run)
+    _fusion_options_args(p)
     p.add_argument("--job-id", default=None, help=argparse.SUPPRESS)  # the detached driver of `submit`
-    p.set_defaults(func=cmd_run)
-
-    p = sub.add_parser("submit", help="like run, but detached: prints the job id and returns at once")
-    fusion_options(p)
-    p.set_defaults(func=cmd_submit)
-
-    p = sub.add_parser("status", help="state, iteration, stage, progress and last error of a store's job")
+    p = _command(sub, "submit", "like run, but detached: prints the job id and returns at once", cmd_submit)
+    _fusion_options_args(p)
+    p = _command(sub, "status", "state, iteration, stage, progress and last error of a store's job", cmd_status)
     p.add_argument("store", type=_location, help="the job's store (path or URL)")
     p.add_argument("--json", action="store_true", help="one JSON object (state, iteration, stage, committed_iterations, error, ...)")
-    p.set_defaults(func=cmd_status)
-
-    p = sub.add_parser("cancel", help="stop a store's running job cleanly (it can be resumed)")
+    p = _command(sub, "cancel", "stop a store's running job cleanly (it can be resumed)", cmd_cancel)
     p.add_argument("store", type=_location, help="the job's store (path or URL)")
     p.add_argument("--wait", type=float, default=60.0, help="seconds to wait for the driver to stop (default 60)")
-    p.set_defaults(func=cmd_cancel)
-
-    p = sub.add_parser("resume", help="continue a killed or cancelled job from its last committed iteration")
+    p = _command(sub, "resume", "continue a killed or cancelled job from its last committed iteration", cmd_resume)
     p.add_argument("store", type=_location, help="the job's store (path or URL)")
     p.add_argument("--detach", action="store_true", help="run detached, like submit")
-    cluster_options(p)
-    p.set_defaults(func=cmd_resume)
-
-    p = sub.add_parser("unlock", help="remove a store's stale or damaged lock, saying whose it was")
+    _cluster_options(p)
+    p = _command(sub, "unlock", "remove a store's stale or damaged lock, saying whose it was", cmd_unlock)
     p.add_argument("store", type=_location, help="the store (path or URL)")
     p.add_argument("--yes", action="store_true", help="really remove it (a live lock is never removed)")
-    p.set_defaults(func=cmd_unlock)
 
-    p = sub.add_parser("export", help="write the fused surface as a mesh (PLY, glTF binary, OBJ or VRML)")
-    p.add_argument("store", type=Path, help="a fused store")
-    p.add_argument("--format", choices=("ply", "glb", "obj", "wrl"), default=None,
-                   help="mesh format (default: the suffix of -o; ply without -o); must agree with -o's suffix")
+
+def _add_export(sub):
+    from service.export import FORMATS
+
+    p = _command(sub, "export", "write the fused surface as a mesh or point cloud (PLY, glTF binary, OBJ, VRML) "
+                 "or as a COLMAP dense workspace", cmd_export)
+    p.add_argument("store", type=_location, help="a fused store (path or fsspec URL)")
+    p.add_argument("--format", choices=FORMATS, default=None,
+                   help="output format (default: the suffix of -o; ply without -o); with -o a file, it must agree "
+                        "with the suffix; a folder output (colmap-dense) has no suffix and needs it")
+    p.add_argument("--points", action="store_true",
+                   help="ply: a point cloud with normals and colours (no faces), e.g. for Poisson reconstruction")
     p.add_argument("--simplify", type=_keep_ratio, default=None, metavar="RATIO",
                    help="quadric decimation per camera keeping this fraction of the triangles, 0 < RATIO <= 1")
     p.add_argument("--y-up", action="store_true", help="glb: rotate the root node so the cameras' mean up is +y")
-    p.add_argument("-o", "--output", type=Path, default=None, help="file to write (default: STORE with the format's suffix)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    _out(p, "file (or, for colmap-dense, folder) to write (default: STORE with the format's suffix)", required=False)
+    _overwrite(p, "an existing output file (or a workspace depfusion wrote)")
     p.add_argument("--cameras", type=_camera_list, default=None, help="only these main cameras")
     p.add_argument("--no-redundancy-removal", action="store_true", help="keep every camera's full surface (skip thesis 3.8.1)")
-    p.set_defaults(func=cmd_export)
 
-    p = sub.add_parser("synth", help="render a synthetic scene with exact ground truth")
+
+def _add_synth(sub):
+    p = _command(sub, "synth", "render a synthetic scene with exact ground truth", cmd_synth)
     p.add_argument("name", help="scene kind: castle, relief or vase")
-    p.add_argument("--out", type=Path, required=True, help="scene folder to create")
+    _out(p, "scene folder to create")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument(
-        "--perturb-centres",
-        type=_fraction,
-        default=0.0,
-        metavar="FRACTION",
-        help="move the written camera centres by this fraction of the mean depth, after matching",
-    )
-    p.add_argument(
-        "--perturb-cameras",
-        type=_camera_list,
-        default=None,
-        metavar="A,B",
-        help="perturb only these cameras' centres (default: all)",
-    )
+    p.add_argument("--perturb-centres", type=_fraction, default=0.0, metavar="FRACTION",
+                   help="move the written camera centres by this fraction of the mean depth, after matching")
+    p.add_argument("--perturb-cameras", type=_camera_list, default=None, metavar="A,B",
+                   help="perturb only these cameras' centres (default: all)")
     p.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
     p.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")
     p.add_argument("--num-cameras", type=int, default=6, help="cameras on the arc (default 6)")
-    p.add_argument("--overwrite", action="store_true", help="replace a depfusion scene at --out (never another folder)")
-    p.set_defaults(func=cmd_synth)
+    p.add_argument("--colmap", type=Path, default=None, metavar="DIR",
+                   help="also write the scene as a COLMAP sparse model (text) with its images: DIR/sparse, DIR/images")
+    p.add_argument("--colmap-dense", type=Path, default=None, metavar="DIR",
+                   help="also write a COLMAP dense workspace whose depth maps are the true ones (see --depth-noise)")
+    p.add_argument("--depth-noise", type=float, default=0.0, metavar="SIGMA",
+                   help="--colmap-dense: relative noise of the depth maps, e.g. 0.005 (default 0: exact)")
+    _overwrite(p, "a depfusion scene at --out and folders depfusion wrote at --colmap / --colmap-dense")
 
-    p = sub.add_parser("evaluate", help="score a mesh or fused store against the true surface (docs/evaluation.md)")
-    p.add_argument("result", type=Path, help="RESULT: a .ply or .glb mesh, or a fused store")
-    p.add_argument("--gt", type=Path, default=None, help="the true surface GT.ply/.glb (default SCENE/gt/mesh.ply)")
+
+def _add_evaluate(sub):
+    p = _command(sub, "evaluate", "score a mesh or fused store against the true surface (docs/evaluation.md)", cmd_evaluate)
+    p.add_argument("result", type=_location, help="RESULT: a .ply or .glb mesh or point cloud, or a fused store (path or URL)")
+    p.add_argument("--gt", type=Path, default=None,
+                   help="the true surface GT.ply (ASCII or binary, mesh or points) or GT.glb (default SCENE/gt/mesh.ply)")
     p.add_argument("--tau", action="append", default=None, metavar="T",
                    help="threshold in world units, or a percentage of the mean camera depth like 0.5%%; "
                         "repeat for several (default 0.5%% and 1%%)")
@@ -462,18 +552,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-views", type=int, default=1, metavar="N",
                    help="true surface counts as seen when N cameras see it (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("report", help="write PNG figures (thesis Figs. 3.2-3.14), convergence plots and index.html with a 3D view")
-    p.add_argument("store", type=Path, help="a fused store")
-    p.add_argument("-o", "--output", type=Path, required=True, help="report folder to create (a previous report there is replaced)")
+
+def _add_report(sub):
+    p = _command(sub, "report", "write PNG figures (thesis Figs. 3.2-3.14), convergence plots and index.html "
+                 "with a 3D view", cmd_report)
+    p.add_argument("store", type=_location, help="a fused store (path or fsspec URL)")
+    _out(p, "report folder to create (a previous report there is replaced)")
     p.add_argument("--cameras", type=_camera_list, default=None, help="only these main cameras")
     p.add_argument("--dpi", type=int, default=72, help="figure resolution (default 72)")
     p.add_argument("--processes", type=int, default=1, help="cameras drawn in parallel processes (default 1)")
     p.add_argument("--simplify", type=_keep_ratio, default=None, metavar="RATIO",
                    help="keep this fraction of the 3D view's triangles (quadric decimation), 0 < RATIO <= 1")
     p.add_argument("--no-3d", action="store_true", help="no 3D view (skip the GLB export)")
-    p.set_defaults(func=cmd_report)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="depfusion",
+        description="Fuse pairwise stereo matches into consistent depth maps and a textured mesh (Tylecek 2008).",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p = _command(sub, "validate", "check a scene (or a store) and print a one-screen summary", cmd_validate)
+    p.add_argument("scene", type=Path, help="scene folder (with scene.json) or a depfusion zarr store")
+    p = _command(sub, "ingest", "write a scene into a zarr v3 store", cmd_ingest)
+    p.add_argument("scene", type=Path, help="scene folder")
+    _out(p, "store to create, e.g. OUT.zarr")
+    _overwrite(p, "an existing store")
+    _add_import(sub)
+    _add_match(sub)
+    _add_jobs(sub)
+    _add_export(sub)
+    _add_synth(sub)
+    _add_evaluate(sub)
+    _add_report(sub)
     return parser
 
 

@@ -22,6 +22,8 @@ from storage.errors import InputError
 from storage.results import ResultFileError, read_result_mesh, read_scene_truth, result_kind
 from workers import evaluation as ev
 
+from .bars import progress
+
 log = logging.getLogger(__name__)
 
 __all__ = ["DEFAULT_TAUS", "MAX_SAMPLES", "DISTANCE_CAP", "EvaluateError", "evaluate", "format_table"]
@@ -87,6 +89,14 @@ def _mesh_samples(vertices, faces, spacing, seed):
     return pts, ref, ref_f
 
 
+def _samples(vertices, faces, spacing, seed):
+    """:func:`_mesh_samples` of a mesh; a point cloud's vertices are its samples (no faces to refer to)."""
+    if not len(faces):
+        return vertices, vertices, None
+    pts, ref, ref_f = _mesh_samples(vertices, faces, spacing, seed)
+    return (ref if len(pts) == 0 else pts), ref, ref_f
+
+
 def _finite(x):
     return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
 
@@ -129,10 +139,15 @@ def evaluate(result, gt=None, *, taus=None, scene=None, spacing=None, min_views=
         ``accuracy_p90`` and more (docs/evaluation.md), ``per_view`` and
         ``centres`` (None when not available).
     """
+    from storage.store import is_url
+
     t_start = time.perf_counter()
     seconds = {}
-    result = Path(result)
-    kind = result_kind(result)
+    if is_url(result):
+        kind = "store"
+    else:
+        result = Path(result)
+        kind = result_kind(result)
     if int(min_views) < 1:
         raise EvaluateError(f"--min-views (min_views) = {min_views!r}: must be >= 1")
     store = None
@@ -146,6 +161,8 @@ def evaluate(result, gt=None, *, taus=None, scene=None, spacing=None, min_views=
         R_v, R_f = read_result_mesh(result)
         iteration = main = states = store_cams = None
     seconds["read_result"] = time.perf_counter() - t
+    stages = progress(total=5, desc="evaluate", unit="stage")  # read, read gt, sample, seen, distances
+    stages.update()
 
     # the scene and its ground truth
     if scene is None:
@@ -168,16 +185,18 @@ def evaluate(result, gt=None, *, taus=None, scene=None, spacing=None, min_views=
         G_v, G_f = read_result_mesh(gt)
     except ResultFileError as exc:
         raise ResultFileError(f"--gt: {exc}") from None
-    if len(G_f) == 0 or ev.triangle_areas(G_v, G_f).sum() <= 0:
-        raise EvaluateError(f"{gt}: --gt faces = {len(G_f)}: the true surface needs triangles with an area")
+    if len(G_v) == 0 or (len(G_f) and ev.triangle_areas(G_v, G_f).sum() <= 0):
+        raise EvaluateError(f"{gt}: --gt = {len(G_v)} vertices, {len(G_f)} faces: the true surface needs points, "
+                            "or triangles with an area")
     seconds["read_gt"] = time.perf_counter() - t
+    stages.update()
 
     # cameras for visibility: the true ones (scene), else the store's
     cameras = truth.cameras if truth is not None else (tuple(store_cams.values()) if store_cams else ())
     depths = dict(truth.depths) if truth is not None else {}
     seen_source = "gt/depth" if depths else None
     t = time.perf_counter()
-    if not depths and cameras:
+    if not depths and cameras and len(G_f):
         depths = {c.id: ev.rasterize_depth(G_v, G_f, c.K, c.R, c.C, c.width, c.height) for c in cameras}
         seen_source = "rasterized gt mesh"
     seconds["gt_depth"] = time.perf_counter() - t
@@ -204,14 +223,10 @@ def evaluate(result, gt=None, *, taus=None, scene=None, spacing=None, min_views=
         raise EvaluateError(f"spacing = {spacing!r}: must be > 0")
 
     t = time.perf_counter()
-    g_pts, g_ref, g_ref_f = _mesh_samples(G_v, G_f, spacing, seed)
-    if len(R_f):
-        r_pts, r_ref, r_ref_f = _mesh_samples(R_v, R_f, spacing, seed + 1)
-        if len(r_pts) == 0:
-            r_pts = r_ref
-    else:  # a point cloud: its vertices are the samples
-        r_pts, r_ref, r_ref_f = R_v, R_v, None
+    g_pts, g_ref, g_ref_f = _samples(G_v, G_f, spacing, seed)
+    r_pts, r_ref, r_ref_f = _samples(R_v, R_f, spacing, seed + 1)
     seconds["sample"] = time.perf_counter() - t
+    stages.update()
 
     t = time.perf_counter()
     seen_count = np.zeros(len(g_pts), np.int32)
@@ -220,13 +235,15 @@ def evaluate(result, gt=None, *, taus=None, scene=None, spacing=None, min_views=
             seen_count += ev.seen_in_view(g_pts, c.K, c.R, c.C, depths[c.id], tolerance=seen_tolerance)
     seen = seen_count >= int(min_views) if seen_source else None
     seconds["seen"] = time.perf_counter() - t
+    stages.update()
 
     t = time.perf_counter()
     cap = DISTANCE_CAP * max(tau_abs)
     wanted = np.flatnonzero(seen) if seen is not None else np.arange(len(g_pts))
     d_gr = np.full(len(g_pts), np.nan)  # only the seen samples count
     if len(r_pts):
-        d_rg = ev.surface_distances(r_pts, g_ref, reference_faces=g_ref_f, vertices=G_v, faces=G_f)
+        d_rg = ev.surface_distances(r_pts, g_ref, reference_faces=g_ref_f, vertices=G_v if g_ref_f is not None else None,
+                                    faces=G_f if g_ref_f is not None else None)
         d_gr[wanted] = ev.surface_distances(
             g_pts[wanted], r_ref, reference_faces=r_ref_f, vertices=R_v if r_ref_f is not None else None,
             faces=R_f if r_ref_f is not None else None, max_distance=cap,
@@ -236,6 +253,8 @@ def evaluate(result, gt=None, *, taus=None, scene=None, spacing=None, min_views=
         d_rg = np.zeros(0)
         d_gr[wanted] = cap
     seconds["distances"] = time.perf_counter() - t
+    stages.update()
+    stages.close()
     report = ev.scores_from_distances(d_rg, d_gr, tau_abs, gt_seen_mask=seen)
 
     # per-view depth errors

@@ -26,15 +26,21 @@ from storage.errors import InputError
 from storage.store import StoreError, open_store
 from workers import initialise as init_k
 from workers import mesh as mesh_k
+from workers.depth_maps import normal_map
 
+from .bars import progress
 from .plan import Plan, PairRef
 from .state import cameras_at, pair_points, read_state
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FORMATS", "ExportError", "ExportSummary", "output_format", "FusedMesh", "final_state", "fused_mesh", "export_mesh"]
+__all__ = ["FORMATS", "MESH_FORMATS", "ExportError", "ExportSummary", "output_format", "FusedMesh", "final_state",
+           "fused_mesh", "fused_points", "export_mesh", "export_points", "export_colmap_dense", "export"]
 
-FORMATS = ("ply", "glb", "obj", "wrl")
+#: The file formats of the mesh (and of the point cloud: ply), by suffix.
+MESH_FORMATS = ("ply", "glb", "obj", "wrl")
+#: Everything ``depfusion export`` writes: the mesh formats, and a COLMAP dense workspace (a folder).
+FORMATS = MESH_FORMATS + ("colmap-dense",)
 
 
 class ExportError(InputError):
@@ -181,13 +187,20 @@ def camera_vertices(store, plan: Plan, iteration, cams, camera, state, visibilit
     return mesh_k.data_fill(depth, mask, data, fill=fill, replace_tolerance=o.export_data_tolerance)
 
 
-def fused_mesh(store_path, *, redundancy_removal: bool = True, cameras=None, simplify: float | None = None,
-               options: dict | None = None) -> FusedMesh:
-    """Build (without writing) the mesh ``export_mesh`` writes; the arguments are ``export_mesh``'s.
+@dataclass(frozen=True)
+class _Surfaces:
+    """A fused store's surface pixels per wanted main camera, before they become a mesh or points."""
 
-    ``options``: FusionOptions fields (e.g. ``{"export_data_fill": False}``) that override the
-    fusion's recorded ones for the export."""
-    simplify = check_simplify(simplify)
+    store: object
+    iteration: int
+    plan: Plan
+    cameras: dict  # camera id -> Camera at ``iteration``
+    states: dict  # main camera id -> final_state
+    wanted: tuple
+    visibility: dict  # wanted camera id -> visibility after redundancy removal (or the fusion's)
+
+
+def _surfaces(store_path, *, redundancy_removal=True, cameras=None, options=None) -> _Surfaces:
     store = open_store(store_path, "r")
     record = _fusion_record(store)
     iteration = int(record["iterations"])
@@ -204,11 +217,28 @@ def fused_mesh(store_path, *, redundancy_removal: bool = True, cameras=None, sim
     cams = cameras_at(store, iteration)
     states = {c: final_state(store, iteration, c) for c in main}
     visibility = _redundancy(store, plan, iteration, cams, states) if redundancy_removal else {c: states[c][1] for c in main}
+    return _Surfaces(store, iteration, plan, cams, states, wanted, visibility)
+
+
+def _camera_surfaces(f: _Surfaces, desc: str):
+    """(camera id, its camera, surface depth, mask) of each wanted camera, with a progress bar."""
+    for c in progress(f.wanted, desc=desc, unit="camera"):
+        depth, mask, _, _ = camera_vertices(f.store, f.plan, f.iteration, f.cameras, c, f.states[c], f.visibility[c])
+        yield c, f.cameras[c], depth, mask
+
+
+def fused_mesh(store_path, *, redundancy_removal: bool = True, cameras=None, simplify: float | None = None,
+               options: dict | None = None) -> FusedMesh:
+    """Build (without writing) the mesh ``export_mesh`` writes; the arguments are ``export_mesh``'s.
+
+    ``options``: FusionOptions fields (e.g. ``{"export_data_fill": False}``) that override the
+    fusion's recorded ones for the export."""
+    simplify = check_simplify(simplify)
+    f = _surfaces(store_path, redundancy_removal=redundancy_removal, cameras=cameras, options=options)
+    store, plan, options = f.store, f.plan, f.plan.options
     parts = []
     faces_before = 0
-    for c in wanted:
-        cam = cams[c]
-        depth, mask, _, _ = camera_vertices(store, plan, iteration, cams, c, states[c], visibility[c])
+    for c, cam, depth, mask in _camera_surfaces(f, "mesh"):
         vertices, faces, colours = mesh_k.camera_mesh(
             cam.K, cam.R, cam.C, depth, mask, store.read_image(c), max_depth_jump=options.export_max_depth_jump
         )
@@ -218,7 +248,7 @@ def fused_mesh(store_path, *, redundancy_removal: bool = True, cameras=None, sim
 
             vertices, faces, colours = simplify_mesh(vertices, faces, colours, ratio=simplify)
         parts.append(MeshPart(c, plan.camera_number(c), vertices, faces, colours))
-    return FusedMesh(iteration, plan, cams, states, parts, faces_before)
+    return FusedMesh(f.iteration, plan, f.cameras, f.states, parts, faces_before)
 
 
 def output_format(out, format: str | None = None, *, overwrite: bool = False) -> str:
@@ -234,11 +264,11 @@ def output_format(out, format: str | None = None, *, overwrite: bool = False) ->
     """
     out = Path(out)
     suffix = out.suffix.lower().lstrip(".")
-    if format is not None and format not in FORMATS:
-        raise ExportError(f"{out}: --format = {format!r}: must be one of {', '.join(FORMATS)}")
-    if suffix not in FORMATS:
+    if format is not None and format not in MESH_FORMATS:
+        raise ExportError(f"{out}: --format = {format!r}: must be one of {', '.join(MESH_FORMATS)}")
+    if suffix not in MESH_FORMATS:
         raise ExportError(f"{out}: -o = {str(out)!r}: the suffix {out.suffix or '(none)'!r} names no mesh format; "
-                          f"use {', '.join('.' + f for f in FORMATS)}")
+                          f"use {', '.join('.' + f for f in MESH_FORMATS)}, or --format colmap-dense for a folder")
     if format is not None and format != suffix:
         raise ExportError(f"{out}: --format = {format!r}: the file's suffix {out.suffix!r} says {suffix}; "
                           f"name the file *.{format} or drop --format")
@@ -309,3 +339,131 @@ def export_mesh(
     )
     log.info("%s", summary)
     return summary
+
+
+@dataclass(frozen=True)
+class PointsSummary:
+    path: Path
+    iteration: int
+    cameras: tuple[str, ...]
+    points: int
+
+    def __str__(self) -> str:
+        return (f"wrote {self.path} (ply point cloud with normals): {self.points:,} points from "
+                f"{len(self.cameras)} cameras, iteration {self.iteration}")
+
+
+def fused_points(store_path, *, redundancy_removal: bool = True, cameras=None) -> tuple[int, list, list]:
+    """The surface pixels of ``export_mesh`` as points with normals and colours, without triangles.
+
+    Every surface pixel of each wanted main camera (3.8.2) is back-projected
+    (eq. (2.5)); its normal is the normal of the back-projected depth map by
+    central differences (``workers.depth_maps.normal_map``), facing its
+    camera, in the world frame; its colour is the camera's (3.8.4).
+
+    Returns
+    -------
+    iteration : int
+    parts : list of storage.mesh.MeshPart (no faces)
+    normals : list of (M, 3) float32, one per part
+    """
+    f = _surfaces(store_path, redundancy_removal=redundancy_removal, cameras=cameras)
+    parts, normals = [], []
+    for c, cam, depth, mask in _camera_surfaces(f, "points"):
+        X, index = mesh_k.back_project_depth_map(cam.K, cam.R, cam.C, depth, mask)
+        n_cam = normal_map(cam.K, np.where(mask, depth, 0.0)).reshape(-1, 3)[index]
+        normals.append(n_cam @ np.asarray(cam.R, dtype=np.float64))  # R^T n, as rows
+        colours = mesh_k.colours_from_image(f.store.read_image(c), index)
+        parts.append(MeshPart(c, f.plan.camera_number(c), X, np.zeros((0, 3), np.int64), colours))
+    return f.iteration, parts, normals
+
+
+def export_points(store_path, out, *, overwrite: bool = False, redundancy_removal: bool = True,
+                  cameras=None) -> PointsSummary:
+    """Write the fused surface as a binary PLY point cloud with ``nx, ny, nz`` normals and colours.
+
+    For surface reconstruction from oriented points (screened Poisson in
+    MeshLab or Open3D). ``out`` must end in ``.ply`` (:func:`output_format`).
+    """
+    output_format(out, "ply", overwrite=overwrite)  # (refuses another suffix)
+    iteration, parts, normals = fused_points(store_path, redundancy_removal=redundancy_removal, cameras=cameras)
+    write_ply(Path(out), parts, normals=normals)
+    summary = PointsSummary(Path(out), iteration, tuple(p.camera_id for p in parts),
+                            sum(len(p.vertices) for p in parts))
+    log.info("%s", summary)
+    return summary
+
+
+@dataclass(frozen=True)
+class WorkspaceSummary:
+    path: Path
+    iteration: int
+    cameras: tuple[str, ...]
+    images: int
+    points: int
+
+    def __str__(self) -> str:
+        return (f"wrote {self.path} (COLMAP dense workspace): depth and normal maps of {len(self.cameras)} cameras, "
+                f"{self.images} images, a sparse model with {self.points:,} points, iteration {self.iteration}")
+
+
+def export_colmap_dense(store_path, out, *, overwrite: bool = False, cameras=None, redundancy_removal: bool = False,
+                        points_per_pair: int = 4000) -> WorkspaceSummary:
+    """Write the fused depth maps as a COLMAP dense workspace (``storage.colmap_dense``).
+
+    ``stereo/depth_maps/<id>.png.geometric.bin``: each wanted main camera's
+    surface depths (the pixels ``export_mesh`` triangulates, 0 elsewhere);
+    ``stereo/normal_maps/``: their normals by central differences (camera
+    frame, facing the camera); ``sparse/`` (text): every camera with the
+    re-estimated centres of the last iteration, ``K`` as is (COLMAP's dense
+    convention), and up to ``points_per_pair`` of each pair's triangulated
+    correspondences as two-view tracks (COLMAP's fusion walks between the
+    images that share points); ``images/<id>.png``: every camera's image.
+    Redundancy removal (3.8.1) is off by default: COLMAP's fusion merges the
+    maps where they overlap.
+    """
+    from storage.colmap_dense import check_workspace_out, pair_tracks, write_dense_workspace
+
+    out = Path(out)
+    if out.suffix.lower().lstrip(".") in MESH_FORMATS:
+        raise ExportError(f"{out}: --format = 'colmap-dense': writes a folder, but -o names a .{out.suffix[1:]} file")
+    check_workspace_out(out, overwrite, "-o")
+    f = _surfaces(store_path, redundancy_removal=redundancy_removal, cameras=cameras)
+    depths, normals = {}, {}
+    for c, cam, depth, mask in _camera_surfaces(f, "depth maps"):
+        depths[c] = np.where(mask, depth, 0.0).astype(np.float32)
+        normals[c] = normal_map(cam.K, depths[c])
+    ids = list(f.store.camera_ids)
+    pairs = [(ids.index(a), ids.index(b), pair_points(f.store, f.iteration, p.name)[0])
+             for p in f.plan.pairs for a, b in [p.cameras]]
+    points, tracks = pair_tracks(pairs, per_pair=points_per_pair)
+    images = {c: f.store.read_image(c) for c in ids}
+    write_dense_workspace(out, [f.cameras[c] for c in ids], images, depths, normals, points, tracks,
+                          overwrite=overwrite, text=True)
+    summary = WorkspaceSummary(out, f.iteration, tuple(depths), len(ids), len(points))
+    log.info("%s", summary)
+    return summary
+
+
+def export(store_path, out, *, format=None, overwrite=False, points=False, redundancy_removal=None, cameras=None,
+           simplify=None, y_up=False):
+    """``depfusion export``: a mesh (:func:`export_mesh`), a point cloud (``points``, :func:`export_points`)
+    or a COLMAP dense workspace (``format="colmap-dense"``, :func:`export_colmap_dense`).
+
+    ``redundancy_removal`` None: on (3.8.1) for meshes and points, off for a workspace.
+    """
+    if format is not None and format not in FORMATS:
+        raise ExportError(f"{out}: --format = {format!r}: must be one of {', '.join(FORMATS)}")
+    if format == "colmap-dense":
+        for flag, value in (("--points", points), ("--simplify", simplify), ("--y-up", y_up)):
+            if value:
+                raise ExportError(f"{out}: {flag} = {value!r}: not for --format colmap-dense (depth maps)")
+        return export_colmap_dense(store_path, out, overwrite=overwrite, cameras=cameras,
+                                   redundancy_removal=bool(redundancy_removal))
+    removal = True if redundancy_removal is None else bool(redundancy_removal)
+    if points:
+        if format not in (None, "ply") or simplify is not None:
+            raise ExportError(f"{out}: --points = True: a point cloud is a .ply file, without --simplify")
+        return export_points(store_path, out, overwrite=overwrite, redundancy_removal=removal, cameras=cameras)
+    return export_mesh(store_path, out, format=format, overwrite=overwrite, redundancy_removal=removal,
+                       cameras=cameras, simplify=simplify, y_up=y_up)

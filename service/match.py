@@ -2,8 +2,9 @@
 
 For each pair: rectify, SGBM in both directions with sub-pixel disparities,
 left-right check, speckle filter, back to original pixels
-(:func:`workers.stereo.match_views`); matches on near-black pixels (the
-Middlebury background) are dropped. The matches go to
+(:func:`workers.stereo.match_views`); in an image whose border is a uniform
+near-black backdrop (the Middlebury set-up, :func:`workers.silhouette.dark_backdrop`)
+matches on near-black pixels are dropped. The matches go to
 ``pairs/<a>-<b>.npz`` and ``scene.json`` is rewritten with the new pairs,
 replacing earlier pairs between the same two cameras. They are the input
 "disparity maps" of the fusion (thesis section 3.1).
@@ -24,6 +25,8 @@ from storage.errors import InputError
 from storage.scene import Pair, load_scene, write_matches, write_scene
 from workers import geometry, pairs as pairs_kernels, silhouette, stereo
 
+from .bars import progress
+
 __all__ = [
     "PairsFileError",
     "MatchOptionError",
@@ -38,6 +41,9 @@ __all__ = [
 from storage.pairs_file import PairsFileError, parse_pairs, read_pairs_file  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
+
+#: The dark mask's threshold in an image with a dark backdrop (``dark_threshold="auto"``).
+DARK_THRESHOLD = 0.22
 
 
 class MatchOptionError(InputError):
@@ -94,16 +100,23 @@ def auto_pairs(scene, max_pairs_per_camera: int = 2) -> list[tuple[str, str]]:
     return [(ids[i], ids[j]) for i, j in sorted(chosen)]
 
 
+def _dark_mask(image, dark_threshold):
+    """The foreground of ``image`` outside its dark pixels, or None (no mask), and the threshold used."""
+    if dark_threshold == "auto":
+        dark_threshold = DARK_THRESHOLD if silhouette.dark_backdrop(image, threshold=DARK_THRESHOLD) else 0.0
+    if dark_threshold <= 0:
+        return None, 0.0
+    return silhouette.foreground_mask(image, threshold=dark_threshold), float(dark_threshold)
+
+
 def _match_job(root, cam1, cam2, bounds, dark_threshold):
     """Match one pair (runs in a worker process or inline)."""
     t0 = time.perf_counter()
     root = Path(root)
     img1 = images.read_image(root / cam1.image)
     img2 = images.read_image(root / cam2.image)
-    fg1 = fg2 = None
-    if dark_threshold > 0:
-        fg1 = silhouette.foreground_mask(img1, threshold=dark_threshold)
-        fg2 = silhouette.foreground_mask(img2, threshold=dark_threshold)
+    fg1, t1 = _dark_mask(img1, dark_threshold)
+    fg2, t2 = _dark_mask(img2, dark_threshold)
     res = stereo.match_views(img1, img2, cam1.K, cam1.R, cam1.C, cam2.K, cam2.R, cam2.C, bounds=bounds,
                              foreground1=fg1, foreground2=fg2)
     if len(res.x1):
@@ -112,10 +125,28 @@ def _match_job(root, cam1, cam2, bounds, dark_threshold):
     else:
         med = float("nan")
     return (res.x1.astype(np.float32), res.x2.astype(np.float32), res.disparity_range, res.range_source, med,
-            time.perf_counter() - t0)
+            time.perf_counter() - t0, {cam1.id: t1, cam2.id: t2})
 
 
-def match_scene(scene_root, *, pairs="auto", max_pairs_per_camera=2, processes=1, dark_threshold=0.22) -> MatchReport:
+def _check_dark_threshold(dark_threshold):
+    if isinstance(dark_threshold, str) and dark_threshold == "auto":
+        return dark_threshold
+    if isinstance(dark_threshold, bool) or not isinstance(dark_threshold, (int, float, np.floating)) \
+            or not 0.0 <= dark_threshold < 1.0:
+        raise MatchOptionError(f"--dark-threshold = {dark_threshold!r}: must be 'auto' or a number in [0, 1)")
+    return float(dark_threshold)
+
+
+def _dark_note(used: dict) -> str:
+    masked = sorted(c for c, t in used.items() if t > 0)
+    if not masked:
+        return "dark mask: off (no image's border is a uniform dark backdrop)" if len(used) else ""
+    levels = sorted({t for t in used.values() if t > 0})
+    return (f"dark mask below {', '.join(f'{t:g}' for t in levels)} in {len(masked)} of {len(used)} images"
+            f" ({', '.join(masked)})")
+
+
+def match_scene(scene_root, *, pairs="auto", max_pairs_per_camera=2, processes=1, dark_threshold="auto") -> MatchReport:
     """Choose pairs, match them densely, write ``pairs/<a>-<b>.npz`` and ``scene.json``.
 
     Parameters
@@ -129,11 +160,18 @@ def match_scene(scene_root, *, pairs="auto", max_pairs_per_camera=2, processes=1
         With ``auto``: most pairs a camera is in (>= 1).
     processes : int
         Pairs matched in parallel worker processes (1: inline).
-    dark_threshold : float
+    dark_threshold : "auto" or float
         Pixels darker than this (0..1, every channel) are never matched;
-        0 disables the mask. The default 0.22 is a little above the
-        Middlebury silhouette threshold 0.19: in templeRing views 28..31 the
-        dim grey gantry cloth (0.19..0.27) would otherwise be matched.
+        0 disables the mask. ``"auto"`` (default) masks below
+        :data:`DARK_THRESHOLD` = 0.22 only the images whose border is a
+        uniform near-black backdrop (:func:`workers.silhouette.dark_backdrop`),
+        and matches every pixel of the others: a fixed threshold drops dark
+        but textured surfaces of ordinary photos (shadows, dark paint,
+        foliage), while on Middlebury's black backdrop the mask keeps the
+        matcher off the background. 0.22 is a little above the Middlebury
+        silhouette threshold 0.19: in templeRing views 28..31 the dim grey
+        gantry cloth (0.19..0.27) would otherwise be matched. The report's
+        notes say which images were masked.
 
     Returns
     -------
@@ -145,8 +183,7 @@ def match_scene(scene_root, *, pairs="auto", max_pairs_per_camera=2, processes=1
         raise MatchOptionError(f"--max-pairs-per-camera = {max_pairs_per_camera!r}: must be an integer >= 1")
     if not isinstance(processes, (int, np.integer)) or processes < 1:
         raise MatchOptionError(f"processes = {processes!r}: must be an integer >= 1")
-    if not 0.0 <= dark_threshold < 1.0:
-        raise MatchOptionError(f"dark_threshold = {dark_threshold!r}: must be in [0, 1)")
+    dark_threshold = _check_dark_threshold(dark_threshold)
     scene = load_scene(scene_root)
     root = Path(scene.root)
     if str(pairs) == "auto":
@@ -158,17 +195,19 @@ def match_scene(scene_root, *, pairs="auto", max_pairs_per_camera=2, processes=1
     else:
         chosen = read_pairs_file(pairs, scene.camera_ids)
     bounds = None if scene.bounds is None else np.asarray(scene.bounds, dtype=np.float64)
-    jobs = [(str(root), scene.camera(a), scene.camera(b), bounds, float(dark_threshold)) for a, b in chosen]
+    jobs = [(str(root), scene.camera(a), scene.camera(b), bounds, dark_threshold) for a, b in chosen]
     log.info("matching %d pair(s) with %d process(es)", len(jobs), processes)
-    notes = []
     if processes > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(max_workers=int(min(processes, len(jobs)))) as pool:
-            outputs = list(pool.map(_match_job, *zip(*jobs)))
+            outputs = list(progress(pool.map(_match_job, *zip(*jobs)), total=len(jobs), desc="match", unit="pair"))
     else:
-        outputs = [_match_job(*job) for job in jobs]
+        outputs = [_match_job(*job) for job in progress(jobs, desc="match", unit="pair")]
+    used = {c: t for out in outputs for c, t in out[6].items()}
+    notes = [n for n in (_dark_note(used),) if n]
+    log.info("%s", notes[0] if notes else "no pairs")
     results = []
     new_pairs = []
-    for (a, b), (x1, x2, drange, source, med, secs) in zip(chosen, outputs):
+    for (a, b), (x1, x2, drange, source, med, secs, _) in zip(chosen, outputs):
         rel = f"pairs/{a}-{b}.npz"
         write_matches(root, rel, x1, x2)
         new_pairs.append(Pair((a, b), matches=rel))

@@ -26,7 +26,7 @@ from workers import render as rd
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SCENES", "SyntheticSpec", "SynthError", "scene_spec", "make_synthetic"]
+__all__ = ["SCENES", "SyntheticSpec", "SynthError", "scene_spec", "make_synthetic", "write_colmap_copies"]
 
 SCENES = ("castle", "relief", "vase")
 MESH_TOLERANCE = 1e-4  # chord deviation of gt/mesh.ply, as a fraction of the camera distance
@@ -247,3 +247,79 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
                 moved.append(Camera(cam.id, cam.image, cam.width, cam.height, cam.K, cam.R, cam.C + v))
             write_scene(Scene(tmp, tuple(moved), written.pairs, written.main_cameras, written.bounds, written.extra), tmp)
     return load_scene(out)
+
+
+def _true_pair_points(scene, depths, per_pair, rng):
+    """Per pair of ``scene``: (index a, index b, points of a's true depth map that b sees too)."""
+    from workers.evaluation import seen_in_view
+    from workers.geometry import back_project
+
+    out = []
+    for pair in scene.pairs:
+        a, b = (scene.camera(c) for c in pair.cameras)
+        rows, cols = np.nonzero(depths[a.id] > 0)
+        take = rng.permutation(len(rows))[: 4 * int(per_pair)]
+        X = back_project(a.K, a.R, a.C, np.column_stack([cols[take], rows[take]]), depths[a.id][rows[take], cols[take]])
+        seen = seen_in_view(X, b.K, b.R, b.C, depths[b.id])
+        out.append((scene.camera_index(a.id), scene.camera_index(b.id), X[seen]))
+    return out
+
+
+def write_colmap_copies(scene_root, *, colmap=None, colmap_dense=None, depth_noise: float = 0.0, seed: int = 0,
+                        overwrite: bool = False, points_per_pair: int = 2000) -> list[Path]:
+    """Write a synthetic scene also as a COLMAP sparse model and / or a COLMAP dense workspace.
+
+    Parameters
+    ----------
+    scene_root : path
+        A scene :func:`make_synthetic` wrote (its ``gt/depth`` is read).
+    colmap : path, optional
+        ``images/<id>.png`` and a text sparse model ``sparse/`` in COLMAP's
+        pixel convention: ``depfusion import colmap COLMAP/sparse --images
+        COLMAP/images`` gives back the scene's cameras.
+    colmap_dense : path, optional
+        A dense workspace (``storage.colmap_dense.write_dense_workspace``,
+        text sparse model) whose ``stereo/depth_maps/*.geometric.bin`` are the
+        **true** depth maps, times ``1 + depth_noise * N(0, 1)`` per pixel, and
+        whose normal maps come from them (``workers.depth_maps.normal_map``).
+        True depths rather than the matcher's: the matcher gives pairwise
+        correspondences, not a depth map per camera, and the true maps stand
+        for an ideal patch-match stereo; ``depth_noise`` makes them imperfect.
+    depth_noise : float
+        Relative standard deviation of the noise of the dense depth maps (>= 0, < 0.1).
+    seed : int
+        Seed of the noise and of the sparse points.
+    overwrite : bool
+        Replace a folder this function wrote before (never another folder).
+    points_per_pair : int
+        Sparse points per pair (true surface points both cameras see), with two-view tracks.
+
+    Returns
+    -------
+    list of Path
+        The folders written.
+    """
+    from storage.colmap_dense import pair_tracks, write_colmap_model, write_dense_workspace
+    from storage.synth import read_gt_depth
+    from storage import images as image_io
+    from workers.depth_maps import normal_map
+
+    if not (isinstance(depth_noise, (int, float)) and 0.0 <= depth_noise < 0.1):
+        raise SynthError(f"synth: depth_noise = {depth_noise!r}: must be a fraction in [0, 0.1)")
+    scene = load_scene(scene_root, check_files=False)
+    images = {c.id: image_io.read_image(scene.path(c.image)) for c in scene.cameras}
+    depths = {c.id: read_gt_depth(scene.root, c.id) for c in scene.cameras}
+    rng = np.random.default_rng([int(seed), 7])
+    points, tracks = pair_tracks(_true_pair_points(scene, depths, points_per_pair, rng), per_pair=points_per_pair,
+                                 seed=int(seed))
+    written = []
+    if colmap is not None:
+        written.append(write_colmap_model(colmap, scene.cameras, images, points, tracks, overwrite=overwrite))
+    if colmap_dense is not None:
+        noisy = {c: (d * (1.0 + depth_noise * rng.standard_normal(d.shape))).astype(np.float32) if depth_noise > 0
+                 else d for c, d in depths.items()}
+        noisy = {c: np.where(depths[c] > 0, d, 0).astype(np.float32) for c, d in noisy.items()}
+        normals = {c.id: normal_map(c.K, noisy[c.id]) for c in scene.cameras}
+        written.append(write_dense_workspace(colmap_dense, scene.cameras, images, noisy, normals, points, tracks,
+                                             overwrite=overwrite, text=True))
+    return written

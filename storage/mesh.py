@@ -1,4 +1,5 @@
-"""Mesh files, thesis 3.8.5: binary PLY, VRML 2.0, glTF 2.0 binary (GLB) and OBJ writers, and a PLY reader.
+"""Mesh files, thesis 3.8.5: binary PLY, VRML 2.0, glTF 2.0 binary (GLB) and OBJ writers, and a PLY reader
+(``plyfile``: ASCII and binary, meshes and point clouds).
 
 The input of every writer is a sequence of :class:`MeshPart`, one per main
 camera (the output of ``workers.mesh.camera_mesh`` plus the camera's id and
@@ -29,6 +30,7 @@ number). Every file is written atomically (temporary file and rename).
 from __future__ import annotations
 
 import json
+import os
 import re
 import struct
 from dataclasses import dataclass
@@ -100,14 +102,16 @@ def _comment(text: str) -> str:
     return re.sub(r"[\x00-\x1f\x7f]", "_", text)
 
 
-def write_ply(path, meshes, *, double=False) -> None:
+def write_ply(path, meshes, *, double=False, normals=None) -> None:
     """Write all meshes into one binary little-endian PLY file.
 
     Elements: ``vertex`` with ``x, y, z`` (float32, or float64 with
-    ``double=True``), ``red, green, blue`` (uchar) and ``camera`` (ushort, the
-    source camera number); ``face`` with ``vertex_indices`` (list uchar int).
-    Face indices are offset so they index the concatenated vertex list. One
-    ``comment camera <number> <id> vertices <first> <count>`` line per part.
+    ``double=True``), with ``normals`` also ``nx, ny, nz`` (float32),
+    ``red, green, blue`` (uchar) and ``camera`` (ushort, the source camera
+    number); ``face`` with ``vertex_indices`` (list uchar int). Face indices
+    are offset so they index the concatenated vertex list. One ``comment
+    camera <number> <id> vertices <first> <count>`` line per part. Parts
+    without faces make a point cloud (``element face 0``).
 
     Parameters
     ----------
@@ -115,11 +119,19 @@ def write_ply(path, meshes, *, double=False) -> None:
     meshes : sequence of MeshPart
     double : bool
         Store coordinates as float64 (default float32).
+    normals : sequence of (M, 3) array_like, optional
+        Unit normals per vertex, one array per part.
     """
     parts = _parts(meshes)
     coord = "<f8" if double else "<f4"
+    with_normals = [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")] if normals is not None else []
+    if normals is not None:
+        normals = [np.asarray(n, dtype=np.float32).reshape(-1, 3) for n in normals]
+        if len(normals) != len(parts) or any(len(n) != len(p.vertices) for n, p in zip(normals, parts)):
+            raise ValueError("normals must hold one (M, 3) array per part, M its vertices")
     vdtype = np.dtype(
-        [("x", coord), ("y", coord), ("z", coord), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("camera", "<u2")]
+        [("x", coord), ("y", coord), ("z", coord)] + with_normals
+        + [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("camera", "<u2")]
     )
     fdtype = np.dtype([("n", "u1"), ("v", "<i4", (3,))])  # packed: 13 bytes per face
     nv = sum(len(p.vertices) for p in parts)
@@ -131,10 +143,12 @@ def write_ply(path, meshes, *, double=False) -> None:
     face["n"] = 3
     header = ["ply", "format binary_little_endian 1.0", "comment depfusion mesh (Tylecek 2008, 3.8)"]
     v0 = f0 = 0
-    for p in parts:
+    for i, p in enumerate(parts):
         m, k = len(p.vertices), len(p.faces)
         sl = slice(v0, v0 + m)
         vert["x"][sl], vert["y"][sl], vert["z"][sl] = p.vertices.T
+        if normals is not None:
+            vert["nx"][sl], vert["ny"][sl], vert["nz"][sl] = normals[i].T
         vert["red"][sl], vert["green"][sl], vert["blue"][sl] = p.colours.T
         vert["camera"][sl] = p.camera_number
         face["v"][f0 : f0 + k] = p.faces + v0
@@ -146,6 +160,7 @@ def write_ply(path, meshes, *, double=False) -> None:
         f"property {ptype} x",
         f"property {ptype} y",
         f"property {ptype} z",
+        *[f"property float {n}" for n, _ in with_normals],
         "property uchar red",
         "property uchar green",
         "property uchar blue",
@@ -382,59 +397,102 @@ def write_obj(path, meshes) -> None:
     atomic_write_bytes(Path(path), "".join(text).encode("utf-8"))
 
 
-_PLY_TYPES = {"char": "i1", "uchar": "u1", "int8": "i1", "uint8": "u1", "short": "<i2", "ushort": "<u2",
-              "int16": "<i2", "uint16": "<u2", "int": "<i4", "uint": "<u4", "int32": "<i4", "uint32": "<u4",
-              "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8"}
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+_PLY_HEADER_MAX = 1 << 20  # bytes
+
+
+def _ply_header(path: Path, data: bytes):
+    """(format, [(element, count, least bytes of one row)], header length) of a PLY file's header."""
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise MeshFileError(f"{path}: (header) = {data[:16]!r}: not a PLY file (no 'ply' ... 'end_header')")
+    stop = data.find(b"\n", end)
+    lines = data[:end].decode("ascii", "replace").splitlines()
+    fmt, elements = None, []
+    for no, line in enumerate(lines, 1):
+        f = line.split()
+        if f[:1] == ["format"] and len(f) >= 2:
+            fmt = f[1]
+        elif f[:1] == ["element"]:
+            if len(f) != 3 or not f[2].isdigit():
+                raise MeshFileError(f"{path}: header line {no}: element = {line.strip()[:60]!r}: expected 'element NAME COUNT'")
+            elements.append([f[1], int(f[2]), 0])
+        elif f[:1] == ["property"] and elements:
+            # a list row holds at least its count; a scalar its type's size (ASCII: one character and a separator)
+            size = _PLY_SIZES.get(f[2] if f[1:2] == ["list"] and len(f) > 2 else f[1] if len(f) > 1 else "", 0)
+            elements[-1][2] += size if fmt != "ascii" else 2
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise MeshFileError(f"{path}: format = {fmt!r}: must be ascii, binary_little_endian or binary_big_endian")
+    return fmt, elements, (stop + 1 if stop >= 0 else len(data))
 
 
 def read_ply(path):
-    """Read a binary little-endian triangle PLY (as written by :func:`write_ply`).
+    """Read a PLY file (ASCII or binary, either byte order) with ``plyfile``: a mesh or a point cloud.
+
+    The header's element counts are checked against the file's length before
+    any element is read (a header cannot make it allocate more than the file
+    holds). Faces (``vertex_indices`` or ``vertex_index``) with more than
+    three corners are split into triangles as a fan; a file without faces is
+    a point cloud.
 
     Returns
     -------
     vertices : (V, 3) float64
-    faces : (F, 3) int64
+    faces : (F, 3) int64 (no rows for a point cloud)
     colors : (V, 3) uint8 or None
     """
+    import plyfile
+
     path = Path(path)
     if not path.is_file():
         raise MeshFileError(f"{path}: file is missing")
-    data = path.read_bytes()
-    end = data.find(b"end_header\n")
-    if not data.startswith(b"ply\n") or end < 0:
-        raise MeshFileError(f"{path}: not a PLY file")
-    lines = data[:end].decode("ascii", "replace").splitlines()
-    if "format binary_little_endian 1.0" not in lines:
-        raise MeshFileError(f"{path}: only binary_little_endian PLY is supported")
-    elements, current = [], None
-    for line in lines:
-        parts = line.split()
-        if parts[:1] == ["element"]:
-            current = (parts[1], int(parts[2]), [])
-            elements.append(current)
-        elif parts[:1] == ["property"] and current is not None:
-            current[2].append(parts[1:])
-    offset = end + len(b"end_header\n")
-    out = {}
-    for name, count, props in elements:
-        if props and props[0][0] == "list":
-            if len(props) != 1 or props[0][1] not in ("uchar", "uint8"):
-                raise MeshFileError(f"{path}: element {name}: unsupported list layout")
-            dt = np.dtype([("n", "u1"), ("i", _PLY_TYPES[props[0][2]], (3,))])
-            arr = np.frombuffer(data, dtype=dt, count=count, offset=offset)
-            if count and np.any(arr["n"] != 3):
-                raise MeshFileError(f"{path}: element {name}: only triangles are supported")
-        else:
-            dt = np.dtype([(p[1], _PLY_TYPES[p[0]]) for p in props])
-            arr = np.frombuffer(data, dtype=dt, count=count, offset=offset)
-        offset += dt.itemsize * count
-        out[name] = arr
-    if "vertex" not in out or "face" not in out:
-        raise MeshFileError(f"{path}: needs vertex and face elements")
-    v = out["vertex"]
+    with open(path, "rb") as f:
+        fmt, elements, start = _ply_header(path, f.read(_PLY_HEADER_MAX))
+        held = os.fstat(f.fileno()).st_size - start
+    need = sum(count * row for _, count, row in elements)
+    if need > held:
+        raise MeshFileError(f"{path}: (header) = {', '.join(f'{n} {c}' for n, c, _ in elements)}: needs at least "
+                            f"{need} bytes of data, the file holds {held}")
+    try:
+        try:
+            ply = plyfile.PlyData.read(str(path), mmap=False, known_list_len={"face": {"vertex_indices": 3}})
+        except (plyfile.PlyParseError, ValueError, IndexError):  # faces that are not all triangles, or another name
+            ply = plyfile.PlyData.read(str(path), mmap=False)
+    except (plyfile.PlyParseError, ValueError, IndexError, TypeError, EOFError) as exc:
+        raise MeshFileError(f"{path}: (PLY body) = unreadable: {str(exc)[:200]}") from None
+    return _ply_arrays(path, ply)
+
+
+def _ply_arrays(path: Path, ply):
+    names = [e.name for e in ply.elements]
+    if "vertex" not in names:
+        raise MeshFileError(f"{path}: element vertex = missing: a PLY mesh or point cloud needs vertices")
+    v = ply["vertex"].data
+    if not all(k in v.dtype.names for k in "xyz"):
+        raise MeshFileError(f"{path}: vertex properties = {list(v.dtype.names)}: needs x, y, z")
     V = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
-    F = out["face"]["i"].astype(np.int64)
     C = None
-    if v.dtype.names and "red" in v.dtype.names:
+    if all(k in v.dtype.names for k in ("red", "green", "blue")):
         C = np.stack([v["red"], v["green"], v["blue"]], axis=1).astype(np.uint8)
+    F = np.zeros((0, 3), np.int64)
+    if "face" in names and len(ply["face"].data):
+        d = ply["face"].data
+        key = next((k for k in ("vertex_indices", "vertex_index") if k in d.dtype.names), None)
+        if key is None:
+            raise MeshFileError(f"{path}: face properties = {list(d.dtype.names)}: needs vertex_indices")
+        F = _fan(path, d[key])
     return V, F, C
+
+
+def _fan(path: Path, lists) -> np.ndarray:
+    """Triangles of PLY face lists: rows of three as they are, longer polygons as fans."""
+    if lists.dtype != object and lists.ndim == 2 and lists.shape[1] == 3:
+        return lists.astype(np.int64)
+    tris = []
+    for k, poly in enumerate(lists):
+        poly = np.asarray(poly, dtype=np.int64).reshape(-1)
+        if len(poly) < 3:
+            raise MeshFileError(f"{path}: face {k} = {poly.tolist()}: fewer than 3 vertices")
+        tris.append(np.column_stack([np.full(len(poly) - 2, poly[0]), poly[1:-1], poly[2:]]))
+    return np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)

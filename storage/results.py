@@ -1,8 +1,8 @@
 """Reading a reconstruction to evaluate (``depfusion evaluate RESULT``): a PLY, a GLB or a store.
 
-* :func:`read_result_mesh` -- a triangle mesh file: binary little-endian PLY
-  (``storage.mesh.read_ply``: every PLY that ``depfusion export`` writes) or
-  binary glTF 2.0 (``.glb``, :func:`read_glb`, no extra dependency).
+* :func:`read_result_mesh` -- a mesh or point cloud file: PLY, ASCII or
+  binary, either byte order (``storage.mesh.read_ply``, by ``plyfile``), or
+  binary glTF 2.0 (``.glb``, :func:`read_glb`).
 * :func:`read_scene_truth` -- a scene folder's cameras (true centres) and
   whatever ``gt/`` holds (depth maps, true centres, mean depth, mesh).
 * :func:`result_kind` -- ``"store"`` for a depfusion zarr store (a folder
@@ -65,7 +65,8 @@ def result_kind(path) -> str:
 
 
 def read_result_mesh(path) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices ``(V, 3) float64`` and triangles ``(F, 3) int64`` of a ``.ply`` or ``.glb`` file.
+    """Vertices ``(V, 3) float64`` and triangles ``(F, 3) int64`` of a ``.ply`` or ``.glb`` file
+    (no triangles: a point cloud).
 
     Raises
     ------

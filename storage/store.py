@@ -842,7 +842,12 @@ def _pair_matches(scene: Scene, pair) -> tuple[np.ndarray, np.ndarray, str]:
     return np.asarray(xi, dtype=np.float32), np.asarray(xj, dtype=np.float32), "disparity"
 
 
-def _write_scene_arrays(scene: Scene, root: zarr.Group) -> dict:
+def _listed(items, what):
+    """The default of ``ingest``'s ``each``: the items as they are."""
+    return items
+
+
+def _write_scene_arrays(scene: Scene, root: zarr.Group, each=_listed) -> dict:
     from workers.geometry import triangulate
 
     cams = scene.cameras
@@ -853,14 +858,14 @@ def _write_scene_arrays(scene: Scene, root: zarr.Group) -> dict:
     _put_array(g, "size", np.array([[c.width, c.height] for c in cams], dtype=np.int32), ("camera", "wh"))
 
     g = root.create_group("images")
-    for cam in cams:
+    for cam in each(cams, "images"):
         img = _read_image_file(scene.path(cam.image))
         _put_array(g, cam.id, img, ("y", "x", "channel"), chunks=(min(img.shape[0], IMAGE_CHUNK), min(img.shape[1], IMAGE_CHUNK), 3))
         log.info("ingest: image %s %dx%d", cam.id, img.shape[1], img.shape[0])
 
     g = root.create_group("pairs")
     counts = {}
-    for pair in scene.pairs:
+    for pair in each(scene.pairs, "pairs"):
         a, b = pair.cameras
         ia, ib = scene.camera_index(a), scene.camera_index(b)
         xi, xj, kind = _pair_matches(scene, pair)
@@ -892,9 +897,9 @@ def _root_info(scene: Scene, scene_root) -> dict:
     }
 
 
-def _fill_store(scene: Scene, root: zarr.Group, store: Store) -> Store:
+def _fill_store(scene: Scene, root: zarr.Group, store: Store, each=_listed) -> Store:
     """Write the scene's arrays and the bookkeeping groups into a new store, commit ``ingest``."""
-    counts = _write_scene_arrays(scene, root)
+    counts = _write_scene_arrays(scene, root, each)
     for name in ("state", "commits", "_staging", "_job"):
         root.create_group(name)
     store.commit(
@@ -932,7 +937,7 @@ def _clear_zarr_target(zs, name: str, overwrite: bool, what: str) -> None:
         kv.delete(key)
 
 
-def _ingest_zarr_store(scene: Scene, scene_root, location, overwrite: bool) -> str:
+def _ingest_zarr_store(scene: Scene, scene_root, location, overwrite: bool, each=_listed) -> str:
     """Ingest into a URL or zarr store object: written in place, the root's
     ``depfusion`` attributes last (until then ``open_store`` refuses it)."""
     zs = _zarr_store(location, "r+")
@@ -941,7 +946,7 @@ def _ingest_zarr_store(scene: Scene, scene_root, location, overwrite: bool) -> s
     info = _root_info(scene, scene_root)
     try:
         root = zarr.open_group(zs, mode="w", attributes={"depfusion_incomplete": True})
-        _fill_store(scene, root, Store(name, root, info, "r+", kv=_ZarrKeys(zs)))
+        _fill_store(scene, root, Store(name, root, info, "r+", kv=_ZarrKeys(zs)), each)
         root.attrs.put({ATTRS_KEY: info})
     except BaseException:
         try:
@@ -953,7 +958,7 @@ def _ingest_zarr_store(scene: Scene, scene_root, location, overwrite: bool) -> s
     return name
 
 
-def ingest(scene_root, out, *, overwrite: bool = False) -> Path:
+def ingest(scene_root, out, *, overwrite: bool = False, each=None) -> Path:
     """Validate a scene and write it into a new store ``out`` (layout 1).
 
     Pairs given as disparity maps become matches via
@@ -971,6 +976,9 @@ def ingest(scene_root, out, *, overwrite: bool = False) -> Path:
     overwrite : bool
         Replace an existing store ``out`` (only after the new one is complete).
         Only a depfusion store or an empty directory is ever replaced.
+    each : callable, optional
+        ``each(items, what)`` wraps the cameras (``"images"``) and the pairs
+        (``"pairs"``) as they are written, e.g. to show a progress bar.
 
     Returns
     -------
@@ -982,9 +990,10 @@ def ingest(scene_root, out, *, overwrite: bool = False) -> Path:
         Invalid scene (:class:`storage.scene.SceneError`) or ``out`` exists.
     """
     scene = load_scene(scene_root)
+    each = each or _listed
     location = _as_location(out)
     if not isinstance(location, Path):
-        return _ingest_zarr_store(scene, scene_root, location, overwrite)
+        return _ingest_zarr_store(scene, scene_root, location, overwrite, each)
     out = location
     if out.exists() or out.is_symlink():
         if not overwrite:
@@ -1002,7 +1011,7 @@ def ingest(scene_root, out, *, overwrite: bool = False) -> Path:
     try:
         info = _root_info(scene, scene_root)
         root = zarr.open_group(tmp, mode="w-", attributes={ATTRS_KEY: info})
-        store = _fill_store(scene, root, Store(tmp, root, info, "r+"))
+        store = _fill_store(scene, root, Store(tmp, root, info, "r+"), each)
         moved_old = False
         if out.exists() or out.is_symlink():
             os.rename(out, old)

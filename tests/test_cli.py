@@ -59,3 +59,32 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     assert main(["ingest", str(tmp_path / "nothing"), "--out", str(tmp_path / "o.zarr")]) == 2
     assert "scene.json is missing" in capsys.readouterr().err
     assert not (tmp_path / "o.zarr").exists()
+
+
+WRITERS = (["import", "middlebury"], ["import", "colmap"], ["import", "colmap-dense"], ["import", "depth-maps"],
+           ["ingest"], ["run"], ["submit"], ["synth"], ["export"], ["report"])
+
+
+@pytest.mark.parametrize("verb", WRITERS, ids=lambda v: " ".join(v))
+def test_every_writing_verb_takes_o_and_out(verb, capsys):
+    with pytest.raises(SystemExit) as info:
+        build_parser().parse_args(verb + ["--help"])
+    assert info.value.code == 0
+    assert "-o OUT, --out OUT" in capsys.readouterr().out
+    positional = {"middlebury": ["p.txt", "--images", "i"], "colmap": ["m", "--images", "i"]}.get(verb[-1], ["x"])
+    for spelling in ("-o", "--out", "--output"):
+        assert build_parser().parse_args(verb + positional + [spelling, "dest"]).out is not None
+
+
+def test_verbose_before_or_after_the_command():
+    parse = build_parser().parse_args
+    assert parse(["-v", "validate", "s"]).verbose and parse(["validate", "s", "-v"]).verbose
+    assert parse(["import", "colmap", "m", "--images", "i", "-o", "s", "--verbose"]).verbose
+    assert not parse(["validate", "s"]).verbose
+
+
+def test_order_help_names_the_surface_models(capsys):
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["run", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "0 constant" in text and "1 planar" in text and "2 quadratic" in text and "thesis 2.3" in text

@@ -250,6 +250,53 @@ def test_ply_reader_errors_name_the_file(tmp_path):
         read_result_mesh(tmp_path / "cut.ply")
 
 
+def _plyfile(path, vertices, faces=None, *, text=False, byte_order="<", quads=False):
+    """A PLY written by plyfile (not by depfusion): ASCII or binary, either byte order, triangles or quads."""
+    import plyfile
+
+    v = np.array([tuple(p) for p in vertices], dtype=[("x", "f8"), ("y", "f8"), ("z", "f8")])
+    elements = [plyfile.PlyElement.describe(v, "vertex")]
+    if faces is not None:
+        width = 4 if quads else 3
+        f = np.empty(len(faces), dtype=[("vertex_indices", "i4", (width,))])
+        f["vertex_indices"] = faces
+        elements.append(plyfile.PlyElement.describe(f, "face"))
+    plyfile.PlyData(elements, text=text, byte_order=byte_order).write(str(path))
+    return path
+
+
+def test_gt_in_ascii_big_endian_quads_or_points_gives_the_same_scores(tmp_path):
+    """--gt is read by plyfile: every PLY encoding, polygons split into triangles, a point cloud's vertices
+    as its samples."""
+    res = ply(tmp_path / "res.ply", *square(x1=0.5, z=0.004))
+    ref = evaluate(res, ply(tmp_path / "gt.ply", *square()), taus=[0.002, 0.02], spacing=0.01)
+    v, f = square()
+    for name, kw in (("ascii", {"text": True}), ("big", {"byte_order": ">"})):
+        r = evaluate(res, _plyfile(tmp_path / f"{name}.ply", v, f, **kw), taus=[0.002, 0.02], spacing=0.01)
+        assert r["precision"] == ref["precision"] and r["recall"] == ref["recall"], name
+    quad = _plyfile(tmp_path / "quad.ply", v, [[0, 1, 2, 3]], text=True, quads=True)
+    r = evaluate(res, quad, taus=[0.002, 0.02], spacing=0.01)
+    assert r["precision"] == ref["precision"] and r["recall"][1] == pytest.approx(ref["recall"][1], abs=0.02)
+    g = np.stack(np.meshgrid(np.linspace(0, 1, 101), np.linspace(0, 1, 101)), -1).reshape(-1, 2)
+    cloud = _plyfile(tmp_path / "cloud.ply", np.column_stack([g, np.zeros(len(g))]), text=True)
+    r = evaluate(res, cloud, taus=[0.002, 0.02], spacing=0.01)
+    assert r["gt_faces"] == 0 and r["precision"] == [0.0, 1.0]
+    assert r["recall"][1] == pytest.approx(ref["recall"][1], abs=0.03)
+    # distances to the nearest of the grid's points: at least the offset 0.004, at most with half a cell's diagonal
+    assert 0.004 - 1e-9 <= r["accuracy_mean"] <= np.hypot(0.004, 0.01 / np.sqrt(2))
+
+
+def test_a_ply_header_claiming_more_than_the_file_holds_is_refused(tmp_path, capsys):
+    head = b"ply\nformat binary_little_endian 1.0\nelement vertex 4000000000\nproperty float x\n" \
+           b"property float y\nproperty float z\nend_header\n"
+    (tmp_path / "huge.ply").write_bytes(head + b"\0" * 36)
+    with pytest.raises(ResultFileError, match="needs at least 48000000000 bytes"):
+        read_result_mesh(tmp_path / "huge.ply")
+    res = ply(tmp_path / "res.ply", *square())
+    assert main(["evaluate", str(res), "--gt", str(tmp_path / "huge.ply"), "--tau", "0.1"]) == 2
+    assert "huge.ply" in capsys.readouterr().err
+
+
 # ---------------------------------------------------------------------------
 # service and CLI
 

@@ -119,6 +119,9 @@ def test_templering_matches_agree_with_calibration(tmp_path, sils, with_bounds):
     report = match_scene(scene.root, pairs=_pairs_file(tmp_path, TEST_PAIRS))
     assert len(report.results) == len(TEST_PAIRS)
     assert "templeR0013-templeR0014" in str(report) and "median epipolar" in str(report)
+    # the default dark mask finds Middlebury's black backdrop in every view's border
+    views = {v for pair in TEST_PAIRS for v in pair}
+    assert f"dark mask below 0.22 in {len(views)} of {len(views)} images" in str(report)
     scene = load_scene(scene.root)
     assert [p.cameras for p in scene.pairs] == [(_cid(15), _cid(16))] + [(_cid(a), _cid(b)) for a, b in TEST_PAIRS]
     scene = scene.with_pairs(scene.pairs[1:])

@@ -153,3 +153,22 @@ def test_a_group_another_task_is_still_writing_is_read_again(tmp_path, monkeypat
     failures.clear()
     with pytest.raises(json.JSONDecodeError):  # still half written after the retries: the error stands
         s.write_array("state/it001/c", np.ones(3), dims=("x",))
+
+
+def test_export_report_evaluate_read_a_file_url_store(tmp_path, capsys):
+    """export, report and evaluate take a URL store like run does, with the same results as its path."""
+    from service.synth import make_synthetic
+
+    scene = make_synthetic("castle", tmp_path / "castle", width=160, height=120, num_cameras=4)
+    url = f"file://{tmp_path}/url.zarr"
+    assert main(["run", str(scene.root), "-o", url, "--scheduler", "sync", "--iterations", "1"]) == 0
+    st.copy_store(url, tmp_path / "path.zarr")
+    for store, tag in ((url, "url"), (str(tmp_path / "path.zarr"), "path")):
+        assert main(["export", store, "-o", str(tmp_path / f"{tag}.ply")]) == 0
+        assert main(["report", store, "-o", str(tmp_path / f"{tag}-report"), "--no-3d"]) == 0
+        assert main(["evaluate", store, "--scene", str(scene.root), "--json"]) == 0
+    out = capsys.readouterr().out
+    scores = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    assert len(scores) == 2 and scores[0]["fscore"] == scores[1]["fscore"] and scores[0]["result"] == url
+    assert (tmp_path / "url.ply").read_bytes() == (tmp_path / "path.ply").read_bytes()
+    assert "depfusion report: url.zarr" in (tmp_path / "url-report" / "index.html").read_text()

@@ -12,7 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["foreground_mask", "silhouette_mask", "silhouette_consistency"]
+__all__ = ["foreground_mask", "silhouette_mask", "silhouette_consistency", "dark_backdrop"]
 
 
 def _disk(radius):
@@ -39,6 +39,40 @@ def foreground_mask(image, *, threshold=0.19):
         raise ValueError(f"threshold must be in [0, 1), got {threshold}")
     bright = image if image.ndim == 2 else image.max(axis=2)
     return bright > threshold * 255.0
+
+
+def dark_backdrop(image, *, threshold=0.22, border=0.04, min_share=0.9, max_median=0.06):
+    """Whether an image shows its object on a uniform near-black backdrop (the Middlebury set-up).
+
+    Only the image's border is looked at (a frame ``border`` of the shorter
+    side wide, at least 2 px): it is a backdrop when at least ``min_share``
+    of its pixels are darker than ``threshold`` in every channel and its
+    median brightest channel is at most ``max_median``. On the Middlebury
+    temple and dino views the frame is 96.5 to 100 % below 0.22 with a median
+    of 0 to 0.01; an ordinary photo whose frame holds a dark but lit surface
+    has a median well above 0.06, or a lighter part of the frame.
+
+    Parameters
+    ----------
+    image : (H, W, 3) or (H, W) uint8 ndarray
+    threshold, border, min_share, max_median : float
+        On the 0..1 scale of the colour values, except ``border`` (a share of
+        the shorter side) and ``min_share`` (a share of the frame's pixels).
+
+    Returns
+    -------
+    bool
+    """
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim not in (2, 3):
+        raise ValueError(f"image must be a uint8 (H, W[, C]) array, got {image.shape} {image.dtype}")
+    bright = (image if image.ndim == 2 else image.max(axis=2)).astype(np.float64) / 255.0
+    h, w = bright.shape
+    b = max(2, int(border * min(h, w)))
+    if 2 * b >= min(h, w):
+        return False
+    frame = np.concatenate([bright[:b].ravel(), bright[-b:].ravel(), bright[b:-b, :b].ravel(), bright[b:-b, -b:].ravel()])
+    return bool(np.mean(frame < threshold) >= min_share and np.median(frame) <= max_median)
 
 
 def silhouette_mask(image, *, threshold=0.19, dilate=10, erode=7):
