@@ -42,6 +42,7 @@ from workers import visibility as vis_k
 from workers.options import FusionOptions
 
 from . import export as export_service
+from .bars import progress
 from .state import step_name
 
 log = logging.getLogger(__name__)
@@ -312,6 +313,11 @@ html.viewer-only #viewer { display: block; position: fixed; inset: 0; width: aut
 """
 
 
+def _store_name(store) -> str:
+    """The last part of a store's path or URL."""
+    return str(store.path).rstrip("/").rsplit("/", 1)[-1]
+
+
 def _page(summary: ReportSummary, store, logs, fusion_meta, cams) -> str:
     e = html.escape
     figs = summary.figures
@@ -326,7 +332,7 @@ def _page(summary: ReportSummary, store, logs, fusion_meta, cams) -> str:
     ]
     out = [
         "<!doctype html>", '<html lang="en"><head><meta charset="utf-8">',
-        f"<title>depfusion report: {e(store.path.name)}</title>",
+        f"<title>depfusion report: {e(_store_name(store))}</title>",
         "<script>if (/[?&]view=3d\\b/.test(location.search)) document.documentElement.classList.add('viewer-only');</script>",
         f"<style>{_CSS}</style>",
     ]
@@ -334,7 +340,7 @@ def _page(summary: ReportSummary, store, logs, fusion_meta, cams) -> str:
         out += ['<script src="assets/three-importmap.js"></script>', '<script src="assets/model.js"></script>',
                 '<script src="assets/view.js"></script>']
     out += ["</head><body>",
-            f"<h1>depfusion report: {e(store.path.name)}</h1>",
+            f"<h1>depfusion report: {e(_store_name(store))}</h1>",
             '<table class="meta">' + "".join(f"<tr><td>{e(a)}</td><td>{e(b)}</td></tr>" for a, b in rows) + "</table>",
             '<section id="viewer-section"><h2>3D view</h2>']
     if summary.model:
@@ -369,15 +375,35 @@ def _page(summary: ReportSummary, store, logs, fusion_meta, cams) -> str:
     return "\n".join(out)
 
 
+def camera_colours(n: int) -> list[str]:
+    """``n`` distinct colours (``#rrggbb``), one per main camera in order: hues a golden angle apart."""
+    import colorsys
+
+    out = []
+    for i in range(n):
+        r, g, b = colorsys.hsv_to_rgb((0.07 + 0.618034 * i) % 1.0, 0.8, 0.95)
+        out.append("#%02x%02x%02x" % (round(255 * r), round(255 * g), round(255 * b)))
+    return out
+
+
 def _view_hint(store, iteration, cams) -> dict:
-    """Where the 3D view looks from: the mean main camera centre and its mean up direction (world)."""
+    """Where the 3D view opens: through the first main camera (its centre at ``iteration``, viewing
+    direction, up, and the half-angle tangents of its image, world frame), and the colour of each
+    main camera for the view's camera-of-origin colouring."""
     from .state import cameras_at
 
     at = cameras_at(store, iteration)
-    C = np.stack([at[c].C for c in cams])
-    up = -np.mean([at[c].R[1] for c in cams], axis=0)  # image y points down
-    n = np.linalg.norm(up)
-    return {"eye": C.mean(axis=0).tolist(), "up": (up / n).tolist() if n > 0 else [0.0, 1.0, 0.0]}
+    first = at[cams[0]]
+    R, K = np.asarray(first.R, dtype=np.float64), np.asarray(first.K, dtype=np.float64)
+    return {
+        "from": first.id,
+        "eye": np.asarray(first.C, dtype=np.float64).reshape(3).tolist(),
+        "forward": R[2].tolist(),
+        "up": (-R[1]).tolist(),  # image y points down
+        "tan_x": float(first.width / 2.0 / K[0, 0]),
+        "tan_y": float(first.height / 2.0 / K[1, 1]),
+        "cameras": [{"id": c, "colour": colour} for c, colour in zip(cams, camera_colours(len(cams)))],
+    }
 
 
 # ---------------------------------------------------------------------------
@@ -451,9 +477,10 @@ def build_report(store_path, out_dir, *, glb=None, cameras=None, dpi: int = 72, 
         jobs = [(str(store.path), str(folder.staging), c, iterations, options, int(dpi)) for c in cams]
         if processes > 1 and len(jobs) > 1:
             with ProcessPoolExecutor(max_workers=int(min(processes, len(jobs)))) as pool:
-                results = list(pool.map(_camera_figures, *zip(*jobs)))
+                results = list(progress(pool.map(_camera_figures, *zip(*jobs)), total=len(jobs), desc="report figures",
+                                        unit="camera"))
         else:
-            results = [_camera_figures(*job) for job in jobs]
+            results = [_camera_figures(*job) for job in progress(jobs, desc="report figures", unit="camera")]
         medians = {}
         for r in results:
             summary.figures += r["entries"]

@@ -3,6 +3,7 @@ and the 3D view drawn by headless Chromium from file:// (Debian's chromium packa
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -39,14 +40,14 @@ def fused(tmp_path_factory):
     return store, result, summary
 
 
-def _chromium_screenshot(page: Path, png: Path, tmp: Path) -> np.ndarray:
+def _chromium_screenshot(page: Path, png: Path, tmp: Path, query: str = "view=3d") -> np.ndarray:
     exe = shutil.which("chromium")
     assert exe, "chromium is not installed (Debian: apt-get install -y chromium); make test installs it"
     cmd = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--use-gl=angle", "--use-angle=swiftshader",
            "--enable-unsafe-swiftshader", "--disable-background-networking", "--disable-component-update",
            "--disable-sync", "--no-first-run", f"--user-data-dir={tmp / 'chromium-profile'}",
            f"--screenshot={png}", "--window-size=800,600", "--virtual-time-budget=15000",
-           page.resolve().as_uri() + "?view=3d"]
+           page.resolve().as_uri() + "?" + query]
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
     assert run.returncode == 0 and png.is_file(), f"chromium failed ({run.returncode}):\n{run.stderr[-2000:]}"
     shot = cv2.imread(str(png), cv2.IMREAD_COLOR)
@@ -114,11 +115,23 @@ def test_index_links_every_figure_and_works_offline(fused):
     assert (summary.path / ".depfusion-report").is_file()
 
 
+TOOLBAR = 40  # rows at the top of the screenshot that the viewer's toolbar may cover
+
+
+def _correlation(shot, image, mask):
+    """Correlation of the grey values of a screenshot (below the toolbar) and an image resized to the
+    whole 800x600 window, over ``mask``."""
+    im = cv2.resize(image, (800, 600), interpolation=cv2.INTER_LINEAR)[TOOLBAR:].astype(float)
+    a, b = shot.mean(axis=-1)[mask], im.mean(axis=-1)[mask]
+    a, b = a - a.mean(), b - b.mean()
+    return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
+
 def test_3d_view_draws_the_glb_in_headless_chromium(fused, tmp_path):
     store, result, summary = fused
     shot = _chromium_screenshot(summary.path / "index.html", tmp_path / "view.png", tmp_path)
     background, model = _shares(shot)
-    assert background > 0.3, f"the 3D canvas was not drawn (background share {background:.3f})"
+    assert background + model > 0.9, f"the 3D canvas was not drawn ({background:.3f} background, {model:.3f} model)"
     assert model > 0.005, f"the GLB was not rendered (share of model pixels {model:.4f})"
 
     # the same check on a report whose GLB is broken sees no model: it measures the rendering
@@ -127,6 +140,47 @@ def test_3d_view_draws_the_glb_in_headless_chromium(fused, tmp_path):
     (broken / "assets/model.js").write_text(javascript_global("DEPFUSION_GLB", b"glTF-not-really"))
     background, model = _shares(_chromium_screenshot(broken / "index.html", tmp_path / "broken.png", tmp_path))
     assert background > 0.99 and model == 0.0
+
+
+def test_3d_view_opens_through_the_first_main_camera(fused, tmp_path):
+    """The first view is the first main camera's: the model fills the frame where the camera's image
+    shows something, and its picture is that camera's image (the castle's 160x120 cameras have the
+    screenshot's 4:3 aspect). Measured: correlation 0.77 with the first camera's image against 0.10 to
+    0.17 with the others', silhouette overlap 0.80, 60 % of the frame drawn."""
+    store, result, summary = fused
+    shot = _chromium_screenshot(summary.path / "index.html", tmp_path / "view.png", tmp_path)[TOOLBAR:]
+    drawn = np.abs(shot - BACKGROUND).sum(axis=-1) > 60
+    assert drawn.mean() > 0.4, f"the model does not fill the frame ({drawn.mean():.3f})"
+    s = open_store(store)
+    first, others = result.main[0], result.main[1:]
+    image = s.read_image(first)
+    full = cv2.resize(image, (800, 600), interpolation=cv2.INTER_NEAREST)[TOOLBAR:]
+    seen = full.max(axis=-1) > 15  # the image's non-black part (the castle's background is black)
+    assert (seen & drawn).sum() / (seen | drawn).sum() > 0.6
+    own = _correlation(shot, image, drawn)
+    rest = [_correlation(shot, s.read_image(c), drawn) for c in others]
+    assert own > 0.5 and own > 2 * max(rest), (own, rest)
+
+
+def test_3d_view_colours_by_camera_of_origin(fused, tmp_path):
+    """``?colour=camera`` (the toolbar's toggle, key c): every part in its camera's colour (view.js)."""
+    store, result, summary = fused
+    view = json.loads((summary.path / "assets/view.js").read_text().split("=", 1)[1].rstrip().rstrip(";"))
+    assert [c["id"] for c in view["cameras"]] == list(result.main) and view["from"] == result.main[0]
+    palette = np.array([[int(c["colour"][k:k + 2], 16) for k in (1, 3, 5)] for c in view["cameras"]])
+    assert len({tuple(p) for p in palette}) == len(palette)
+
+    def palette_shares(shot):
+        drawn = np.abs(shot - BACKGROUND).sum(axis=-1) > 60
+        near = np.abs(shot[drawn][:, None, :] - palette[None]).max(axis=-1) <= 12  # (pixels, cameras)
+        return near.any(axis=1).mean(), near.mean(axis=0)
+
+    by_camera = _chromium_screenshot(summary.path / "index.html", tmp_path / "c.png", tmp_path,
+                                     "view=3d&colour=camera")[TOOLBAR:]
+    share, per_camera = palette_shares(by_camera)
+    assert share > 0.8 and (per_camera > 0.01).sum() >= 2, (share, per_camera)
+    images = _chromium_screenshot(summary.path / "index.html", tmp_path / "i.png", tmp_path)[TOOLBAR:]
+    assert palette_shares(images)[0] < 0.1
 
 
 def test_stored_arrays_get_figures_and_cli(fused, tmp_path):

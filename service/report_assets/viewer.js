@@ -51,6 +51,67 @@ if (!window.DEPFUSION_GLB) {
   }
 }
 
+// the view through a camera of the calibration: its centre, viewing direction and up, and the
+// half-angle tangents of its image (DEPFUSION_VIEW, world frame, moved like the model's root node)
+function throughCamera(view, root, centre, radius) {
+  const M = root.matrixWorld;
+  const eye = new THREE.Vector3().fromArray(view.eye).applyMatrix4(M);
+  const forward = new THREE.Vector3().fromArray(view.forward).transformDirection(M);
+  const up = new THREE.Vector3().fromArray(view.up).transformDirection(M);
+  const along = centre.clone().sub(eye).dot(forward);
+  return { eye, forward, up, distance: Math.max(along, radius / 10) };
+}
+
+// the camera's whole image inside the canvas (letterboxed when the aspects differ)
+function fitFov() {
+  const view = window.DEPFUSION_VIEW || {};
+  if (!(view.tan_x > 0 && view.tan_y > 0)) return;
+  const tanY = Math.max(view.tan_y, view.tan_x / camera.aspect);
+  camera.fov = THREE.MathUtils.radToDeg(2 * Math.atan(tanY));
+  camera.updateProjectionMatrix();
+}
+window.addEventListener('resize', () => { fitFov(); draw(); });
+
+// the toggle between the images' colours and one colour per camera of origin (the thesis'
+// composition figures 4.4, 4.11, 4.14, 4.18)
+function cameraColours(model, cameras) {
+  const colours = new Map(cameras.map((c) => [THREE.PropertyBinding.sanitizeNodeName(c.id), c.colour]));
+  const order = [...colours.keys()];
+  const parts = [];
+  model.traverse((o) => {
+    if (!o.isMesh) return;
+    let p = o;
+    while (p && !colours.has(p.name)) p = p.parent;
+    if (p) {  // where two cameras' surfaces overlap, the earlier camera is drawn in front (no z-fighting)
+      const k = order.indexOf(p.name);
+      const flat = new THREE.MeshBasicMaterial({ color: new THREE.Color(colours.get(p.name)), side: THREE.DoubleSide,
+                                                 polygonOffset: true, polygonOffsetFactor: k, polygonOffsetUnits: k });
+      parts.push({ mesh: o, image: o.material, flat });
+    }
+  });
+  const bar = document.createElement('div');
+  bar.id = 'viewer-tools';
+  bar.style.cssText = 'position:absolute;top:6px;left:6px;font:12px system-ui,sans-serif;color:#eee;' +
+    'background:rgba(0,0,0,.45);padding:3px 6px;border-radius:3px';
+  const button = document.createElement('button');
+  button.id = 'colour-toggle';
+  const legend = document.createElement('span');
+  legend.innerHTML = cameras.map((c) => `<span style="display:inline-block;width:10px;height:10px;` +
+    `background:${c.colour};margin:0 3px 0 8px"></span>${c.id.replace(/[<>&]/g, '')}`).join('');
+  bar.append(button, legend);
+  host.appendChild(bar);
+  const set = (byCamera) => {
+    for (const p of parts) p.mesh.material = byCamera ? p.flat : p.image;
+    host.dataset.colour = byCamera ? 'camera' : 'image';
+    button.textContent = byCamera ? 'colour: camera of origin (c)' : 'colour: images (c)';
+    legend.style.display = byCamera ? '' : 'none';
+    draw();
+  };
+  button.addEventListener('click', () => set(host.dataset.colour !== 'camera'));
+  window.addEventListener('keydown', (ev) => { if (ev.key === 'c') set(host.dataset.colour !== 'camera'); });
+  set(/[?&]colour=camera\b/.test(location.search));
+}
+
 function show(gltf) {
   const model = gltf.scene;
   scene.add(model);
@@ -58,29 +119,33 @@ function show(gltf) {
   if (box.isEmpty()) { say('the 3D model has no triangles', 'empty'); draw(); return; }
   const centre = box.getCenter(new THREE.Vector3());
   const radius = Math.max(box.getSize(new THREE.Vector3()).length() / 2, 1e-9);
-  const distance = radius / Math.sin(THREE.MathUtils.degToRad(camera.fov / 2));
-  camera.near = distance / 100; camera.far = distance * 100;
-  // look from where the main cameras were (DEPFUSION_VIEW, world frame, moved like the model's root node)
   const view = window.DEPFUSION_VIEW || {};
-  const root = model.getObjectByName('depfusion') || model;
+  // the root node, the scene's only node (GLTFLoader renames it depfusion_1: the scene is "depfusion"
+  // too); its rotation turns the world frame y-up
+  const root = model.children.length === 1 ? model.children[0] : model;
   root.updateMatrixWorld(true);
-  let dir = new THREE.Vector3(0, 0, 1);
-  if (view.eye) {
-    const eye = new THREE.Vector3().fromArray(view.eye).applyMatrix4(root.matrixWorld);
-    if (eye.distanceTo(centre) > 0) dir = eye.sub(centre).normalize();
+  let target = centre;
+  let distance = radius / Math.sin(THREE.MathUtils.degToRad(camera.fov / 2));
+  if (view.eye && view.forward && view.up) {  // open looking through the first main camera
+    const through = throughCamera(view, root, centre, radius);
+    distance = through.distance;
+    camera.up.copy(through.up);
+    camera.position.copy(through.eye);
+    target = through.eye.clone().addScaledVector(through.forward, distance);
+    fitFov();
+  } else {
+    camera.position.copy(centre).add(new THREE.Vector3(0, 0, distance));
   }
-  if (view.up) {
-    const up = new THREE.Vector3().fromArray(view.up).transformDirection(root.matrixWorld);
-    if (Math.abs(up.dot(dir)) < 0.99) camera.up.copy(up);
-  }
-  camera.position.copy(centre).addScaledVector(dir, distance);
+  camera.near = Math.min(distance, radius) / 100; camera.far = (distance + radius) * 100;
   camera.updateProjectionMatrix();
   const controls = new OrbitControls(camera, renderer.domElement);  // after camera.up is set
-  controls.target.copy(centre);
+  controls.target.copy(target);
   controls.update();
   controls.addEventListener('change', draw);
+  if (view.cameras && view.cameras.length) cameraColours(model, view.cameras);
   let triangles = 0;
   model.traverse((o) => { if (o.isMesh) triangles += (o.geometry.index ? o.geometry.index.count : o.geometry.attributes.position.count) / 3; });
-  say(`${triangles.toLocaleString('en')} triangles; drag to rotate, scroll to zoom, right-drag to pan`, 'rendered');
+  say(`${triangles.toLocaleString('en')} triangles, seen from camera ${view.from || ''}; drag to rotate, ` +
+      'scroll to zoom, right-drag to pan, c: colour by camera', 'rendered');
   draw();
 }
