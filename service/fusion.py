@@ -46,6 +46,7 @@ from storage.store import StoreError, open_store
 from workers.options import FusionOptions
 
 from .plan import Plan, make_plan
+from .spans import IterationSpans
 from .state import step_name
 from .tasks import (
     centres_task,
@@ -160,32 +161,33 @@ def has_converged(history: list[dict], options: FusionOptions) -> bool:
 
 
 def _iteration_graph(plan: Plan, k: int, thresholds: dict, final: bool):
-    """Delayed tasks of iteration ``k`` keyed ``<stage>-itKKK[-<id>]``."""
+    """Delayed tasks of iteration ``k`` keyed ``<stage>-itKKK[-<id>]``, each in its stage's span (dashboard)."""
+    task = IterationSpans(k).task
     disc = {
-        c: delayed(discontinuity_task, pure=False)(plan, k, c, thresholds.get(c), final, dask_key_name=step_name("discontinuity", k, c))
+        c: task("discontinuity", discontinuity_task)(plan, k, c, thresholds.get(c), final, dask_key_name=step_name("discontinuity", k, c))
         for c in plan.main
     }
     eqs = {}
     for c in plan.main:
         deps = [disc[c]] + [disc[j] for j in plan.partners(c) if j in disc]
-        eqs[c] = delayed(equations_task, pure=False)(plan, k, c, *deps, dask_key_name=step_name("equations", k, c))
+        eqs[c] = task("equations", equations_task)(plan, k, c, *deps, dask_key_name=step_name("equations", k, c))
     parts = []  # the solve groups' depth tasks (5.2), then one task for the centres
     if plan.grouped:
-        parts = [delayed(depth_task, pure=False)(plan, k, [eqs[c] for c in members], final, g,
-                                                 dask_key_name=step_name("depth", k, plan.group_name(g)))
+        parts = [task("depth", depth_task)(plan, k, [eqs[c] for c in members], final, g,
+                                           dask_key_name=step_name("depth", k, plan.group_name(g)))
                  for g, members in enumerate(plan.solve_groups)]
-        solve = delayed(centres_task, pure=False)(plan, k, parts, dask_key_name=step_name("depth", k))
+        solve = task("depth", centres_task)(plan, k, parts, dask_key_name=step_name("depth", k))
     else:
-        solve = delayed(depth_task, pure=False)(plan, k, list(eqs.values()), final, dask_key_name=step_name("depth", k))
+        solve = task("depth", depth_task)(plan, k, list(eqs.values()), final, dask_key_name=step_name("depth", k))
     repairs = {
-        p.name: delayed(repair_task, pure=False)(plan, k, p.name, solve, dask_key_name=step_name("repair", k, p.name))
+        p.name: task("repair", repair_task)(plan, k, p.name, solve, dask_key_name=step_name("repair", k, p.name))
         for p in plan.pairs
     }
     vis = {}
     if not final:
         for c in plan.main:
             deps = [repairs[p.name] for p, _, _ in plan.pairs_of(c)]
-            vis[c] = delayed(visibility_task, pure=False)(
+            vis[c] = task("visibility", visibility_task)(
                 plan, k, c, solve, *deps, dask_key_name=step_name("visibility", k, c)
             )
     return disc, eqs, parts, solve, repairs, vis
