@@ -172,3 +172,14 @@ def test_export_report_evaluate_read_a_file_url_store(tmp_path, capsys):
     assert len(scores) == 2 and scores[0]["fscore"] == scores[1]["fscore"] and scores[0]["result"] == url
     assert (tmp_path / "url.ply").read_bytes() == (tmp_path / "path.ply").read_bytes()
     assert "depfusion report: url.zarr" in (tmp_path / "url-report" / "index.html").read_text()
+
+
+def test_ingest_and_validate_take_a_url(tmp_path, monkeypatch, capsys):
+    """`ingest -o file://...` writes the store at the URL (not a folder named 'file:' here), `validate` reads it."""
+    monkeypatch.chdir(tmp_path)
+    scene = write_tiny_scene(tmp_path / "scene")
+    url = f"file://{tmp_path}/u.zarr"
+    assert main(["ingest", str(scene.root), "-o", url]) == 0
+    assert (tmp_path / "u.zarr" / "zarr.json").is_file() and not (tmp_path / "file:").exists()
+    assert main(["validate", url]) == 0
+    assert "valid (layout 1)" in capsys.readouterr().out
