@@ -57,8 +57,16 @@ class ExportSummary:
     faces: int
     simplify: float | None = None
     faces_before: int | None = None  # before simplification (None: not simplified)
+    images: int = 0  # colmap-dense: the workspace's images (``vertices``: its sparse model's points)
 
     def __str__(self) -> str:
+        if self.format == "points":
+            return (f"wrote {self.path} (ply point cloud with normals): {self.vertices:,} points from "
+                    f"{len(self.cameras)} cameras, iteration {self.iteration}")
+        if self.format == "colmap-dense":
+            return (f"wrote {self.path} (COLMAP dense workspace): depth and normal maps of {len(self.cameras)} "
+                    f"cameras, {self.images} images, a sparse model with {self.vertices:,} points, "
+                    f"iteration {self.iteration}")
         text = (
             f"wrote {self.path} ({self.format}): {self.vertices:,} vertices, {self.faces:,} triangles "
             f"from {len(self.cameras)} cameras, iteration {self.iteration}"
@@ -341,18 +349,6 @@ def export_mesh(
     return summary
 
 
-@dataclass(frozen=True)
-class PointsSummary:
-    path: Path
-    iteration: int
-    cameras: tuple[str, ...]
-    points: int
-
-    def __str__(self) -> str:
-        return (f"wrote {self.path} (ply point cloud with normals): {self.points:,} points from "
-                f"{len(self.cameras)} cameras, iteration {self.iteration}")
-
-
 def fused_points(store_path, *, redundancy_removal: bool = True, cameras=None) -> tuple[int, list, list]:
     """The surface pixels of ``export_mesh`` as points with normals and colours, without triangles.
 
@@ -379,7 +375,7 @@ def fused_points(store_path, *, redundancy_removal: bool = True, cameras=None) -
 
 
 def export_points(store_path, out, *, overwrite: bool = False, redundancy_removal: bool = True,
-                  cameras=None) -> PointsSummary:
+                  cameras=None) -> ExportSummary:
     """Write the fused surface as a binary PLY point cloud with ``nx, ny, nz`` normals and colours.
 
     For surface reconstruction from oriented points (screened Poisson in
@@ -388,27 +384,14 @@ def export_points(store_path, out, *, overwrite: bool = False, redundancy_remova
     output_format(out, "ply", overwrite=overwrite)  # (refuses another suffix)
     iteration, parts, normals = fused_points(store_path, redundancy_removal=redundancy_removal, cameras=cameras)
     write_ply(Path(out), parts, normals=normals)
-    summary = PointsSummary(Path(out), iteration, tuple(p.camera_id for p in parts),
-                            sum(len(p.vertices) for p in parts))
+    summary = ExportSummary(Path(out), "points", iteration, tuple(p.camera_id for p in parts),
+                            sum(len(p.vertices) for p in parts), 0)
     log.info("%s", summary)
     return summary
 
 
-@dataclass(frozen=True)
-class WorkspaceSummary:
-    path: Path
-    iteration: int
-    cameras: tuple[str, ...]
-    images: int
-    points: int
-
-    def __str__(self) -> str:
-        return (f"wrote {self.path} (COLMAP dense workspace): depth and normal maps of {len(self.cameras)} cameras, "
-                f"{self.images} images, a sparse model with {self.points:,} points, iteration {self.iteration}")
-
-
 def export_colmap_dense(store_path, out, *, overwrite: bool = False, cameras=None, redundancy_removal: bool = False,
-                        points_per_pair: int = 4000) -> WorkspaceSummary:
+                        points_per_pair: int = 4000) -> ExportSummary:
     """Write the fused depth maps as a COLMAP dense workspace (``storage.colmap_dense``).
 
     ``stereo/depth_maps/<id>.png.geometric.bin``: each wanted main camera's
@@ -440,7 +423,7 @@ def export_colmap_dense(store_path, out, *, overwrite: bool = False, cameras=Non
     images = {c: f.store.read_image(c) for c in ids}
     write_dense_workspace(out, [f.cameras[c] for c in ids], images, depths, normals, points, tracks,
                           overwrite=overwrite, text=True)
-    summary = WorkspaceSummary(out, f.iteration, tuple(depths), len(ids), len(points))
+    summary = ExportSummary(out, "colmap-dense", f.iteration, tuple(depths), len(points), 0, images=len(ids))
     log.info("%s", summary)
     return summary
 
