@@ -34,9 +34,9 @@ plaster is ``moon`` (already a faint photo, grey-level standard deviation
 (``PhotoMaterial.contrast``) and tinted cream; window glass is ``moon`` at
 contrast 0.3, tinted dark blue.
 
-Texel sizes put one photo pixel near one image pixel at the working distance
-(sub-pixel detail is mip-filtered away), so the photos' own detail -- brick
-joints, gravel stones, fur, wood grain -- is what the matcher sees.
+A photo pixel (``texel``) is 0.3 to 1.1 image pixels at the working
+distance (finer detail is mip-filtered away), so the photos' own detail --
+brick joints, gravel stones, fur, wood grain -- is what the matcher sees.
 """
 
 from __future__ import annotations
