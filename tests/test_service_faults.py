@@ -88,11 +88,29 @@ def assert_clean(location):
     assert jobs.job_status(location)["state"] == "done"
 
 
-def in_iteration(location, k, min_done=1):
-    """The job's record says iteration ``k`` is running with at least ``min_done`` finished tasks."""
-    rec = jobstate.read_job(open_store(location)) or {}
-    done = sum(d for d, _ in (rec.get("progress") or {}).values())
-    return rec.get("iteration") == k and k not in (rec.get("committed_iterations") or []) and done >= min_done
+def kill_at_iteration_1(address, flag, pid=None, *, group=False):
+    """Register a worker plugin that, when the first task of iteration 1 starts on any worker, kills
+    ``pid`` (its process group with ``group``; None: that worker itself) once, and writes ``flag``
+    (killed pid and task key). A known point of the job whatever the machine's speed."""
+    from distributed import Client
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class KillAtIteration1(WorkerPlugin):  # (defined here: cloudpickle sends it by value to the workers)
+        def transition(self, key, start, finish, **kwargs):
+            if finish == "executing" and "-it001" in str(key) and not os.path.exists(flag):
+                victim = os.getpid() if pid is None else pid
+                with open(flag, "w") as f:
+                    f.write(f"{victim} {key}")
+                (os.killpg if group else os.kill)(victim, signal.SIGKILL)
+
+    with Client(address, timeout=30) as client:
+        client.register_plugin(KillAtIteration1(), name="kill-at-iteration-1")
+
+
+def killed(flag):
+    """The pid the plugin of :func:`kill_at_iteration_1` killed, once it has."""
+    text = open(flag).read() if os.path.exists(flag) else ""
+    return int(text.split()[0]) if text else None
 
 
 @pytest.fixture
@@ -116,12 +134,13 @@ def test_driver_sigkill_mid_iteration_then_resume(ingested, reference, procs, tm
     procs.worker(address, "w1")
     workers_up(address, 1)
     store = copy_store(ingested, tmp_path / "job.zarr")
+    flag = str(tmp_path / "killed")
     job_id, pid = submit(store, address, capsys)
+    kill_at_iteration_1(address, flag, pid)  # (the driver starts iteration 1 only after a few seconds' setup)
     # a second job on the same store is refused, naming the first
     assert main(["submit", str(store), "--out", str(store), "--scheduler", address]) == 2
     assert job_id in capsys.readouterr().err
-    wait_for(lambda: in_iteration(store, 1, min_done=2), what="iteration 1 under way")
-    os.kill(pid, signal.SIGKILL)
+    assert wait_for(lambda: killed(flag), what="the driver killed in iteration 1") == pid
     wait_for(lambda: jobs.job_status(store)["state"] == "failed", what="the dead driver seen", timeout=30)
     status = jobs.job_status(store)
     assert status["lock_state"] == "stale" and "resume" in status["error"] and status["committed_iterations"] == [0]
@@ -134,27 +153,17 @@ def test_driver_sigkill_mid_iteration_then_resume(ingested, reference, procs, tm
 
 
 def test_worker_sigkill_mid_task_job_completes(ingested, reference, procs, tmp_path, capsys):
-    from distributed import Client
-
+    """The first worker to start a task of iteration 1 is killed in it; the job completes on the
+    other worker and a late one."""
     _, address = procs.scheduler()
     w1, w2 = procs.worker(address, "w1"), procs.worker(address, "w2")
     workers_up(address, 2)
+    flag = str(tmp_path / "killed")
+    kill_at_iteration_1(address, flag)
     store = copy_store(ingested, tmp_path / "job.zarr")
     submit(store, address, capsys)
-    with Client(address, timeout=30) as client:
-        wait_for(lambda: in_iteration(store, 1), what="iteration 1 under way")
-
-        def busy():
-            for addr, keys in client.processing().items():
-                if any("-it00" in str(k) for k in keys):
-                    return addr
-            return None
-
-        victim = wait_for(busy, what="a worker running a task")
-        pid = client.run(os.getpid, workers=[victim])[victim]
-        assert pid in (w1.pid, w2.pid)
-        os.kill(pid, signal.SIGKILL)
-        procs.worker(address, "w3")  # a second worker started after, as a cluster would
+    assert wait_for(lambda: killed(flag), what="a worker killed in a task of iteration 1") in (w1.pid, w2.pid)
+    procs.worker(address, "w3")  # a second worker started after, as a cluster would
     wait_for(lambda: jobs.job_status(store)["state"] in ("done", "failed"), what="the job to end")
     status = jobs.job_status(store)
     assert status["state"] == "done", status
@@ -167,9 +176,10 @@ def test_scheduler_restart_then_resume(ingested, reference, procs, tmp_path, cap
     worker = procs.worker(address, "w1")
     workers_up(address, 1)
     store = copy_store(ingested, tmp_path / "job.zarr")
+    flag = str(tmp_path / "killed")
+    kill_at_iteration_1(address, flag, sched.pid, group=True)
     submit(store, address, capsys)
-    wait_for(lambda: in_iteration(store, 1, min_done=2), what="iteration 1 under way")
-    os.killpg(sched.pid, signal.SIGKILL)
+    assert wait_for(lambda: killed(flag), what="the scheduler killed in iteration 1") == sched.pid
     # the driver notices, marks the job failed and releases the lock
     wait_for(lambda: jobs.job_status(store)["state"] == "failed" and jobstate.read_lock(open_store(store)) is None,
              what="the driver to give up", timeout=60)

@@ -186,9 +186,20 @@ def test_resume_refuses_other_options(store):
         run_fusion(store, FusionOptions(num_iterations=2, min_iterations=2, beta=0.06), scheduler="sync", resume=True)
 
 
-def test_cancel_stops_the_job_and_resume_finishes_it(store, reference):
+def test_cancel_stops_the_job_and_resume_finishes_it(store, reference, monkeypatch):
     s = open_store(store, "r+")
     errors = []
+    import service.fusion
+
+    discontinuity = service.fusion.discontinuity_task
+
+    def held_at_iteration_2(plan, k, *args, **kwargs):  # the job waits for the cancel request in iteration 2
+        deadline = time.monotonic() + 60
+        while k == 2 and jobstate.read_cancel(open_store(store)) is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return discontinuity(plan, k, *args, **kwargs)
+
+    monkeypatch.setattr(service.fusion, "discontinuity_task", held_at_iteration_2)  # (sync: runs in this process)
 
     def drive():
         try:
@@ -209,6 +220,7 @@ def test_cancel_stops_the_job_and_resume_finishes_it(store, reference):
     assert not s.committed("fusion") and status["committed_iterations"][:2] == [0, 1]
     with pytest.raises(jobs.JobError, match="no queued or running job"):
         jobs.cancel_job(store)
+    monkeypatch.setattr(service.fusion, "discontinuity_task", discontinuity)
     result, record = jobs.run_job(store, resume=True, cluster=jobs.ClusterSpec("sync"))
     assert record["command"] == "resume" and jobs.job_status(store)["state"] == "done"
     assert_same_maps(final_maps(store), reference)
