@@ -669,9 +669,7 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
         threads = min(2, _cores())  # the reduction runs alone: its products use two threads
         system = ds.normal_system(normals, layout, rows=[prior], threads=threads, consume=True)  # (3.19)
         t_build = time.perf_counter()
-        interpolated = np.concatenate([layout.index_maps[k][v.ravel() == 1] for k, v in enumerate(unknowns)])
         x, info = ds.solve_normal(system, x0, method=method, tol=tol, maxiter=maxiter,
-                                  interpolated=interpolated,  # v = 1: no data rows, solved as one block
                                   sweep_blocks=o.num_sweep_blocks,
                                   sweep_threads=min(o.num_sweep_threads, _cores()))
         residuals, _ = ds.normal_residual_map(system, x)  # eq. (3.25)

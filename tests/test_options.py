@@ -15,7 +15,7 @@ def test_thesis_defaults():
     assert o.surface_order == 2 and o.smoothing_sigma == 2.0  # 4.2
     assert o.solver_tolerance == 1e-6  # 3.9.1
     assert (o.redundancy_low, o.redundancy_high) == (0.9, 1.1)  # 3.8.1
-    assert o.num_iterations == 10  # 3.7
+    assert 5 <= o.num_iterations <= 10  # 3.7: "5 to 10 iterations"
     with pytest.raises(dataclasses.FrozenInstanceError):
         o.alpha = 0.5
 
@@ -57,10 +57,10 @@ def test_line_release_defaults_and_off_switch():
 
 
 def test_solver_tolerance_schedule():
+    o = FusionOptions(solver_tolerance_start=0).check()
+    assert [o.solver_tolerance_at(k) for k in (1, 2, 7)] == [1e-6] * 3  # off: the thesis' fixed 1e-6 (3.9.1)
     o = FusionOptions()
-    assert o.solver_tolerance_start == 0  # off: the thesis' fixed 1e-6 (3.9.1) in every iteration
-    assert [o.solver_tolerance_at(k) for k in (1, 2, 7)] == [1e-6] * 3
-    o = FusionOptions(solver_tolerance_start=1e-4).check()  # 5.3 "Dynamic parameters": a decade per iteration
+    assert o.solver_tolerance_start == 1e-4  # 5.3 "Dynamic parameters": a decade per iteration
     assert [o.solver_tolerance_at(k) for k in (1, 2, 3, 4, 9)] == pytest.approx([1e-4, 1e-5, 1e-6, 1e-6, 1e-6])
     assert o.solver_tolerance_at(1, final=True) == 1e-6  # the depths a run returns: always the target
     o = FusionOptions(solver_tolerance=1e-5, solver_tolerance_start=1e-3, solver_tolerance_decay=0.5).check()

@@ -25,7 +25,8 @@ class CameraSelection(str, Enum):
 @dataclass(frozen=True)
 class FusionOptions:
     # --- iteration, 3.7 and 5.2 ---------------------------------------------------------
-    num_iterations: int = 10  # 3.7: "5 to 10 iterations"; 10 used in every experiment of ch. 4
+    num_iterations: int = 5  # 3.7: "5 to 10 iterations" (ch. 4 used 10; on the test bed F at 5 equals F at
+    # 10 within 0.002, docs/BENCHMARKS.md, and the convergence test of 5.2 may stop earlier)
     min_iterations: int = 3  # ours: convergence (5.2) is not tested before this many iterations
     max_changed_fraction: float = 0.002  # ours (5.2): converged when the changed visibility labels and
     # the repaired correspondences, as fractions of visible pixels / correspondences, are both below this,
@@ -119,11 +120,12 @@ class FusionOptions:
     # sigma_c,p = smoothing_sigma * contrast_p, eq. (2.28)
     min_contrast: float = 0.05  # ours: floor of the normalised contrast in sigma_c,p (keeps weights finite)
     solver_tolerance: float = 1e-6  # relative residual Lambda_rel of eq. (3.25), 3.9.1
-    solver_tolerance_start: float = 0.0  # ours, 5.3 "Dynamic parameters" ("the target residual for QMR
+    solver_tolerance_start: float = 1e-4  # ours, 5.3 "Dynamic parameters" ("the target residual for QMR
     # solver could decrease as the errors are continually removed"): iteration 1's relative residual; each
     # later iteration's is solver_tolerance_decay times the previous one's, down to solver_tolerance, and
-    # the final iteration always solves to solver_tolerance (solver_tolerance_at). 0 (default): off, the
-    # thesis' fixed solver_tolerance in every iteration (3.9.1)
+    # the final iteration always solves to solver_tolerance (solver_tolerance_at). Early iterations only
+    # steer visibility, which a 1e-4 solve settles as well as a 1e-6 one (same F on the test bed, fewer
+    # solver iterations). 0: off, the thesis' fixed solver_tolerance in every iteration (3.9.1)
     solver_tolerance_decay: float = 0.1  # ours, 5.3: factor of the tolerance from one iteration to the next
     solver_max_iterations_per_camera: int = 200  # 3.9.1: "200 x |T_m| iterations"
     centre_prior_weight: float = 1.0  # ours: gauge, weak prior tying each main centre to its input,
