@@ -47,16 +47,16 @@ before the last gives their median wall time and share of unknowns. With
 ``--scheduler local`` the table's ``rss_MB`` is each iteration's own peak of
 the cluster's summed RSS, and a second table gives each iteration's user and
 system CPU seconds summed over the cluster's processes (the system share shows
-the page faults of fresh memory, which vary with the host: docs/fusion.md,
-"Session 14").
+the page faults of fresh memory, which vary with the host: docs/service.md,
+"Memory").
 
     .venv/bin/python benchmarks/iteration.py --scales 1 --iterations 6   # 3 selective iterations
 
-Each timed run prints the kernel's page cache at its start. On this project's
-2-core VM, guest memory beyond what the host keeps ready costs 14 to 19 times
+Each timed run prints the kernel's page cache at its start. On a VM whose
+host keeps little memory ready, guest memory beyond that costs 14 to 19 times
 more to touch first, and the page cache takes its share: two alternated pairs
 at scale 1 took 17.7 / 18.7 s for iteration 1 after emptying the cache and
-25.5 / 20.9 s beside 1.9 GB of it (docs/fusion.md, session 16).
+25.5 / 20.9 s beside 1.9 GB of it (docs/service.md, "Memory").
 ``--drop-caches`` (root) empties it before each timed fusion:
 
     sudo .venv/bin/python benchmarks/iteration.py --scales 1 --drop-caches
@@ -410,7 +410,7 @@ def fmt_table(results) -> list[str]:
     if results and results[0].get("scheduler") in ("processes", "local"):
         lines.append("(CPU seconds per stage are not measured here: the tasks run in worker processes)")
         if any(it.get("tree_cpu") for r in results for it in r["iterations"]):
-            # the host's state shows in the system CPU: page faults of fresh memory (docs/fusion.md, session 14)
+            # the host's state shows in the system CPU: page faults of fresh memory (docs/service.md, "Memory")
             lines.append("CPU seconds of the process tree per iteration (client, scheduler, nannies, workers)")
             lines.append(f"{'scale':>5} {'it':>2} {'user':>7} {'system':>7} {'load':>5}")
             for r in results:
@@ -481,8 +481,8 @@ def main(argv=None):
     ap.add_argument("--keep-runs", action="store_true", help="keep the fused store copies")
     ap.add_argument("--drop-caches", action="store_true",
                     help="empty the kernel's page cache before each timed fusion (Linux, root): on a VM whose host "
-                         "keeps little memory ready, the cache slows the fusion's fresh memory (docs/fusion.md, "
-                         "session 16)")
+                         "keeps little memory ready, the cache slows the fusion's fresh memory (docs/service.md, "
+                         "Memory)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
                     help="a FusionOptions field (repeatable), e.g. --set freeze_max_change=1e-4")
     ap.add_argument("--child", type=float, help=argparse.SUPPRESS)

@@ -30,7 +30,7 @@ DASHBOARD = "127.0.0.1:8787"  # taken -> distributed picks a free port and says 
 #: MALLOC_TRIM_THRESHOLD_=65536 so freed memory returns to the OS; with glibc that
 #: also pins the mmap threshold at its 128 KB default, so every camera-sized numpy
 #: array is a fresh mmap that page-faults in (an allocation-heavy numpy loop ran 24%
-#: slower with it here, with numpy's huge pages still on). Local workers run without
+#: slower with it, with numpy's huge pages still on). Local workers run without
 #: it (the tasks trim instead, service.memory.trim_in_worker). Left alone, glibc then
 #: raises its mmap threshold as it frees mmapped chunks, up to 32 MB, and the arrays
 #: below it come from the heap, which fragments: the workers' resident
@@ -40,7 +40,7 @@ DASHBOARD = "127.0.0.1:8787"  # taken -> distributed picks a free port and says 
 #: keeps the float32 maps of a thesis-size camera (1100 x 850) on the heap and maps
 #: every larger array on its own, returned when freed: the peaks were 2.0 to 2.3 GB in
 #: iterations 1 and 2 and 2.2 to 2.4 GB in that final iteration, at the same speed
-#: (docs/fusion.md, session 15).
+#: (docs/service.md, "Memory").
 #: Numpy's huge-page advice is off in the tasks (service.memory.small_pages), so an
 #: mmapped array faults in 4 KB pages.
 MMAP_THRESHOLD = 4 << 20

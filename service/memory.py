@@ -6,17 +6,17 @@ the command line:
 - :func:`small_pages`: numpy asks the kernel to back every array of 4 MB or
   more with transparent huge pages (``madvise(MADV_HUGEPAGE)``). A huge page
   needs 2 MB of free physical memory in one piece. A virtual machine with
-  virtio-balloon free page reporting (this project's Firecracker VM reports
+  virtio-balloon free page reporting (a Firecracker VM, e.g., reports
   free blocks of 2 MB and more, ``page_reporting_order`` 9) hands exactly
   such blocks back to its host once they have stayed free for a moment, so
-  each huge page's first touch waits for the host to supply 512 pages. Measured on this project's 2-core VM
-  (docs/fusion.md, "Session 14"): a fresh 400 MB array took 3.4 to 3.9 s to
+  each huge page's first touch waits for the host to supply 512 pages. On a
+  2-core VM of that kind (docs/service.md, "Memory") a fresh 400 MB array takes 3.4 to 3.9 s to
   fill with huge pages and 0.15 s without; the thesis-scale iteration 1 on
-  the local cluster took 28.5 / 28.9 s with them and 21.5 / 23.6 s without
+  the local cluster takes 28.5 / 28.9 s with them and 21.5 / 23.6 s without
   (two 10-iteration runs: 5% and 24% less time in all).
   On machines without that reporting, huge pages save TLB misses in large
-  scans; the fusion's hot loops (the solver's sweeps) measured the same with
-  and without them (session 9), and their buffers never had them
+  scans; the fusion's hot loops (the solver's sweeps) measure the same with
+  and without them, and their buffers never have them
   (``workers.normal_kernels.empty``).
 - :func:`trim_in_worker`: hands the memory a finished task freed back to the
   OS, in distributed workers only.

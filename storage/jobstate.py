@@ -171,7 +171,7 @@ def read_log(store: Store) -> list[dict]:
 
 def driver_log_path(store: Store, job_id: str) -> Path:
     """Where a detached driver's output goes: ``_job/<id>.log`` in a local store, the
-    temporary directory of this machine for a URL store."""
+    local temporary directory for a URL store."""
     if store.local:
         return Path(store.path) / "_job" / f"{job_id}.log"
     return Path(tempfile.gettempdir()) / f"depfusion-{job_id}.log"

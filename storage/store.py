@@ -64,8 +64,8 @@ ATTRS_KEY = "depfusion"
 COMMIT_KEY = "depfusion_commit"
 # Chunks: every array is written whole by one task and read whole, so an image or map of up to
 # IMAGE_CHUNK pixels a side is one chunk, a match list of up to MATCH_CHUNK rows too. zarr's cost per
-# chunk dominated the tasks' I/O with 256 x 256 tiles (a thesis-scale map read in 15 to 18 ms, whole
-# in 3 to 8 ms, the same bytes; docs/fusion.md, session 15); the limits keep a chunk of a large photo or
+# chunk dominates the tasks' I/O with 256 x 256 tiles (a thesis-scale map reads in 15 to 18 ms, whole
+# in 3 to 8 ms, the same bytes); the limits keep a chunk of a large photo or
 # match list at tens of MB for object stores.
 IMAGE_CHUNK = 4096  # image and per-pixel state tiles are at most IMAGE_CHUNK x IMAGE_CHUNK
 MATCH_CHUNK = 1 << 20  # rows per chunk of match lists
@@ -149,9 +149,9 @@ def _tile_chunks(shape: tuple[int, ...], dims: Sequence[str]) -> tuple[int, ...]
 def _compressors(dtype: np.dtype):
     """Blosc LZ4 with byte shuffle for floating-point arrays, zarr's default (Zstandard) for the rest.
 
-    On thesis-scale arrays (session 15, docs/fusion.md) a float32 depth map
-    wrote in 12 instead of 25 ms and took 0.81 instead of 1.14 MB, the float64
-    points of a pair 26 instead of 65 ms (7.2 instead of 8.0 MB); Zstandard
+    On thesis-scale arrays LZ4 writes a float32 depth map in 12 ms against
+    Zstandard's 25 ms, 0.81 against 1.14 MB, the float64 points of a pair in
+    26 against 65 ms (7.2 against 8.0 MB); Zstandard
     keeps images and label maps smaller (an RGB image 1.43 MB, 2.00 with LZ4).
     """
     if np.dtype(dtype).kind == "f":

@@ -16,7 +16,7 @@ def _middlebury() -> Path:
 
     ``$DEPFUSION_MIDDLEBURY`` when set; else ``shared/data/middlebury`` beside the
     repository (how CI lays it out); else the workplace's ``/work/shared`` (a clone
-    made elsewhere on this machine, e.g. in /tmp).
+    made elsewhere in the workplace, e.g. in /tmp).
     """
     import os
 
