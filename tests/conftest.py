@@ -12,19 +12,11 @@ from storage.scene import Camera, Pair, Scene, write_matches, write_scene
 from workers import geometry
 
 def _middlebury() -> Path:
-    """The workplace's Middlebury data (tests may read it, the product never does).
-
-    ``$DEPFUSION_MIDDLEBURY`` when set; else ``shared/data/middlebury`` beside the
-    repository (how CI lays it out); else the workplace's ``/work/shared`` (a clone
-    made elsewhere in the workplace, e.g. in /tmp).
-    """
+    """Middlebury data for the real-data tests: ``$DEPFUSION_MIDDLEBURY`` when set (a folder
+    holding ``templeRing/``), else the repository's bundled subset (``scenes/``, views 13-21)."""
     import os
 
-    if os.environ.get("DEPFUSION_MIDDLEBURY"):
-        return Path(os.environ["DEPFUSION_MIDDLEBURY"])
-    beside = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "middlebury"
-    workplace = Path("/work/shared/data/middlebury")
-    return beside if beside.is_dir() or not workplace.is_dir() else workplace
+    return Path(os.environ.get("DEPFUSION_MIDDLEBURY") or Path(__file__).resolve().parents[1] / "scenes")
 
 
 MIDDLEBURY = _middlebury()

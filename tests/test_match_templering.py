@@ -1,4 +1,4 @@
-"""Dense matching on Middlebury templeRing (views 13..31) against the known calibration.
+"""Dense matching on Middlebury templeRing (views 13..21, bundled in scenes/) against the known calibration.
 
 Run as a script to measure all 18 neighbouring pairs::
 
@@ -27,9 +27,9 @@ from workers.silhouette import silhouette_mask
 from tests.conftest import MIDDLEBURY
 
 TEMPLE = MIDDLEBURY / "templeRing"
-VIEWS = list(range(13, 32))
+VIEWS = list(range(13, 22))  # the bundled subset
 BOUNDS = np.array([[-0.023121, -0.038009, -0.091940], [0.078626, 0.121636, -0.017395]])  # README
-TEST_PAIRS = [(13, 14), (20, 21), (27, 28)]
+TEST_PAIRS = [(13, 14), (17, 18), (20, 21)]
 
 
 def _cid(view: int) -> str:
