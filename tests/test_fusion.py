@@ -77,23 +77,21 @@ def test_fused_depths_beat_the_per_pixel_mean(fused):
 
 
 def test_a_decreasing_solver_tolerance_ends_at_the_target(fused, tmp_path):
-    """5.3 "Dynamic parameters": iteration k solves to 1e-3 * 0.1^(k-1), the final one to 1e-6.
-
-    Measured on this scene (3 iterations): CG iterations 12, 20, 56 against
-    72, 48, 52 with the fixed 1e-6; the final depths 5e-6 to 9e-6 relative
-    off the fixed run's at the median pixel visible in both (0.6 to 0.9% at
-    the 99th percentile), the mean median error 0.00251 in both runs and the
-    floaters 0.0330 in both."""
-    _, _, ref_result, ref_log = fused
+    """5.3 "Dynamic parameters": iteration k solves to start * 0.1^(k-1), the final one to 1e-6;
+    the depths match those of the thesis' fixed 1e-6 in every iteration (3.9.1)."""
+    _, _, _, default_log = fused
+    assert [e["solver"]["tolerance"] for e in default_log[1:]] == pytest.approx([1e-4, 1e-5, 1e-6])  # the default
     scene, store, result, log = fuse_small_castle(
-        tmp_path, FusionOptions(num_iterations=3, min_iterations=3, solver_tolerance_start=1e-3))
+        tmp_path / "schedule", FusionOptions(num_iterations=3, min_iterations=3, solver_tolerance_start=1e-3))
+    ref_scene, ref_store, ref_result, ref_log = fuse_small_castle(
+        tmp_path / "fixed", FusionOptions(num_iterations=3, min_iterations=3, solver_tolerance_start=0))
     solver = [e["solver"] for e in log[1:]]
     assert [s["tolerance"] for s in solver] == pytest.approx([1e-3, 1e-4, 1e-6])
     assert all(s["converged"] and s["relative_residual"] <= s["tolerance"] for s in solver)
     assert [e["solver"]["tolerance"] for e in ref_log[1:]] == [1e-6] * 3
     assert solver[0]["iterations"] < ref_log[1]["solver"]["iterations"]
     _, mean_after, _, _ = quality_against_mean(scene, store, result.main, 3)
-    _, ref_after, _, _ = quality_against_mean(*fused[:2], ref_result.main, 3)
+    _, ref_after, _, _ = quality_against_mean(ref_scene, ref_store, ref_result.main, 3)
     assert mean_after["median"] < 1.1 * ref_after["median"]
     assert mean_after["floaters"] < 1.1 * ref_after["floaters"]
 

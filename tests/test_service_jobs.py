@@ -111,7 +111,10 @@ def test_run_records_state_log_and_status(store, reference, capsys):
     depth = [r for r in log if r["event"] == "stage" and r["stage"] == "depth"]
     assert len(depth) == 2 and all(sum(r["sweep_threads"].values()) == r["solver_iterations"] for r in depth)
     assert all(set(r["sweep_ms"]) == set(r["sweep_threads"]) for r in depth)
-    assert all(r["tolerance"] == OPTIONS.solver_tolerance for r in depth)  # the fixed 1e-6 (3.9.1)
+    # the 5.3 schedule, the final solve at solver_tolerance (3.9.1)
+    assert [r["tolerance"] for r in depth] == pytest.approx(
+        [OPTIONS.solver_tolerance_at(r["iteration"], final=r["iteration"] == OPTIONS.num_iterations) for r in depth])
+    assert depth[-1]["tolerance"] == OPTIONS.solver_tolerance
     assert [r["state"] for r in log if r["event"] == "job"] == ["running", "done"]
     assert_same_maps(final_maps(store), reference)
 
