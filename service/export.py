@@ -172,10 +172,10 @@ def _data_depth(store, plan: Plan, iteration, camera, cams):
     """Per-pixel mean depth (eq. (3.8)) of all correspondences of ``camera``'s pairs as of ``iteration``
     (repaired and re-triangulated points), whether or not the fusion still flags them as data: the
     repair (3.5.6) drops the flag where the pixel was hidden, which is where the fill is wanted."""
-    from .tasks import _camera_correspondences
+    from .tasks import camera_correspondences
 
     cam = cams[camera]
-    idx, depth, _ = _camera_correspondences(store, plan, iteration, camera, cams)
+    idx, depth, _ = camera_correspondences(store, plan, iteration, camera, cams)
     return init_k.mean_depth(idx, depth, (cam.height, cam.width))
 
 

@@ -474,7 +474,7 @@ def run_fusion(
         changed_since = [sum(c[j] for c in since) for j in range(min(map(len, since)))] if since else []
         stages = {
             "discontinuity": _stage_record(out["discontinuity"], counts=(
-                "interpolated", "interpolation_failed", "discontinuity_pixels", "holes_covered", "transferred")),
+                "interpolated", "interpolation_failed", "discontinuity_pixels", "transferred")),
             "equations": _stage_record(eq_receipts, counts=("surface_rows", "correspondences_used")),
             "depth": {"tasks": len(out["depth"]), "seconds": solve_r["seconds"], "unknowns": solve_r["unknowns"],
                       "fixed": solve_r.get("fixed", 0),

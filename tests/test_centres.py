@@ -1,12 +1,10 @@
-"""Kernels of the centre update (workers/centres.py, 3.5.5) and of the edge handling
-(workers/discontinuity.hide_near_discontinuity, surface rows cut at d = 1)."""
+"""Kernels of the centre update (workers/centres.py, 3.5.5) and the surface rows cut at d = 1."""
 
 import numpy as np
 import pytest
 
 from workers import centres as ck
 from workers.depth_system import surface_equations
-from workers.discontinuity import hide_near_discontinuity
 from workers.geometry import project, projection_matrix, triangulate
 
 
@@ -47,7 +45,7 @@ def test_resection_trims_outliers():
 
 
 def test_centre_from_lines_of_a_supporting_partner_and_own_depths():
-    """The line rows of service.tasks._resect_centres: own surface offsets o_k
+    """The line rows of workers.centres.resection_step: own surface offsets o_k
     through the partner's rays give back the true centre."""
     Ki, Ri, Ci = _camera([0.0, 0.0, 0.0])
     Kj, Rj, Cj = _camera([1.0, 0.1, 0.0], yaw=0.17)
@@ -110,22 +108,6 @@ def test_surface_rows_do_not_cross_a_discontinuity():
     assert order[0, 2] == 0 and order[0, 1] == 1 and order[0, 0] == 2  # fallback towards the line
 
 
-def test_hide_near_discontinuity_keeps_data():
-    vis = np.full((5, 7), 1, np.uint8)
-    vis[:, 0] = 2
-    vis[2, 2] = 2
-    disc = np.zeros((5, 7), bool)
-    disc[:, 3] = True
-    vis[disc] = 0
-    out, hidden = hide_near_discontinuity(vis, disc, radius_px=1)
-    assert np.array_equal(hidden, (vis == 1) & np.isin(np.arange(7), [2, 4])[None, :])
-    assert out[2, 2] == 2 and np.all(out[:, [2, 4]][hidden[:, [2, 4]]] == 0) and np.all(out[:, 5:] == 1)
-    same, none = hide_near_discontinuity(vis, disc, radius_px=0)
-    assert np.array_equal(same, vis) and not none.any()
-    with pytest.raises(ValueError, match="radius_px"):
-        hide_near_discontinuity(vis, disc, radius_px=-1)
-
-
 def test_retriangulate_compiled_matches_the_dlt_and_selects_unrepaired_rows():
     K, Ri, Ci = _camera([0.0, 0.0, 0.0])
     _, Rj, Cj = _camera([1.0, 0.1, 0.0], yaw=0.17)
@@ -186,7 +168,7 @@ def test_centre_from_lines_equals_the_weighted_normal_equations():
 
 def test_centre_from_lines_on_views_of_a_reused_buffer():
     """The depth task's resection writes each camera's lines into the first rows of one (2, N, 3) buffer
-    per thread (tasks._resect_centres): fits on those views equal fits on fresh arrays, bit for bit,
+    per thread (centres.resection_step): fits on those views equal fits on fresh arrays, bit for bit,
     whatever a previous, longer camera left in the rows beyond."""
     rng = np.random.default_rng(7)
     C = np.array([0.3, -0.2, -5.0])

@@ -9,7 +9,7 @@ import numpy as np
 from dask.callbacks import Callback
 from dask.utils import key_split
 
-from service import tasks
+from service.tasks import discontinuity as discontinuity_tasks
 from service.fusion import run_fusion
 from service.match import match_scene
 from service.plan import make_plan
@@ -18,10 +18,9 @@ from service.synth import make_synthetic
 from storage.store import Store, copy_store, ingest, open_store
 from workers.options import FusionOptions
 
-# every test that compares colours runs: the far side (default), the released lines (from iteration 2),
-# the holes and the transfer
-OPTIONS = FusionOptions(num_iterations=2, min_iterations=2, keep_discontinuity_from=1, max_hole_area=0.01,
-                        transfer_from_iteration=2)
+# every test that compares colours runs: the far side (default), the released lines (from iteration 2)
+# and the transfer
+OPTIONS = FusionOptions(num_iterations=2, min_iterations=2, keep_discontinuity_from=1, transfer_from_iteration=2)
 
 
 def images_opened(store, options) -> dict[str, list[str]]:
@@ -74,7 +73,7 @@ def test_partners_that_are_all_other_cameras_fuse_as_every_camera_did(tmp_path, 
     assert all(set(plan.partners(c)) == set(plan.camera_ids) - {c} for c in plan.main)
     partners = copy_store(store, tmp_path / "partners.zarr")
     run_fusion(partners, OPTIONS, scheduler="sync")
-    monkeypatch.setattr(tasks, "colour_partners", lambda plan, camera: set(plan.camera_ids) - {camera})
+    monkeypatch.setattr(discontinuity_tasks, "colour_partners", lambda plan, camera: set(plan.camera_ids) - {camera})
     every = copy_store(store, tmp_path / "every.zarr")
     run_fusion(every, OPTIONS, scheduler="sync")
     a, b = open_store(partners), open_store(every)

@@ -131,7 +131,8 @@ def test_transfer_rows_hold_the_transferred_depths():
 
 @pytest.mark.parametrize("field, value", [("transfer_from_iteration", -1), ("transfer_max_depth_jump", 0.0),
                                           ("transfer_colour_floor", -1.0), ("transfer_colour_cameras", 0),
-                                          ("transfer_min_region_px", 0), ("transfer_sigma_factor", 0.0)])
+                                          ("transfer_min_region_px", 0), ("transfer_sigma_factor", 0.0),
+                                          ("transfer_histogram_bin_width", 3)])
 def test_transfer_options_are_range_checked(field, value):
     with pytest.raises(ValueError, match=field):
         FusionOptions(**{field: value}).check()

@@ -352,7 +352,7 @@ def test_compiled_penalties_equal_their_definitions(shape):
 
 
 def test_compiled_projection_equals_project_points():
-    from service.tasks import _project_rounded
+    from workers.correspondences import project_rounded as _project_rounded
     from storage.scene import Camera
     from workers.geometry import project
     from workers.initialise import project_points

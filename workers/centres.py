@@ -19,16 +19,24 @@ update of each main centre):
   sit at their triangulated position after the centres moved (the repaired
   ones, 3.5.6, are left to the repair);
 * :func:`keep_gauge` -- the common translation and scale of the estimated
-  centres, which no image determines, taken from the input centres.
+  centres, which no image determines, taken from the input centres;
+* :func:`resection_step` -- the step of the depth task: every resected
+  camera's centre from the lines of all its pairs.
 """
 
 from __future__ import annotations
 
+import logging
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
 import numba
 import numpy as np
 
-__all__ = ["rays", "closest_points_on_rays", "centre_from_lines", "resect_centre", "retriangulate", "surface_points",
-           "keep_gauge"]
+__all__ = ["resection_step", "rays", "closest_points_on_rays", "centre_from_lines", "resect_centre", "retriangulate",
+           "surface_points", "keep_gauge"]
+
+log = logging.getLogger(__name__)
 
 
 def _pixels(pixels, name="pixels"):
@@ -505,3 +513,90 @@ def keep_gauge(centres, reference):
     spread = float(np.sum(a * a))
     scale = float(np.sum(a * b)) / spread if spread > 0 else 1.0
     return C0.mean(axis=0) + scale * a, scale
+
+
+def resection_step(cameras, views, depths, visibilities, links, *, main, centre_step=1.0, threads=1):
+    """New centres of ``cameras`` from the lines their matches put them on (ours, 3.5.5).
+
+    For a match of a pair (i, j) with measured pixels x_i, x_j and the fused
+    depths (data pixels only, v = 2) with the centres fixed:
+
+    * when i is main, i's own surface point ``C_i + o`` (``o = lambda_i R_i^T K_i^-1 x_i``)
+      must lie on j's ray through x_j: ``C_i`` on the line through ``C_j - o``
+      along that ray (every partner; the only one for a supporting j);
+    * when j is main, j's surface point at x_j must lie on i's ray through
+      x_i: ``C_i`` on the line through that point along i's ray (resection;
+      the only one for a supporting i, whose centre the main cameras' surface holds).
+
+    Each centre is :func:`centre_from_lines` of its lines, then moved by
+    ``centre_step`` of the way from its old position. A camera with too few
+    lines keeps its centre (a warning is logged).
+
+    Parameters
+    ----------
+    cameras : sequence of str
+        The cameras to resect.
+    views : dict of Camera-like
+        ``K``, ``R``, ``C`` of every camera the links name (the centres of the last depth step).
+    depths, visibilities : dict of (H, W) arrays
+        The main cameras' depths and labels among ``cameras`` and their partners.
+    links : dict
+        Per camera of ``cameras``, its pairs as ``(j, x_i, x_j)``: the other camera and the measured
+        pixels (N, 2) float64 on each side.
+    main : collection of str
+        The main cameras.
+    centre_step : float
+        Fraction of the change applied (``FusionOptions.centre_step``).
+    threads : int
+        Cameras resected in parallel (the kernels release the GIL).
+
+    Returns
+    -------
+    centres : dict of (3,) float64
+        The new centres.
+    info : dict of dict
+        Per camera, :func:`centre_from_lines`' receipt ({} when it kept its centre).
+    """
+    zero = np.zeros(3)
+    valid = {c: v == 2 for c, v in visibilities.items()}
+    buffers = threading.local()  # each thread's lines, reused for its next camera (fresh pages fault: ~1 ms/MB)
+
+    def size(i):
+        return sum(len(xi) * ((i in main) + (j in main)) for j, xi, _ in links[i])
+
+    n_most = max(size(i) for i in cameras) if cameras else 0
+
+    def lines(n):
+        ZU = getattr(buffers, "ZU", None)
+        if ZU is None:
+            ZU = buffers.ZU = np.empty((2, n_most, 3))
+        return ZU[0, :n], ZU[1, :n]
+
+    def resect(i):
+        ci = views[i]
+        Z, U = lines(size(i))  # the lines, written in place (no concatenation)
+        r0 = 0
+        for j, xi, xj in links[i]:
+            cj = views[j]
+            if i in main:
+                r1 = r0 + len(xi)
+                o = surface_points(ci.K, ci.R, zero, depths[i], valid[i], xi, out=Z[r0:r1])
+                np.subtract(np.asarray(cj.C, np.float64), o, out=o)
+                rays(cj.K, cj.R, xj, out=U[r0:r1])
+                r0 = r1
+            if j in main:
+                r1 = r0 + len(xi)
+                surface_points(cj.K, cj.R, cj.C, depths[j], valid[j], xj, out=Z[r0:r1])
+                rays(ci.K, ci.R, xi, out=U[r0:r1])
+                r0 = r1
+        try:
+            return centre_from_lines(Z, U, C0=ci.C)
+        except ValueError as exc:  # too few points: keep the centre
+            log.warning("centre of %s not resected: %s", i, exc)
+            return np.asarray(ci.C, np.float64), {}
+
+    with ThreadPoolExecutor(max(1, int(threads))) as pool:
+        results = list(pool.map(resect, cameras))
+    new = {i: views[i].C + centre_step * (C - views[i].C) for i, (C, _) in zip(cameras, results)}
+    info = {i: r for i, (_, r) in zip(cameras, results)}
+    return new, info

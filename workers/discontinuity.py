@@ -3,7 +3,9 @@
 Depth interpolation for newly visible pixels (edge-preserving median,
 eq. (3.9)), the local depth error on the visible 4-neighbourhood
 (eqs. (3.10), (3.11)), thresholding (eq. (3.12)) and the binary morphology
-of MATLAB's ``bwmorph``: 'clean', 'bridge', 'thin', 'diag'.
+of MATLAB's ``bwmorph``: 'clean', 'bridge', 'thin', 'diag'. The whole step of
+one main camera, with the lines kept over the iterations, the far-side colour
+test and the transfer of 5.3, is :func:`discontinuity_step`.
 
 The morphology uses 3 x 3 lookup tables over a correlation with a
 powers-of-two kernel, as ``bwmorph``/``applylut`` do; outside the image is 0.
@@ -11,13 +13,21 @@ powers-of-two kernel, as ``bwmorph``/``applylut`` do; outside the image is 0.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
 import numpy as np
 from scipy import ndimage
 
 from workers import grid_kernels as _gk
+from workers import visibility as _vis
+
+if TYPE_CHECKING:
+    from workers.options import FusionOptions
 
 __all__ = [
-    "hide_near_discontinuity",
+    "DiscontinuityStep",
+    "discontinuity_step",
     "keep_discontinuity",
     "smooth_line_pixels",
     "interpolate_depths",
@@ -356,51 +366,6 @@ def detect_discontinuities(normalised_error, visible, *, threshold=None, discont
     return d, threshold
 
 
-def hide_near_discontinuity(visibility, discontinuity, *, radius_px=1):
-    """Hide interpolated pixels next to a discontinuity line (ours, after 3.4.3).
-
-    ``v = 1`` pixels within ``radius_px`` (chessboard distance) of a pixel
-    with ``d = 1`` become ``v = 0``; data pixels (``v = 2``) are kept. The
-    median interpolation (3.9) and the surface model fill the pixels beside a
-    depth edge from whichever side has more neighbours, so the foreground
-    bleeds onto the background there (measured: about 88% of the floaters of
-    the synthetic scenes lie within 2 px of a true depth edge, half of them
-    interpolated); hiding them leaves the edge to the data.
-
-    Parameters
-    ----------
-    visibility : (H, W) uint8 array
-        Labels 0, 1, 2.
-    discontinuity : (H, W) bool array
-        ``d = 1`` pixels.
-    radius_px : int, optional
-        Neighbourhood radius (0: nothing is hidden).
-
-    Returns
-    -------
-    visibility : (H, W) uint8
-        A copy.
-    hidden : (H, W) bool
-        Pixels set to 0.
-    """
-    visibility = np.asarray(visibility)
-    discontinuity = np.asarray(discontinuity, dtype=bool)
-    if visibility.ndim != 2 or discontinuity.shape != visibility.shape:
-        raise ValueError(f"visibility and discontinuity must be (H, W) of one shape, got {visibility.shape}, "
-                         f"{discontinuity.shape}")
-    if isinstance(radius_px, bool) or int(radius_px) != radius_px or radius_px < 0:
-        raise ValueError(f"radius_px must be an integer >= 0, got {radius_px!r}")
-    out = np.array(visibility, dtype=np.uint8, copy=True)
-    if radius_px == 0 or not discontinuity.any():
-        return out, np.zeros(out.shape, bool)
-    size = 2 * int(radius_px) + 1
-    near = ndimage.maximum_filter(discontinuity, size=size, mode="constant", cval=False)
-    hidden = near & (out == 1)
-    out[hidden] = 0
-    return out, hidden
-
-
-
 def keep_discontinuity(discontinuity, previous_discontinuity):
     """Discontinuity lines that persist over the iterations (ours, 3.4.3, 5.2).
 
@@ -521,3 +486,136 @@ def smooth_line_pixels(discontinuity, candidates, depth, visible, *, depth_jump=
     out = depth.astype(np.float32, copy=True)
     out[smooth] = estimate[smooth]
     return smooth, out
+
+
+@dataclass
+class DiscontinuityStep:
+    """Output of :func:`discontinuity_step` for one main camera.
+
+    Attributes
+    ----------
+    depth : (H, W) float32
+        Interpolated depths (``depth_interpolated``), 0 where ``v = 0``.
+    visibility : (H, W) uint8
+        Labels after the step (``visibility_discontinuity``).
+    discontinuity : (H, W) bool
+        ``d = 1`` pixels (found and kept).
+    normalised_error : (H, W) float32
+        ``delta'`` of eq. (3.11) (Fig. 3.5).
+    threshold : float
+        ``delta_0`` used (eq. (3.12)).
+    interpolated, failed : (H, W) bool
+        Newly visible pixels interpolated by eq. (3.9), and those it could not (now ``v = 0``).
+    kept, released : (H, W) bool
+        Line pixels kept from the previous iteration, and kept pixels re-admitted (``v = 1``).
+    far_side : (H, W) bool
+        Pixels the far-side colour test hid.
+    transferred : (H, W) float32 or None
+        Depths transferred from the other main cameras (0 where none), None without the transfer.
+    """
+
+    depth: np.ndarray
+    visibility: np.ndarray
+    discontinuity: np.ndarray
+    normalised_error: np.ndarray
+    threshold: float
+    interpolated: np.ndarray
+    failed: np.ndarray
+    kept: np.ndarray
+    released: np.ndarray
+    far_side: np.ndarray
+    transferred: np.ndarray | None = None
+
+
+def discontinuity_step(depth, visibility, previous_discontinuity=None, image=None, others=(), *, camera=None,
+                       threshold=None, options: FusionOptions, transfer_sources=None) -> DiscontinuityStep:
+    """Discontinuity estimation of one main camera, thesis 3.4, with our additions.
+
+    In order: median interpolation of the newly visible pixels, eq. (3.9)
+    (``v = 0`` where it fails, 3.4.1); local depth error, eqs. (3.10)-(3.11);
+    thresholding and ``bwmorph``, eq. (3.12); with ``previous_discontinuity``
+    the previous lines kept (:func:`keep_discontinuity`, 5.2) and those
+    across which the depth no longer jumps re-admitted where the images
+    confirm their depth (:func:`smooth_line_pixels`,
+    :func:`workers.visibility.colour_consistent`); ``v = 0`` on ``d = 1``
+    (3.4.3); the far-side colour test (after 3.6.1,
+    :func:`workers.visibility.far_side_colour_test`); with
+    ``transfer_sources`` the transfer of 5.3
+    (:func:`workers.transfer.transfer_step`: ``v = 1`` at the transferred
+    depth); finally depth 0 where ``v = 0``.
+
+    Parameters
+    ----------
+    depth : (H, W) array_like of float
+        The last solve's depths.
+    visibility : (H, W) uint8 array
+        The last visibility labels 0, 1, 2 (3.6).
+    previous_discontinuity : (H, W) bool array, optional
+        The last iteration's lines, to keep (``keep_discontinuity_from``); None: not kept.
+    image : (H, W, 3) uint8 array, optional
+        This camera's image; required by the colour tests (far side, released lines, transfer).
+    others : sequence of (K, R, C, image)
+        The cameras this one shares a pair with, for the colour tests.
+    camera : Camera-like
+        This camera (``K``, ``R``, ``C``, ``width``, ``height``); required by the colour tests.
+    threshold : float, optional
+        ``delta_0`` of the first iteration; None in the first (computed, eq. (3.12)).
+    options : FusionOptions
+        ``min_interpolation_neighbours``, ``max_interpolation_radius_px``,
+        ``sigma_lambda``, ``discontinuity_factor``, ``release_line_*``,
+        ``far_side_colour_*`` and, with the transfer, ``transfer_*``.
+    transfer_sources : sequence of (depth, visibility, discontinuity or None, Camera-like), optional
+        The other main cameras' last maps (:func:`workers.transfer.transfer_step`); None: no transfer.
+
+    Returns
+    -------
+    DiscontinuityStep
+    """
+    o = options
+    depth = np.asarray(depth).astype(np.float32)
+    visibility = np.array(visibility, dtype=np.uint8, copy=True)
+    visible = visibility >= 1
+    known = visible & (depth > 0)
+    wanted = visible & ~(depth > 0)
+    depth, failed = interpolate_depths(
+        depth, known, wanted, min_interpolation_neighbours=o.min_interpolation_neighbours,
+        max_interpolation_radius_px=o.max_interpolation_radius_px)  # eq. (3.9)
+    visibility[failed] = 0  # 3.4.1: interpolation failed -> hidden
+    visible = visibility >= 1
+    _, normalised = local_depth_error(depth, visible, sigma_lambda=o.sigma_lambda)  # eqs. (3.10)-(3.11)
+    discontinuity, used = detect_discontinuities(
+        normalised, visible, threshold=threshold, discontinuity_factor=o.discontinuity_factor)  # eq. (3.12)
+    view = None if camera is None else (camera.K, camera.R, camera.C)
+    kept = np.zeros(discontinuity.shape, bool)
+    released = np.zeros(discontinuity.shape, bool)
+    if previous_discontinuity is not None:  # the lines do not vanish (ours, 3.4.3, 5.2)
+        discontinuity, kept = keep_discontinuity(discontinuity, previous_discontinuity)
+        if o.release_line_depth_jump > 0 and kept.any():  # ... unless the depth no longer jumps there (ours)
+            smooth, estimate = smooth_line_pixels(discontinuity, kept, depth, visible,
+                                                  depth_jump=o.release_line_depth_jump)
+            released = _vis.colour_consistent(estimate, smooth, image, view, others,
+                                              colour_floor=o.release_line_colour_floor,
+                                              min_cameras=o.release_line_cameras)
+            discontinuity &= ~released
+            kept &= ~released
+            visibility[released] = 1  # re-admitted with the neighbours' median depth (3.9)
+            depth[released] = estimate[released]
+    visibility[discontinuity] = 0  # 3.4.3: v = 0 where d = 1
+    far_side = np.zeros(visibility.shape, bool)
+    if o.far_side_colour_px > 0:  # the matcher's fattening (ours, after 3.6.1)
+        far_side = _vis.far_side_colour_test(
+            depth, visibility >= 1, image, view, others, window_px=o.far_side_colour_px,
+            colour_ratio=o.far_side_colour_ratio, colour_floor=o.far_side_colour_floor)
+        visibility[far_side] = 0
+    transferred = None
+    if transfer_sources is not None:  # 5.3 "transfer of interpolated depths" (ours)
+        from workers.transfer import transfer_step
+
+        transferred = transfer_step(depth, visibility, discontinuity, image, others, camera=camera,
+                                    sources=transfer_sources, options=o)
+        moved = transferred > 0
+        visibility[moved] = 1  # interpolated (v = 1), with a data row at the depth (the equations)
+        depth[moved] = transferred[moved]
+    depth[visibility == 0] = 0
+    return DiscontinuityStep(depth, visibility, discontinuity, np.asarray(normalised, np.float32), used,
+                             wanted & ~failed, failed, kept, released, far_side, transferred)

@@ -80,24 +80,7 @@ class FusionOptions:
     release_line_colour_floor: float = 0.002  # ours (after 3.6.1): ... squared colour difference (RGB in
     # [0, 1], bilinear; workers.visibility.colour_consistent) at most this ...
     release_line_cameras: int = 2  # ours: ... in at least this many other cameras
-    hide_near_discontinuity_px: int = 0  # ours: v = 1 pixels within this many pixels of d = 1 are
-    # hidden after the discontinuity detection (workers.discontinuity.hide_near_discontinuity; 0: off)
     discontinuity_factor: float = 20.0  # K_D of 3.4.3: delta_0 = K_D * median error (no value given)
-    max_hole_area: float = 0.0  # ours, 5.3 "support covering of holes": after the discontinuity detection,
-    # hidden regions that the visible surface encloses, of at most this fraction of the image's pixels, are
-    # covered (v = 1) when their rim lies on one surface of the model's order (workers.holes; 0: off)
-    hole_rim_px: int = 2  # ours: ... the rim: the pixels within this many pixels of the hole, of which at
-    hole_rim_share: float = 0.9  # ours: ... least this share visible and off the discontinuity lines ...
-    hole_max_fit_error: float = 0.01  # ours: ... with their depths within this relative distance of the fit
-    hole_fit_quantile: float = 0.9  # ours: ... at this quantile (the rim's depths carry the data's noise) ...
-    hole_colour_floor: float = 0.005  # ours: ... and the fitted depths explain the hole's colours in the other
-    # cameras (squared colour difference, RGB in [0, 1], at most this; workers.visibility.colour_consistent) ...
-    hole_colour_cameras: int = 1  # ours: ... in at least this many other cameras ...
-    hole_min_consistent: float = 0.8  # ours: ... for at least this share of the hole's pixels, counting
-    # only pixels whose colour is not one of the other hidden pixels' (the invisible histogram of eqs.
-    # (3.27)-(3.28), h0 = histogram_threshold, in bins of the next width)
-    hole_histogram_bin_width: int = 8  # ours: ... coarser than w_bin = 4, over which a dark background's
-    # noise spreads (on templeRing the gap between the columns passed with 4)
     transfer_from_iteration: int = 0  # ours, 5.3 "transfer of interpolated depths to other cameras": from
     # this iteration on, a main camera's hidden pixels off its lines take the nearest other main camera's
     # surface (v >= 1, triangulated as for the export, rendered into it; workers.transfer) where that depth
@@ -109,10 +92,13 @@ class FusionOptions:
     transfer_colour_floor: float = 0.005  # ours: ... squared colour difference (RGB in [0, 1], bilinear;
     # workers.visibility.colour_consistent) at most this ...
     transfer_colour_cameras: int = 1  # ours: ... in at least this many other cameras, and the colour not
-    # one of the other hidden pixels' (hole_histogram_bin_width) ...
+    # one of the other hidden pixels' (transfer_histogram_bin_width) ...
     transfer_min_region_px: int = 4  # ours: ... in 4-connected regions of at least this many pixels unless
     # they touch the visible surface
     transfer_sigma_factor: float = 1.0  # ours: the transferred depths' rows have sigma_lambda times this
+    transfer_histogram_bin_width: int = 8  # ours: the bins of the invisible histogram (eqs. (3.27)-(3.28),
+    # h0 = histogram_threshold) whose colours the transfer does not take: coarser than w_bin = 4, over
+    # which a dark background's noise spreads
 
     # --- depth system, 3.5 ------------------------------------------------------------------
     surface_order: int = 2  # O of 3.5.3, eqs. (2.31), (2.37), (2.41); order 2 in all experiments, 4.2
@@ -225,29 +211,20 @@ class FusionOptions:
             ("sigma_lambda", self.sigma_lambda > 0, "must be > 0"),
             ("discontinuity_factor", self.discontinuity_factor > 0, "must be > 0"),
             ("keep_discontinuity_from", self.keep_discontinuity_from >= 0, "must be >= 0"),
-            ("hide_near_discontinuity_px", self.hide_near_discontinuity_px >= 0, "must be >= 0"),
             ("far_side_colour_px", self.far_side_colour_px >= 0, "must be >= 0"),
             ("far_side_colour_ratio", 0 < self.far_side_colour_ratio <= 1, "must be in (0, 1]"),
             ("far_side_colour_floor", self.far_side_colour_floor >= 0, "must be >= 0"),
             ("release_line_depth_jump", self.release_line_depth_jump >= 0, "must be >= 0"),
             ("release_line_colour_floor", self.release_line_colour_floor >= 0, "must be >= 0"),
             ("release_line_cameras", self.release_line_cameras >= 1, "must be >= 1"),
-            ("max_hole_area", 0 <= self.max_hole_area <= 1, "must be in [0, 1]"),
-            ("hole_rim_px", self.hole_rim_px >= 1, "must be >= 1"),
-            ("hole_rim_share", 0 <= self.hole_rim_share <= 1, "must be in [0, 1]"),
-            ("hole_max_fit_error", self.hole_max_fit_error >= 0, "must be >= 0"),
-            ("hole_fit_quantile", 0 < self.hole_fit_quantile <= 1, "must be in (0, 1]"),
-            ("hole_colour_floor", self.hole_colour_floor >= 0, "must be >= 0"),
-            ("hole_colour_cameras", self.hole_colour_cameras >= 1, "must be >= 1"),
-            ("hole_min_consistent", 0 <= self.hole_min_consistent <= 1, "must be in [0, 1]"),
-            ("hole_histogram_bin_width", self.hole_histogram_bin_width in (1, 2, 4, 8, 16, 32),
-             "must divide 256: 1, 2, 4, ..., 32"),
             ("transfer_from_iteration", self.transfer_from_iteration >= 0, "must be >= 0"),
             ("transfer_max_depth_jump", self.transfer_max_depth_jump > 0, "must be > 0"),
             ("transfer_colour_floor", self.transfer_colour_floor >= 0, "must be >= 0"),
             ("transfer_colour_cameras", self.transfer_colour_cameras >= 1, "must be >= 1"),
             ("transfer_min_region_px", self.transfer_min_region_px >= 1, "must be >= 1"),
             ("transfer_sigma_factor", self.transfer_sigma_factor > 0, "must be > 0"),
+            ("transfer_histogram_bin_width", self.transfer_histogram_bin_width in (1, 2, 4, 8, 16, 32),
+             "must divide 256: 1, 2, 4, ..., 32"),
             ("surface_order", self.surface_order in (0, 1, 2), "must be 0, 1 or 2"),
             ("smoothing_sigma", self.smoothing_sigma > 0, "must be > 0"),
             ("min_contrast", 0 < self.min_contrast <= 1, "must be in (0, 1]"),

@@ -12,7 +12,8 @@ data support in at least one of them (``v_ip = 1`` or ``v_jq = 1``):
 
 Repaired correspondences are re-projected (3.5.1); their new pixels get data
 visibility ``v = 2`` (3.5.5, last paragraph: the visibility moves with the
-data), see :func:`mark_data_visibility`.
+data), see :func:`mark_data_visibility`. The whole step of one pair, with the
+re-triangulation after the centres moved (3.5.5), is :func:`repair_step`.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import numpy as np
 
 from workers.geometry import back_project, project
 
-__all__ = ["RepairResult", "repair_correspondences", "pixel_index", "mark_data_visibility"]
+__all__ = ["RepairStep", "repair_step", "RepairResult", "repair_correspondences", "pixel_index", "mark_data_visibility"]
 
 
 def pixel_index(cam, X):
@@ -98,6 +99,41 @@ def _centres(cam, index):
     return np.stack([(index % W).astype(np.float64), (index // W).astype(np.float64)], axis=1)
 
 
+def _check_inputs(X, cam_i, cam_j, pixel_index_i, pixel_index_j, visibility_i, visibility_j, depth_i, depth_j):
+    """The inputs of :func:`repair_correspondences` checked: ``X`` (M, 3) float64 and the pixels (M,) int64."""
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != 3:
+        raise ValueError(f"X must have shape (M, 3), got {X.shape}")
+    M = X.shape[0]
+    pi = np.asarray(pixel_index_i).reshape(-1).astype(np.int64)
+    pj = np.asarray(pixel_index_j).reshape(-1).astype(np.int64)
+    if pi.shape[0] != M:
+        raise ValueError(f"pixel_index_i must have one entry per correspondence: {pi.shape[0]} != {M}")
+    if pj.shape[0] != M:
+        raise ValueError(f"pixel_index_j must have one entry per correspondence: {pj.shape[0]} != {M}")
+    Hi, Wi = int(cam_i.height), int(cam_i.width)
+    for name, arr in (("visibility_i", visibility_i), ("depth_i", depth_i)):
+        if np.shape(arr) != (Hi, Wi):
+            raise ValueError(f"{name} must have shape {(Hi, Wi)} of camera {cam_i.id!r}, got {np.shape(arr)}")
+    if visibility_j is not None:
+        Hj, Wj = int(cam_j.height), int(cam_j.width)
+        if depth_j is None:
+            raise ValueError("depth_j is required when visibility_j is given (j is a main camera)")
+        for name, arr in (("visibility_j", visibility_j), ("depth_j", depth_j)):
+            if np.shape(arr) != (Hj, Wj):
+                raise ValueError(f"{name} must have shape {(Hj, Wj)} of camera {cam_j.id!r}, got {np.shape(arr)}")
+    return X, pi, pj
+
+
+def _usable(name, visibility, depth, index):
+    """Rows whose pixel is interpolated (``v = 1``) with a depth ``> 0``, and the depths at the pixels."""
+    v = _lookup(name, visibility, index)
+    lam = np.zeros(index.shape[0])
+    ok = index >= 0
+    lam[ok] = np.asarray(depth, dtype=np.float64).reshape(-1)[index[ok]]
+    return (v == 1) & (lam > 0), lam
+
+
 def repair_correspondences(
     X,
     cam_i,
@@ -136,43 +172,14 @@ def repair_correspondences(
     -------
     RepairResult
     """
-    X = np.asarray(X, dtype=np.float64)
-    if X.ndim != 2 or X.shape[1] != 3:
-        raise ValueError(f"X must have shape (M, 3), got {X.shape}")
+    X, pi, pj = _check_inputs(X, cam_i, cam_j, pixel_index_i, pixel_index_j, visibility_i, visibility_j, depth_i,
+                              depth_j)
     M = X.shape[0]
-    pi = np.asarray(pixel_index_i).reshape(-1).astype(np.int64)
-    pj = np.asarray(pixel_index_j).reshape(-1).astype(np.int64)
-    if pi.shape[0] != M:
-        raise ValueError(f"pixel_index_i must have one entry per correspondence: {pi.shape[0]} != {M}")
-    if pj.shape[0] != M:
-        raise ValueError(f"pixel_index_j must have one entry per correspondence: {pj.shape[0]} != {M}")
-    Hi, Wi = int(cam_i.height), int(cam_i.width)
-    for name, arr in (("visibility_i", visibility_i), ("depth_i", depth_i)):
-        if np.shape(arr) != (Hi, Wi):
-            raise ValueError(f"{name} must have shape {(Hi, Wi)} of camera {cam_i.id!r}, got {np.shape(arr)}")
-    supporting = visibility_j is None
-    if not supporting:
-        Hj, Wj = int(cam_j.height), int(cam_j.width)
-        if depth_j is None:
-            raise ValueError("depth_j is required when visibility_j is given (j is a main camera)")
-        for name, arr in (("visibility_j", visibility_j), ("depth_j", depth_j)):
-            if np.shape(arr) != (Hj, Wj):
-                raise ValueError(f"{name} must have shape {(Hj, Wj)} of camera {cam_j.id!r}, got {np.shape(arr)}")
-
-    vi = _lookup("pixel_index_i", visibility_i, pi)
-    lam_i = np.zeros(M)
-    ok = pi >= 0
-    lam_i[ok] = np.asarray(depth_i, dtype=np.float64).reshape(-1)[pi[ok]]
-    use_i = (vi == 1) & (lam_i > 0)
-    if supporting:
-        use_j = np.zeros(M, dtype=bool)
-        lam_j = np.zeros(M)
+    use_i, lam_i = _usable("pixel_index_i", visibility_i, depth_i, pi)
+    if visibility_j is None:  # a supporting camera
+        use_j, lam_j = np.zeros(M, dtype=bool), np.zeros(M)
     else:
-        vj = _lookup("pixel_index_j", visibility_j, pj)
-        lam_j = np.zeros(M)
-        ok = pj >= 0
-        lam_j[ok] = np.asarray(depth_j, dtype=np.float64).reshape(-1)[pj[ok]]
-        use_j = (vj == 1) & (lam_j > 0)
+        use_j, lam_j = _usable("pixel_index_j", visibility_j, depth_j, pj)
 
     both = use_i & use_j
     only_i = use_i & ~use_j
@@ -196,6 +203,99 @@ def repair_correspondences(
         new_pi[moved] = pixel_index(cam_i, X_all[moved])
         new_pj[moved] = pixel_index(cam_j, X_all[moved])
     return RepairResult(X_all, moved, source, int(split_src.size), int(np.count_nonzero(moved_in)), new_pi, new_pj)
+
+
+@dataclass
+class RepairStep:
+    """Output of :func:`repair_step`.
+
+    Attributes
+    ----------
+    result : RepairResult
+        The repaired correspondences (:func:`repair_correspondences`).
+    visible : (M', 2) bool
+        Data visibility of every output row per side, in the pair's order.
+    retriangulated : int
+        Points triangulated again with the new centres.
+    moved_pixels : list of int32 arrays or None
+        With ``max_change``: per main camera (i, then j), the pixels of the rows that moved
+        (:func:`workers.selective.moved_correspondence_pixels`).
+    """
+
+    result: RepairResult
+    visible: np.ndarray
+    retriangulated: int
+    moved_pixels: list | None = None
+
+
+def _data_side(pixel, visibility, source):
+    """Rows whose pixel (of their source row) still has ``v = 2``."""
+    keep = np.zeros(len(source), bool)
+    ok = pixel[source] >= 0
+    keep[ok] = visibility.reshape(-1)[pixel[source][ok]] == 2
+    return keep
+
+
+def repair_step(X, visible, visibility_i, depth_i, visibility_j=None, depth_j=None, measured=None, *,
+                cameras_before, cameras_after, swapped, max_change=0.0):
+    """The repair of one pair, thesis 3.5.6, with the data visibility moving with the matches (3.5.5).
+
+    With ``measured`` (the centres moved, 3.5.5) the points that still equal
+    the triangulation of their measured pixels are triangulated again with the
+    new centres (:func:`workers.centres.retriangulate`); the points' pixels at
+    the last solve's centres are repaired (:func:`repair_correspondences`);
+    repaired rows are data on both sides, the others keep a side's data
+    support where their pixel still has ``v = 2``.
+
+    Parameters
+    ----------
+    X : (M, 3) float array
+        The pair's correspondences of the last iteration.
+    visible : (M, 2) bool array
+        Their data visibility per side, in the pair's order.
+    visibility_i, depth_i : (H_i, W_i) arrays
+        Labels (``visibility_discontinuity``) and solved depths of the main camera ``i``.
+    visibility_j, depth_j : (H_j, W_j) arrays, optional
+        The same of ``j`` when it is a main camera.
+    measured : ((M, 2), (M, 2)) float arrays, optional
+        The measured pixels in ``i`` and ``j``, to re-triangulate with.
+    cameras_before, cameras_after : (Camera-like, Camera-like)
+        ``i`` and ``j`` with the centres of the last solve and the updated ones.
+    swapped : bool
+        ``i`` is the pair's second camera.
+    max_change : float
+        ``freeze_max_change``; > 0: the moved rows' pixels for the next selective run (5.3).
+
+    Returns
+    -------
+    RepairStep
+    """
+    from workers import centres as _centres_k
+    from workers.correspondences import project_rounded
+    from workers.geometry import projection_matrix
+    from workers.selective import moved_correspondence_pixels
+
+    X_in = X
+    retriangulated = 0
+    if measured is not None:  # the centres moved (3.5.5): unrepaired points follow their measurements
+        P = [[projection_matrix(c.K, c.R, c.C) for c in cams] for cams in (cameras_before, cameras_after)]
+        X, changed = _centres_k.retriangulate(X, P[0][0], P[0][1], P[1][0], P[1][1], *measured)
+        retriangulated = int(np.count_nonzero(changed))
+    pi, pj = (project_rounded(c, X)[1] for c in cameras_before)  # = initialise.project_points, without BLAS
+    j_main = visibility_j is not None
+    result = repair_correspondences(X, *cameras_after, pi, pj, visibility_i, visibility_j, depth_i, depth_j)
+    src = result.source
+    keep_i = _data_side(pi, visibility_i, src)
+    keep_j = _data_side(pj, visibility_j, src) if j_main else np.ones(len(src), bool)
+    side_i = (keep_i & visible[src, 1 if swapped else 0]) | result.moved
+    side_j = (keep_j & visible[src, 0 if swapped else 1]) | result.moved
+    flags = np.stack([side_j, side_i] if swapped else [side_i, side_j], axis=1)
+    moved = None
+    if max_change > 0:  # for the next iteration's selective run (5.3)
+        n = 2 if j_main else 1
+        moved = moved_correspondence_pixels(result.X, X_in[src], result.moved, flags, visible[src],
+                                            cameras_before[:n], cameras_after[:n], max_change=max_change)
+    return RepairStep(result, flags, retriangulated, moved)
 
 
 def mark_data_visibility(visibility, pixel_index):

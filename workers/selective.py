@@ -27,7 +27,9 @@ import numpy as np
 
 from .depth_system import EquationBlock
 
-__all__ = ["active_pixels", "moved_points", "partner_changed", "fixed_interior", "eliminate_fixed"]
+__all__ = ["selective_step", "centres_settled", "active_pixels", "moved_points", "partner_changed",
+           "moved_correspondence_pixels", "selective_unknowns", "fixed_pixels", "fixed_interior",
+           "matches_with_unknowns", "eliminate_fixed", "keep_fixed"]
 
 
 def moved_points(points, previous_points, centre, *, max_change=1e-5):
@@ -262,6 +264,206 @@ def eliminate_fixed(block, fixed, values):
     out_rhs = np.empty(n_keep, np.float64)
     _fill(cols, cams, vals, rhs, mask.view(np.uint8), value, offsets, sizes, keep, out_cols, out_cams, out_vals, out_rhs)
     return EquationBlock(out_cols, out_cams, out_vals, out_rhs, block.cameras, block.kind)
+
+
+def centres_settled(depth, centres, previous_centres, *, max_change):
+    """Whether a camera's rows kept their centres through the last depth step (5.3, 3.5.5).
+
+    The selective run fixes depths only while the centres of a camera and of
+    its main partners (its projective rows) moved by at most ``max_change``
+    of the camera's median depth; otherwise every row changed and all
+    visible pixels are solved.
+
+    Parameters
+    ----------
+    depth : (H, W) float array
+        The camera's depths of the last solve (0 where none).
+    centres, previous_centres : (n, 3) array_like
+        The centres of the camera and its main partners after and before the last depth step.
+    max_change : float
+        ``freeze_max_change``.
+
+    Returns
+    -------
+    bool
+        False also when the camera has no depth.
+    """
+    depth = np.asarray(depth)
+    scale = float(np.median(depth[depth > 0])) if (depth > 0).any() else 0.0
+    if not scale > 0:
+        return False
+    for C, C0 in zip(centres, previous_centres):
+        if np.linalg.norm(np.asarray(C) - np.asarray(C0)) > max_change * scale:
+            return False
+    return True
+
+
+def selective_step(depth, previous_depth, visibility, previous_visibility, moved, partners, *, max_change,
+                   margin_px):
+    """The selective run's unknowns of one main camera (5.3): :func:`active_pixels` with the moves marked.
+
+    The changed pixels are the pixels of every correspondence that moved,
+    appeared or changed its data visibility since the last solve (the
+    repair's lists, 3.5.6, old and new position) and, for each partner solved
+    in another group (5.2), the pixels whose correspondences see its depth or
+    label change (:func:`partner_changed`).
+
+    Parameters
+    ----------
+    depth, previous_depth : (H, W) float arrays
+        The camera's depths of the last two solves.
+    visibility : (H, W) uint8 array
+        Its labels of this iteration's system.
+    previous_visibility : (H, W) uint8 array
+        Its labels of the last solve's system.
+    moved : sequence of (N_k,) int arrays
+        Per pair, the flat pixels of its moved correspondences.
+    partners : sequence of (pixel, partner_pixel, partner_depth, partner_previous_depth, partner_visibility,
+               partner_previous_visibility)
+        Per pair with a main camera of another solve group, the arguments of :func:`partner_changed`.
+    max_change : float
+        ``freeze_max_change``.
+    margin_px : int
+        ``freeze_margin_px``.
+
+    Returns
+    -------
+    active : (H, W) bool
+    """
+    visibility = np.asarray(visibility)
+    changed = np.zeros(visibility.size, bool)
+    for pixels in moved:
+        changed[pixels] = True
+    for args in partners:
+        changed |= partner_changed(*args, size=visibility.size, max_change=max_change)
+    return active_pixels(depth, previous_depth, visibility, previous_visibility, moved=changed.reshape(visibility.shape),
+                         max_change=max_change, margin_px=margin_px)
+
+
+def selective_unknowns(visibilities: dict, actives: dict) -> dict:
+    """The labels of the depth system's layout with the fixed pixels set to 0 (5.3).
+
+    Parameters
+    ----------
+    visibilities : dict of (H, W) uint8 arrays
+        Per camera, ``visibility_discontinuity``.
+    actives : dict of (H, W) bool arrays
+        Per camera with fixed pixels, its active pixels (:func:`selective_step`).
+
+    Returns
+    -------
+    dict
+        ``visibilities`` itself when ``actives`` is empty, else a copy with the cameras of ``actives`` masked.
+    """
+    if not actives:
+        return visibilities
+    out = dict(visibilities)
+    for c, active in actives.items():
+        out[c] = np.where(active, visibilities[c], 0).astype(visibilities[c].dtype)
+    return out
+
+
+def fixed_pixels(visibility, unknowns):
+    """The fixed pixels (5.3): visible (``v >= 1``) and not unknowns of the system (:func:`selective_unknowns`)."""
+    return (np.asarray(visibility) >= 1) & ~(np.asarray(unknowns) >= 1)
+
+
+def _all_fixed(interior, pixel):
+    """Matches whose rounded ``pixel`` (-1: outside) has its whole 3 x 3 window fixed, or is outside."""
+    out = pixel < 0
+    if interior is not None:
+        ok = ~out
+        out[ok] = interior[pixel[ok]]
+    return out
+
+
+def matches_with_unknowns(pixel_i, pixel_j, interior_i, interior_j, *, j_solved):
+    """The correspondences that get rows (3.5.1) under the selective run (5.3).
+
+    No rows for a match every entry of whose rows would be a fixed depth: its
+    rounded pixel's 3 x 3 window is fixed (:func:`fixed_interior`) or outside
+    the image in camera ``i`` and, when ``j``'s depths are unknowns of the
+    same system (``j_solved``), in ``j`` too.
+
+    Parameters
+    ----------
+    pixel_i, pixel_j : (M,) int64 arrays
+        Rounded pixels of the matches in ``i`` and ``j`` (-1: outside).
+    interior_i, interior_j : (H * W,) bool arrays or None
+        Flat :func:`fixed_interior` of each camera, None for a camera without fixed pixels.
+    j_solved : bool
+        ``j`` is a main camera of this system.
+
+    Returns
+    -------
+    use : (M,) bool
+    """
+    use = ~_all_fixed(interior_i, pixel_i)
+    if j_solved:
+        use |= ~_all_fixed(interior_j, pixel_j)
+    return use
+
+
+def moved_correspondence_pixels(X, previous_X, repaired, flags, previous_flags, cameras_before, cameras_after, *,
+                                max_change):
+    """The pixels of one pair's correspondences that moved in the repair, for the next selective run (5.3).
+
+    A correspondence moved when it was repaired or split (3.5.6), its data
+    visibility changed, or its point moved by more than ``max_change`` of its
+    distance to the first camera's centre (:func:`moved_points`); its pixels
+    at the last solve (old point, old centres) and at the next (new point, new
+    centres) are marked.
+
+    Parameters
+    ----------
+    X : (M, 3) float array
+        The pair's correspondences after the repair.
+    previous_X : (M, 3) float array
+        Each one's point before it (its source row).
+    repaired : (M,) bool
+        Rows repaired or new.
+    flags, previous_flags : (M, 2) bool
+        Data visibility per side after and before the repair.
+    cameras_before, cameras_after : sequence of Camera-like
+        The pair's main cameras (the first the one whose centre scales the test) with the centres of the
+        last solve and of the next one.
+    max_change : float
+        ``freeze_max_change``.
+
+    Returns
+    -------
+    list of int32 arrays
+        Per camera, the sorted unique flat pixels.
+    """
+    from .correspondences import project_rounded
+
+    moved = repaired | (flags != previous_flags).any(axis=1) | moved_points(
+        X, previous_X, cameras_before[0].C, max_change=max_change)
+    out = []
+    for before, after in zip(cameras_before, cameras_after):
+        _, old = project_rounded(before, previous_X[moved])  # where the last solve had the rows
+        _, new = project_rounded(after, X[moved])  # where the next one has them
+        pixels = np.unique(np.concatenate([old, new]))
+        out.append(pixels[pixels >= 0].astype(np.int32))
+    return out
+
+
+def keep_fixed(depth, residual, fixed, depth0, residual0):
+    """Give the fixed pixels (5.3) their depth and residual of before the solve, in place; their count.
+
+    Parameters
+    ----------
+    depth, residual : (H, W) arrays
+        The solve's depths and residuals (3.25) of one camera.
+    fixed : (H, W) bool
+    depth0 : (H, W) array
+        The depths the solve started from (``depth_interpolated``).
+    residual0 : (H, W) array
+        The last solve's residuals.
+    """
+    depth[fixed] = depth0[fixed]
+    residual[fixed] = residual0[fixed]
+    return int(np.count_nonzero(fixed))
 
 
 @numba.njit(nogil=True, cache=True)

@@ -11,8 +11,8 @@ its discontinuity lines) from another main camera's surface (its pixels with
 for the export (3.8.3, Figure 3.15, no triangle across a depth jump) and
 rendered into ``j`` (:func:`surface_seen_from`, a z-buffer). The occlusion
 question is answered by the images: a rendered depth is taken only where it
-explains ``j``'s colour in the other cameras (the service tests that with
-:func:`workers.visibility.colour_consistent`), and of several surfaces the
+explains ``j``'s colour in the other cameras
+(:func:`workers.visibility.colour_consistent`), and of several surfaces the
 nearest that does (:func:`nearest_consistent`): a nearer surface that ``j``
 sees would have ``j``'s colour, a farther one that ``j`` cannot see would not.
 Which pair takes the "new correspondence": none; the transferred depth
@@ -21,18 +21,27 @@ the source surface's, :func:`workers.depth_system.transfer_equations`), so
 ``j``'s surface there follows the source camera's, one iteration behind it,
 as the groups of 5.2 follow each other.
 
-Off by default (``FusionOptions.transfer_from_iteration = 0``); what it gains
-and costs is measured in docs/fusion.md.
+The whole step of one camera is :func:`transfer_step` (called by
+:func:`workers.discontinuity.discontinuity_step`). Off by default
+(``FusionOptions.transfer_from_iteration = 0``); what it gains and costs is
+measured in docs/fusion.md.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
+from . import visibility as _vis
 from .evaluation import rasterize_depth
 from .mesh import grid_mesh
 
-__all__ = ["surface_seen_from", "transfer_candidates", "nearest_consistent", "off_depth_jumps"]
+if TYPE_CHECKING:
+    from workers.options import FusionOptions
+
+__all__ = ["transfer_step", "untransferred", "surface_seen_from", "transfer_candidates", "nearest_consistent",
+           "off_depth_jumps"]
 
 
 def _camera(camera, name, size=3):
@@ -221,3 +230,85 @@ def off_depth_jumps(transferred, transferred_depth, depth, visible, *, max_depth
                     n = pad[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
                     jump |= np.abs(n - t_depth) > max_depth_jump * np.minimum(n, t_depth)
     return transferred & ~jump
+
+
+def transfer_step(depth, visibility, discontinuity, image, others, *, camera, sources, options: FusionOptions):
+    """Depths transferred to one main camera's hidden pixels from the other main cameras' surfaces (5.3).
+
+    Each source's surface of the last iteration (``v >= 1``) is rendered into
+    ``camera`` (:func:`surface_seen_from`); a hidden pixel off the lines
+    (:func:`transfer_candidates`) takes a rendered depth where it explains the
+    pixel's colour in the other cameras
+    (:func:`workers.visibility.colour_consistent`) and the colour is not one
+    of the other hidden pixels' (the invisible histogram of eqs.
+    (3.27)-(3.28), ``h0`` in bins of ``transfer_histogram_bin_width``), the
+    nearest such surface at each pixel (:func:`nearest_consistent`), and not
+    beside a depth jump to this camera's own surface (:func:`off_depth_jumps`).
+
+    Parameters
+    ----------
+    depth : (H, W) float array
+        This camera's depths (after the discontinuity detection).
+    visibility : (H, W) uint8 array
+        Its labels.
+    discontinuity : (H, W) bool array
+        Its lines.
+    image : (H, W, 3) uint8 array
+        Its image.
+    others : sequence of (K, R, C, image)
+        The cameras it shares a pair with (the colour tests).
+    camera : Camera-like
+        ``K``, ``R``, ``C``, ``width``, ``height`` of this camera.
+    sources : sequence of (depth, visibility, discontinuity or None, Camera-like)
+        The other main cameras' last maps (their lines None before the first discontinuity step).
+    options : FusionOptions
+        ``transfer_max_depth_jump``, ``transfer_colour_floor``, ``transfer_colour_cameras``,
+        ``transfer_min_region_px``, ``transfer_histogram_bin_width``, ``histogram_threshold``.
+
+    Returns
+    -------
+    transferred : (H, W) float32
+        The transferred depths, 0 where none.
+    """
+    o = options
+    view = (camera.K, camera.R, camera.C, camera.width, camera.height)
+    seen = [surface_seen_from(d, v, (c.K, c.R, c.C), view, discontinuity=lines, max_depth_jump=o.transfer_max_depth_jump)
+            for d, v, lines, c in sources]
+    candidates = transfer_candidates(visibility, discontinuity, seen)
+    out = np.zeros(visibility.shape, np.float32)
+    if not candidates.any():
+        return out
+    background = _vis.invisible_histogram(image, visibility >= 1, histogram_bin_width=o.transfer_histogram_bin_width,
+                                          histogram_threshold=o.histogram_threshold) > 0  # eq. (3.28)
+    consistent = np.stack([
+        _vis.colour_consistent(z, c & ~background, image, view[:3], others,
+                               colour_floor=o.transfer_colour_floor, min_cameras=o.transfer_colour_cameras)
+        for z, c in zip(seen, candidates)])
+    transferred, transferred_depth, _ = nearest_consistent(seen, consistent, visibility,
+                                                           min_region_px=o.transfer_min_region_px)
+    transferred = off_depth_jumps(transferred, transferred_depth, depth, visibility >= 1,
+                                  max_depth_jump=o.transfer_max_depth_jump)
+    out[transferred] = transferred_depth[transferred]
+    return out
+
+
+def untransferred(visibility, transferred):
+    """The labels with the transferred pixels hidden, as they were before the transfer (5.3).
+
+    What the repair (3.5.6) reads: a match on a transferred pixel is one that
+    this camera hid, and the repair would move it onto the other camera's
+    surface and make it data on both sides (measured on the castle: 3x the
+    repairs, and the data pixels' median error 0.089% -> 0.095%).
+
+    Parameters
+    ----------
+    visibility : (H, W) uint8 array
+        ``visibility_discontinuity``.
+    transferred : (H, W) float array
+        The transferred depths (0 where none).
+
+    Returns
+    -------
+    visibility : (H, W) array of ``visibility``'s dtype
+    """
+    return np.where(transferred > 0, 0, visibility).astype(visibility.dtype)

@@ -1,0 +1,124 @@
+"""The discontinuity task of one main camera (thesis 3.4, with the selective run's unknowns of 5.3)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from storage.store import open_store
+from workers import correspondences as corr_k
+from workers import discontinuity as disc_k
+from workers import selective as sel_k
+
+from ..plan import Plan
+from ..state import cameras_at, moved_pixels, pair_points, read_state, step_name, write_state
+from ._common import _task_resources, label_counts
+
+
+def colour_partners(plan: Plan, camera: str) -> set[str]:
+    """The cameras whose images the colour tests of ``camera``'s discontinuity task compare with (the far
+    side, the released lines, the transfer): the cameras it shares a pair with. A task so holds its own
+    image and its partners', never every camera's (docs/service.md)."""
+    return set(plan.partners(camera))
+
+
+def _images(store, plan: Plan, camera: str, cams):
+    """This camera's image and its colour partners' ``(K, R, C, image)``."""
+    partners = colour_partners(plan, camera)
+    return store.read_image(camera), [(oc.K, oc.R, oc.C, store.read_image(j)) for j, oc in cams.items() if j in partners]
+
+
+def _transfer_sources(store, plan: Plan, iteration: int, camera: str, cams):
+    """The other main cameras' maps of the last iteration for the transfer (5.3): ``(depth, visibility,
+    lines or None, camera)`` (iteration 0 has no lines)."""
+    sources = []
+    for i in plan.main:
+        if i == camera:
+            continue
+        lines = read_state(store, iteration - 1, i, "discontinuity") > 0 if iteration > 1 else None
+        sources.append((read_state(store, iteration - 1, i, "depth"), read_state(store, iteration - 1, i, "visibility"),
+                        lines, cams[i]))
+    return sources
+
+
+@_task_resources
+def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float | None, final: bool = False) -> dict:
+    """Discontinuity estimation of one main camera, thesis 3.4
+    (:func:`workers.discontinuity.discontinuity_step`). ``threshold`` is delta_0 of the first
+    iteration (None then). With the selective run (5.3, ``freeze_max_change > 0``) it also writes
+    the pixels the depth system solves for (``active``) unless ``final``."""
+    t0 = time.perf_counter()
+    o = plan.options
+    store = open_store(plan.store, "r+")
+    step = step_name("discontinuity", iteration, camera)
+    cams = cameras_at(store, iteration - 1)
+    solved = read_state(store, iteration - 1, camera, "depth")
+    keep = 0 < o.keep_discontinuity_from <= iteration - 1  # the lines do not vanish (ours, 3.4.3, 5.2)
+    previous = read_state(store, iteration - 1, camera, "discontinuity").astype(bool) if keep else None
+    transfers = o.transfers_at(iteration)
+    coloured = o.far_side_colour_px > 0 or transfers or (keep and o.release_line_depth_jump > 0)
+    image, others = _images(store, plan, camera, cams) if coloured else (None, ())
+    r = disc_k.discontinuity_step(
+        solved, read_state(store, iteration - 1, camera, "visibility"), previous, image, others,
+        camera=cams[camera], threshold=threshold, options=o,
+        transfer_sources=_transfer_sources(store, plan, iteration, camera, cams) if transfers else None)
+    arrays = [
+        write_state(store, iteration, camera, "depth_interpolated", r.depth, step=step),
+        write_state(store, iteration, camera, "visibility_discontinuity", r.visibility, step=step),
+        write_state(store, iteration, camera, "discontinuity", r.discontinuity.astype(np.uint8), step=step),
+        write_state(store, iteration, camera, "depth_error", r.normalised_error, step=step),  # Fig. 3.5
+    ]
+    if r.transferred is not None:
+        arrays.append(write_state(store, iteration, camera, "transferred", r.transferred, step=step))
+    frozen = 0
+    if o.freeze_max_change > 0 and iteration >= 3 and not final:
+        active = _active_pixels(store, plan, iteration, camera, solved, r.visibility, cams)
+        if active is not None:
+            frozen = int(np.count_nonzero((r.visibility >= 1) & ~active))
+            arrays.append(write_state(store, iteration, camera, "active", active.astype(np.uint8), step=step))
+    count = lambda mask: int(np.count_nonzero(mask))  # noqa: E731
+    receipt = {
+        "camera": camera,
+        "frozen": frozen,
+        "interpolated": count(r.interpolated),
+        "interpolation_failed": count(r.failed),
+        "discontinuity_pixels": count(r.discontinuity),
+        "discontinuity_kept": count(r.kept),
+        "discontinuity_released": count(r.released),
+        "far_side_hidden": count(r.far_side),
+        "transferred": 0 if r.transferred is None else count(r.transferred),
+        "threshold": r.threshold,
+        "labels": label_counts(r.visibility),
+        "seconds": time.perf_counter() - t0,
+    }
+    store.commit(step, receipt, arrays=arrays)
+    return receipt
+
+
+def _active_pixels(store, plan: Plan, iteration: int, camera: str, solved, visibility, cams):
+    """The selective run's unknowns of ``camera`` in ``iteration`` (5.3,
+    :func:`workers.selective.selective_step`), or None for all: when its centre or a main partner's
+    moved in the last depth step (:func:`workers.selective.centres_settled`), or the last repair ran
+    without the selective run (no ``moved_<camera>`` lists)."""
+    o = plan.options
+    before = cameras_at(store, iteration - 2)
+    rows = [camera, *(j for j in plan.partners(camera) if plan.is_main(j))]  # its rows' centres
+    if not sel_k.centres_settled(solved, [cams[c].C for c in rows], [before[c].C for c in rows],
+                                 max_change=o.freeze_max_change):
+        return None
+    moved, partners = [], []
+    for pair, _, j in plan.pairs_of(camera):
+        pixels = moved_pixels(store, iteration - 1, pair.name, camera)
+        if pixels is None:  # (the last repair ran without the selective run)
+            return None
+        moved.append(pixels)
+        if plan.is_main(j) and not plan.solved_with(camera, j):  # (5.2) its depths are known in our rows
+            X, _ = pair_points(store, iteration - 1, pair.name)
+            partners.append((corr_k.project_rounded(cams[camera], X)[1], corr_k.project_rounded(cams[j], X)[1],
+                             *(read_state(store, k, j, name) for name in ("depth", "visibility_discontinuity")
+                               for k in (iteration - 1, iteration - 2))))
+    return sel_k.selective_step(
+        solved, read_state(store, iteration - 2, camera, "depth"), visibility,
+        read_state(store, iteration - 1, camera, "visibility_discontinuity"), moved, partners,
+        max_change=o.freeze_max_change, margin_px=o.freeze_margin_px)
