@@ -349,6 +349,132 @@ def _holding_the_lock(fuse):
     return run
 
 
+def _options_and_plans(store, options, main_cameras, resume):
+    """The checked options (with ``resume`` and None: those recorded in ``iteration-it000``), the plan
+    and the final iteration's plan (5.2: the coupled system with ``coupled_final_solve``)."""
+    if resume and options is None:
+        first = store.committed(step_name("iteration", 0))
+        plan_rec = (first or {}).get("metadata", {}).get("plan")
+        if plan_rec:
+            options = FusionOptions.from_dict(plan_rec["options"], source=f"{store.location} iteration-it000")
+            main_cameras = main_cameras if main_cameras is not None else plan_rec["main_cameras"]
+    options = (options or FusionOptions()).check()
+    plan = make_plan(store, options, main_cameras=main_cameras)
+    final_plan = (make_plan(store, options, main_cameras=plan.main, grouped=False)  # (5.2) the last solve coupled
+                  if plan.grouped and options.coupled_final_solve else plan)
+    log.info("fusion of %s: main cameras %s (%d of %d), %d pairs; the main cameras' pairs hold %.1f%% of the "
+             "correspondences", store.location, ", ".join(plan.main), len(plan.main), len(plan.camera_ids),
+             len(plan.pairs), 100 * plan.coverage)
+    return options, plan, final_plan
+
+
+def _start(store, plan: Plan, options: FusionOptions, resume: bool):
+    """History and thresholds to continue from: the committed ones with ``resume``, else none (every
+    fusion step of an earlier run uncommitted)."""
+    if resume:
+        history, thresholds = _resume_state(store, plan, options)
+        if history:
+            log.info("resuming %s after committed iteration %d", store.location, len(history) - 1)
+        return history, thresholds
+    for name in store.steps():
+        if FUSION_STEP.match(name):
+            store.uncommit(name)
+    return [], {}
+
+
+def _initialise(store, plan: Plan, options: FusionOptions, scheduler, monitor: FusionMonitor) -> dict:
+    """Iteration 0 (3.3): the initialisation tasks; returns its log entry (with the plan)."""
+    t0 = time.perf_counter()
+    monitor.begin_iteration(0, {"initialise": len(plan.main)})
+    init = [delayed(initialise_task, pure=False)(plan, c, dask_key_name=step_name("initialise", 0, c)) for c in plan.main]
+    init_receipts = _compute(init, scheduler, monitor)
+    wall = time.perf_counter() - t0
+    return {
+        "iteration": 0,
+        "labels": _sum_labels([r["labels"] for r in init_receipts]),
+        "correspondences": sum(r["correspondences"] for r in init_receipts),
+        "seconds": {"initialise": wall},
+        "stages": {"initialise": dict(_stage_record(init_receipts, counts=("correspondences",)), wall=wall)},
+        "plan": _plan_record(plan, options),
+    }
+
+
+def _run_iteration(store, plan: Plan, k: int, thresholds: dict, final: bool, scheduler, monitor: FusionMonitor):
+    """Iteration ``k``'s graph computed: the receipts per stage and the equations tasks' committed receipts."""
+    disc, eqs, parts, solve, repairs, vis = _iteration_graph(plan, k, thresholds, final)
+    groups = {"discontinuity": list(disc.values()), "equations": list(eqs.values()), "depth": [*parts, solve],
+              "repair": list(repairs.values()), "visibility": list(vis.values())}
+    monitor.begin_iteration(k, {s: len(t) for s, t in groups.items() if t})
+    tasks = [t for ts in groups.values() for t in ts]
+    keep = [s != "equations" for s, ts in groups.items() for _ in ts]  # equation blocks stay on the workers
+    results = iter(_compute(tasks, scheduler, monitor, keep=keep))
+    out = {s: [next(results) for _ in ts] for s, ts in groups.items()}
+    equations = [store.committed(step_name("equations", k, c)) for c in plan.main]
+    return out, [e["metadata"] for e in equations if e]
+
+
+def _stages(out: dict, eq_receipts: list[dict]) -> dict:
+    """The iteration log's per-stage records (tasks, seconds, counts)."""
+    solve_r = out["depth"][-1]  # (after the solve groups' receipts, 5.2)
+    stages = {
+        "discontinuity": _stage_record(out["discontinuity"], counts=(
+            "interpolated", "interpolation_failed", "discontinuity_pixels", "transferred")),
+        "equations": _stage_record(eq_receipts, counts=("surface_rows", "correspondences_used")),
+        "depth": {"tasks": len(out["depth"]), "seconds": solve_r["seconds"], "unknowns": solve_r["unknowns"],
+                  "fixed": solve_r.get("fixed", 0),
+                  "equations": solve_r["equations"], "nonzeros": solve_r["nonzeros"],
+                  "solver_iterations": solve_r["solver"].get("iterations"),
+                  "relative_residual": solve_r["solver"].get("relative_residual"),
+                  **{k: solve_r["solver"][k] for k in ("tolerance", "sweep_threads", "sweep_ms")
+                     if k in solve_r["solver"]}},
+        "repair": _stage_record(out["repair"], counts=("correspondences", "repaired", "split")),
+    }
+    if out["visibility"]:
+        stages["visibility"] = _stage_record(out["visibility"], counts=("changed", "data_hidden"))
+    return stages
+
+
+def _iteration_entry(k: int, final: bool, converged: bool, out: dict, eq_receipts: list[dict], seconds: float) -> dict:
+    """Iteration ``k``'s log (``iteration-itKKK`` metadata) from its receipts."""
+    solve_r = out["depth"][-1]  # (after the solve groups' receipts, 5.2)
+    labels_now = {r["camera"]: r["labels"] for r in (out["visibility"] or out["discontinuity"])}
+    since = [r.get("changed_since", []) for r in out["visibility"]]
+    return {
+        "iteration": k,
+        "final": final,
+        "labels": _sum_labels(list(labels_now.values())),
+        "labels_per_camera": labels_now,
+        "changed_labels": sum(r.get("changed", 0) for r in out["visibility"]),
+        "changed_since": [sum(c[j] for c in since) for j in range(min(map(len, since)))] if since else [],
+        "repaired": sum(r["repaired"] for r in out["repair"]),
+        "split": sum(r["split"] for r in out["repair"]),
+        "correspondences": sum(r["correspondences"] for r in out["repair"]),
+        "solver": solve_r["solver"],
+        "unknowns": solve_r["unknowns"],
+        "fixed": solve_r.get("fixed", 0),
+        "centre_shift": solve_r["centre_shift"],
+        "seconds": {
+            "discontinuity": sum(r["seconds"] for r in out["discontinuity"]),
+            "equations": sum(e["seconds"] for e in eq_receipts),
+            "depth": solve_r["seconds"],
+            "repair": sum(r["seconds"] for r in out["repair"]),
+            "visibility": sum(r["seconds"] for r in out["visibility"]),
+            "wall": seconds,
+        },
+        "stages": _stages(out, eq_receipts),
+        "converged": converged,
+    }
+
+
+def _commit_iteration(store, entry: dict, history: list, monitor: FusionMonitor, progress) -> None:
+    """Commit an iteration's log as ``iteration-itKKK`` and report it."""
+    store.commit(step_name("iteration", entry["iteration"]), entry)
+    history.append(entry)
+    monitor.end_iteration(entry)
+    if progress:
+        progress(entry)
+
+
 @_holding_the_lock
 def run_fusion(
     store_path,
@@ -390,50 +516,11 @@ def run_fusion(
     if isinstance(scheduler, str) and scheduler not in SCHEDULERS:
         raise ValueError(f"scheduler must be one of {', '.join(SCHEDULERS)} or a distributed Client, got {scheduler!r}")
     store = open_store(store_path, "r+")
-    if resume and options is None:
-        first = store.committed(step_name("iteration", 0))
-        plan_rec = (first or {}).get("metadata", {}).get("plan")
-        if plan_rec:
-            options = FusionOptions.from_dict(plan_rec["options"], source=f"{store.location} iteration-it000")
-            main_cameras = main_cameras if main_cameras is not None else plan_rec["main_cameras"]
-    options = (options or FusionOptions()).check()
-    plan = make_plan(store, options, main_cameras=main_cameras)
-    final_plan = (make_plan(store, options, main_cameras=plan.main, grouped=False)  # (5.2) the last solve coupled
-                  if plan.grouped and options.coupled_final_solve else plan)
-    log.info("fusion of %s: main cameras %s (%d of %d), %d pairs; the main cameras' pairs hold %.1f%% of the "
-             "correspondences", store.location, ", ".join(plan.main), len(plan.main), len(plan.camera_ids),
-             len(plan.pairs), 100 * plan.coverage)
-
-    if resume:
-        history, thresholds = _resume_state(store, plan, options)
-        if history:
-            log.info("resuming %s after committed iteration %d", store.location, len(history) - 1)
-    else:
-        for name in store.steps():
-            if FUSION_STEP.match(name):
-                store.uncommit(name)
-        history, thresholds = [], {}
+    options, plan, final_plan = _options_and_plans(store, options, main_cameras, resume)
+    history, thresholds = _start(store, plan, options, resume)
     resumed_from = len(history) - 1 if resume and history else None
-
     if not history:
-        t0 = time.perf_counter()
-        monitor.begin_iteration(0, {"initialise": len(plan.main)})
-        init = [delayed(initialise_task, pure=False)(plan, c, dask_key_name=step_name("initialise", 0, c)) for c in plan.main]
-        init_receipts = _compute(init, scheduler, monitor)
-        wall = time.perf_counter() - t0
-        entry0 = {
-            "iteration": 0,
-            "labels": _sum_labels([r["labels"] for r in init_receipts]),
-            "correspondences": sum(r["correspondences"] for r in init_receipts),
-            "seconds": {"initialise": wall},
-            "stages": {"initialise": dict(_stage_record(init_receipts, counts=("correspondences",)), wall=wall)},
-            "plan": _plan_record(plan, options),
-        }
-        store.commit(step_name("iteration", 0), entry0)
-        history.append(entry0)
-        monitor.end_iteration(entry0)
-        if progress:
-            progress(entry0)
+        _commit_iteration(store, _initialise(store, plan, options, scheduler, monitor), history, monitor, progress)
 
     k = len(history) - 1
     done = k > 0 and history[-1].get("final", False)
@@ -443,73 +530,12 @@ def run_fusion(
         k += 1
         final = k == options.num_iterations or converged
         t0 = time.perf_counter()
-        disc, eqs, parts, solve, repairs, vis = _iteration_graph(final_plan if final else plan, k, thresholds, final)
-        groups = {"discontinuity": list(disc.values()), "equations": list(eqs.values()), "depth": [*parts, solve],
-                  "repair": list(repairs.values()), "visibility": list(vis.values())}
-        monitor.begin_iteration(k, {s: len(t) for s, t in groups.items() if t})
-        tasks = [t for ts in groups.values() for t in ts]
-        keep = [s != "equations" for s, ts in groups.items() for _ in ts]  # equation blocks stay on the workers
-        results = iter(_compute(tasks, scheduler, monitor, keep=keep))
-        out = {s: [next(results) for _ in ts] for s, ts in groups.items()}
-        solve_r = out["depth"][-1]  # (after the solve groups' receipts, 5.2)
-        equations = [store.committed(step_name("equations", k, c)) for c in plan.main]
-        eq_receipts = [e["metadata"] for e in equations if e]
-        seconds = time.perf_counter() - t0
+        out, eq_receipts = _run_iteration(store, final_plan if final else plan, k, thresholds, final, scheduler,
+                                          monitor)
         if k == 1:
             thresholds = {r["camera"]: r["threshold"] for r in out["discontinuity"]}
-        stage_seconds = {
-            "discontinuity": sum(r["seconds"] for r in out["discontinuity"]),
-            "equations": sum(e["seconds"] for e in eq_receipts),
-            "depth": solve_r["seconds"],
-            "repair": sum(r["seconds"] for r in out["repair"]),
-            "visibility": sum(r["seconds"] for r in out["visibility"]),
-            "wall": seconds,
-        }
-        n_corr = sum(r["correspondences"] for r in out["repair"])
-        repaired = sum(r["repaired"] for r in out["repair"])
-        split = sum(r["split"] for r in out["repair"])
-        labels_now = {r["camera"]: r["labels"] for r in (out["visibility"] or out["discontinuity"])}
-        changed = sum(r.get("changed", 0) for r in out["visibility"])
-        since = [r.get("changed_since", []) for r in out["visibility"]]
-        changed_since = [sum(c[j] for c in since) for j in range(min(map(len, since)))] if since else []
-        stages = {
-            "discontinuity": _stage_record(out["discontinuity"], counts=(
-                "interpolated", "interpolation_failed", "discontinuity_pixels", "transferred")),
-            "equations": _stage_record(eq_receipts, counts=("surface_rows", "correspondences_used")),
-            "depth": {"tasks": len(out["depth"]), "seconds": solve_r["seconds"], "unknowns": solve_r["unknowns"],
-                      "fixed": solve_r.get("fixed", 0),
-                      "equations": solve_r["equations"], "nonzeros": solve_r["nonzeros"],
-                      "solver_iterations": solve_r["solver"].get("iterations"),
-                      "relative_residual": solve_r["solver"].get("relative_residual"),
-                      **{k: solve_r["solver"][k] for k in ("tolerance", "sweep_threads", "sweep_ms")
-                         if k in solve_r["solver"]}},
-            "repair": _stage_record(out["repair"], counts=("correspondences", "repaired", "split")),
-        }
-        if out["visibility"]:
-            stages["visibility"] = _stage_record(out["visibility"], counts=("changed", "data_hidden"))
-        entry = {
-            "iteration": k,
-            "final": final,
-            "labels": _sum_labels(list(labels_now.values())),
-            "labels_per_camera": labels_now,
-            "changed_labels": changed,
-            "changed_since": changed_since,
-            "repaired": repaired,
-            "split": split,
-            "correspondences": n_corr,
-            "solver": solve_r["solver"],
-            "unknowns": solve_r["unknowns"],
-            "fixed": solve_r.get("fixed", 0),
-            "centre_shift": solve_r["centre_shift"],
-            "seconds": stage_seconds,
-            "stages": stages,
-            "converged": converged,
-        }
-        store.commit(step_name("iteration", k), entry)
-        history.append(entry)
-        monitor.end_iteration(entry)
-        if progress:
-            progress(entry)
+        entry = _iteration_entry(k, final, converged, out, eq_receipts, time.perf_counter() - t0)
+        _commit_iteration(store, entry, history, monitor, progress)
         if final:
             break
         converged = k >= options.min_iterations and has_converged(history, options)

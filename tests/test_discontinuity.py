@@ -337,3 +337,38 @@ def test_smooth_line_pixels_checks_arguments():
         smooth_line_pixels(b, b[:3], z, b)
     with pytest.raises(ValueError, match="visible"):
         smooth_line_pixels(b, b, z, b[:, :3])
+
+
+def test_discontinuity_step_is_the_chain_of_3_4():
+    """discontinuity_step without the colour tests: (3.9) fills the newly visible pixels, a depth step
+    becomes a line (3.12) with v = 0 and depth 0 on it, and a pixel the median cannot reach is hidden."""
+    from workers.discontinuity import discontinuity_step
+    from workers.options import FusionOptions
+
+    H, W = 20, 30
+    depth = np.full((H, W), 4.0)
+    depth[:, 15:] = 6.0
+    visibility = np.full((H, W), 2, np.uint8)
+    depth[5, 5] = 0  # newly visible: interpolated
+    visibility[5, 5] = 1
+    depth[10:, :8] = 0
+    visibility[10:, :8] = 0
+    visibility[15, 2] = 1  # newly visible among hidden pixels only: the interpolation fails
+    options = FusionOptions(far_side_colour_px=0, release_line_depth_jump=0)  # (both compare images)
+    r = discontinuity_step(depth, visibility, options=options)
+    assert r.interpolated[5, 5] and r.depth[5, 5] == 4.0 and r.visibility[5, 5] == 1
+    assert r.failed[15, 2] and r.visibility[15, 2] == 0
+    assert r.discontinuity[1:-1, 14:16].any(axis=1).all()  # the step is a line (thinning may shorten its ends)
+    assert np.all(r.visibility[r.discontinuity] == 0) and np.all(r.depth[r.visibility == 0] == 0)
+    assert r.transferred is None and not (r.kept.any() or r.released.any() or r.far_side.any())
+    # the kernels one after the other give the same maps
+    filled, failed = interpolate_depths(depth, (visibility >= 1) & (depth > 0), (visibility >= 1) & (depth == 0))
+    visible = (visibility >= 1) & ~failed
+    _, normalised = local_depth_error(filled, visible)
+    lines, threshold = detect_discontinuities(normalised, visible)
+    assert threshold == r.threshold and np.array_equal(lines, r.discontinuity)
+    # kept lines: last iteration's line pixels stay lines
+    previous = np.zeros((H, W), bool)
+    previous[2, 20] = True
+    kept = discontinuity_step(depth, visibility, previous, options=options, threshold=r.threshold)
+    assert kept.kept[2, 20] and kept.discontinuity[2, 20] and kept.visibility[2, 20] == 0

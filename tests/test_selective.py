@@ -208,3 +208,25 @@ def test_a_selective_run_with_solve_groups_fixes_settled_depths_too(selective_ru
     _, after, _, _ = quality_against_mean(scene, store, result.main, 5)
     _, ref, _, _ = quality_against_mean(*selective_run[:2], selective_run[2].main, 5)
     assert after["median"] < 1.1 * ref["median"] and after["floaters"] < 1.1 * ref["floaters"]
+
+
+def test_the_selective_step_marks_the_moved_matches_and_their_margin():
+    """selective_step: a moved correspondence's pixel and its margin stay active; with settled depths
+    and labels the rest is fixed; the centres' test and the rows' choice of matches."""
+    from workers.selective import centres_settled, matches_with_unknowns, selective_step, selective_unknowns
+
+    depth = np.full((10, 12), 5.0)
+    vis = np.full((10, 12), 2, np.uint8)
+    active = selective_step(depth, depth.copy(), vis, vis.copy(), [np.array([3 * 12 + 4])], [],
+                            max_change=1e-4, margin_px=1)
+    assert active[2:5, 3:6].all() and active.sum() == 9
+    assert centres_settled(depth, [[0, 0, 0]], [[0, 0, 4e-4]], max_change=1e-4)  # 4e-4 <= 1e-4 * 5
+    assert not centres_settled(depth, [[0, 0, 0]], [[0, 0, 6e-4]], max_change=1e-4)
+    assert not centres_settled(np.zeros((2, 2)), [[0, 0, 0]], [[0, 0, 0]], max_change=1e-4)
+    unknowns = selective_unknowns({"a": vis}, {"a": active})
+    assert np.array_equal(unknowns["a"] >= 1, active) and selective_unknowns({"a": vis}, {})["a"] is vis
+    interior = np.zeros(4, bool)
+    interior[1] = True
+    pi, pj = np.array([0, 1, 1, -1]), np.array([1, 1, -1, 0])
+    assert matches_with_unknowns(pi, pj, interior, None, j_solved=False).tolist() == [True, False, False, False]
+    assert matches_with_unknowns(pi, pj, interior, interior, j_solved=True).tolist() == [True, False, False, True]

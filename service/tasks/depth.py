@@ -182,22 +182,10 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
     )
     x, info, residuals, n_rows, nnz, t_build = _solve(plan, iteration, equations, final, layout, depths0, len(main))
     solution = ds.unpack(x, layout, cameras=[cams[c] for c in main])
-    n_fixed = 0
-    for k, c in enumerate(main):  # the selective run's fixed pixels keep their depth and residual (5.3)
-        fixed = sel_k.fixed_pixels(visibilities[k], unknowns[k])
-        if fixed.any():
-            n_fixed += sel_k.keep_fixed(solution.depths[k], residuals[k], fixed, depths0[k],
-                                        read_state(store, iteration - 1, c, "residual"))
+    n_fixed = _keep_fixed(store, iteration, main, solution.depths, residuals, visibilities, unknowns, depths0)
     del depths0
-
-    def write_maps():
-        names = []
-        for k, c in enumerate(main):
-            names.append(write_state(store, iteration, c, "depth", solution.depths[k], step=step))
-            names.append(write_state(store, iteration, c, "residual", np.asarray(residuals[k], np.float32), step=step))
-        return names
-
-    written = io.submit(write_maps)  # (the resection only reads the depths)
+    # written while the centres are resected (which only reads the depths)
+    written = io.submit(_write_maps, store, iteration, main, solution.depths, residuals, step)
     centres, resection = _new_centres(plan, store, cams, main, solution, layout, visibilities, matches, whole)
     arrays = written.result()
     if whole:
@@ -218,6 +206,27 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
         receipt["centres"] = {c: [float(v) for v in solution.centres[k]] for k, c in enumerate(main)}
     store.commit(step, receipt, arrays=arrays)
     return receipt
+
+
+def _keep_fixed(store, iteration: int, main, depths, residuals, visibilities, unknowns, depths0) -> int:
+    """The selective run's fixed pixels keep their depth and their last residual (5.3,
+    :func:`workers.selective.keep_fixed`), in place; returns their count."""
+    n_fixed = 0
+    for k, c in enumerate(main):
+        fixed = sel_k.fixed_pixels(visibilities[k], unknowns[k])
+        if fixed.any():
+            n_fixed += sel_k.keep_fixed(depths[k], residuals[k], fixed, depths0[k],
+                                        read_state(store, iteration - 1, c, "residual"))
+    return n_fixed
+
+
+def _write_maps(store, iteration: int, main, depths, residuals, step: str) -> list[str]:
+    """Write the solved depths and residuals of ``main``; returns the arrays' names."""
+    names = []
+    for k, c in enumerate(main):
+        names.append(write_state(store, iteration, c, "depth", depths[k], step=step))
+        names.append(write_state(store, iteration, c, "residual", np.asarray(residuals[k], np.float32), step=step))
+    return names
 
 
 def _new_centres(plan: Plan, store, cams, main, solution, layout, visibilities, matches, whole):

@@ -77,8 +77,15 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         if active is not None:
             frozen = int(np.count_nonzero((r.visibility >= 1) & ~active))
             arrays.append(write_state(store, iteration, camera, "active", active.astype(np.uint8), step=step))
+    receipt = _receipt(camera, r, frozen, time.perf_counter() - t0)
+    store.commit(step, receipt, arrays=arrays)
+    return receipt
+
+
+def _receipt(camera: str, r: disc_k.DiscontinuityStep, frozen: int, seconds: float) -> dict:
+    """The task's receipt: the pixels of each outcome of the step, delta_0, the labels."""
     count = lambda mask: int(np.count_nonzero(mask))  # noqa: E731
-    receipt = {
+    return {
         "camera": camera,
         "frozen": frozen,
         "interpolated": count(r.interpolated),
@@ -90,10 +97,8 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
         "transferred": 0 if r.transferred is None else count(r.transferred),
         "threshold": r.threshold,
         "labels": label_counts(r.visibility),
-        "seconds": time.perf_counter() - t0,
+        "seconds": seconds,
     }
-    store.commit(step, receipt, arrays=arrays)
-    return receipt
 
 
 def _active_pixels(store, plan: Plan, iteration: int, camera: str, solved, visibility, cams):

@@ -85,6 +85,40 @@ def _pair_rows(plan: Plan, cams, X, i, j, visibilities, others, interior):
     return blocks, block.n_rows // (2 if j_main else 1)
 
 
+def _selective(store, iteration: int, touched, visibilities: dict, frozen: dict):
+    """The layout's labels (:func:`selective_unknowns`) and, under the selective run (5.3), the fixed
+    pixels, their depths and the fixed windows' interiors (:func:`workers.selective.fixed_interior`,
+    flat) per camera (None, None, None without fixed pixels)."""
+    unknowns = selective_unknowns(store, iteration, touched, visibilities, frozen)
+    if unknowns is visibilities:
+        return unknowns, None, None, None
+    fixed, values = _fixed_depths(store, iteration, visibilities, unknowns)  # fixed depths go to the right side
+    interior = {c: sel_k.fixed_interior(f.reshape(visibilities[c].shape)).reshape(-1) for c, f in fixed.items()}
+    return unknowns, fixed, values, interior
+
+
+def _camera_rows(plan: Plan, store, iteration: int, camera: str, cams, owned, visibilities, others, interior):
+    """All rows the task builds: the surface model's (and the transferred depths', 5.3), then each owned
+    pair share's (:func:`_pair_rows`); with the model-order map, the surface rows and the
+    correspondences used."""
+    o = plan.options
+    surface, order = ds.surface_equations(
+        visibilities[camera], read_state(store, 0, camera, "contrast"), camera=camera, surface_order=o.surface_order,
+        smoothing_sigma=o.smoothing_sigma, min_contrast=o.min_contrast)
+    blocks = [surface]
+    if o.transfers_at(iteration):  # (5.3) depths transferred from the other main cameras
+        blocks.append(ds.transfer_equations(camera, read_state(store, iteration, camera, "transferred"),
+                                            sigma_lambda=o.sigma_lambda * o.transfer_sigma_factor))
+    n_corr = 0
+    for pair, i, j, first, last in owned:
+        X, _ = pair_points(store, iteration - 1, pair.name)
+        X = X[round(first * len(X)) : round(last * len(X))]  # this task's share of the pair
+        rows, n = _pair_rows(plan, cams, X, i, j, visibilities, others, interior)
+        blocks += rows
+        n_corr += n
+    return blocks, order, surface.n_rows, n_corr
+
+
 @_task_resources
 def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     """Equation blocks of one main camera, thesis 3.5.1-3.5.3: the surface model
@@ -102,28 +136,10 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     visibilities, others = _partner_maps(store, plan, iteration, camera, owned)
     touched = [c for c in plan.main if c in visibilities]  # system order
     frozen = {r["camera"]: r.get("frozen", 0) for r in after if isinstance(r, dict) and "camera" in r}
-    unknowns = selective_unknowns(store, iteration, touched, visibilities, frozen)
-    fixed = values = interior = None
-    if unknowns is not visibilities:  # the selective run (5.3): fixed depths go to the right side
-        fixed, values = _fixed_depths(store, iteration, visibilities, unknowns)
-        interior = {c: sel_k.fixed_interior(f.reshape(visibilities[c].shape)).reshape(-1) for c, f in fixed.items()}
-    surface, order = ds.surface_equations(
-        visibilities[camera], read_state(store, 0, camera, "contrast"), camera=camera, surface_order=o.surface_order,
-        smoothing_sigma=o.smoothing_sigma, min_contrast=o.min_contrast)
-    blocks = [surface]
-    if o.transfers_at(iteration):  # (5.3) depths transferred from the other main cameras
-        blocks.append(ds.transfer_equations(camera, read_state(store, iteration, camera, "transferred"),
-                                            sigma_lambda=o.sigma_lambda * o.transfer_sigma_factor))
-    n_corr = 0
-    for pair, i, j, first, last in owned:
-        X, _ = pair_points(store, iteration - 1, pair.name)
-        X = X[round(first * len(X)) : round(last * len(X))]  # this task's share of the pair
-        rows, n = _pair_rows(plan, cams, X, i, j, visibilities, others, interior)
-        blocks += rows
-        n_corr += n
+    unknowns, fixed, values, interior = _selective(store, iteration, touched, visibilities, frozen)
+    blocks, order, surface_rows, n_corr = _camera_rows(plan, store, iteration, camera, cams, owned, visibilities,
+                                                       others, interior)
     t_rows = time.perf_counter()
-    surface_rows = surface.n_rows
-    surface = rows = None  # the rows live in `blocks` only, which normal_block empties (unless LSMR needs them)
     if fixed is not None:
         blocks[:] = [sel_k.eliminate_fixed(b, fixed, values) for b in blocks]
         del fixed, values, interior

@@ -32,6 +32,13 @@ def _visibility_correspondences(store, plan: Plan, iteration: int, camera: str, 
     return cat(data_all, np.int64), cat(idx_all, np.int64), cat(colour_all, np.uint8, (3,))
 
 
+def _changed_since(store, iteration: int, camera: str, visibility, lag: int) -> list[int]:
+    """The pixels whose label differs from each visibility map of the last ``lag`` iterations, newest
+    first (the convergence test of 5.2, :func:`service.fusion.has_converged`)."""
+    return [int(np.count_nonzero(visibility != read_state(store, k, camera, "visibility")))
+            for k in range(iteration - 1, max(iteration - 1 - lag, -1), -1)]
+
+
 @_task_resources
 def visibility_task(plan: Plan, iteration: int, camera: str, solve_receipt: dict, *after) -> dict:
     """Visibility estimation of one main camera, thesis 3.6: image colour error
@@ -69,9 +76,7 @@ def visibility_task(plan: Plan, iteration: int, camera: str, solve_receipt: dict
         "camera": camera,
         "labels": label_counts(visibility),
         "changed": int(np.count_nonzero(visibility != previous)),
-        # against the visibility maps of the last iterations, newest first (the test of 5.2, service.fusion)
-        "changed_since": [int(np.count_nonzero(visibility != read_state(store, k, camera, "visibility")))
-                          for k in range(iteration - 1, max(iteration - 1 - o.convergence_lag, -1), -1)],
+        "changed_since": _changed_since(store, iteration, camera, visibility, o.convergence_lag),
         "data_hidden": int(np.count_nonzero((data_vis == 2) & (visibility < 2))),
         "seconds": time.perf_counter() - t0,
     }
