@@ -224,7 +224,7 @@ def _camera_figures(store_path, staging, cam, iterations, options: dict, dpi) ->
         der = _read(store, k, cam, "depth_error_residual")
         if der is None and depth is not None and residual is not None and vd is not None:
             sigma_sq = vis_k.residual_sigma(residual, depth, vd >= 1, sigma_lambda0_sq=o.sigma_lambda0_sq)  # (3.25)-(3.26)
-            der = vis_k.depth_error_8(depth, vd >= 1, sigma_sq)  # (3.24)
+            der = vis_k.depth_error_8(depth, vd >= 1, sigma_sq, reference=o.depth_error_reference)  # (3.24)
         if der is not None and vd is not None:
             scalar(k, "depth_error_residual", der, vd >= 1, log=True, label="depth error", overlay=disc)
         hm = _read(store, k, cam, "histogram_match")

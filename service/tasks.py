@@ -1016,7 +1016,7 @@ def visibility_task(plan: Plan, iteration: int, camera: str, solve_receipt: dict
         histogram_threshold=o.histogram_threshold,
     )  # eqs. (3.27)-(3.28)
     sigma_sq = vis_k.residual_sigma(residual, depth, previous >= 1, sigma_lambda0_sq=o.sigma_lambda0_sq)  # (3.25)-(3.26)
-    depth_error = vis_k.depth_error_8(depth, previous >= 1, sigma_sq)  # eq. (3.24)
+    depth_error = vis_k.depth_error_8(depth, previous >= 1, sigma_sq, reference=o.depth_error_reference)  # eq. (3.24)
     penalty = init_k.data_penalty(
         data_vis, alpha=o.alpha, beta=o.beta, data_blur_sigma_px=o.data_blur_sigma_px
     )  # eq. (3.5)

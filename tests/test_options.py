@@ -1,8 +1,10 @@
 import dataclasses
+from pathlib import Path
 
 import pytest
 
-from workers.options import FusionOptions
+from service.options_doc import COMMAND, options_markdown
+from workers.options import CameraSelection, DepthErrorReference, FusionOptions
 
 
 def test_thesis_defaults():
@@ -31,7 +33,47 @@ def test_thesis_defaults():
 )
 def test_check_names_the_field(field, value):
     with pytest.raises(ValueError, match=rf"FusionOptions\.{field} = "):
-        dataclasses.replace(FusionOptions(), **{field: value}).check()
+        dataclasses.replace(FusionOptions(), **{field: value})  # checked on construction
+    with pytest.raises(ValueError, match=rf"FusionOptions\.{field} = "):
+        FusionOptions(**{field: value})
+
+
+def test_an_invalid_options_object_cannot_exist():
+    with pytest.raises(ValueError, match=r"^FusionOptions\.alpha = 1\.5: must be in \[0, 1\]$"):
+        FusionOptions(alpha=1.5)
+    o = FusionOptions(beta=0.1)
+    with pytest.raises(ValueError, match=r"^FusionOptions\.redundancy_high = 0\.5: must be >= redundancy_low$"):
+        dataclasses.replace(o, redundancy_high=0.5)
+    assert o.check() is o  # still public, returns the object
+
+
+def test_modes_are_enums_given_as_strings():
+    o = FusionOptions(camera_selection="thesis", depth_error_reference="thesis")
+    assert o.camera_selection is CameraSelection.THESIS and o.depth_error_reference is DepthErrorReference.THESIS
+    assert o == FusionOptions(camera_selection=CameraSelection.THESIS, depth_error_reference=DepthErrorReference.THESIS)
+    assert FusionOptions().depth_error_reference is DepthErrorReference.PLANAR  # the default of the fusion
+    assert FusionOptions.from_dict({"depth_error_reference": "thesis"}).depth_error_reference is DepthErrorReference.THESIS
+    assert FusionOptions.from_assignments(["depth_error_reference=planar"]).depth_error_reference \
+        is DepthErrorReference.PLANAR
+    assert FusionOptions.from_dict(o.to_dict()) == o  # the JSON of a store's record reads back
+    with pytest.raises(ValueError, match=r"^FusionOptions\.depth_error_reference = 'flat': must be one of thesis, "
+                                         r"planar$"):
+        FusionOptions(depth_error_reference="flat")
+    with pytest.raises(ValueError, match=r"^c\.json: depth_error_reference = 'flat': must be one of thesis, planar$"):
+        FusionOptions.from_dict({"depth_error_reference": "flat"}, source="c.json")
+
+
+def test_options_table_is_generated_from_the_dataclass():
+    """docs/options.md is the output of service.options_doc; regenerate it when the options change."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "options.md").read_text()
+    assert text == options_markdown(), f"docs/options.md is out of date: run `{COMMAND}`"
+    table = options_markdown()
+    for f in dataclasses.fields(FusionOptions):
+        assert f"| `{f.name}` |" in table
+    assert "| `depth_error_reference` | [DepthErrorReference](#deptherrorreference) | `\"planar\"` | ours, 3.6.2: eq. (3.24)" \
+        in table
+    assert "| `alpha` | float | `0.3333333333333333` | eq. (3.5): weight of the initial data visibility |" in table
+    assert '| `"thesis"` | eq. (3.24) as printed: the depth of each visible 8-neighbour |' in table
 
 
 def test_from_dict():
@@ -70,4 +112,4 @@ def test_solver_tolerance_schedule():
         o.solver_tolerance_at(0)
     with pytest.raises(ValueError, match=r"FusionOptions\.solver_tolerance_start = 1e-07: must be 0 \(off\) or in "
                                          r"\[solver_tolerance = 1e-06, 1\)"):
-        FusionOptions(solver_tolerance_start=1e-7).check()
+        FusionOptions(solver_tolerance_start=1e-7)

@@ -70,7 +70,7 @@ def test_depth_error_8_outlier_and_neighbours():
     vis = np.ones((9, 9), bool)
     vis[0, :] = False
     depth[0, :] = 50.0  # invisible: must not count
-    err = depth_error_8(depth, vis, 0.5, planar=False)
+    err = depth_error_8(depth, vis, 0.5, reference="thesis")
     assert err[4, 4] == pytest.approx(0.01, rel=1e-5)  # mean over 8 of 0.01 / (2 * 0.5)
     assert err[3, 3] == pytest.approx(0.01 / 8, rel=1e-5)
     assert err[1, 4] == 0.0  # its row-0 neighbours are invisible
@@ -78,14 +78,41 @@ def test_depth_error_8_outlier_and_neighbours():
     # per-pixel sigma^2 and the border average over the available neighbours only
     sig = np.full((9, 9), 0.5)
     sig[4, 4] = 0.05
-    err2 = depth_error_8(depth, vis, sig, planar=False)
+    err2 = depth_error_8(depth, vis, sig, reference="thesis")
     assert err2[4, 4] == pytest.approx(0.1, rel=1e-5)
     d = np.zeros((3, 3))
     d[0, 0] = 1.0
-    e = depth_error_8(d, np.ones((3, 3), bool), 0.5, planar=False)
+    e = depth_error_8(d, np.ones((3, 3), bool), 0.5, reference="thesis")
     assert e[0, 0] == pytest.approx(1.0)  # 3 neighbours, each 1, mean 1 / (2 * 0.5)
     with pytest.raises(ValueError, match="residual_sigma_sq"):
         depth_error_8(d, np.ones((3, 3), bool), 0.0)
+
+
+def test_depth_error_8_thesis_is_eq_3_24_as_printed():
+    """d_p = 1 / (2 sigma_p^2 |N(p|V)|) sum_{q in N8(p|V)} (lambda_p - lambda_q)^2, by hand on a 2 x 3 grid."""
+    from workers.options import FusionOptions
+
+    depth = np.array([[1.0, 2.0, 4.0], [3.0, 5.0, 60.0]])
+    vis = np.array([[True, True, True], [True, True, False]])  # the 60 is hidden: no neighbour of anyone
+    sig = np.array([[0.5, 0.25, 0.5], [0.5, 2.0, 0.5]])
+    reference = FusionOptions(depth_error_reference="thesis").depth_error_reference
+    err = depth_error_8(depth, vis, sig, reference=reference)
+    expected = np.array([
+        [(1 + 4 + 16) / (2 * 0.5 * 3),            # (0, 0): 2, 3, 5
+         (1 + 4 + 1 + 9) / (2 * 0.25 * 4),        # (0, 1): 1, 4, 3, 5
+         (4 + 1) / (2 * 0.5 * 2)],                # (0, 2): 2, 5
+        [(4 + 1 + 4) / (2 * 0.5 * 3),             # (1, 0): 1, 2, 5
+         (16 + 9 + 1 + 4) / (2 * 2.0 * 4),        # (1, 1): 1, 2, 4, 3
+         0.0],                                    # hidden
+    ])
+    np.testing.assert_allclose(err, expected, rtol=1e-6)
+    # the default compares with the mean of opposite neighbours: (0, 1) has one visible pair, (0, 0)-(0, 2);
+    # (1, 1)'s only pair in the grid, (1, 0)-(1, 2), is hidden, so it keeps the 8-neighbour form
+    planar = depth_error_8(depth, vis, sig)
+    assert planar[0, 1] == pytest.approx((2 - (1 + 4) / 2) ** 2 / (2 * 0.25 * 1), rel=1e-6)
+    assert planar[1, 1] == pytest.approx(expected[1, 1], rel=1e-6)
+    with pytest.raises(ValueError, match="reference must be one of thesis, planar, got 'flat'"):
+        depth_error_8(depth, vis, sig, reference="flat")
 
 
 def test_depth_error_8_planar_ignores_slopes_not_outliers():
@@ -96,7 +123,7 @@ def test_depth_error_8_planar_ignores_slopes_not_outliers():
     corners = np.zeros((9, 9), bool)
     corners[::8, ::8] = True  # no opposite pair at all: they fall back to (3.24)
     assert np.max(err[~corners]) < 1e-12 and np.all(err[corners] > 0)
-    assert np.min(depth_error_8(plane, vis, 0.5, planar=False)[1:-1, 1:-1]) > 1e-5  # literal (3.24) flags it
+    assert np.min(depth_error_8(plane, vis, 0.5, reference="thesis")[1:-1, 1:-1]) > 1e-5  # literal (3.24) flags it
     bumped = plane.copy()
     bumped[4, 4] += 0.1
     err = depth_error_8(bumped, vis, 0.5)
@@ -338,7 +365,7 @@ def test_compiled_penalties_equal_their_definitions(shape):
         depth = (rng.random(shape) * 4 + 1).astype(np.float32)
         sig = (rng.random(shape) + 0.5).astype(np.float32)
         for planar in (True, False):
-            np.testing.assert_array_equal(depth_error_8(depth, visible, sig, planar=planar),
+            np.testing.assert_array_equal(depth_error_8(depth, visible, sig, reference="planar" if planar else "thesis"),
                                           _depth_error_8_reference(depth, visible, sig.astype(np.float64), planar))
     # eq. (3.23): sums per pixel in the order of the correspondences (np.bincount)
     idx = rng.integers(-1, h * w, 6 * h * w)

@@ -3,16 +3,19 @@
 Each field has its thesis default and the section it comes from. Where the
 thesis names a quantity but gives no number, the default is ours and the
 comment says so. :meth:`FusionOptions.check` raises a ``ValueError`` naming
-the field.
+the field; it runs on construction, so an options object out of range
+cannot exist. Modes are ``str`` enums, given as their strings in JSON and
+on the command line. The table of every field is docs/options.md
+(``python -m service.options_doc > docs/options.md``).
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 from enum import Enum
 
-__all__ = ["FusionOptions", "CameraSelection"]
+__all__ = ["FusionOptions", "CameraSelection", "DepthErrorReference"]
 
 
 class CameraSelection(str, Enum):
@@ -20,6 +23,13 @@ class CameraSelection(str, Enum):
 
     ALL = "all"  # every camera with a pair (or a covering set of max_main_cameras, workers.cameras)
     THESIS = "thesis"  # 3.2: in at least min_pairs_per_main_camera pairs, connected through main-main pairs
+
+
+class DepthErrorReference(str, Enum):
+    """What a pixel's depth is compared with in the local depth error of eq. (3.24), 3.6.2."""
+
+    THESIS = "thesis"  # eq. (3.24) as printed: the depth of each visible 8-neighbour
+    PLANAR = "planar"  # ours: the mean depth of each visible pair of opposite 8-neighbours (a slope is no error)
 
 
 @dataclass(frozen=True)
@@ -160,6 +170,11 @@ class FusionOptions:
     # depth; thesis gives no value or unit, see workers.visibility.residual_sigma)
     histogram_bin_width: int = 4  # w_bin of 3.6.3
     histogram_threshold: float = 0.02  # h0 of eq. (3.28), 3.6.3
+    depth_error_reference: DepthErrorReference = DepthErrorReference.PLANAR  # ours, 3.6.2: eq. (3.24) compares
+    # a pixel's depth with each visible 8-neighbour's ("thesis"), which a sloped surface (a ground plane seen
+    # obliquely: about 1% of the depth per pixel) pays as an error; "planar" compares it with the mean of each
+    # visible pair of opposite neighbours ("locally flat", 2.3, read as locally planar), the 8-neighbour form
+    # where no pair is visible (workers.visibility.depth_error_8)
 
     # --- visualisation, 3.8 -----------------------------------------------------------------
     redundancy_low: float = 0.9  # 3.8.1: r < 0.9 -> data removed
@@ -173,6 +188,18 @@ class FusionOptions:
     # depth by more than this share of it takes the data depth (0: off)
     export_max_depth_jump: float = 0.02  # ours, 3.8.3: no triangle whose relative depth range
     # (max - min) / min exceeds this (workers.mesh.triangulate_grid; 0: off, the thesis' rule only)
+
+    def __post_init__(self) -> None:
+        """Modes given as their strings become the enum members; then :meth:`check`."""
+        for f in fields(self):
+            kind, value = type(f.default), getattr(self, f.name)
+            if issubclass(kind, Enum) and not isinstance(value, kind):
+                try:
+                    object.__setattr__(self, f.name, kind(value))
+                except ValueError:
+                    raise ValueError(f"FusionOptions.{f.name} = {value!r}: must be one of "
+                                     f"{', '.join(m.value for m in kind)}") from None
+        self.check()
 
     @property
     def centres_in_system(self) -> bool:
@@ -204,15 +231,17 @@ class FusionOptions:
         return max(self.solver_tolerance, self.solver_tolerance_start * self.solver_tolerance_decay ** (iteration - 1))
 
     def check(self) -> "FusionOptions":
-        """Raise ``ValueError`` naming the first field out of range; return self."""
+        """Raise ``ValueError`` naming the first field out of range; return self.
+
+        Run on construction (``__post_init__``), so an options object is always
+        in range; the modes (enum fields) are checked there, as they are converted.
+        """
         checks = [
             ("num_iterations", self.num_iterations >= 1, "must be >= 1"),
             ("min_iterations", self.min_iterations >= 1, "must be >= 1"),
             ("max_changed_fraction", 0 <= self.max_changed_fraction < 1, "must be in [0, 1)"),
             ("convergence_tolerance", 0 <= self.convergence_tolerance < 1, "must be in [0, 1)"),
             ("convergence_lag", self.convergence_lag >= 1, "must be >= 1"),
-            ("camera_selection", self.camera_selection in tuple(CameraSelection),
-             f"must be one of {', '.join(m.value for m in CameraSelection)}"),
             ("max_main_cameras", self.max_main_cameras >= 0, "must be >= 0 (0: no limit)"),
             ("min_pairs_per_main_camera", self.min_pairs_per_main_camera >= 1, "must be >= 1"),
             ("max_cameras_per_solve", self.max_cameras_per_solve >= 0, "must be >= 0 (0: one system)"),
@@ -309,8 +338,7 @@ class FusionOptions:
             raise ValueError(f"{source}: unknown option(s) {', '.join(unknown)}")
         converted = {}
         for name, value in values.items():
-            default = getattr(cls(), name)
-            kind = type(default)
+            kind = type(known[name].default)
             if issubclass(kind, Enum):
                 try:
                     value = kind(value)
@@ -332,6 +360,6 @@ class FusionOptions:
                 value = float(value)
             converted[name] = value
         try:
-            return replace(cls(), **converted).check()
+            return cls(**converted)  # checked on construction
         except ValueError as exc:
             raise ValueError(f"{source}: {exc}") from None

@@ -16,6 +16,7 @@ from scipy import ndimage
 from workers import grid_kernels as _gk
 from workers.initialise import check_pixel_index
 from workers.maxflow_grid import binary_maxflow
+from workers.options import DepthErrorReference
 
 __all__ = [
     "gather_colours",
@@ -188,20 +189,24 @@ def residual_sigma(residual, depth, visible, *, sigma_lambda0_sq=1e-4, max_ratio
     return sigma_sq.astype(np.float32)
 
 
-def depth_error_8(depth, visible, residual_sigma_sq, *, planar=True):
+def depth_error_8(depth, visible, residual_sigma_sq, *, reference=DepthErrorReference.PLANAR):
     """Local depth error with residual ``D_Lambda_err``, eq. (3.24).
 
     ``d_p = 1 / (2 (sigma_lambda,p)^2 |N(p|V)|) sum_{q in N8(p|V)} (lambda_p - lambda_q)^2``
     over the visible 8-neighbours (Figure 3.11) of a visible pixel ``p``. Not
     clipped here (the caller's sum in :func:`estimate_visibility` is).
 
-    With ``planar`` (the default) the 8 neighbours are taken as the 4 pairs of
-    opposite neighbours ``q-, q+`` (horizontal, vertical, both diagonals) and
-    the difference is ``lambda_p - (lambda_q- + lambda_q+) / 2``: "locally
-    flat" (2.3) read as locally planar, so that a sloped surface (a ground
-    plane seen obliquely changes its depth by about 1% a pixel) is not taken
-    for an error, while an outlier keeps its full difference. Pixels without
-    a visible opposite pair fall back to the differences of (3.24).
+    ``reference`` (``FusionOptions.depth_error_reference``) says what
+    ``lambda_p`` is compared with. ``"thesis"``: eq. (3.24) as printed, each
+    visible 8-neighbour's depth. ``"planar"`` (the default, ours): the 8
+    neighbours are taken as the 4 pairs of opposite neighbours ``q-, q+``
+    (horizontal, vertical, both diagonals) and the difference is
+    ``lambda_p - (lambda_q- + lambda_q+) / 2``: "locally flat" (2.3) read as
+    locally planar, so that a sloped surface (a ground plane seen obliquely
+    changes its depth by about 1% a pixel) is not taken for an error, while an
+    outlier keeps its full difference. Pixels without a visible opposite pair
+    fall back to the differences of (3.24).
+MEASUREMENT
 
     Parameters
     ----------
@@ -210,12 +215,19 @@ def depth_error_8(depth, visible, residual_sigma_sq, *, planar=True):
         ``v >= 1``.
     residual_sigma_sq : float or (H, W) array_like of float
         ``(sigma^i_lambda,p)^2 > 0``, e.g. from :func:`residual_sigma`.
+    reference : DepthErrorReference or {"planar", "thesis"}
+        What each pixel's depth is compared with (above).
 
     Returns
     -------
     error : (H, W) ndarray of float32
         0 at invisible pixels and at pixels without visible neighbours.
     """
+    try:
+        planar = DepthErrorReference(reference) is DepthErrorReference.PLANAR
+    except ValueError:
+        raise ValueError(f"reference must be one of {', '.join(m.value for m in DepthErrorReference)}, "
+                         f"got {reference!r}") from None
     depth = np.asarray(depth)
     if depth.ndim != 2:
         raise ValueError(f"depth must be a (H, W) array, got shape {depth.shape}")
@@ -229,7 +241,7 @@ def depth_error_8(depth, visible, residual_sigma_sq, *, planar=True):
     if not np.all(np.isfinite(lam)):
         raise ValueError("depth must be finite where visible")
     # compiled (workers.grid_kernels): the sums of the vectorised version, pixel by pixel
-    out = _gk.depth_error_8_kernel(lam, visible, np.ascontiguousarray(sig), bool(planar))  # eq. (3.24)
+    out = _gk.depth_error_8_kernel(lam, visible, np.ascontiguousarray(sig), planar)  # eq. (3.24)
     return out.astype(np.float32)
 
 
