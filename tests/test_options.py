@@ -1,4 +1,5 @@
 import dataclasses
+import json
 from pathlib import Path
 
 import pytest
@@ -113,3 +114,22 @@ def test_solver_tolerance_schedule():
     with pytest.raises(ValueError, match=r"FusionOptions\.solver_tolerance_start = 1e-07: must be 0 \(off\) or in "
                                          r"\[solver_tolerance = 1e-06, 1\)"):
         FusionOptions(solver_tolerance_start=1e-7)
+
+
+@pytest.mark.parametrize("config, message", [
+    ({"depth_error_reference": "flat"}, "c.json: depth_error_reference = 'flat': must be one of thesis, planar"),
+    ({"alpha": 2}, "c.json: FusionOptions.alpha = 2.0: must be in [0, 1]"),
+    ({"camera_selection": "some"}, "c.json: camera_selection = 'some': must be one of all, thesis"),
+])
+def test_cli_rejects_bad_options_with_exit_2(tmp_path, capsys, config, message):
+    from service.cli import main
+
+    (tmp_path / "c.json").write_text(json.dumps(config))
+    out = tmp_path / "out.zarr"
+    argv = ["run", str(tmp_path / "scene"), "--out", str(out), "--scheduler", "sync", "--config", str(tmp_path / "c.json")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err, err
+    assert not out.exists()  # checked before anything is read or written
+    assert main(["run", str(tmp_path / "scene"), "--out", str(out), "--scheduler", "sync", "--iterations", "0"]) == 2
+    assert "FusionOptions.num_iterations = 0: must be >= 1" in capsys.readouterr().err
