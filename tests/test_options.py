@@ -4,7 +4,10 @@ from pathlib import Path
 
 import pytest
 
+from service.fusion import run_fusion
 from service.options_doc import COMMAND, options_markdown
+from storage.store import copy_store, open_store
+from tests.fusion_runs import OPTIONS, final_maps, ingested, reference  # noqa: F401
 from workers.options import CameraSelection, DepthErrorReference, FusionOptions
 
 
@@ -133,3 +136,15 @@ def test_cli_rejects_bad_options_with_exit_2(tmp_path, capsys, config, message):
     assert not out.exists()  # checked before anything is read or written
     assert main(["run", str(tmp_path / "scene"), "--out", str(out), "--scheduler", "sync", "--iterations", "0"]) == 2
     assert "FusionOptions.num_iterations = 0: must be >= 1" in capsys.readouterr().err
+
+
+def test_depth_error_reference_reaches_the_visibility_task(ingested, reference, tmp_path):  # noqa: F811
+    """The fusion's visibility (3.6.4) uses the option: the printed eq. (3.24) labels other pixels."""
+    out = copy_store(ingested, tmp_path / "thesis.zarr")
+    run_fusion(out, dataclasses.replace(OPTIONS, depth_error_reference="thesis"), scheduler="sync")
+    record = open_store(out).committed("fusion")["metadata"]["options"]
+    assert record["depth_error_reference"] == "thesis"
+    thesis = final_maps(out)
+    assert thesis.keys() == reference.keys()
+    changed = sum(int((thesis[c][1] != reference[c][1]).sum()) for c in reference)
+    assert changed > 0

@@ -174,7 +174,9 @@ class FusionOptions:
     # a pixel's depth with each visible 8-neighbour's ("thesis"), which a sloped surface (a ground plane seen
     # obliquely: about 1% of the depth per pixel) pays as an error; "planar" compares it with the mean of each
     # visible pair of opposite neighbours ("locally flat", 2.3, read as locally planar), the 8-neighbour form
-    # where no pair is visible (workers.visibility.depth_error_8)
+    # where no pair is visible. "planar" keeps the oblique surfaces' data: F at tau = 0.5% of the mean
+    # depth 0.787 against 0.647 on the synthetic castle, 0.885 against 0.876 on the test bed's bark
+    # (workers.visibility.depth_error_8)
 
     # --- visualisation, 3.8 -----------------------------------------------------------------
     redundancy_low: float = 0.9  # 3.8.1: r < 0.9 -> data removed
