@@ -209,18 +209,18 @@ def depth_error_8(depth, visible, residual_sigma_sq, *, reference=DepthErrorRefe
 
     The default is ``"planar"`` because the printed form pays a slope as an
     error, and the second max-flow of 3.6.4 then takes the data of oblique
-    surfaces out (v = 2 -> 1): on the synthetic castle
-    (``depfusion synth castle --width 320 --height 240 --num-cameras 5``,
-    ``depfusion run`` with the default options, 5 iterations) the final
-    iteration keeps 178,714 data pixels (v = 2) and 43,402 interpolated ones
-    with ``"thesis"`` against 212,959 and 9,550 with ``"planar"``, the last solve stops at its 1000 CG iterations
-    (relative residual 4.1e-6) against 144, and the exported mesh scores
-    F = 0.647 / 0.758 at tau = 0.5% / 1% of the mean depth (precision 0.880 /
-    0.950, recall 0.512 / 0.630) against 0.787 / 0.836 (0.974 / 0.996,
+    surfaces out (v = 2 -> 1): on the synthetic castle (``depfusion synth
+    castle --width 320 --height 240 --num-cameras 5``, ``depfusion run`` with
+    the default options, 5 iterations) the final iteration keeps 178,714 data
+    pixels (v = 2) and 43,402 interpolated ones with ``"thesis"`` against
+    212,959 and 9,550 with ``"planar"``, the last solve stops at its 1000 CG
+    iterations (relative residual 4.1e-6) against 144, and the exported mesh
+    scores F = 0.647 / 0.758 at tau = 0.5% / 1% of the mean depth (precision
+    0.880 / 0.950, recall 0.512 / 0.630) against 0.787 / 0.836 (0.974 / 0.996,
     0.660 / 0.721; ``depfusion evaluate``). On the test bed's bark
-    (``benchmarks/testbed.py --scenes bark --regimes exact --size 400x300``,
-    a height field of fine waves, 8 cameras) the two are close: F = 0.876 / 0.916
-    with ``"thesis"`` against 0.885 / 0.921 with ``"planar"``.
+    (``benchmarks/testbed.py --scenes bark --regimes exact --size 400x300``, a
+    height field of fine waves, 8 cameras) the two are close: F = 0.876 /
+    0.916 with ``"thesis"`` against 0.885 / 0.921 with ``"planar"``.
 
     Parameters
     ----------
