@@ -104,7 +104,7 @@ def match_errors(primitives, cam_a, cam_b, xa, xb):
     """Distance (px) in camera b between each match ``xb`` and the true image of the surface point
     seen at ``xa`` in camera a (ray cast into the analytic scene); ``inf`` where that ray hits nothing."""
     from workers import geometry
-    from workers import render as rd
+    from workers import synthetic as rd
 
     rays = np.column_stack([xa.astype(np.float64), np.ones(len(xa))]) @ (cam_a.R.T @ np.linalg.inv(cam_a.K)).T
     t, hit = rd.cast(primitives, cam_a.C, rays)

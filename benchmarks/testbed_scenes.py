@@ -46,7 +46,7 @@ import functools
 import numpy as np
 
 from service.synth import SyntheticSpec
-from workers import render as rd
+from workers import synthetic as rd
 
 __all__ = ["SCENES", "PHOTOS", "photo", "testbed_spec", "default_size"]
 

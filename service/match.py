@@ -23,7 +23,8 @@ import numpy as np
 from storage import images
 from storage.errors import InputError
 from storage.scene import Pair, load_scene, write_matches, write_scene
-from workers import geometry, pairs as pairs_kernels, silhouette, stereo
+from workers import geometry
+from workers.matching import pairs as pairs_kernels, silhouette, stereo
 
 from .bars import progress
 

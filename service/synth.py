@@ -22,7 +22,7 @@ import numpy as np
 from storage.errors import InputError
 from storage.scene import Camera, Scene, load_scene, write_scene
 from storage.synth import staged_directory, write_synthetic_scene
-from workers import render as rd
+from workers import synthetic as rd
 
 log = logging.getLogger(__name__)
 

@@ -48,7 +48,7 @@ def _scene_pair_matches(scene: Scene) -> Iterable[tuple[Pair, np.ndarray, np.nda
         if pair.matches is not None:
             xi, xj = read_matches(scene.root, pair)
         else:
-            from workers.stereo import disparity_to_matches
+            from workers.matching.stereo import disparity_to_matches
 
             xi, xj = disparity_to_matches(read_pair_disparity(scene.root, pair), pair.H1, pair.H2)
         yield pair, xi, xj

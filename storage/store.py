@@ -832,7 +832,7 @@ def _pair_matches(scene: Scene, pair) -> tuple[np.ndarray, np.ndarray, str]:
     if pair.matches is not None:
         xi, xj = read_matches(scene.root, pair)
         return xi, xj, "matches"
-    from workers.stereo import disparity_to_matches  # lazy: heavy, and optional for match-only scenes
+    from workers.matching.stereo import disparity_to_matches  # lazy: heavy, and optional for match-only scenes
 
     disparity = read_pair_disparity(scene.root, pair)
     ca, cb = scene.camera(pair.cameras[0]), scene.camera(pair.cameras[1])

@@ -12,7 +12,7 @@ from service.match import match_scene
 from service.synth import make_synthetic
 from storage.images import read_image, write_image
 from storage.scene import load_scene, read_matches
-from workers.silhouette import dark_backdrop
+from workers.matching.silhouette import dark_backdrop
 
 
 def test_dark_backdrop_sees_a_black_frame_not_a_dark_textured_surface():

@@ -22,7 +22,7 @@ from storage.errors import InputError
 from storage.images import read_image
 from storage.scene import Camera, Pair, Scene, load_scene, read_matches, write_matches, write_scene
 from workers import geometry
-from workers.silhouette import silhouette_mask
+from workers.matching.silhouette import silhouette_mask
 
 from tests.conftest import MIDDLEBURY
 

@@ -21,7 +21,7 @@ from service.synth import make_synthetic
 from storage.errors import InputError
 from storage.report import ReportDirError, javascript_global
 from storage.store import copy_store, ingest, open_store
-from workers import figures as F
+from service.report import figures as F
 from workers.options import FusionOptions
 
 BACKGROUND = np.array([0x1E, 0x2A, 0x38])  # the viewer's scene background (viewer.js)

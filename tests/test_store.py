@@ -28,7 +28,7 @@ BASE_C = np.array([2.0, 0.0, 0.0])  # camera c: rectified partner of a (H1 = H2 
 
 
 def _fake_disparity_to_matches(disparity, H1, H2, *, shape1=None, shape2=None):
-    """Stand-in for workers.stereo.disparity_to_matches: xj = xi - d in rectified coordinates."""
+    """Stand-in for workers.matching.stereo.disparity_to_matches: xj = xi - d in rectified coordinates."""
     h, w = disparity.shape
     y, x = np.mgrid[0:h, 0:w].astype(np.float64)
     ok = np.isfinite(disparity) & (disparity > 0)
@@ -48,11 +48,11 @@ def _fake_disparity_to_matches(disparity, H1, H2, *, shape1=None, shape2=None):
 @pytest.fixture
 def stereo(monkeypatch):
     """The real disparity_to_matches if it exists yet, else a fake installed in sys.modules."""
-    if importlib.util.find_spec("workers.stereo") is None:
-        fake = types.ModuleType("workers.stereo")
+    if importlib.util.find_spec("workers.matching.stereo") is None:
+        fake = types.ModuleType("workers.matching.stereo")
         fake.disparity_to_matches = _fake_disparity_to_matches
-        monkeypatch.setitem(sys.modules, "workers.stereo", fake)
-    from workers.stereo import disparity_to_matches
+        monkeypatch.setitem(sys.modules, "workers.matching.stereo", fake)
+    from workers.matching.stereo import disparity_to_matches
 
     return disparity_to_matches
 

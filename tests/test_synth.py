@@ -15,7 +15,7 @@ from storage.mesh import MeshPart, read_ply, write_ply
 from storage.scene import load_scene, read_matches
 from storage.synth import OutputExistsError, read_cameras_true, read_gt_depth, read_gt_info
 from workers import geometry
-from workers import render as rd
+from workers import synthetic as rd
 
 W, H, N = 160, 120, 3
 

@@ -13,7 +13,7 @@ import pytest
 from service.synth import make_synthetic
 from storage.scene import load_scene
 from workers import geometry
-from workers import render as rd
+from workers import synthetic as rd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import testbed  # noqa: E402

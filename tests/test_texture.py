@@ -9,8 +9,8 @@ from service.synth import SynthError, SyntheticSpec, make_synthetic
 from storage import images
 from storage.synth import read_gt_info
 from workers import geometry
-from workers import render as rd
-from workers.texture import PhotoMaterial, mip_pyramid, photo_albedo, sample_mirrored
+from workers import synthetic as rd
+from workers.synthetic.photo_texture import PhotoMaterial, mip_pyramid, photo_albedo, sample_mirrored
 
 
 def _smooth_photo(h=64, w=80, seed=0):

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from workers.texture import PhotoMaterial, photo_albedo
+from .photo_texture import PhotoMaterial, photo_albedo
 
 __all__ = [
     "Material",

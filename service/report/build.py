@@ -37,13 +37,13 @@ import numpy as np
 from storage.report import ReportFolder, javascript_global, read_asset, read_bytes, write_png
 from storage.store import StoreError, open_store, state_path
 from workers import discontinuity as disc_k
-from workers import figures as fig_k
+from . import figures as fig_k
 from workers import visibility as vis_k
 from workers.options import FusionOptions
 
-from . import export as export_service
-from .bars import progress
-from .state import step_name
+from .. import export as export_service
+from ..bars import progress
+from ..state import step_name
 
 log = logging.getLogger(__name__)
 
@@ -390,7 +390,7 @@ def _view_hint(store, iteration, cams) -> dict:
     """Where the 3D view opens: through the first main camera (its centre at ``iteration``, viewing
     direction, up, and the half-angle tangents of its image, world frame), and the colour of each
     main camera for the view's camera-of-origin colouring."""
-    from .state import cameras_at
+    from ..state import cameras_at
 
     at = cameras_at(store, iteration)
     first = at[cams[0]]
