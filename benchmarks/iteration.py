@@ -142,7 +142,8 @@ def case_name(args, scale) -> str:
 def prepare(args, scale) -> dict:
     """Render + match + ingest (cached); returns the scene's counts."""
     from service.match import match_scene
-    from service.synth import MATCH_DARK_THRESHOLD, make_synthetic
+    from service.synth import make_synthetic
+    from workers.synthetic.scenes import MATCH_DARK_THRESHOLD
     from storage.scene import load_scene, read_matches
     from storage.store import ingest
 

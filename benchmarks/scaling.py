@@ -85,10 +85,11 @@ def case_name(scene, seed, num_cameras, ppc, width, height, baseline=None) -> st
 def prepare(workdir, scene, *, seed=0, num_cameras=10, ppc=2, width=480, height=360, baseline=None,
             match_processes=2) -> tuple[dict, Path]:
     """Render + match + ingest once (cached under ``workdir``); returns (info, store path)."""
-    from service import synth
+    from service.synth import make_synthetic
     from service.match import match_scene
     from storage.scene import load_scene, read_matches
     from storage.store import ingest
+    from workers.synthetic.scenes import MATCH_DARK_THRESHOLD, scene_spec
 
     work = Path(workdir)
     work.mkdir(parents=True, exist_ok=True)
@@ -98,16 +99,13 @@ def prepare(workdir, scene, *, seed=0, num_cameras=10, ppc=2, width=480, height=
         return json.loads(info_file.read_text()), store_dir
     t0 = time.perf_counter()
     if not (scene_dir / "scene.json").exists():
-        original = synth._BUILDERS[scene]
+        spec = scene_spec(scene, seed=seed)
         if baseline is not None:  # the camera spacing of the arc (not a CLI option of `depfusion synth`)
-            synth._BUILDERS[scene] = lambda s: dataclasses.replace(original(s), baseline_angle_deg=float(baseline))
-        try:
-            synth.make_synthetic(scene, scene_dir, width=width, height=height, num_cameras=num_cameras, seed=seed,
-                                 match=False, overwrite=True)
-        finally:
-            synth._BUILDERS[scene] = original
+            spec = dataclasses.replace(spec, baseline_angle_deg=float(baseline))
+        make_synthetic(spec, scene_dir, width=width, height=height, num_cameras=num_cameras, seed=seed,
+                       match=False, overwrite=True)
         t_render = time.perf_counter() - t0
-        match_scene(scene_dir, max_pairs_per_camera=ppc, dark_threshold=synth.MATCH_DARK_THRESHOLD,
+        match_scene(scene_dir, max_pairs_per_camera=ppc, dark_threshold=MATCH_DARK_THRESHOLD,
                     processes=match_processes)
         t_match = time.perf_counter() - t0 - t_render
     else:

@@ -1,7 +1,7 @@
 """The scenes of the realistic test bed (``benchmarks/testbed.py``), as ``SyntheticSpec`` objects.
 
-Five scenes built from the renderer's primitives (``workers/render.py``) with
-photographic textures (``workers.render.PhotoMaterial``) taken from the sample
+Five scenes built from the renderer's primitives (``workers/synthetic/``) with
+photographic textures (``workers.synthetic.PhotoMaterial``) taken from the sample
 images that ship inside the scikit-image and matplotlib wheels (no download):
 
 ========  =========================================================================  ========  =======  ==============
@@ -45,7 +45,7 @@ import functools
 
 import numpy as np
 
-from service.synth import SyntheticSpec
+from workers.synthetic.scenes import SyntheticSpec
 from workers import synthetic as rd
 
 __all__ = ["SCENES", "PHOTOS", "photo", "testbed_spec", "default_size"]

@@ -1,11 +1,12 @@
 """Synthetic scenes with exact ground truth, for testing the fusion.
 
-``make_synthetic(name, out)`` builds one of :data:`SCENES` from analytic
-primitives (:mod:`workers.render`), renders textured views from cameras on an
-arc, writes the scene with ground truth (:mod:`storage.synth`), runs the
-project's matcher (:func:`service.match.match_scene`) on it and finally, if
-asked, perturbs the written camera centres (the true ones stay in
-``gt/cameras_true.json``). See ``docs/synthetic.md``.
+``make_synthetic(name, out)`` builds one of the scenes of
+:mod:`workers.synthetic.scenes` (or a caller's spec), renders textured views
+with the kernels of :mod:`workers.synthetic`, writes the scene with ground
+truth (:mod:`storage.synth`), runs the project's matcher
+(:func:`service.match.match_scene`) on it and finally, if asked, perturbs the
+written camera centres (the true ones stay in ``gt/cameras_true.json``). See
+``docs/synthetic.md``.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ import inspect
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,124 +23,19 @@ from storage.errors import InputError
 from storage.scene import Camera, Scene, load_scene, write_scene
 from storage.synth import staged_directory, write_synthetic_scene
 from workers import synthetic as rd
+from workers.synthetic.scenes import SCENES, SyntheticSpec, scene_bounds, scene_spec, spec_cameras
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SCENES", "SyntheticSpec", "SynthError", "scene_spec", "make_synthetic", "perturb_written_centres",
-           "write_colmap_copies"]
-
-SCENES = ("castle", "relief", "vase")
-MESH_TOLERANCE = 1e-4  # chord deviation of gt/mesh.ply, as a fraction of the camera distance
-MATCH_DARK_THRESHOLD = 0.06  # the matcher ignores pixels darker than this: the black background (plus
-# noise, < 0.04) but no textured surface (every surface is brighter than 0.08 in some channel)
+__all__ = ["SynthError", "make_synthetic", "perturb_written_centres", "write_colmap_copies"]
 
 
 class SynthError(InputError):
     """Bad arguments to ``depfusion synth``; the message names the argument and its value."""
 
 
-@dataclass(frozen=True)
-class SyntheticSpec:
-    """An analytic scene and the cameras that look at it.
-
-    Without ``views`` the cameras sit on a horizontal arc at ``distance`` and
-    ``elevation_deg`` (:func:`workers.render.arc_cameras`, ``num_cameras`` of
-    :func:`make_synthetic`); with ``views`` (rows ``(azimuth_deg,
-    elevation_deg, distance)``) one camera per row
-    (:func:`workers.render.orbit_cameras`). ``distance`` also sets the mesh
-    tolerance (``mesh_tolerance`` times it). ``match_dark_threshold`` is the
-    matcher's dark mask: 0.06 masks a black background, 0 masks nothing (for
-    scenes whose background or surfaces may be dark). ``materials`` may mix
-    :class:`workers.render.Material` and :class:`workers.render.PhotoMaterial`.
-    """
-
-    name: str
-    primitives: tuple
-    materials: tuple
-    target: tuple[float, float, float]
-    distance: float
-    elevation_deg: float
-    baseline_angle_deg: float = 10.0
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)  # black: "nothing", masked by the matcher
-    light: tuple[float, float, float] = (0.45, -0.35, 0.82)
-    ambient: float = 0.4
-    views: tuple | None = None
-    focal_factor: float | None = None
-    match_dark_threshold: float = MATCH_DARK_THRESHOLD
-    mesh_tolerance: float = MESH_TOLERANCE
-    description: str = ""
-
-
-def _castle(seed: int) -> SyntheticSpec:
-    M = (
-        rd.Material((0.45, 0.55, 0.3), scale=0.025, contrast=0.65),  # 0 ground
-        rd.Material((0.8, 0.74, 0.6), scale=0.018, contrast=0.65),  # 1 stone
-        rd.Material((0.75, 0.3, 0.22), scale=0.015, contrast=0.65),  # 2 roof tiles
-        rd.Material((0.6, 0.6, 0.65), scale=0.018, contrast=0.65),  # 3 grey stone
-    )
-    P = [
-        rd.box((-3.0, -3.0, -0.1), (3.0, 3.0, 0.0), material=0),
-        # keep with a ridged roof
-        rd.box((-0.6, -0.4, 0.0), (0.6, 0.5, 0.9), material=1),
-        rd.gable_roof((-0.65, -0.45, 0.9), (0.65, 0.55), 0.4, axis=0, material=2),
-        # towers with pyramid roofs
-        rd.box((-1.35, 0.15, 0.0), (-0.85, 0.65, 1.4), material=3),
-        rd.pyramid_roof((-1.4, 0.1, 1.4), (-0.8, 0.7), 0.5, material=2),
-        rd.box((0.85, -0.95, 0.0), (1.25, -0.55, 1.1), material=3),
-        rd.pyramid_roof((0.8, -1.0, 1.1), (1.3, -0.5), 0.45, material=2),
-        # front wall and gate tower: occluders in front of the keep
-        rd.box((-1.1, -1.25, 0.0), (0.8, -1.1, 0.45), material=1),
-        rd.box((-0.25, -1.35, 0.0), (0.2, -1.0, 0.7), material=3),
-        rd.pyramid_roof((-0.3, -1.4, 0.7), (0.25, -0.95), 0.3, material=2),
-        # a house with a roof ridge along y
-        rd.box((0.9, 0.3, 0.0), (1.6, 0.95, 0.5), material=1),
-        rd.gable_roof((0.85, 0.25, 0.5), (1.65, 1.0), 0.35, axis=1, material=2),
-    ]
-    return SyntheticSpec("castle", tuple(P), M, (0.0, -0.1, 0.5), 6.0, 30.0, 10.0)
-
-
-def _relief(seed: int) -> SyntheticSpec:
-    rng = np.random.default_rng([seed, 101])
-    n = 10
-    bumps = np.column_stack([
-        rng.uniform(-2.0, 2.0, n), rng.uniform(-2.0, 2.0, n), rng.uniform(0.28, 0.6, n),
-        rng.choice([-1.0, 1.0], n, p=[0.3, 0.7]) * rng.uniform(0.08, 0.3, n),
-    ])
-    ang = rng.uniform(0, np.pi, 2)
-    k = rng.uniform(2.5, 5.0, 2)
-    waves = np.column_stack([k * np.cos(ang), k * np.sin(ang), rng.uniform(0, 2 * np.pi, 2), rng.uniform(0.02, 0.04, 2)])
-    hf = rd.HeightField((-2.4, 2.4), (-2.4, 2.4), -0.6, 0.0, bumps, waves, material=0)
-    M = (rd.Material((0.72, 0.62, 0.48), scale=0.016, contrast=0.65),)
-    return SyntheticSpec("relief", (hf,), M, (0.0, 0.0, 0.0), 4.5, 55.0, 10.0)
-
-
-def _vase(seed: int) -> SyntheticSpec:
-    M = (
-        rd.Material((0.5, 0.5, 0.45), scale=0.025, contrast=0.65),  # 0 table
-        rd.Material((0.3, 0.45, 0.75), scale=0.012, contrast=0.65),  # 1 glaze
-        rd.Material((0.85, 0.5, 0.2), scale=0.012, contrast=0.65),  # 2 ball
-    )
-    body = rd.Revolution((0.0, 0.0), 0.0, 1.4, 0.18, [(0.45, 0.25, 0.30), (1.1, 0.1, -0.06), (1.4, 0.08, 0.08)], material=1)
-    a = np.radians(-40.0)  # handle on the side towards the cameras
-    radial = np.array([np.cos(a), np.sin(a), 0.0])
-    handle = rd.Torus(tuple(0.36 * radial + [0, 0, 0.85]), (-np.sin(a), np.cos(a), 0.0), 0.26, 0.045, material=1)
-    ball = rd.Sphere((-0.7, -0.65, 0.22), 0.22, material=2)
-    table = rd.box((-2.5, -2.5, -0.1), (2.5, 2.5, 0.0), material=0)
-    return SyntheticSpec("vase", (table, body, handle, ball), M, (0.0, 0.0, 0.6), 4.0, 25.0, 10.0)
-
-
-_BUILDERS = {"castle": _castle, "relief": _relief, "vase": _vase}
-
-
-def scene_spec(name: str, *, seed: int = 0) -> SyntheticSpec:
-    """The analytic scene ``name`` (one of :data:`SCENES`)."""
-    if name not in _BUILDERS:
-        raise SynthError(f"synth: name = {name!r}: unknown scene, choose one of {', '.join(SCENES)}")
-    return _BUILDERS[name](int(seed))
-
-
 def _check_args(name, seed, perturb_centres, width, height, num_cameras, samples, threads, focal_factor=None):
-    if not isinstance(name, SyntheticSpec) and name not in _BUILDERS:
+    if not isinstance(name, SyntheticSpec) and name not in SCENES:
         raise SynthError(f"synth: name = {name!r}: unknown scene, choose one of {', '.join(SCENES)}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise SynthError(f"synth: seed = {seed!r}: must be a non-negative integer")
@@ -166,16 +61,6 @@ def _spec_and_count(name, seed, num_cameras):
     count = 6 if num_cameras is None else num_cameras
     _check_args(name, seed, 0.0, 16, 16, count, 1, 1)
     return (spec if spec is not None else scene_spec(name, seed=seed)), count
-
-
-def _rig(spec, num_cameras, width, height, focal_factor):
-    """(K, R, C) of every camera of ``spec`` (its ``views``, else its arc)."""
-    factor = spec.focal_factor if focal_factor is None else focal_factor
-    focal = None if factor is None else float(factor) * width
-    if spec.views is not None:
-        return rd.orbit_cameras(spec.target, spec.views, width=width, height=height, focal=focal)
-    return rd.arc_cameras(spec.target, spec.distance, spec.elevation_deg, num_cameras, width=width, height=height,
-                          baseline_angle_deg=spec.baseline_angle_deg, focal=focal)
 
 
 def _render_views(spec, rig, width, height, samples, seed, threads):
@@ -262,7 +147,7 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
     Parameters
     ----------
     name : {"castle", "relief", "vase"} or SyntheticSpec
-        A named scene of :data:`SCENES`, or a scene spec of the caller's
+        A named scene of :data:`workers.synthetic.scenes.SCENES`, or a scene spec of the caller's
         (e.g. ``benchmarks/testbed_scenes.py``).
     out : path of the scene folder to create (must be absent or empty unless ``overwrite``).
     seed : int, selects texture, image noise, relief geometry and the perturbation.
@@ -283,7 +168,7 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
     focal_factor : float in [0.1, 10], optional
         Focal length in pixels / ``width`` (default: the spec's
         ``focal_factor``, else 1.2, the default of
-        :func:`workers.render.arc_cameras`). Smaller shows the object smaller
+        :func:`workers.synthetic.cameras.arc_cameras`). Smaller shows the object smaller
         in the frame, with more background.
 
     Returns
@@ -299,7 +184,7 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
         unknown = sorted(set(perturb_cameras) - set(ids))
         if unknown:
             raise SynthError(f"synth: perturb_cameras = {list(perturb_cameras)!r}: unknown camera(s) {', '.join(unknown)}")
-    rig = _rig(spec, num_cameras, width, height, focal_factor)
+    rig = spec_cameras(spec, num_cameras, width, height, focal_factor)
     t0 = time.perf_counter()
     rendered, depth_list = _render_views(spec, rig, width, height, samples, seed, threads)
     images = dict(zip(ids, rendered))
@@ -312,8 +197,7 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
     info = _info(spec, depths, seed=seed, width=width, height=height, samples=samples, tolerance=tolerance,
                  perturb_centres=perturb_centres)
     mean_depth = info["mean_depth"]
-    box = np.array([p.bounds() for p in spec.primitives])
-    bounds = np.stack([box[:, 0].min(axis=0), box[:, 1].max(axis=0)])
+    bounds = scene_bounds(spec.primitives)
     cameras = tuple(Camera(cid, f"images/{cid}.png", width, height, K, R, C) for cid, (K, R, C) in zip(ids, rig))
     with staged_directory(out, overwrite=overwrite) as tmp:
         scene = Scene(tmp, cameras, (), None, bounds, {"comment": f"synthetic scene {spec.name!r}, seed {seed}"})

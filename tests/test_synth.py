@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from service.cli import main
-from service.synth import SCENES, SynthError, make_synthetic, scene_spec
+from service.synth import SynthError, make_synthetic
+from workers.synthetic.scenes import SCENES, scene_spec
 from storage import images
 from storage.errors import InputError
 from storage.mesh import MeshPart, read_ply, write_ply

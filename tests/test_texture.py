@@ -1,11 +1,12 @@
-"""Photo textures of the synthetic renderer (workers/texture.py) and scene specs handed to make_synthetic."""
+"""Photo textures of the synthetic renderer (workers/synthetic/photo_texture.py) and scene specs handed to make_synthetic."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from service.synth import SynthError, SyntheticSpec, make_synthetic
+from service.synth import SynthError, make_synthetic
+from workers.synthetic.scenes import SyntheticSpec
 from storage import images
 from storage.synth import read_gt_info
 from workers import geometry
