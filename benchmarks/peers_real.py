@@ -3,9 +3,9 @@
 For each data set: import (``depfusion import middlebury``) into the work
 folder, match (``depfusion match``), run depfusion and the peers on the same
 input, then the silhouette consistency of every result
-(``workers.silhouette.silhouette_consistency``): the share of its vertices
+(``workers.matching.silhouette.silhouette_consistency``): the share of its vertices
 that project inside the object's silhouette in every view that sees them,
-silhouettes by the Middlebury recipe (``workers.silhouette.silhouette_mask``:
+silhouettes by the Middlebury recipe (``workers.matching.silhouette.silhouette_mask``:
 threshold 0.19, dilate 10 px, erode 7 px). The images are read from
 ``../shared/data/middlebury`` and never copied into the repository.
 """

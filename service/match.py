@@ -2,9 +2,10 @@
 
 For each pair: rectify, SGBM in both directions with sub-pixel disparities,
 left-right check, speckle filter, back to original pixels
-(:func:`workers.stereo.match_views`); in an image whose border is a uniform
-near-black backdrop (the Middlebury set-up, :func:`workers.silhouette.dark_backdrop`)
-matches on near-black pixels are dropped. The matches go to
+(:func:`workers.matching.stereo.match_views`); in an image whose border is
+a uniform near-black backdrop (the Middlebury set-up,
+:func:`workers.matching.silhouette.dark_backdrop`) matches on near-black
+pixels are dropped. The matches go to
 ``pairs/<a>-<b>.npz`` and ``scene.json`` is rewritten with the new pairs,
 replacing earlier pairs between the same two cameras. They are the input
 "disparity maps" of the fusion (thesis section 3.1).
@@ -88,7 +89,7 @@ class MatchReport:
 
 
 def auto_pairs(scene, max_pairs_per_camera: int = 2) -> list[tuple[str, str]]:
-    """Neighbouring pairs by viewing direction (:func:`workers.pairs.choose_pairs`).
+    """Neighbouring pairs by viewing direction (:func:`workers.matching.pairs.choose_pairs`).
 
     The scene centre is the middle of ``scene.bounds`` when present, else
     the point nearest to all optical axes.
@@ -165,7 +166,7 @@ def match_scene(scene_root, *, pairs="auto", max_pairs_per_camera=2, processes=1
         Pixels darker than this (0..1, every channel) are never matched;
         0 disables the mask. ``"auto"`` (default) masks below
         :data:`DARK_THRESHOLD` = 0.22 only the images whose border is a
-        uniform near-black backdrop (:func:`workers.silhouette.dark_backdrop`),
+        uniform near-black backdrop (:func:`workers.matching.silhouette.dark_backdrop`),
         and matches every pixel of the others: a fixed threshold drops dark
         but textured surfaces of ordinary photos (shadows, dark paint,
         foliage), while on Middlebury's black backdrop the mask keeps the

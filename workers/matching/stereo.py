@@ -187,17 +187,38 @@ def rectify_pair(K1, R1, C1, K2, R2, C2, size1, size2, *, max_area_ratio=2.0):
     baseline = float(np.linalg.norm(C2 - C1))
     if not baseline > 0:
         raise ValueError("camera centres C1 and C2 coincide: no baseline to rectify")
+    R, vertical = _baseline_along_x(_common_orientation(K1, R1, C1, K2, R2, C2, (w1, h1)), C2 - C1)
+    Ks, size = _rectified_intrinsics(R, ((K1, R1, (w1, h1)), (K2, R2, (w2, h2))), max_area_ratio)
+    Ko = (K1, K2)
+    Rs = (R1, R2)
+    H = [Ks[i] @ R @ Rs[i].T @ np.linalg.inv(Ko[i]) for i in range(2)]
+    return Rectification(H[0], H[1], size, R, Ks[0], Ks[1], baseline, bool(vertical))
+
+
+def _common_orientation(K1, R1, C1, K2, R2, C2, size1):
+    """World -> rectified rotation shared by both views, from ``cv2.stereoRectify``.
+
+    The pose of camera 2 relative to camera 1 is ``X_2 = R_rel X_1 + t``,
+    ``R_rel = R2 R1^T``, ``t = -R2 (C2 - C1)``; the two rotations it returns
+    must agree (same plane, same axes), else their nearest common rotation is
+    taken.
+    """
     R_rel = R2 @ R1.T
     t = -R2 @ (C2 - C1)
     zero = np.zeros(5)
-    r1, r2, _, _, _, _, _ = cv2.stereoRectify(K1, zero, K2, zero, (w1, h1), R_rel, t.reshape(3, 1), flags=0, alpha=-1)
-    # world -> rectified orientation; both must agree (same plane, same axes)
+    r1, r2, _, _, _, _, _ = cv2.stereoRectify(K1, zero, K2, zero, size1, R_rel, t.reshape(3, 1), flags=0, alpha=-1)
     Rw = r1 @ R1
     Rw2 = r2 @ R2
     if np.max(np.abs(Rw - Rw2)) > 1e-6:
         u, _, vt = np.linalg.svd(Rw + Rw2)
         Rw = u @ vt
-    b = Rw @ (C2 - C1)
+    return Rw
+
+
+def _baseline_along_x(Rw, baseline_vector):
+    """``Rw`` turned about the optical axis by a multiple of 90 degrees so that ``R (C2 - C1)`` points
+    along +x; returns ``(R, vertical)``, ``vertical`` when the turn is +-90 degrees."""
+    b = Rw @ baseline_vector
     vertical = abs(b[1]) > abs(b[0])
     if vertical:
         s = np.sign(b[1])
@@ -208,18 +229,27 @@ def rectify_pair(K1, R1, C1, K2, R2, C2, size1, size2, *, max_area_ratio=2.0):
     R = M @ Rw
     if np.linalg.det(R) < 0:  # pragma: no cover - stereoRectify returns rotations
         raise ValueError("rectification is not a rotation")
+    return R, vertical
 
+
+def _rectified_intrinsics(R, views, max_area_ratio):
+    """Rectified ``K1``, ``K2`` and the canvas ``(width, height)`` for the rectified orientation ``R``.
+
+    ``views`` are ``(K, R_i, (w, h))`` of the two cameras. The focal length is
+    the mean of the original ones, reduced if the canvas would exceed
+    ``max_area_ratio`` times the larger original image; rows are cropped to
+    those both views see, each view gets its own x offset.
+    """
+    (K1, _, (w1, h1)), (K2, _, (w2, h2)) = views
     f = float(np.mean([K1[0, 0], K1[1, 1], K2[0, 0], K2[1, 1]]))
-    G = []
     corners = []
-    for K, Ri, (w, h), name in ((K1, R1, (w1, h1), "camera 1"), (K2, R2, (w2, h2), "camera 2")):
+    for (K, Ri, (w, h)), name in zip(views, ("camera 1", "camera 2")):
         A = R @ Ri.T @ np.linalg.inv(K)  # original pixel -> rectified ray
         c = np.array([[-0.5, -0.5, 1], [w - 0.5, -0.5, 1], [w - 0.5, h - 0.5, 1], [-0.5, h - 0.5, 1]]).T
         rays = A @ c
         if np.any(rays[2] <= 1e-9 * np.abs(rays).max()):
             raise ValueError(f"{name}: image does not lie in front of the rectified plane (views too verged)")
         corners.append(rays[:2] / rays[2])  # normalised rectified coords of the image corners
-        G.append(A)
     lo = [c.min(axis=1) for c in corners]
     hi = [c.max(axis=1) for c in corners]
     y_lo = max(lo[0][1], lo[1][1])
@@ -234,13 +264,8 @@ def rectify_pair(K1, R1, C1, K2, R2, C2, size1, size2, *, max_area_ratio=2.0):
     width = int(np.ceil(f * width_n))
     height = int(np.ceil(f * (y_hi - y_lo)))
     # rectified pixel u = f x_n - f lo_x - 0.5, so the extreme corner sits on a pixel border
-    Ks = []
-    for i in range(2):
-        Ks.append(np.array([[f, 0.0, -f * lo[i][0] - 0.5], [0.0, f, -f * y_lo - 0.5], [0.0, 0.0, 1.0]]))
-    Ko = (K1, K2)
-    Rs = (R1, R2)
-    H = [Ks[i] @ R @ Rs[i].T @ np.linalg.inv(Ko[i]) for i in range(2)]
-    return Rectification(H[0], H[1], (width, height), R, Ks[0], Ks[1], baseline, bool(vertical))
+    Ks = [np.array([[f, 0.0, -f * lo[i][0] - 0.5], [0.0, f, -f * y_lo - 0.5], [0.0, 0.0, 1.0]]) for i in range(2)]
+    return Ks, (width, height)
 
 
 def shift_second_view(rect, shift):
@@ -736,6 +761,42 @@ def match_views(image1, image2, K1, R1, C1, K2, R2, C2, *, bounds=None, foregrou
     -------
     ViewMatches
     """
+    image1, image2 = _check_images(image1, image2, foreground1, foreground2)
+    size1 = (image1.shape[1], image1.shape[0])
+    size2 = (image2.shape[1], image2.shape[0])
+    rect = rectify_pair(K1, R1, C1, K2, R2, C2, size1, size2)
+    C1 = np.asarray(C1, dtype=np.float64).reshape(3)
+    C2 = np.asarray(C2, dtype=np.float64).reshape(3)
+    sgbm = {"block_size": block_size, "uniqueness_ratio": uniqueness_ratio, "mode": mode}
+    drange = None if bounds is None else disparity_range_from_box(rect, C1, bounds)
+    source = "bounds"
+    if drange is None:
+        wide = _wide_disparity_range(rect, C1, R1, C2, R2, wide_depth_factor)
+        drange = _coarse_or_wide_range(rect, image1, image2, foreground1, wide, coarse_scale, sgbm)
+        source = "coarse" if drange is not None else "wide"
+        drange = wide if drange is None else drange
+    dmin, dmax = drange[0] - margin, drange[1] + margin
+    # shift so the search starts at 0 (the canvas of view 2 moves; matches do not)
+    shift = float(np.floor(dmin)) - 1.0
+    rect = shift_second_view(rect, shift)
+    left = warp_to_rectified(image1, rect.H1, rect.size)
+    right = warp_to_rectified(image2, rect.H2, rect.size)
+    if speckle_size is None:
+        speckle_size = max(10, (rect.size[0] * rect.size[1]) // 3000)
+    d, searched = _filtered_disparity(left, right, dmin - shift, dmax - shift, lr_max_diff=lr_max_diff,
+                                      speckle_size=speckle_size, speckle_diff=speckle_diff, **sgbm)
+    d = _valid_disparity(d, rect, C1, image1.shape[:2], image2.shape[:2], bounds, box_margin)
+    x1, x2 = disparity_to_matches(d, rect.H1, rect.H2)
+    keep = np.ones(len(x1), dtype=bool)
+    if foreground1 is not None:
+        keep &= _sample_mask(np.asarray(foreground1, bool), x1)
+    if foreground2 is not None:
+        keep &= _sample_mask(np.asarray(foreground2, bool), x2)
+    return ViewMatches(x1[keep], x2[keep], rect, d, (int(searched[0] + shift), int(searched[1] + shift)), source)
+
+
+def _check_images(image1, image2, foreground1, foreground2):
+    """The two images as arrays, after checking dtypes and shapes (foreground masks: the images' shape)."""
     image1 = np.asarray(image1)
     image2 = np.asarray(image2)
     for name, img in (("image1", image1), ("image2", image2)):
@@ -746,63 +807,42 @@ def match_views(image1, image2, K1, R1, C1, K2, R2, C2, *, bounds=None, foregrou
     for name, fg, img in (("foreground1", foreground1, image1), ("foreground2", foreground2, image2)):
         if fg is not None and np.shape(fg) != img.shape[:2]:
             raise ValueError(f"{name} must have shape {img.shape[:2]}, got {np.shape(fg)}")
-    size1 = (image1.shape[1], image1.shape[0])
-    size2 = (image2.shape[1], image2.shape[0])
-    rect = rectify_pair(K1, R1, C1, K2, R2, C2, size1, size2)
-    C1 = np.asarray(C1, dtype=np.float64).reshape(3)
-    C2 = np.asarray(C2, dtype=np.float64).reshape(3)
+    return image1, image2
 
-    drange = None
-    source = "bounds"
-    if bounds is not None:
-        drange = disparity_range_from_box(rect, C1, bounds)
-    if drange is None:
-        source = "coarse"
-        X0 = optical_axes_convergence(C1, np.asarray(R1)[2], C2, np.asarray(R2)[2])
-        if X0 is not None:
-            z0 = float(((X0 - C1) @ rect.R.T)[2])
-        if X0 is None or not z0 > 0:
-            # axes do not converge in front: search depths from 2 baselines to infinity
-            wide = (float(rect.disparity_of_depth(1e12)), float(rect.disparity_of_depth(2.0 * rect.baseline)))
-        else:
-            wide = (float(rect.disparity_of_depth(z0 * wide_depth_factor)),
-                    float(rect.disparity_of_depth(z0 / wide_depth_factor)))
-        # bring the wide range near zero to keep the padded canvases small
-        r0 = shift_second_view(rect, wide[0])
-        left = warp_to_rectified(image1, r0.H1, r0.size)
-        right = warp_to_rectified(image2, r0.H2, r0.size)
-        fgr = None if foreground1 is None else warp_to_rectified(np.asarray(foreground1, bool), r0.H1, r0.size,
-                                                                 interpolation="nearest")
-        coarse = coarse_disparity_range(left, right, (0.0, wide[1] - wide[0]), mask=fgr, scale=coarse_scale,
-                                        block_size=block_size, uniqueness_ratio=uniqueness_ratio, mode=mode)
-        if coarse is None:
-            source = "wide"
-            drange = wide
-        else:
-            drange = (coarse[0] + wide[0], coarse[1] + wide[0])
-            extra = 0.1 * (drange[1] - drange[0])
-            drange = (drange[0] - extra, drange[1] + extra)
-    dmin, dmax = drange[0] - margin, drange[1] + margin
-    # shift so the search starts at 0 (the canvas of view 2 moves; matches do not)
-    shift = float(np.floor(dmin)) - 1.0
-    rect = shift_second_view(rect, shift)
-    left = warp_to_rectified(image1, rect.H1, rect.size)
-    right = warp_to_rectified(image2, rect.H2, rect.size)
-    if speckle_size is None:
-        speckle_size = max(10, (rect.size[0] * rect.size[1]) // 3000)
-    d, searched = _filtered_disparity(left, right, dmin - shift, dmax - shift, block_size=block_size,
-                                      uniqueness_ratio=uniqueness_ratio, mode=mode, lr_max_diff=lr_max_diff,
-                                      speckle_size=speckle_size, speckle_diff=speckle_diff)
-    valid = _inside_images(d, rect, image1.shape[:2], image2.shape[:2])
+
+def _wide_disparity_range(rect, C1, R1, C2, R2, wide_depth_factor):
+    """Disparities of the depths ``z0 / wide_depth_factor .. z0 * wide_depth_factor`` around the optical
+    axes' convergence ``z0``; from 2 baselines to infinity when the axes do not converge in front."""
+    X0 = optical_axes_convergence(C1, np.asarray(R1)[2], C2, np.asarray(R2)[2])
+    if X0 is not None:
+        z0 = float(((X0 - C1) @ rect.R.T)[2])
+    if X0 is None or not z0 > 0:
+        return (float(rect.disparity_of_depth(1e12)), float(rect.disparity_of_depth(2.0 * rect.baseline)))
+    return (float(rect.disparity_of_depth(z0 * wide_depth_factor)), float(rect.disparity_of_depth(z0 / wide_depth_factor)))
+
+
+def _coarse_or_wide_range(rect, image1, image2, foreground1, wide, coarse_scale, sgbm):
+    """The disparity range a coarse pass over ``wide`` finds (widened by 10 % on both ends), or None."""
+    # bring the wide range near zero to keep the padded canvases small
+    r0 = shift_second_view(rect, wide[0])
+    left = warp_to_rectified(image1, r0.H1, r0.size)
+    right = warp_to_rectified(image2, r0.H2, r0.size)
+    fgr = None if foreground1 is None else warp_to_rectified(np.asarray(foreground1, bool), r0.H1, r0.size,
+                                                             interpolation="nearest")
+    coarse = coarse_disparity_range(left, right, (0.0, wide[1] - wide[0]), mask=fgr, scale=coarse_scale, **sgbm)
+    if coarse is None:
+        return None
+    drange = (coarse[0] + wide[0], coarse[1] + wide[0])
+    extra = 0.1 * (drange[1] - drange[0])
+    return (drange[0] - extra, drange[1] + extra)
+
+
+def _valid_disparity(d, rect, C1, shape1, shape2, bounds, box_margin):
+    """``d`` with NaN where a match leaves an image or (with ``bounds`` and ``box_margin``) its
+    triangulated point leaves the box grown by ``box_margin``."""
+    valid = _inside_images(d, rect, shape1, shape2)
     if bounds is not None and box_margin is not None:
         v, u = np.nonzero(valid)
         out = ~points_in_box(_rectified_points(rect, C1, u, v, d[v, u]), bounds, margin=box_margin)
         valid[v[out], u[out]] = False
-    d = np.where(valid, d, np.float32(np.nan))
-    x1, x2 = disparity_to_matches(d, rect.H1, rect.H2)
-    keep = np.ones(len(x1), dtype=bool)
-    if foreground1 is not None:
-        keep &= _sample_mask(np.asarray(foreground1, bool), x1)
-    if foreground2 is not None:
-        keep &= _sample_mask(np.asarray(foreground2, bool), x2)
-    return ViewMatches(x1[keep], x2[keep], rect, d, (int(searched[0] + shift), int(searched[1] + shift)), source)
+    return np.where(valid, d, np.float32(np.nan))
