@@ -1,5 +1,5 @@
 """Files of ``depfusion report``: the report folder, its PNG figures, HTML and
-the vendored viewer assets (package data under ``service/report_assets``).
+the vendored viewer assets (package data under ``service/report/assets``).
 
 A report is written into ``DIR.tmp-<pid>`` beside ``DIR`` and renamed into
 place when complete (:class:`ReportFolder`), so a failed report leaves
@@ -37,8 +37,8 @@ __all__ = [
 
 #: Marker file that identifies a depfusion report folder (safe to replace).
 MARKER = ".depfusion-report"
-ASSET_PACKAGE = "service"
-ASSET_DIR = "report_assets"
+ASSET_PACKAGE = "service.report"
+ASSET_DIR = "assets"
 
 
 class ReportDirError(InputError):

@@ -1,4 +1,4 @@
-"""Known-answer tests of the stereo kernels (workers/stereo.py, pairs.py, silhouette.py)."""
+"""Known-answer tests of the stereo kernels (workers/matching/stereo.py, pairs.py, silhouette.py)."""
 
 from __future__ import annotations
 

@@ -5,7 +5,8 @@ Colouring (:func:`scalar_colours`, :func:`label_colours`, :func:`order_colours`)
 is plain numpy plus a matplotlib colour map lookup; drawing
 (:func:`render_map`, :func:`render_plot`) builds a matplotlib ``Figure`` on the
 Agg canvas (no pyplot, no display, no files) and returns its pixels, so the
-caller decides where they go (``storage.report.write_png``).
+caller decides where they go (``storage.report.write_png``). Used by
+:mod:`service.report.build`.
 
 Fixed colours follow the thesis captions where they give them: Figure 3.14
 (visibility) red v = 2, yellow v = 1, blue v = 0, discontinuities here black;
@@ -244,15 +245,30 @@ def render_map(rgb, *, title, colorbar=None, legend=None, dpi=72):
     (h, w, 4) ndarray of uint8
         RGBA pixels of the figure, opaque.
     """
-    import cv2
-    from matplotlib import colormaps
-    from matplotlib.figure import Figure
-
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"rgb must be an (H, W, 3) uint8 array, got {rgb.dtype} {rgb.shape}")
     if not dpi > 0:
         raise ValueError(f"dpi must be > 0, got {dpi}")
+    base, (top, left, img_h, img_w) = _framed_map(rgb, dpi)
+    H, W = base.shape[:2]
+    margin = int(round(_MARGIN_INCH * dpi))
+    texts = [(left, margin + int(round(_TITLE_INCH * dpi)) // 2, title, {"fontsize": 10, "va": "center", "ha": "left"})]
+    x0 = left + img_w + int(0.18 * dpi)
+    if colorbar is not None and colorbar.get("limits") is not None:
+        texts += _draw_colourbar(base, colorbar, x0, top, img_h, W - margin, dpi)
+    if legend:
+        texts += _draw_legend(base, legend, x0, top, dpi)
+    return _with_texts(base, texts, dpi)
+
+
+def _framed_map(rgb, dpi):
+    """White canvas of :func:`map_figure_size` with ``rgb`` resampled into its image box, framed in grey.
+
+    Returns the (H, W, 3) canvas and the image box ``(top, left, height, width)``.
+    """
+    import cv2
+
     H, W = map_figure_size(rgb.shape, dpi=dpi)
     margin = int(round(_MARGIN_INCH * dpi))
     title_h = int(round(_TITLE_INCH * dpi))
@@ -268,32 +284,51 @@ def render_map(rgb, *, title, colorbar=None, legend=None, dpi=72):
     base[min(top + img_h, H - 1), left - 1:left + img_w + 1] = frame
     base[top - 1:top + img_h + 1, left - 1] = frame
     base[top - 1:top + img_h + 1, min(left + img_w, W - 1)] = frame
-    texts = [(left, margin + title_h // 2, title, {"fontsize": 10, "va": "center", "ha": "left"})]
-    x0 = left + img_w + int(0.18 * dpi)
-    if colorbar is not None and colorbar.get("limits") is not None:
-        vmin, vmax = (float(v) for v in colorbar["limits"])
-        log = bool(colorbar.get("log"))
-        bar_w = max(4, int(0.16 * dpi))
-        bar_top, bar_h = top + int(0.05 * img_h), max(8, int(0.9 * img_h))
-        lut = (colormaps[colorbar.get("cmap", "viridis")](np.linspace(1.0, 0.0, bar_h))[:, :3] * 255 + 0.5).astype(np.uint8)
-        base[bar_top:bar_top + bar_h, x0:x0 + bar_w] = lut[:, None, :]
-        ticks, labels = _colourbar_ticks(vmin, vmax, log)
-        for t, text in zip(ticks, labels):
-            f = (np.log(t / vmin) / np.log(vmax / vmin)) if log else (t - vmin) / (vmax - vmin)
-            y = bar_top + int(round((1.0 - f) * (bar_h - 1)))
-            base[y, x0 + bar_w:x0 + bar_w + 4] = 0
-            texts.append((x0 + bar_w + 6, y, text, {"fontsize": 7, "va": "center", "ha": "left"}))
-        if colorbar.get("label"):
-            texts.append((W - margin, bar_top + bar_h // 2, colorbar["label"],
-                          {"fontsize": 8, "va": "center", "ha": "right", "rotation": 90}))
-    if legend:
-        size = max(4, int(0.14 * dpi))
-        y = top + size // 2
-        for text, colour in legend:
-            base[y - size // 2:y - size // 2 + size, x0:x0 + size] = 80
-            base[y - size // 2 + 1:y - size // 2 + size - 1, x0 + 1:x0 + size - 1] = np.asarray(colour, np.uint8)
-            texts.append((x0 + size + 5, y, text, {"fontsize": 7, "va": "center", "ha": "left"}))
-            y += int(size * 1.7)
+    return base, (top, left, img_h, img_w)
+
+
+def _draw_colourbar(base, colorbar, x0, top, img_h, label_x, dpi):
+    """Draw the colour bar of ``colorbar`` at column ``x0`` beside an image box of height ``img_h``
+    starting at row ``top``; returns the texts (ticks, label at column ``label_x``) to draw on it."""
+    from matplotlib import colormaps
+
+    vmin, vmax = (float(v) for v in colorbar["limits"])
+    log = bool(colorbar.get("log"))
+    bar_w = max(4, int(0.16 * dpi))
+    bar_top, bar_h = top + int(0.05 * img_h), max(8, int(0.9 * img_h))
+    lut = (colormaps[colorbar.get("cmap", "viridis")](np.linspace(1.0, 0.0, bar_h))[:, :3] * 255 + 0.5).astype(np.uint8)
+    base[bar_top:bar_top + bar_h, x0:x0 + bar_w] = lut[:, None, :]
+    texts = []
+    ticks, labels = _colourbar_ticks(vmin, vmax, log)
+    for t, text in zip(ticks, labels):
+        f = (np.log(t / vmin) / np.log(vmax / vmin)) if log else (t - vmin) / (vmax - vmin)
+        y = bar_top + int(round((1.0 - f) * (bar_h - 1)))
+        base[y, x0 + bar_w:x0 + bar_w + 4] = 0
+        texts.append((x0 + bar_w + 6, y, text, {"fontsize": 7, "va": "center", "ha": "left"}))
+    if colorbar.get("label"):
+        texts.append((label_x, bar_top + bar_h // 2, colorbar["label"],
+                      {"fontsize": 8, "va": "center", "ha": "right", "rotation": 90}))
+    return texts
+
+
+def _draw_legend(base, legend, x0, top, dpi):
+    """Draw the legend swatches at column ``x0`` from row ``top``; returns their texts."""
+    texts = []
+    size = max(4, int(0.14 * dpi))
+    y = top + size // 2
+    for text, colour in legend:
+        base[y - size // 2:y - size // 2 + size, x0:x0 + size] = 80
+        base[y - size // 2 + 1:y - size // 2 + size - 1, x0 + 1:x0 + size - 1] = np.asarray(colour, np.uint8)
+        texts.append((x0 + size + 5, y, text, {"fontsize": 7, "va": "center", "ha": "left"}))
+        y += int(size * 1.7)
+    return texts
+
+
+def _with_texts(base, texts, dpi):
+    """RGBA pixels of ``base`` with ``texts`` ((x, y) pixel, text, matplotlib keywords) drawn by matplotlib."""
+    from matplotlib.figure import Figure
+
+    H, W = base.shape[:2]
     fig = Figure(figsize=(W / dpi, H / dpi), dpi=dpi)
     fig.figimage(base, 0, 0, origin="upper")
     for x, y, text, kw in texts:

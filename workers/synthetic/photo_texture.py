@@ -1,4 +1,4 @@
-"""Photographic surface texture for the synthetic renderer (:mod:`workers.render`).
+"""Photographic surface texture for the synthetic renderer (:mod:`workers.synthetic.render`).
 
 A :class:`PhotoMaterial` takes its albedo from a photograph handed in by the
 caller (an array; reading the file is the caller's business). The photo is
