@@ -8,14 +8,15 @@ import numpy as np
 import pytest
 
 from service.cli import main
-from service.synth import SCENES, SynthError, make_synthetic, scene_spec
+from service.synth import SynthError, make_synthetic
+from workers.synthetic.scenes import SCENES, scene_spec
 from storage import images
 from storage.errors import InputError
 from storage.mesh import MeshPart, read_ply, write_ply
 from storage.scene import load_scene, read_matches
 from storage.synth import OutputExistsError, read_cameras_true, read_gt_depth, read_gt_info
 from workers import geometry
-from workers import render as rd
+from workers import synthetic as rd
 
 W, H, N = 160, 120, 3
 
