@@ -962,7 +962,7 @@ def ingest(scene_root, out, *, overwrite: bool = False, each=None) -> Path:
     """Validate a scene and write it into a new store ``out`` (layout 1).
 
     Pairs given as disparity maps become matches via
-    ``workers.stereo.disparity_to_matches``; every pair's matches are
+    ``workers.matching.stereo.disparity_to_matches``; every pair's matches are
     triangulated (``workers.geometry.triangulate``). The store is written to
     ``out.tmp-<pid>`` and renamed to ``out`` at the end, so a failed ingest
     leaves nothing behind.
