@@ -18,7 +18,6 @@ similarity transform of all centres that best aligns them to the truth,
 Umeyama), and the fused median error of the unperturbed and the perturbed run.
 
     .venv/bin/python benchmarks/quality.py                       # castle relief vase + perturbed castle
-    .venv/bin/python benchmarks/quality.py --scenes castle --set centre_update=resection
 
 Scenes are cached under ``--workdir``. The last line is
 ``quality castle_median=.. castle_floaters=.. ... centre_ratio=.. centre_aligned_ratio=..``

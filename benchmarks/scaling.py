@@ -165,7 +165,7 @@ def _warm():
     """Import what the tasks import lazily (so the first timed task does not pay for it)."""
     import importlib
 
-    for mod in ("service.tasks", "workers.depth_system", "scipy.sparse.linalg", "scipy.ndimage", "maxflow", "pyamg"):
+    for mod in ("service.tasks", "workers.depth", "scipy.sparse.linalg", "scipy.ndimage", "maxflow"):
         try:
             importlib.import_module(mod)
         except ImportError:

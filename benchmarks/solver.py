@@ -7,17 +7,17 @@ of a main camera gives one correspondence per pair it is in (4 main-main
 pairs, 4 main-supporting pairs: ~3M correspondences at scale 1): the ray
 through a jittered point of the pixel hits the surface, plus Gaussian noise.
 
-Each (scale, method) runs in a child process so that its peak RSS
+Each scale runs in a child process so that its peak RSS
 (``resource.getrusage``) is its own. Build = the kernels ``surface_equations``
-+ ``projective_equations`` + ``centre_prior`` + ``assemble`` (scene synthesis
-is not counted); solve = :func:`workers.depth_system.solve` warm-started from
-the true depths plus noise.
++ ``projective_equations`` + ``assemble`` (scene synthesis is not counted);
+solve = :func:`workers.depth.solve` (SSOR-CG) warm-started from the true
+depths plus noise, the centres constant.
 
-    .venv/bin/python benchmarks/solver.py                      # default method, all scales
-    .venv/bin/python benchmarks/solver.py --methods all --scales 0.25 0.5 1
+    .venv/bin/python benchmarks/solver.py                      # all scales
+    .venv/bin/python benchmarks/solver.py --scales 0.25 0.5 1
 
-The last line is ``solve_s=<float> build_s=<float> peak_rss_mb=<float>`` for
-the default method at scale 1 (when scale 1 is run).
+The last line is ``solve_s=<float> build_s=<float> peak_rss_mb=<float>`` at
+scale 1 (when scale 1 is run).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from workers import depth_system as ds
+from workers import depth as ds
 from workers.geometry import project
 
 
@@ -125,12 +125,11 @@ def build(case):
         vj = case.vis[j] if main else None
         blocks.append(ds.projective_equations(case.mains[i], cj, X, pi, pj, case.vis[i], vj, j_is_main=main))
     layout = ds.UnknownLayout.from_visibility([c.id for c in case.mains], case.vis, [c.C for c in case.mains])
-    blocks.append(ds.centre_prior(layout, blocks))
     A, b = ds.assemble(blocks, layout)
     return A, b, layout
 
 
-def child(scale, method, maxiter):
+def child(scale, maxiter):
     case = make_case(scale)
     n_corr = sum(len(c[3]) for c in case.corr)
     t0 = time.perf_counter()
@@ -138,7 +137,7 @@ def child(scale, method, maxiter):
     build_s = time.perf_counter() - t0
     x0 = ds.initial_vector(layout, case.x0)
     del case.x0
-    x, info = ds.solve(A, b, x0, method=method, maxiter=maxiter, check=False)
+    x, info = ds.solve(A, b, x0, maxiter=maxiter, check=False)
     sol = ds.unpack(x, layout)
     err = np.concatenate([np.abs(d - t)[v > 0] for d, t, v in zip(sol.depths, case.truth, case.vis)])
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -146,54 +145,39 @@ def child(scale, method, maxiter):
                rows=A.shape[0], nnz=A.nnz, build_s=build_s, solve_s=info["seconds"],
                iterations=info["iterations"], residual=info["relative_residual"],
                initial_residual=info["initial_relative_residual"], converged=info["converged"],
-               median_depth_err=float(np.median(err)), max_centre_shift=float(sol.centre_shift.max()),
-               peak_rss_mb=rss)
+               median_depth_err=float(np.median(err)), peak_rss_mb=rss)
     print(json.dumps(out))
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scales", type=float, nargs="+", default=[0.25, 0.5, 1.0, 2.0])
-    ap.add_argument("--methods", nargs="+", default=["default"],
-                    help="'default', 'all' or values of SolverMethod")
     ap.add_argument("--maxiter", type=int, default=3000)
     ap.add_argument("--timeout", type=float, default=900)
-    ap.add_argument("--child", nargs=2, metavar=("SCALE", "METHOD"), help=argparse.SUPPRESS)
+    ap.add_argument("--child", type=float, metavar="SCALE", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.child:
-        scale, method = float(args.child[0]), args.child[1]
-        child(scale, None if method == "default" else method, args.maxiter)
+    if args.child is not None:
+        child(args.child, args.maxiter)
         return
-    methods = args.methods
-    if methods == ["all"]:
-        methods = [m.value for m in ds.SolverMethod]
-    default = ds.default_method().value
     rows = []
-    print(f"default method: {default}")
-    print(f"{'scale':>5} {'method':>10} {'visible':>9} {'corr':>9} {'nnz':>10} {'build_s':>8} {'solve_s':>8} "
-          f"{'iters':>6} {'residual':>9} {'med_err':>9} {'C_shift':>8} {'rss_mb':>8}")
+    print(f"{'scale':>5} {'visible':>9} {'corr':>9} {'nnz':>10} {'build_s':>8} {'solve_s':>8} "
+          f"{'iters':>6} {'residual':>9} {'med_err':>9} {'rss_mb':>8}")
     for scale in args.scales:
-        for method in methods:
-            if method == "splu" or (method in ("cholmod", "cg_amg") and scale > 0.25):
-                # at scale 0.25 SuperLU took > 13 min and 7 GB, CHOLMOD 290 s and 3 GB, the
-                # pyamg setup 170 s and 22 GB: not run at larger scales
-                continue
-            cmd = [sys.executable, __file__, "--child", str(scale), method, "--maxiter", str(args.maxiter)]
-            try:
-                res = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
-            except subprocess.TimeoutExpired:
-                print(f"{scale:>5} {method:>10}  timed out after {args.timeout:.0f} s", flush=True)
-                continue
-            if res.returncode != 0:
-                print(f"{scale:>5} {method:>10}  failed: {res.stderr.strip().splitlines()[-1:]}", flush=True)
-                continue
-            r = json.loads(res.stdout.strip().splitlines()[-1])
-            r["requested"] = method
-            rows.append(r)
-            print(f"{scale:>5} {r['method']:>10} {r['visible']:>9} {r['correspondences']:>9} {r['nnz']:>10} "
-                  f"{r['build_s']:>8.2f} {r['solve_s']:>8.2f} {r['iterations']:>6} {r['residual']:>9.2e} "
-                  f"{r['median_depth_err']:>9.2e} {r['max_centre_shift']:>8.1e} {r['peak_rss_mb']:>8.0f}", flush=True)
-    one = [r for r in rows if r["scale"] == 1.0 and r["method"] == default]
+        cmd = [sys.executable, __file__, "--child", str(scale), "--maxiter", str(args.maxiter)]
+        try:
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
+        except subprocess.TimeoutExpired:
+            print(f"{scale:>5}  timed out after {args.timeout:.0f} s", flush=True)
+            continue
+        if res.returncode != 0:
+            print(f"{scale:>5}  failed: {res.stderr.strip().splitlines()[-1:]}", flush=True)
+            continue
+        r = json.loads(res.stdout.strip().splitlines()[-1])
+        rows.append(r)
+        print(f"{scale:>5} {r['visible']:>9} {r['correspondences']:>9} {r['nnz']:>10} "
+              f"{r['build_s']:>8.2f} {r['solve_s']:>8.2f} {r['iterations']:>6} {r['residual']:>9.2e} "
+              f"{r['median_depth_err']:>9.2e} {r['peak_rss_mb']:>8.0f}", flush=True)
+    one = [r for r in rows if r["scale"] == 1.0]
     if one:
         r = one[0]
         print(f"solve_s={r['solve_s']:.3f} build_s={r['build_s']:.3f} peak_rss_mb={r['peak_rss_mb']:.1f}")

@@ -17,7 +17,7 @@ the command line:
   On machines without that reporting, huge pages save TLB misses in large
   scans; the fusion's hot loops (the solver's sweeps) measured the same with
   and without them (session 9), and their buffers never had them
-  (``workers.normal_kernels.empty``).
+  (``workers.depth._normal_kernels.empty``).
 - :func:`trim_in_worker`: hands the memory a finished task freed back to the
   OS, in distributed workers only.
 """

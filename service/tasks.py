@@ -21,7 +21,7 @@ from threadpoolctl import threadpool_limits
 
 from storage.store import open_store
 from workers import centres as centres_k
-from workers import depth_system as ds
+from workers import depth as ds
 from workers import geometry
 from workers import holes as holes_k
 from workers import discontinuity as disc_k
@@ -381,10 +381,10 @@ def _project_rounded(cam, X):
 
     The same numbers as ``geometry.project`` and ``initialise.project_points``
     (eqs. (3.1)-(3.3): pixel ``floor(x + 0.5)``, -1 behind the camera, not
-    finite or outside), compiled (:func:`workers.grid_kernels.project_points_rounded`,
+    finite or outside), compiled (:func:`workers._projection_kernels.project_points_rounded`,
     GIL released; the two functions would project every point twice, through BLAS).
     """
-    from workers.grid_kernels import project_points_rounded
+    from workers._projection_kernels import project_points_rounded
 
     X = np.ascontiguousarray(X, dtype=np.float64)
     xy = np.empty((X.shape[0], 2))
@@ -418,8 +418,8 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     rows with order fallback (2.31), (2.37), (2.41) and the projective rows
     (2.49) / (3.14) and data rows (2.50) of the pairs it owns, reduced here (in
     parallel over cameras) to their normal-equation block ``A^T A``, ``A^T b``
-    (3.19) over the cameras they touch. Returns that block (for the solve; with
-    ``solver_method="lsmr"`` the rows too) and writes the model-order map."""
+    (3.19) over the cameras they touch. Returns that block (for the solve) and
+    writes the model-order map."""
     t0 = time.perf_counter()
     o = plan.options
     store = open_store(plan.store, "r+")
@@ -474,7 +474,7 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
                 depth_j = None if depth_j is None else depth_j[use]
         block = ds.projective_equations(
             ci, cj, X, pi, pj, visibility, vis_j, j_is_main=j_main, sigma_lambda=o.sigma_lambda,
-            subpixel_i=xi, subpixel_j=xj, constant_centres=not o.centres_in_system, depth_j=depth_j,
+            subpixel_i=xi, subpixel_j=xj, depth_j=depth_j,
         )  # eqs. (2.49), (3.14)
         n_corr += block.n_rows // (2 if j_main else 1)
         blocks.append(block)
@@ -483,17 +483,15 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
             blocks.append(ds.data_equations(cj, X, pj, vis_j, subpixel=xj, sigma_lambda=o.sigma_lambda))
     t_rows = time.perf_counter()
     surface_rows = surface.n_rows
-    surface = block = None  # the rows live in `blocks` only, which normal_block empties (unless LSMR needs them)
+    surface = block = None  # the rows live in `blocks` only, which normal_block empties
     if fixed is not None:
         blocks[:] = [sel_k.eliminate_fixed(b, fixed, values) for b in blocks]
         del fixed, values, interior
     local = ds.UnknownLayout.from_visibility(
         touched, [unknowns[c] for c in touched], np.stack([cams[c].C for c in touched]),
-        estimate_centres=o.centres_in_system,  # else resected after the solve
     )
-    lsmr = o.solver_method == "lsmr"  # LSMR works on the rows themselves
     # this camera's share of (3.18)-(3.19), as its upper triangle (half the bytes to hold and to send)
-    normal = ds.normal_block(blocks, local, consume=not lsmr, upper=not lsmr)
+    normal = ds.normal_block(blocks, local, consume=True, upper=True)
     arrays = [write_state(store, iteration, camera, "order", order.astype(np.int8), step=step)]
     receipt = {
         "camera": camera,
@@ -505,10 +503,7 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         "seconds": time.perf_counter() - t0,
     }
     store.commit(step, receipt, arrays=arrays)
-    out = {"receipt": receipt, "normal": normal}
-    if lsmr:
-        out["blocks"] = blocks
-    return out
+    return {"receipt": receipt, "normal": normal}
 
 
 def _selective_unknowns(store, iteration: int, cameras, visibilities: dict, frozen: dict) -> dict:
@@ -552,7 +547,7 @@ def _take_normal_blocks(equations: list[dict]) -> list:
     """The equations tasks' normal blocks, taken out of their results.
 
     The scheduler holds those results until the depth task ends; taken out,
-    the blocks are freed once :func:`workers.depth_system.normal_system` has
+    the blocks are freed once :func:`workers.depth.normal_system` has
     summed them (about 1 GB fewer at scale 1 during the solve). A retry of a
     depth task that failed after this point finds them gone and says so; the
     job is then resumed (``depfusion resume``), which builds them again.
@@ -643,38 +638,17 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
         frozen.update(e["receipt"].get("frozen", {}))
     selected = _selective_unknowns(store, iteration, main, dict(zip(main, visibilities)), frozen)  # (5.3)
     unknowns = [selected[c] for c in main]
-    layout = ds.UnknownLayout.from_visibility(
-        main, unknowns, np.stack([cams[c].C for c in main]), estimate_centres=o.centres_in_system
-    )
-    normals = _take_normal_blocks(equations) if o.solver_method != "lsmr" else [e["normal"] for e in equations]
-    counts = {}
-    for rows_of in (nb.centre_rows for nb in normals):  # no name left bound to a block
-        for c, n in rows_of.items():
-            counts[c] = counts.get(c, 0) + n
-    prior = ds.centre_prior(layout, [ds.CentreRowCounts(counts)], centre_prior_weight=o.centre_prior_weight,
-                            sigma_lambda=o.sigma_lambda)
+    layout = ds.UnknownLayout.from_visibility(main, unknowns, np.stack([cams[c].C for c in main]))
+    normals = _take_normal_blocks(equations)
     x0 = ds.initial_vector(layout, depths0)
     maxiter = max(o.solver_max_iterations_per_camera * len(main), 1000)
-    method = None if o.solver_method == "default" else o.solver_method
-    if method == "lsmr":  # on the rows (3.15)
-        blocks = [b for e in equations for b in e["blocks"]] + [prior]
-        A, b = ds.assemble(blocks, layout)
-        del blocks
-        t_build = time.perf_counter()
-        x, info = ds.solve(A, b, x0, method=method, tol=tol, maxiter=maxiter)
-        residuals, _ = ds.residual_map(A, x, b, layout)  # eq. (3.25)
-        n_rows, nnz = int(A.shape[0]), int(A.nnz)
-        del A, b
-    else:
-        threads = min(2, _cores())  # the reduction runs alone: its products use two threads
-        system = ds.normal_system(normals, layout, rows=[prior], threads=threads, consume=True)  # (3.19)
-        t_build = time.perf_counter()
-        x, info = ds.solve_normal(system, x0, method=method, tol=tol, maxiter=maxiter,
-                                  sweep_blocks=o.num_sweep_blocks,
-                                  sweep_threads=min(o.num_sweep_threads, _cores()))
-        residuals, _ = ds.normal_residual_map(system, x)  # eq. (3.25)
-        n_rows, nnz = system.n_rows, system.nnz
-        del system
+    threads = min(2, _cores())  # the reduction runs alone: its products use two threads
+    system = ds.normal_system(normals, layout, threads=threads, consume=True)  # (3.19)
+    t_build = time.perf_counter()
+    x, info = ds.solve_normal(system, x0, tol=tol, maxiter=maxiter, sweep_threads=min(o.num_sweep_threads, _cores()))
+    residuals, _ = ds.normal_residual_map(system, x)  # eq. (3.25)
+    n_rows, nnz = system.n_rows, system.nnz
+    del system
     solution = ds.unpack(x, layout, cameras=[cams[c] for c in main])
     n_fixed = 0
     for k, c in enumerate(main):  # the selective run's fixed pixels keep their depth and residual (5.3)
@@ -724,7 +698,7 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
         "build_seconds": t_build - t0,
         "seconds": time.perf_counter() - t0,
     }
-    if not whole:  # (5.2) the group's cameras and their new centres (resected, or solved in the system)
+    if not whole:  # (5.2) the group's cameras and their new (resected) centres
         receipt["cameras"] = main
         receipt["centres"] = {c: [float(v) for v in solution.centres[k]] for k, c in enumerate(main)}
     store.commit(step, receipt, arrays=arrays)
@@ -750,9 +724,8 @@ def centres_task(plan: Plan, iteration: int, groups: list[dict]) -> dict:
     """The centres after the solve groups' depth tasks (5.2), and the depth step's one receipt.
 
     Each group's task (:func:`depth_task` with ``group``) resected its
-    cameras' centres (3.5.5, ``centre_update = "resection"``; a partner of
-    another group at its depths of the iteration's start) or solved them in
-    its system; here they are written, and the step ``depth-itKKK`` is
+    cameras' centres (3.5.5; a partner of another group at its depths of the
+    iteration's start); here they are written, and the step ``depth-itKKK`` is
     committed with the groups' receipts merged (sums of unknowns, equations
     and seconds; the solver's largest iterations and residual; ``groups``:
     each receipt).

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from workers import centres as ck
-from workers.depth_system import surface_equations
+from workers.depth import surface_equations
 from workers.discontinuity import hide_near_discontinuity
 from workers.geometry import project, projection_matrix, triangulate
 

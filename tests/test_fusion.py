@@ -178,27 +178,6 @@ def test_solve_groups_with_a_coupled_final_solve(fused, tmp_path):
     assert mean_after["floaters"] < 1.1 * ref_after["floaters"]
 
 
-def test_solve_groups_with_centres_in_the_system(tmp_path):
-    """centre_update = "system" (3.5.5 as printed): each group's system solves its centres, and the
-    centres task writes them as solved."""
-    scene, store, result, log = fuse_small_castle(tmp_path, FusionOptions(
-        num_iterations=2, min_iterations=2, max_cameras_per_solve=2, centre_update="system", freeze_max_change=0))
-    s = open_store(store)
-    ids = list(s.camera_ids)
-    for k in (1, 2):
-        centres = s.read_array(f"state/it{k:03d}/centres")
-        before = s.read_array(f"state/it{k - 1:03d}/centres") if k > 1 else np.stack([c.C for c in s.cameras()])
-        for g in (0, 1):
-            receipt = s.committed(f"depth-it{k:03d}-group{g:02d}")["metadata"]
-            for c in receipt["cameras"]:
-                np.testing.assert_array_equal(centres[ids.index(c)], receipt["centres"][c])
-                assert receipt["centre_shift"][c] == pytest.approx(
-                    np.linalg.norm(centres[ids.index(c)] - before[ids.index(c)]), rel=1e-9)
-        assert log[k]["solver"]["converged"] and not log[k]["stages"]["depth"].get("fixed")
-    moved = [c for c in result.main if log[2]["centre_shift"][c] > 0]
-    assert moved == list(result.main)  # every main centre is an unknown of its group's system
-
-
 def test_rerunning_a_task_is_harmless(fused):
     _, store, result, _ = fused
     s = open_store(store, "r+")

@@ -23,9 +23,9 @@ def test_thesis_defaults():
 @pytest.mark.parametrize(
     "field, value",
     [("surface_order", 3), ("alpha", 1.5), ("num_iterations", 0), ("histogram_bin_width", 3),
-     ("redundancy_high", 0.5), ("solver_tolerance", 0.0), ("solver_method", "qmr"),
+     ("redundancy_high", 0.5), ("solver_tolerance", 0.0),
      ("release_line_depth_jump", -0.01), ("release_line_colour_floor", -1.0), ("release_line_cameras", 0),
-     ("num_sweep_blocks", 0), ("num_sweep_threads", 0), ("solver_tolerance_start", 1e-7),
+     ("num_sweep_threads", 0), ("solver_tolerance_start", 1e-7),
      ("solver_tolerance_start", 1.0), ("solver_tolerance_decay", 0.0), ("solver_tolerance_decay", 1.5),
      ("max_cameras_per_solve", -1)],
 )

@@ -7,7 +7,7 @@ import scipy.sparse.linalg as spla
 from service.state import read_state
 from storage.store import open_store
 from tests.fusion_runs import fuse_small_castle, quality_against_mean
-from workers import depth_system as ds
+from workers import depth as ds
 from workers.options import FusionOptions
 from workers.selective import active_pixels, eliminate_fixed, fixed_interior, moved_points, partner_changed
 
@@ -133,9 +133,7 @@ def test_moved_points_relative_to_the_distance():
         moved_points(X, X0[:2], C)
 
 
-def test_options_refuse_a_selective_run_with_centres_in_the_system():
-    with pytest.raises(ValueError, match="freeze_max_change"):
-        FusionOptions(freeze_max_change=1e-4, centre_update="system").check()
+def test_options_refuse_a_negative_freeze_margin():
     with pytest.raises(ValueError, match="freeze_margin_px"):
         FusionOptions(freeze_margin_px=-1).check()
 

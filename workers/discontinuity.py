@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from workers import grid_kernels as _gk
+from workers import _discontinuity_kernels as _dk
 
 __all__ = [
     "hide_near_discontinuity",
@@ -140,7 +140,7 @@ def bwmorph_clean(bw):
     (H, W) ndarray of bool
     """
     bw = _as_bw(bw)
-    return _gk.lut_apply(bw, _CLEAN_LUT)
+    return _dk.lut_apply(bw, _CLEAN_LUT)
 
 
 def bwmorph_bridge(bw):
@@ -155,7 +155,7 @@ def bwmorph_bridge(bw):
     (H, W) ndarray of bool
     """
     bw = _as_bw(bw)
-    return _gk.lut_apply(bw, _BRIDGE_LUT)
+    return _dk.lut_apply(bw, _BRIDGE_LUT)
 
 
 def bwmorph_diag(bw):
@@ -171,7 +171,7 @@ def bwmorph_diag(bw):
     (H, W) ndarray of bool
     """
     bw = _as_bw(bw)
-    return _gk.lut_apply(bw, _DIAG_LUT)
+    return _dk.lut_apply(bw, _DIAG_LUT)
 
 
 def bwmorph_thin(bw, *, max_iterations=None):
@@ -194,9 +194,9 @@ def bwmorph_thin(bw, *, max_iterations=None):
     skel = np.array(_as_bw(bw), dtype=bool, copy=True, order="C")
     if max_iterations is not None and max_iterations < 0:
         raise ValueError(f"max_iterations must be >= 0, got {max_iterations}")
-    # compiled (workers.grid_kernels): each sub-iteration reads the codes before deleting, as
+    # compiled (workers._discontinuity_kernels): each sub-iteration reads the codes before deleting, as
     # ``skel[lut[_codes(skel)]] = False`` did; a pass that deletes nothing ends the loop
-    return _gk.thin_passes(skel, _THIN_LUT1, _THIN_LUT2, -1 if max_iterations is None else int(max_iterations))
+    return _dk.thin_passes(skel, _THIN_LUT1, _THIN_LUT2, -1 if max_iterations is None else int(max_iterations))
 
 
 # ---------------------------------------------------------------------------------------
@@ -226,7 +226,7 @@ def interpolate_depths(
     including ``p`` itself if known) that holds at least ``N_min`` of them.
     An even count takes the mean of the two middle values (as MATLAB's
     ``median``, in float32). A compiled loop over the wanted pixels
-    (:func:`workers.grid_kernels.median_interpolate`, GIL released).
+    (:func:`workers._discontinuity_kernels.median_interpolate`, GIL released).
 
     Parameters
     ----------
@@ -268,9 +268,9 @@ def interpolate_depths(
     out = depth.astype(np.float32, copy=True)
     failed = np.zeros((h, w), dtype=bool)
     rows, cols = np.nonzero(wanted)
-    # compiled (workers.grid_kernels), per wanted pixel: the smallest radius with >= N_min known
+    # compiled (workers._discontinuity_kernels), per wanted pixel: the smallest radius with >= N_min known
     # depths, their median in float32 (as the sorted window blocks of radius 1 .. r_max did)
-    _gk.median_interpolate(values, known, rows, cols, n_min, r_max, out, failed)  # eq. (3.9)
+    _dk.median_interpolate(values, known, rows, cols, n_min, r_max, out, failed)  # eq. (3.9)
     return out, failed
 
 
@@ -302,9 +302,9 @@ def local_depth_error(depth, visible, *, sigma_lambda=1.0):
     lam = np.where(visible, depth, 0.0).astype(np.float64)
     if not np.all(np.isfinite(lam)):
         raise ValueError("depth must be finite where visible")
-    # compiled (workers.grid_kernels): per pixel the sums of the vertical and horizontal pairs in the
+    # compiled (workers._discontinuity_kernels): per pixel the sums of the vertical and horizontal pairs in the
     # order of the vectorised version, divided by 2 sigma^2 (eq. (3.10)) and by the depth (eq. (3.11))
-    err, norm = _gk.local_depth_error_kernel(lam, visible, 2.0 * sigma_lambda**2)
+    err, norm = _dk.local_depth_error_kernel(lam, visible, 2.0 * sigma_lambda**2)
     return err.astype(np.float32), norm.astype(np.float32)
 
 

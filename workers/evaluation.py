@@ -496,7 +496,7 @@ def rasterize_depth(vertices, faces, K, R, C, width, height):
     interpolated perspective-correctly (``1/lambda`` is linear in the image);
     the nearest triangle wins. Triangles with a vertex behind the camera are
     skipped (no clipping). The triangles are drawn by a compiled loop
-    (:func:`workers.grid_kernels.rasterize_triangles`).
+    (:func:`workers._evaluation_kernels.rasterize_triangles`).
 
     Parameters
     ----------
@@ -510,7 +510,7 @@ def rasterize_depth(vertices, faces, K, R, C, width, height):
     depth : (height, width) float64, 0 where no triangle.
     """
     from .geometry import project
-    from .grid_kernels import rasterize_triangles
+    from ._evaluation_kernels import rasterize_triangles
 
     v, f = check_mesh(vertices, faces, finite=False)
     W, H = int(width), int(height)

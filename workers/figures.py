@@ -175,7 +175,7 @@ def order_colours(order):
     ----------
     order : (H, W) array_like of int
         0, 1, 2 at visible pixels, -1 where not visible
-        (``workers.depth_system.surface_equations``).
+        (``workers.depth.surface_equations``).
 
     Returns
     -------

@@ -42,7 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import geometry
-from .grid_kernels import grid_triangles
+from ._mesh_kernels import grid_triangles
 
 __all__ = [
     "focal_length",

@@ -128,31 +128,20 @@ class FusionOptions:
     # solver iterations). 0: off, the thesis' fixed solver_tolerance in every iteration (3.9.1)
     solver_tolerance_decay: float = 0.1  # ours, 5.3: factor of the tolerance from one iteration to the next
     solver_max_iterations_per_camera: int = 200  # 3.9.1: "200 x |T_m| iterations"
-    centre_prior_weight: float = 1.0  # ours: gauge, weak prior tying each main centre to its input,
-    # relative to a projective equation (0 fixes nothing; supporting cameras are always fixed)
-    estimate_centres: bool = True  # 3.5.5: re-estimate main camera centres with the depths
-    centre_update: str = "resection"  # ours, 3.5.5: "system" (centres are unknowns of the depth system,
-    # as the thesis) or "resection" (depths with centres fixed, then each main centre resected from
-    # the surface seen by its partners, workers/centres.py; the unrepaired points re-triangulated)
+    estimate_centres: bool = True  # 3.5.5: re-estimate main camera centres with the depths; ours: the
+    # depths are solved with the centres fixed, then each main centre is resected from the surface seen by
+    # its partners (workers/centres.py; the unrepaired points re-triangulated)
     centre_step: float = 1.0  # ours: fraction of the resected centre change applied per iteration
     freeze_max_change: float = 1e-4  # ours, 5.3 "selective run": from iteration 3, a depth that moved by
     # less than this share of itself between the last two solves, with no label, depth or correspondence
     # change within freeze_margin_px, is fixed in the next solve (workers/selective.py; the final
     # iteration is solved whole; 0: off, every visible pixel an unknown in every solve as in 3.5.4)
     freeze_margin_px: int = 4  # ours, 5.3: pixels within this many px of a change stay unknowns
-    solver_method: str = "default"  # ours, 3.5.4: "default" (the fastest measured: "cg_sgs" with pyamg,
-    # else "cg_jacobi") or a workers.depth_system.SolverMethod value: "cg_sgs" (CG, symmetric
-    # Gauss-Seidel preconditioner), "cg_jacobi" (CG, diagonal), "cg_amg", "lsmr", "splu"
-    num_sweep_blocks: int = 1  # ours, 3.5.4: contiguous blocks of unknowns whose Gauss-Seidel sweeps
-    # ("cg_sgs") run in parallel threads, block-Jacobi between them; 1: the global SSOR. 2 blocks need
-    # more iterations: iteration 1's solve at thesis scale 76 CG iterations with 1 block, 104 with 2
-    # (session 8, before num_sweep_threads: on the local cluster 7.4 to 9.2 s, median 8.6, against 7.9
-    # to 11.5 s, median 9.7). The one block's sweep is shared by num_sweep_threads instead
-    num_sweep_threads: int = 2  # ours, 3.5.4: threads that share the one global sweep as a wavefront over
-    # the cameras' tile rows (workers/triangular.py; capped at the worker's CPUs). The same SSOR, results
-    # independent of it; iteration 1's saved thesis-scale system: 76 CG iterations either way, the solve
-    # 4.9 to 5.2 s with 2 threads against 6.7 to 6.8 s with 1 (alternated runs); when a core is busy the
-    # solve falls back to 1 thread by itself (depth_system._SweepPace). Used with num_sweep_blocks = 1
+    num_sweep_threads: int = 2  # ours, 3.5.4: threads that share each sweep of the depth solver's SSOR
+    # preconditioner as a wavefront over the cameras' tile rows (workers/depth/_ssor.py; capped at the
+    # worker's CPUs). Results independent of it; on the thesis-scale system of iteration 1 the solve takes
+    # 4.9 to 5.2 s with 2 threads against 6.7 to 6.8 s with 1; when a core is busy the solve falls back
+    # to 1 thread by itself (workers.depth.solver._SweepPace)
 
     # --- visibility, 3.6 --------------------------------------------------------------------
     sigma_image_sq: float = 0.16  # sigma_I^2 of eq. (3.23), 3.6.1 (colours in [0, 1])
@@ -175,14 +164,9 @@ class FusionOptions:
     # (max - min) / min exceeds this (workers.mesh.triangulate_grid; 0: off, the thesis' rule only)
 
     @property
-    def centres_in_system(self) -> bool:
-        """Centres are unknowns of the depth system (3.5.5 as printed)."""
-        return self.estimate_centres and self.centre_update == "system"
-
-    @property
     def centres_resected(self) -> bool:
-        """Centres are constants in the solve and resected after it (ours, 3.5.5)."""
-        return self.estimate_centres and self.centre_update == "resection"
+        """Centres are resected after each depth solve (ours, 3.5.5; constants in the solve)."""
+        return self.estimate_centres
 
     def transfers_at(self, iteration: int) -> bool:
         """Whether ``iteration`` transfers depths between the main cameras (5.3, ``transfer_from_iteration``)."""
@@ -257,16 +241,9 @@ class FusionOptions:
              f"must be 0 (off) or in [solver_tolerance = {self.solver_tolerance!r}, 1)"),
             ("solver_tolerance_decay", 0 < self.solver_tolerance_decay <= 1, "must be in (0, 1]"),
             ("solver_max_iterations_per_camera", self.solver_max_iterations_per_camera >= 1, "must be >= 1"),
-            ("centre_prior_weight", self.centre_prior_weight >= 0, "must be >= 0"),
-            ("centre_update", self.centre_update in ("system", "resection"), "must be system or resection"),
             ("centre_step", 0 < self.centre_step <= 1, "must be in (0, 1]"),
             ("freeze_max_change", 0 <= self.freeze_max_change < 1, "must be in [0, 1)"),
-            ("freeze_max_change", self.freeze_max_change == 0 or not self.centres_in_system,
-             "must be 0 with centre_update = system (the selective run fixes depths with the centres constant)"),
             ("freeze_margin_px", self.freeze_margin_px >= 0, "must be >= 0"),
-            ("solver_method", self.solver_method in ("default", "cg_amg", "cg_jacobi", "cg_sgs", "lsmr", "splu"),
-             "must be default, cg_amg, cg_jacobi, cg_sgs, lsmr or splu"),
-            ("num_sweep_blocks", self.num_sweep_blocks >= 1, "must be >= 1"),
             ("num_sweep_threads", 1 <= self.num_sweep_threads <= 64, "must be in [1, 64]"),
             ("sigma_image_sq", self.sigma_image_sq > 0, "must be > 0"),
             ("sigma_lambda0_sq", self.sigma_lambda0_sq > 0, "must be > 0"),

@@ -25,7 +25,7 @@ import cv2
 import numba
 import numpy as np
 
-from .depth_system import EquationBlock
+from .depth.rows import EquationBlock
 
 __all__ = ["active_pixels", "moved_points", "partner_changed", "fixed_interior", "eliminate_fixed"]
 

@@ -17,7 +17,7 @@ nearest that does (:func:`nearest_consistent`): a nearer surface that ``j``
 sees would have ``j``'s colour, a farther one that ``j`` cannot see would not.
 Which pair takes the "new correspondence": none; the transferred depth
 becomes a row of its own in ``j``'s system (a data row (2.50) whose depth is
-the source surface's, :func:`workers.depth_system.transfer_equations`), so
+the source surface's, :func:`workers.depth.transfer_equations`), so
 ``j``'s surface there follows the source camera's, one iteration behind it,
 as the groups of 5.2 follow each other.
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from workers import grid_kernels as _gk
+from workers import _visibility_kernels as _vk
 from workers.initialise import check_pixel_index
 from workers.maxflow_grid import binary_maxflow
 
@@ -123,9 +123,9 @@ def image_colour_error(image_i, pixel_index_i, colours_j, *, sigma_image_sq=0.16
     ok = idx >= 0
     if not ok.all():
         idx, cj = idx[ok], cj[ok]
-    # compiled (workers.grid_kernels): the squared differences summed per pixel in the order of
+    # compiled (workers._visibility_kernels): the squared differences summed per pixel in the order of
     # the correspondences, as np.bincount(p, weights=...) over the (N, 3) float64 colours did
-    collector, counter = _gk.colour_error_sums(image_i.reshape(-1, 3), idx, cj, scale, h * w)
+    collector, counter = _vk.colour_error_sums(image_i.reshape(-1, 3), idx, cj, scale, h * w)
     mean = np.zeros(h * w)
     np.divide(collector, counter, out=mean, where=counter > 0)
     penalty = mean / (2.0 * sigma_image_sq)  # eq. (3.23)
@@ -228,8 +228,8 @@ def depth_error_8(depth, visible, residual_sigma_sq, *, planar=True):
     lam = np.where(visible, depth, 0.0).astype(np.float64)
     if not np.all(np.isfinite(lam)):
         raise ValueError("depth must be finite where visible")
-    # compiled (workers.grid_kernels): the sums of the vectorised version, pixel by pixel
-    out = _gk.depth_error_8_kernel(lam, visible, np.ascontiguousarray(sig), bool(planar))  # eq. (3.24)
+    # compiled (workers._visibility_kernels): the sums of the vectorised version, pixel by pixel
+    out = _vk.depth_error_8_kernel(lam, visible, np.ascontiguousarray(sig), bool(planar))  # eq. (3.24)
     return out.astype(np.float32)
 
 
@@ -271,10 +271,10 @@ def invisible_histogram(image, visible, *, histogram_bin_width=4, histogram_thre
     n_inv = int(invisible.sum())
     if n_inv == 0:
         return np.zeros((h, w), dtype=np.float32)
-    # compiled (workers.grid_kernels): the median filter picks one of the nine values and
+    # compiled (workers._visibility_kernels): the median filter picks one of the nine values and
     # count -> count / n_inv is increasing, so the filtered integer counts divided afterwards are
     # the filtered float64 shares (eq. (3.27), ndimage.median_filter(size=3, mode="reflect"))
-    return _gk.histogram_match(image, invisible, wbin, float(histogram_threshold))  # eq. (3.28)
+    return _vk.histogram_match(image, invisible, wbin, float(histogram_threshold))  # eq. (3.28)
 
 
 def estimate_visibility(
@@ -336,9 +336,9 @@ def estimate_visibility(
     names = ("colour_error", "histogram_match", "depth_error", "data_penalty")
     maps = [np.ascontiguousarray(_map(m, shape, name, _float_dtype(m)))
             for name, m in zip(names, (colour_error, histogram_match, depth_error, data_penalty))]
-    # compiled (workers.grid_kernels): both sums in float64 as (hist + colour) + data and depth + data,
+    # compiled (workers._visibility_kernels): both sums in float64 as (hist + colour) + data and depth + data,
     # clipped, and the check of every map in one pass
-    image_pen, depth_pen, bad = _gk.penalty_sums(*maps)
+    image_pen, depth_pen, bad = _vk.penalty_sums(*maps)
     for name, b in zip(names, bad):
         if b:
             raise ValueError(f"{name} must be finite and >= 0")

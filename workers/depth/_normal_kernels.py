@@ -1,8 +1,8 @@
 """Compiled kernels of the equations tasks: normal-equation products of fixed-width row blocks,
 thesis (3.18)-(3.19), and the bilinear weights of the projective and data rows (3.5.2).
 
-:func:`workers.depth_system.normal_block` reduces a camera's equation rows
-(:class:`workers.depth_system.EquationBlock`: dense ``(n_rows, k)`` column
+:func:`workers.depth.normal.normal_block` reduces a camera's equation rows
+(:class:`workers.depth.rows.EquationBlock`: dense ``(n_rows, k)`` column
 and value arrays) to ``A^T A`` and ``A^T b``. Through scipy that is five
 passes with their temporaries (the CSR of ``A``, its transpose, the
 product's size pass, the product, the index sort). Here it is two compiled
@@ -26,7 +26,7 @@ results are bit-identical to ``(A.T @ A).sort_indices()`` and ``A.T @ b``
 (``csr_matvec``) when no row names a column twice; otherwise the products of
 one row's repeated column are summed in another order (equal to rounding;
 ``A^T b`` stays bit-identical). The result is exactly symmetric. :func:`bilinear`
-is :func:`workers.depth_system._bilinear` in one pass (the same numbers).
+computes the bilinear weights of :func:`workers.depth.rows.bilinear_weights` in one pass.
 :func:`merge_rows` sums the cameras' blocks into the system's band of rows
 (the depth task's reduction) the way scipy's chained CSR additions do, but
 straight into the result's arrays.
@@ -85,7 +85,7 @@ def block_entries(cols, cams, vals, pixel_pos, slot_offset, slot_size, bigmap, G
         Camera slot of every entry.
     vals : (n, k) float64
     pixel_pos : (kp,) int64
-        Positions ``0 .. k - 1`` of the pixel entries (the others are centres).
+        Positions ``0 .. k - 1`` of the entries to write.
     slot_offset, slot_size : (n_slots,) int64
         Offset and length of each slot's index map in ``bigmap``.
     bigmap : (sum of the slots' pixel counts,) int32 or int64
@@ -120,7 +120,7 @@ def empty(n, dtype):
 
     numpy advises the kernel to back large arrays with transparent huge
     pages; on a long-running machine whose memory is fragmented, the first
-    touch of those pages stalls (compaction; measured at scale 1: a fresh
+    touch of those pages stalls (compaction; at scale 1 a fresh
     process' first product 1.55 s instead of 1.1 s). The kernels' large
     buffers come from here.
     """
@@ -427,7 +427,7 @@ def _bilinear(xy, p_round, vis, width, height, index, weight):  # pragma: no cov
 def bilinear(xy, p_round, visibility, width, height):
     """Bilinear weights of the 4 pixels around sub-pixel points, nearest pixel where one is not an unknown.
 
-    The compiled :func:`workers.depth_system._bilinear` (the same numbers, one pass, no temporaries).
+    Compiled, one pass, no temporaries (the weights of :func:`workers.depth.rows.bilinear_weights`).
 
     Parameters
     ----------

@@ -1,0 +1,105 @@
+"""Data rows of the depth system: eq. (2.50), and transferred depths (5.3)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from workers.depth.rows import EquationBlock, bilinear_weights, check_index, check_points, depth_along
+
+__all__ = ["data_equations", "transfer_equations"]
+
+
+def data_equations(cam, X, pixel_index, visibility, *, subpixel=None, sigma_lambda=1.0):
+    """Data rows ``(lambda_bar_ip - lambda_ip) / sigma_lambda`` of eq. (2.50).
+
+    ``lambda_bar`` is the depth of the correspondence itself, the z-depth of
+    ``X`` in the camera (the least-squares solution of its projective
+    constraints, eq. (2.18), for the current centres). One row per
+    correspondence whose pixel has ``v = 2``; with ``subpixel`` the depth at
+    the correspondence's projection is the bilinear interpolation of the 4
+    surrounding pixels (as in :func:`workers.depth.projective.projective_equations`).
+
+    The projective rows (2.49) alone fix the depth along the rays only to
+    ``sin^2`` of the triangulation angle (they equate z-depths, not points),
+    a near-null direction that lets whole patches slide along the rays at
+    almost no cost; these rows anchor it, as eq. (2.50) does.
+
+    Parameters
+    ----------
+    cam : Camera-like
+        A main camera (``id``, ``K``, ``R``, ``C``, ``width``, ``height``).
+    X : (M, 3) array_like
+        Correspondence points.
+    pixel_index : (M,) int array
+        Row-major pixel of ``X`` in the camera (-1 outside).
+    visibility : (H, W) int array
+    subpixel : (M, 2) array, optional
+    sigma_lambda : float, optional
+
+    Returns
+    -------
+    block : EquationBlock
+        ``kind="data"``, width 1 (4 with ``subpixel``).
+    """
+    X, M = check_points(X, sigma_lambda)
+    W, H = int(cam.width), int(cam.height)
+    p = check_index("pixel_index", pixel_index, M, W * H)
+    visibility = np.asarray(visibility)
+    if visibility.shape != (H, W):
+        raise ValueError(f"visibility must have shape {(H, W)} of camera {cam.id!r}, got {visibility.shape}")
+    keep = p >= 0
+    keep[keep] &= visibility.reshape(-1)[p[keep]] == 2
+    depth = depth_along(X[keep], cam.C, np.asarray(cam.R, dtype=np.float64)[2])
+    keep_idx = np.flatnonzero(keep)
+    good = depth > 0
+    keep_idx, depth = keep_idx[good], depth[good]
+    p = p[keep_idx]
+    if subpixel is None:
+        idx, w = p[:, None], np.ones((p.size, 1))
+    else:
+        sub = np.asarray(subpixel, dtype=np.float64)
+        if sub.shape != (M, 2):
+            raise ValueError(f"subpixel must have shape ({M}, 2), got {sub.shape}")
+        idx, w = bilinear_weights(sub[keep_idx], p, visibility, W, H)
+    inv = 1.0 / sigma_lambda
+    return EquationBlock(
+        idx.astype(np.int32), np.zeros(idx.shape, np.int8), w * inv, depth * inv, (cam.id,), "data"
+    )
+
+
+def transfer_equations(camera, transferred, *, sigma_lambda=1.0):
+    """Rows ``(lambda_bar_jq - lambda_jq) / sigma_lambda`` of depths transferred from another camera (5.3).
+
+    The data row of eq. (2.50) for a pixel ``q`` whose depth ``lambda_bar``
+    is not a correspondence's but another main camera's surface seen from
+    this camera (:mod:`workers.transfer`): one row per pixel, at the pixel
+    itself. The transferred depth is that surface's at the start of the
+    iteration, a known value, as the depths of a main camera of another
+    solve group are in (3.14).
+
+    Parameters
+    ----------
+    camera : str
+        The camera's id.
+    transferred : (H, W) array_like of float
+        Transferred z-depths, 0 (or not finite) where none.
+    sigma_lambda : float, optional
+        > 0: the rows' standard deviation.
+
+    Returns
+    -------
+    block : EquationBlock
+        ``kind="data"``, width 1.
+    """
+    transferred = np.asarray(transferred, dtype=np.float64)
+    if transferred.ndim != 2:
+        raise ValueError(f"transferred must be an (H, W) depth map, got shape {transferred.shape}")
+    if not (np.isfinite(sigma_lambda) and sigma_lambda > 0):
+        raise ValueError(f"sigma_lambda must be > 0, got {sigma_lambda!r}")
+    flat = transferred.reshape(-1)
+    if flat.size >= 2**31:
+        raise ValueError(f"transferred: {flat.size} pixels, more than int32 indices hold")
+    p = np.flatnonzero(np.isfinite(flat) & (flat > 0))
+    inv = 1.0 / sigma_lambda
+    return EquationBlock(p.astype(np.int32)[:, None], np.zeros((p.size, 1), np.int8), np.full((p.size, 1), inv),
+                         flat[p] * inv, (camera,), "data")
