@@ -1,14 +1,19 @@
-"""Depth system of thesis 3.5: surface model, projective rows, assembly, solvers."""
+"""Depth system of thesis 3.5 (workers/depth/): surface model, projective rows, assembly, normal blocks, solver."""
 
 import warnings
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from numba.core.errors import NumbaWarning
 
 from storage.scene import Camera
-from workers import depth_system as ds
+from workers import depth as ds
+from workers.depth import _normal_kernels as nk
+from workers.depth import reduction
+from workers.depth.rows import bilinear_weights
+from workers.depth.solver import _pcg_sgs
 from workers.geometry import back_project, project
 from workers.repair import pixel_index
 
@@ -117,7 +122,7 @@ def plane_scene():
     return A, B, S, vis, corr, Z
 
 
-def build_system(mains, vis, corr, *, estimate_centres=True, contrast=0.5, **kw):
+def build_system(mains, vis, corr, *, contrast=0.5, **kw):
     blocks = []
     for c in mains:
         blk, _ = ds.surface_equations(vis[c.id], np.full(vis[c.id].shape, contrast), camera=c.id)
@@ -127,8 +132,7 @@ def build_system(mains, vis, corr, *, estimate_centres=True, contrast=0.5, **kw)
         blocks.append(ds.projective_equations(ci, cj, X, pi, pj, vis[ci.id], vis[cj.id] if main else None,
                                               j_is_main=main, **kw))
     layout = ds.UnknownLayout.from_visibility([c.id for c in mains], [vis[c.id] for c in mains],
-                                              [c.C for c in mains], estimate_centres=estimate_centres)
-    blocks.append(ds.centre_prior(layout, blocks))
+                                              [c.C for c in mains])
     A, b = ds.assemble(blocks, layout)
     return A, b, layout
 
@@ -136,16 +140,16 @@ def build_system(mains, vis, corr, *, estimate_centres=True, contrast=0.5, **kw)
 def test_plane_exact_correspondences_give_exact_depths():
     A, B, S, vis, corr, Z = plane_scene()
     M, b, layout = build_system([A, B], vis, corr)
-    assert layout.n_unknowns == 2 * 24 * 34 + 6
+    assert layout.n_unknowns == 2 * 24 * 34
     x0 = ds.initial_vector(layout, [np.full((30, 40), 4.0)] * 2)
-    x, info = ds.solve(M, b, x0, method="cg_jacobi", tol=1e-12, maxiter=5000)
+    x, info = ds.solve(M, b, x0, tol=1e-12, maxiter=5000)
     assert info["converged"]
     sol = ds.unpack(x, layout, cameras=[A, B])
     for cam, d in zip((A, B), sol.depths):
         v = vis[cam.id] > 0
         assert np.abs(d[v] - Z).max() / Z < 1e-6
         assert np.all(d[~v] == 0) and d.dtype == np.float32
-    assert sol.centre_shift.max() < 1e-6 * Z
+    assert np.array_equal(sol.centres, layout.centres) and not sol.centre_shift.any()  # constants of the solve
     # relative to the scale of P (entries of ~0 would otherwise be held to atol 1e-8, below the rounding)
     assert np.allclose(sol.P[1], B.P, rtol=1e-7, atol=1e-9 * np.abs(B.P).max())
 
@@ -167,7 +171,7 @@ def test_main_main_rows_in_both_directions_triangulate():
     block = ds.projective_equations(a, b_, X, pa, pb, vis["a"], vis["b"], j_is_main=True)
     assert block.n_rows == 2
     layout = ds.UnknownLayout.from_visibility(["a", "b"], [vis["a"] * 0 + (np.arange(400).reshape(20, 20) == 210) * 2] * 2,
-                                              [Ca, Cb], estimate_centres=False)
+                                              [Ca, Cb])
     M, rhs = ds.assemble([block], layout)
     assert M.shape == (2, 2)
     lam = np.linalg.solve(M.toarray(), rhs)
@@ -184,12 +188,12 @@ def test_supporting_rows_use_depth_of_X():
     vis_a = vis.copy()
     vis_a.reshape(-1)[pa[1]] = 1  # second correspondence has no data support: no row
     blk = ds.projective_equations(A, S, X, pa, ps, vis_a, None, j_is_main=False, sigma_lambda=2.0)
-    assert blk.n_rows == 1 and blk.width == 4
+    assert blk.n_rows == 1 and blk.width == 1  # lambda_ip only: the centres are constants (3.5.5)
     u, v = pa[0] % 40, pa[0] // 40
     ray = A.R.T @ np.linalg.solve(A.K, [u, v, 1.0])
     assert np.isclose(blk.vals[0, 0], S.R[2] @ ray / 2.0)
-    assert np.allclose(blk.vals[0, 1:], S.R[2] / 2.0)
-    assert np.isclose(blk.rhs[0], (S.R[2] @ S.C + S.R[2] @ (X[0] - S.C)) / 2.0)
+    # R_j(3) C_j + lambda_jq (3.14) with R_j(3) C_i moved to the right side
+    assert np.isclose(blk.rhs[0], (S.R[2] @ S.C + S.R[2] @ (X[0] - S.C) - S.R[2] @ A.C) / 2.0)
 
 
 def test_known_depths_interpolate_a_plane_exactly_on_data_pixels():
@@ -242,40 +246,6 @@ def test_supporting_rows_with_given_depths_replace_the_depth_of_X():
         ds.projective_equations(A, S, X, pa, ps, vis, None, j_is_main=False, depth_j=z[:2])
 
 
-def test_perturbed_centre_moves_back_toward_truth():
-    # main camera 'a' with a wrong centre; three fixed supporting cameras; X are accurate
-    # points observed at known pixels of 'a' (tilted plane z = 0.1 x + 0.05 y)
-    H, W = 24, 32
-    Ct = np.array([0.0, 0, -5])
-    R = look_at(Ct)
-    a_true = make_cam("a", Ct, R, f=50.0, W=W, H=H)
-    delta = np.array([0.05, -0.03, 0.04])
-    a0 = make_cam("a", Ct + delta, R, f=50.0, W=W, H=H)
-    sups = [make_cam(f"s{k}", C, look_at(C), f=50.0, W=W, H=H)
-            for k, C in enumerate([np.array([1.5, 0, -5]), np.array([0, 1.5, -5]), np.array([-1.2, -1, -5])])]
-    p = np.arange(H * W)
-    uv = np.c_[p % W, p // W].astype(float)
-    rays = np.c_[uv, np.ones(p.size)] @ np.linalg.inv(a_true.K).T @ R
-    n = np.array([-0.1, -0.05, 1.0])
-    t = -(Ct @ n) / (rays @ n)
-    Y = back_project(a_true.K, R, Ct, uv, t)
-    vis = np.full((H, W), 2, np.uint8)
-    blocks = [ds.surface_equations(vis, np.full((H, W), 0.5), camera="a")[0]]
-    for S in sups:
-        ps = pixel_index(S, Y)
-        blocks.append(ds.projective_equations(a0, S, Y, p, ps, vis, None, j_is_main=False))
-    layout = ds.UnknownLayout.from_visibility(["a"], [vis], [a0.C])
-    blocks.append(ds.centre_prior(layout, blocks))
-    M, b = ds.assemble(blocks, layout)
-    x0 = ds.initial_vector(layout, [t.reshape(H, W)])
-    x, info = ds.solve(M, b, x0, method="cg_jacobi", tol=1e-10, maxiter=20000)
-    sol = ds.unpack(x, layout)
-    before = np.linalg.norm(delta)
-    after = np.linalg.norm(sol.centres[0] - Ct)
-    assert after < 0.5 * before
-    assert np.isclose(sol.centre_shift[0], np.linalg.norm(sol.centres[0] - a0.C))
-
-
 def test_noisy_correspondences_better_than_per_pixel_mean():
     rng = np.random.default_rng(1)
     A, B, S, vis, corr, Z = plane_scene()
@@ -283,7 +253,7 @@ def test_noisy_correspondences_better_than_per_pixel_mean():
     noisy = []
     for ci, cj, X, main in corr:
         noisy.append((ci, cj, X + rng.normal(0, 0.05, X.shape), main))
-    M, b, layout = build_system([A, B], vis, noisy, estimate_centres=False, contrast=0.2)
+    M, b, layout = build_system([A, B], vis, noisy, contrast=0.2)
     x0 = ds.initial_vector(layout, [np.full((30, 40), Z)] * 2)
     x, info = ds.solve(M, b, x0, tol=1e-8)
     sol = ds.unpack(x, layout)
@@ -307,15 +277,14 @@ def test_noisy_correspondences_better_than_per_pixel_mean():
 # ---------------------------------------------------------------- solvers
 
 
-@pytest.mark.parametrize("method", [m.value for m in ds.SolverMethod])
-def test_each_method_reaches_tolerance(method):
+def test_solve_reaches_tolerance():
     A_, B, S, vis, corr, Z = plane_scene()
     rng = np.random.default_rng(2)
     corr = [(ci, cj, X + rng.normal(0, 0.01, X.shape), m) for ci, cj, X, m in corr]
     M, b, layout = build_system([A_, B], vis, corr)
     x0 = ds.initial_vector(layout, [np.full((30, 40), 4.5)] * 2)
-    x, info = ds.solve(M, b, x0, method=ds.SolverMethod(method), tol=1e-6)
-    assert info["method"] == method
+    x, info = ds.solve(M, b, x0, tol=1e-6)
+    assert info["method"] == ds.METHOD == "cg_sgs"
     assert info["converged"] and info["relative_residual"] <= 1e-6
     _, rel = ds.normal_residual(M, x, b)
     assert np.isclose(rel, info["relative_residual"])
@@ -323,20 +292,12 @@ def test_each_method_reaches_tolerance(method):
     assert info["tolerance"] == 1e-6
 
 
-def test_bad_method_raises_naming_it():
-    M = ds.sp.eye(3, format="csr")
-    with pytest.raises(ValueError, match="method"):
-        ds.solve(M, np.ones(3), method="CG_JACOBI")
-    with pytest.raises(ValueError, match="'qmr'"):
-        ds.solve(M, np.ones(3), method="qmr")
-
-
 def test_not_converged_warns_with_remedy():
     A_, B, S, vis, corr, Z = plane_scene()
     M, b, layout = build_system([A_, B], vis, corr)
     x0 = ds.initial_vector(layout, [np.full((30, 40), 1.0)] * 2)
     with pytest.warns(RuntimeWarning, match="maxiter"):
-        _, info = ds.solve(M, b, x0, method="cg_jacobi", tol=1e-12, maxiter=2)
+        _, info = ds.solve(M, b, x0, tol=1e-12, maxiter=2)
     assert not info["converged"]
 
 
@@ -346,17 +307,16 @@ def test_empty_columns_keep_x0():
     vis[0, 0:3] = 2
     blk, omap = ds.surface_equations(vis, np.full((5, 5), 0.5), camera="a")
     assert omap[2, 2] == 0
-    layout = ds.UnknownLayout.from_visibility(["a"], [vis], [np.zeros(3)], estimate_centres=False)
+    layout = ds.UnknownLayout.from_visibility(["a"], [vis], [np.zeros(3)])
     pin = ds.EquationBlock(np.array([[0]], np.int32), np.zeros((1, 1), np.int8), np.ones((1, 1)),
                            np.array([2.0]), ("a",), "test")
     M, b = ds.assemble([blk, pin], layout)
     x0 = np.array([0.0, 0, 0, 7.0])
-    for method in ("cg_jacobi", "cg_sgs", "lsmr", "splu"):
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")
-            warnings.simplefilter("ignore", NumbaWarning)  # the solver's warnings, not a first compile's
-            x, info = ds.solve(M, b, x0, method=method)
-        assert np.allclose(x[:3], 2.0) and x[3] == 7.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warnings.simplefilter("ignore", NumbaWarning)  # the solver's warnings, not a first compile's
+        x, info = ds.solve(M, b, x0)
+    assert np.allclose(x[:3], 2.0) and x[3] == 7.0
 
 
 # ---------------------------------------------------------------- residual map
@@ -371,9 +331,7 @@ def test_residual_map_reading_of_eq_3_25():
     maps, rel = ds.residual_map(M, x, b, layout)
     r = M.T @ (M @ x - b)
     assert np.isclose(rel, np.linalg.norm(r) / np.linalg.norm(M.T @ b))
-    assert np.isclose(np.linalg.norm(np.concatenate([m.ravel() for m in maps])) ** 2
-                      + np.sum((np.abs(r[layout.centre_offset:]) / rel) ** 2),
-                      np.linalg.norm(M.T @ b) ** 2)
+    assert np.isclose(np.linalg.norm(np.concatenate([m.ravel() for m in maps])) ** 2, np.linalg.norm(M.T @ b) ** 2)
     assert maps[0].reshape(-1)[pix] == maps[0].max()
     assert np.all(maps[0][vis["a"] == 0] == 0)
     exact = ds.initial_vector(layout, [np.full((30, 40), Z)] * 2)
@@ -385,9 +343,8 @@ def test_layout_and_assemble_checks():
     vis = np.zeros((3, 4), np.uint8)
     vis[1, 1:3] = 2
     layout = ds.UnknownLayout.from_visibility(["a"], [vis], [[0, 0, 0]])
-    assert layout.n_unknowns == 5
+    assert layout.n_unknowns == layout.n_pixels == 2
     assert layout.pixel_column("a", [5, 6, 0]).tolist() == [0, 1, -1]
-    assert layout.centre_column("a", 2) == 4
     bad = ds.EquationBlock(np.array([[0]], np.int32), np.zeros((1, 1), np.int8), np.ones((1, 1)),
                            np.zeros(1), ("a",), "test")
     with pytest.raises(ValueError, match="invisible"):
@@ -419,11 +376,10 @@ def test_layout_numbers_each_camera_tile_by_tile_and_the_order_leaves_the_soluti
         for ci, cj, X, main in corr:
             blocks.append(ds.projective_equations(ci, cj, X, pixel_index(ci, X), pixel_index(cj, X), pvis[ci.id],
                                                   pvis[cj.id] if main else None, j_is_main=main))
-        layout = ds.UnknownLayout.from_visibility(["a", "b"], [pvis["a"], pvis["b"]], [A_.C, B.C],
-                                                  estimate_centres=False, tile=t)
+        layout = ds.UnknownLayout.from_visibility(["a", "b"], [pvis["a"], pvis["b"]], [A_.C, B.C], tile=t)
         M, b = ds.assemble(blocks, layout)
         x0 = ds.initial_vector(layout, [np.full(pvis["a"].shape, Z + 0.2)] * 2)
-        x, info = ds.solve(M, b, x0, method="cg_sgs", tol=1e-10)
+        x, info = ds.solve(M, b, x0, tol=1e-10)
         assert info["converged"]
         depths.append(np.concatenate([m.ravel() for m in layout.to_maps(x)]))
     assert np.allclose(depths[0], depths[1], rtol=1e-7, atol=0)
@@ -433,7 +389,7 @@ def test_layout_numbers_each_camera_tile_by_tile_and_the_order_leaves_the_soluti
 # ---------------------------------------------------------------- normal blocks (reduction)
 
 
-def three_camera_blocks(estimate_centres=True):
+def three_camera_blocks():
     """Blocks of a 3-camera plane scene grouped as the equations tasks group them."""
     Z, H, W = 5.0, 30, 40
     cams = [make_cam("a", [0, 0, 0]), make_cam("b", [0.5, 0, 0]), make_cam("c", [1.0, 0.1, 0])]
@@ -460,7 +416,7 @@ def three_camera_blocks(estimate_centres=True):
             blocks.append(ds.data_equations(c, X, pi, vis[c.id], subpixel=xi))
         groups.append((c, blocks))
     layout = ds.UnknownLayout.from_visibility([c.id for c in cams], [vis[c.id] for c in cams],
-                                              [c.C for c in cams], estimate_centres=estimate_centres)
+                                              [c.C for c in cams])
     return cams, vis, groups, layout
 
 
@@ -471,111 +427,70 @@ def normal_blocks_of(cams, vis, groups, layout):
         touched = {cam for blk in blocks for cam in blk.cameras if cam in ids}
         sub = [i for i in ids if i in touched]
         local = ds.UnknownLayout.from_visibility(sub, [vis[i] for i in sub],
-                                                 [cams[ids.index(i)].C for i in sub],
-                                                 estimate_centres=layout.estimate_centres)
+                                                 [cams[ids.index(i)].C for i in sub])
         out.append(ds.normal_block(blocks, local))
     return out
 
 
-def system_with_prior(cams, vis, groups, layout):
-    """The normal blocks' system with the centre prior counted from their projective rows,
-    as the depth task sums it."""
-    nbs = normal_blocks_of(cams, vis, groups, layout)
-    counts = {}
-    for nb in nbs:
-        for cam, n in nb.centre_rows.items():
-            counts[cam] = counts.get(cam, 0) + n
-    return ds.normal_system(nbs, layout, rows=[ds.centre_prior(layout, [ds.CentreRowCounts(counts)])])
-
-
-@pytest.mark.parametrize("estimate_centres", [True, False])
-def test_normal_system_equals_normal_equations_of_the_rows(estimate_centres):
-    cams, vis, groups, layout = three_camera_blocks(estimate_centres)
+def test_normal_system_equals_normal_equations_of_the_rows():
+    cams, vis, groups, layout = three_camera_blocks()
     all_blocks = [blk for _, blocks in groups for blk in blocks]
-    prior = ds.centre_prior(layout, all_blocks)
-    A, b = ds.assemble(all_blocks + [prior], layout)
-    nbs = normal_blocks_of(cams, vis, groups, layout)
-    counts = {}
-    for nb in nbs:
-        for cam, n in nb.centre_rows.items():
-            counts[cam] = counts.get(cam, 0) + n
-    prior2 = ds.centre_prior(layout, [ds.CentreRowCounts(counts)])
-    assert np.array_equal(prior2.vals, prior.vals) and np.array_equal(prior2.rhs, prior.rhs)
-    system = ds.normal_system(nbs, layout, rows=[prior2])
+    A, b = ds.assemble(all_blocks, layout)
+    system = ds.normal_system(normal_blocks_of(cams, vis, groups, layout), layout)
     assert system.n_rows == A.shape[0]
     N = (A.T @ A).toarray()
     Atb = A.T @ b
-    assert np.allclose(system.to_csr().toarray(), N, rtol=0, atol=1e-9 * np.abs(N).max())
+    assert np.allclose(system.pixel.toarray(), N, rtol=0, atol=1e-9 * np.abs(N).max())
     assert np.allclose(system.rhs, Atb, rtol=0, atol=1e-9 * np.abs(Atb).max())
     assert np.allclose(system.diagonal, np.diag(N), rtol=1e-12)
     rng = np.random.default_rng(0)
-    for _ in range(3):  # the factored product equals the explicit one
+    for _ in range(3):
         v = rng.normal(size=layout.n_unknowns)
         assert np.allclose(system.matvec(v), N @ v, rtol=0, atol=1e-9 * np.abs(N @ v).max())
-    if estimate_centres:  # centre coefficients are few distinct rows: factored, not the identity
-        assert all(nb.groups.shape[0] < nb.groups.shape[1] + 3 for nb in nbs)
-        assert system.coupling_t.nnz > 0
 
 
-def _inverse_norms(system):
-    """Spectral norms of ``N^-1`` (``1 / lambda_min(N)``) and of its pixel rows: an ``x`` with
-    ``N x - A^T b = r`` is within ``||r||`` times them of the exact solution (all unknowns; the depths)."""
-    N = system.to_csr().tocsc()
-    n = system.layout.n_pixels
-    lu = ds.spla.splu(N)
-
-    def pixel_rows_gram(v):  # N^-1 E E^T N^-1 v, E^T keeping the pixel unknowns
-        y = lu.solve(v)
-        y[n:] = 0.0
-        return lu.solve(y)
-
-    lam_min = ds.spla.eigsh(N, k=1, sigma=0, which="LM", return_eigenvectors=False)[0]
-    op = ds.spla.LinearOperator(N.shape, matvec=pixel_rows_gram, dtype=np.float64)
-    pixel_sq = ds.spla.eigsh(op, k=1, which="LM", return_eigenvectors=False)[0]
-    assert lam_min > 0 and pixel_sq > 0
-    return 1.0 / lam_min, float(np.sqrt(pixel_sq))
+def _direct_solution(system):
+    """The exact solution of ``N x = A^T b`` (SuperLU) and ``lambda_min(N)``: an ``x`` with
+    ``N x - A^T b = r`` is within ``||r|| / lambda_min`` of it."""
+    N = system.pixel.tocsc()
+    x = spla.splu(N).solve(system.rhs)
+    lam_min = spla.eigsh(N, k=1, sigma=0, which="LM", return_eigenvectors=False)[0]
+    assert lam_min > 0
+    return x, lam_min
 
 
 def test_solve_normal_matches_solve_on_rows():
     """solve_normal on the summed normal blocks and solve on the rows: each solution meets the other's
-    equations to the tolerance, and the two are within the distance those residuals allow (each is
-    within ||N^-1|| ||r|| of the one exact solution). The iteration counts are not compared: the two
-    products round differently, so CG's path, and where it crosses the tolerance, differs by machine."""
+    equations to the tolerance, and both are within the distance their residuals allow of the exact
+    solution. The iteration counts are not compared: the two products round differently, so CG's path,
+    and where it crosses the tolerance, differs by machine."""
     cams, vis, groups, layout = three_camera_blocks()
     all_blocks = [blk for _, blocks in groups for blk in blocks]
-    A, b = ds.assemble(all_blocks + [ds.centre_prior(layout, all_blocks)], layout)
-    system = system_with_prior(cams, vis, groups, layout)
+    A, b = ds.assemble(all_blocks, layout)
+    system = ds.normal_system(normal_blocks_of(cams, vis, groups, layout), layout)
     x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
-    x_rows, info_rows = ds.solve(A, b, x0, method="cg_jacobi", tol=1e-6, maxiter=20000)
-    x, info = ds.solve_normal(system, x0, method="cg_jacobi", tol=1e-6, maxiter=20000)
-    x_lu, info_lu = ds.solve_normal(system, x0, method="splu", tol=1e-6)
-    for i in (info_rows, info, info_lu):
+    x_rows, info_rows = ds.solve(A, b, x0, tol=1e-6, maxiter=20000)
+    x, info = ds.solve_normal(system, x0, tol=1e-6, maxiter=20000)
+    for i in (info_rows, info):
         assert i["converged"] and i["relative_residual"] <= 1e-6
     # the tolerance holds for the other formulation too (1%: the rounding of the other product)
     assert ds.normal_residual(A, x, b)[1] <= 1.01e-6
-    residuals = {name: system.residual(v)[0] for name, v in (("rows", x_rows), ("normal", x), ("lu", x_lu))}
-    assert np.linalg.norm(residuals["rows"]) <= 1.01e-6 * np.linalg.norm(system.rhs)
-    inv_all, inv_pixels = _inverse_norms(system)
-    n = layout.n_pixels  # centres are weakly fixed (prior weight 1e-3): the depths' bound is far tighter
-    for name, v in (("normal", x), ("lu", x_lu)):
-        allowed = np.linalg.norm(residuals[name]) + np.linalg.norm(residuals["rows"])
-        assert np.linalg.norm(v - x_rows) <= 1.01 * inv_all * allowed, name
-        assert np.linalg.norm((v - x_rows)[:n]) <= 1.01 * inv_pixels * allowed, name
+    assert np.linalg.norm(system.residual(x_rows)[0]) <= 1.01e-6 * np.linalg.norm(system.rhs)
+    x_exact, lam_min = _direct_solution(system)
+    for v in (x, x_rows):
+        assert np.linalg.norm(v - x_exact) <= 1.01 * np.linalg.norm(system.residual(v)[0]) / lam_min + 1e-9
     maps, rel_map = ds.normal_residual_map(system, x)
     maps_rows, rel_rows = ds.residual_map(A, x, b, layout)
     assert np.isclose(rel_map, rel_rows, rtol=1e-6)
     for m, mr in zip(maps, maps_rows):
         assert np.allclose(m, mr, rtol=1e-4, atol=1e-6 * mr.max())
-    with pytest.raises(ValueError, match="lsmr"):
-        ds.solve_normal(system, x0, method="lsmr")
 
 
-@pytest.mark.parametrize("estimate_centres", [False, True])
-def test_normal_system_consume_frees_blocks_and_gives_the_same_system(estimate_centres):
+def test_normal_system_consume_frees_blocks_and_gives_the_same_system():
     import gc
     import weakref
 
-    cams, vis, groups, layout = three_camera_blocks(estimate_centres)
+    cams, vis, groups, layout = three_camera_blocks()
     keep = ds.normal_system(normal_blocks_of(cams, vis, groups, layout), layout)
     nbs = normal_blocks_of(cams, vis, groups, layout)
     refs = [weakref.ref(nb.pixel) for nb in nbs]
@@ -602,24 +517,23 @@ def test_solve_normal_empty_unknowns_keep_x0():
     vis[2, 2] = 1  # isolated interpolated pixel: no row at all
     vis[0, 0:3] = 2
     blk, _ = ds.surface_equations(vis, np.full((5, 5), 0.5), camera="a")
-    layout = ds.UnknownLayout.from_visibility(["a"], [vis], [np.zeros(3)], estimate_centres=False)
+    layout = ds.UnknownLayout.from_visibility(["a"], [vis], [np.zeros(3)])
     pin = ds.EquationBlock(np.array([[0]], np.int32), np.zeros((1, 1), np.int8), np.ones((1, 1)),
                            np.array([2.0]), ("a",), "test")
     system = ds.normal_system([ds.normal_block([blk, pin], layout)], layout)
     x0 = np.array([0.0, 0, 0, 7.0])
-    for method in ("cg_jacobi", "cg_sgs", "splu"):
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")
-            warnings.simplefilter("ignore", NumbaWarning)  # the solver's warnings, not a first compile's
-            x, info = ds.solve_normal(system, x0, method=method)
-        assert np.allclose(x[:3], 2.0) and x[3] == 7.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warnings.simplefilter("ignore", NumbaWarning)  # the solver's warnings, not a first compile's
+        x, info = ds.solve_normal(system, x0)
+    assert np.allclose(x[:3], 2.0) and x[3] == 7.0
 
 
 def test_threaded_products_are_the_single_thread_ones(monkeypatch):
     cams, vis, groups, layout = three_camera_blocks()
     nbs = normal_blocks_of(cams, vis, groups, layout)
     one = ds.normal_system(nbs, layout)
-    monkeypatch.setattr(ds, "MIN_THREADED_NNZ", 1)  # the test system is small
+    monkeypatch.setattr(reduction, "MIN_THREADED_NNZ", 1)  # the test system is small
     for threads in (2, 3):
         many = ds.normal_system(nbs, layout, threads=threads)
         assert len(many._bands) == threads  # row bands of about equal entries, covering all rows
@@ -633,64 +547,28 @@ def test_threaded_products_are_the_single_thread_ones(monkeypatch):
         x1, i1 = ds.solve_normal(one, x0, maxiter=20000)
         x2, i2 = ds.solve_normal(many, x0, maxiter=20000)
         assert i1["converged"] and i1["iterations"] == i2["iterations"] and np.array_equal(x1, x2)
-    assert many.nnz == many.pixel.nnz + many.coupling_t.nnz + many.groups.size + many.centre.size
-    assert np.array_equal((many.coupling @ np.ones(many.groups.shape[0])), many.coupling_t.T @ np.ones(many.groups.shape[0]))
+    assert many.nnz == many.pixel.nnz
 
 
-@pytest.mark.parametrize("estimate_centres", [False, True])
-@pytest.mark.parametrize("method", ["cg_sgs", "cg_jacobi", "cg_amg"])
-def test_solve_normal_methods_reach_tolerance_and_splu_depths(method, estimate_centres):
-    """Each iterative method stops at ||N x - A^T b|| <= tol ||A^T b|| and is then within the
-    error that residual allows of the direct solution: ||x - x_lu|| <= ||r|| / lambda_min(N)."""
-    cams, vis, groups, layout = three_camera_blocks(estimate_centres)
-    system = system_with_prior(cams, vis, groups, layout)
+def test_solve_normal_reaches_tolerance_near_the_exact_depths():
+    """The solve stops at ||N x - A^T b|| <= tol ||A^T b|| and is then within the error that residual
+    allows of the exact solution: ||x - x_exact|| <= ||r|| / lambda_min(N)."""
+    cams, vis, groups, layout = three_camera_blocks()
+    system = ds.normal_system(normal_blocks_of(cams, vis, groups, layout), layout)
     x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
-    x_lu, info_lu = ds.solve_normal(system, x0, method="splu", tol=1e-12)
-    x, info = ds.solve_normal(system, x0, method=method, tol=1e-6, maxiter=20000)
-    assert info["method"] == method and info["converged"] and info["relative_residual"] <= 1e-6
+    x, info = ds.solve_normal(system, x0, tol=1e-6, maxiter=20000)
+    assert info["method"] == "cg_sgs" and info["converged"] and info["relative_residual"] <= 1e-6
     r, rel = system.residual(x)
     assert rel == info["relative_residual"]
-    N = system.to_csr()
-    lam_min = ds.spla.eigsh(N, k=1, sigma=0, which="LM", return_eigenvectors=False)[0]
-    assert lam_min > 0
-    bound = np.linalg.norm(r) / lam_min  # + the direct solve's own (1e-12) error
-    assert np.linalg.norm(x - x_lu) <= 1.01 * bound + 1e-6 * np.linalg.norm(x_lu)
-    n = layout.n_pixels
-    assert np.abs(x - x_lu)[:n].max() < 1e-3 * np.abs(x_lu[:n]).max()
-
-
-def test_cg_sgs_is_the_default_and_cheaper_in_iterations():
-    cams, vis, groups, layout = three_camera_blocks(False)  # centres constant: Eisenstat's SSOR-CG on P
-    system = ds.normal_system(normal_blocks_of(cams, vis, groups, layout), layout)
-    x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
-    assert ds.default_method() is ds.SolverMethod.CG_SGS  # pyamg is installed in the test environment
-    x, info = ds.solve_normal(system, x0, tol=1e-8, maxiter=20000)
-    xj, info_j = ds.solve_normal(system, x0, method="cg_jacobi", tol=1e-8, maxiter=20000)
-    assert info["method"] == "cg_sgs" and info["converged"] and info_j["converged"]
-    assert info["iterations"] < info_j["iterations"]
-
-
-def test_cg_sgs_sweep_blocks_reach_the_same_tolerance():
-    """One global SSOR (the default) or two block-Jacobi thread blocks: both reach the tolerance,
-    near the direct solution."""
-    cams, vis, groups, layout = three_camera_blocks(False)
-    system = ds.normal_system(normal_blocks_of(cams, vis, groups, layout), layout)
-    x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
-    x_lu, _ = ds.solve_normal(system, x0, method="splu", tol=1e-12)
-    runs = [ds.solve_normal(system, x0, method="cg_sgs", tol=1e-8, maxiter=20000, sweep_blocks=b, sweep_threads=2)
-            for b in (1, 2)]  # (two blocks run a thread each: sweep_threads does not apply)
-    for x, info in runs:
-        assert info["converged"] and info["relative_residual"] <= 1e-8
-        assert np.abs(x - x_lu).max() < 1e-5 * np.abs(x_lu).max()
-    assert not np.array_equal(runs[0][0], runs[1][0])  # a different preconditioner: other rounding, other path
-    with pytest.raises(ValueError, match="blocks"):
-        ds.solve_normal(system, x0, method="cg_sgs", sweep_blocks=0)
+    x_exact, lam_min = _direct_solution(system)
+    assert np.linalg.norm(x - x_exact) <= 1.01 * np.linalg.norm(r) / lam_min + 1e-6 * np.linalg.norm(x_exact)
+    assert np.abs(x - x_exact).max() < 1e-3 * np.abs(x_exact).max()
 
 
 def test_cg_sgs_sweep_threads_share_the_sweep_without_changing_the_depths():
     """One block swept by 1 or 2 wavefront threads over the tile rows: the same depths, bit for bit,
     and the receipt counts the CG iterations per thread count."""
-    cams, vis, groups, layout = three_camera_blocks(False)
+    cams, vis, groups, layout = three_camera_blocks()
     system = ds.normal_system(normal_blocks_of(cams, vis, groups, layout), layout)
     x0 = ds.initial_vector(layout, [np.where(vis[c.id] >= 1, 5.2, 0.0) for c in cams])
     assert layout.tile_rows().size > 2
@@ -705,19 +583,19 @@ def test_cg_sgs_sweep_threads_share_the_sweep_without_changing_the_depths():
 
 
 def test_sgs_cg_solves_a_random_spd_system():
-    """(The triangular solves themselves: tests/test_triangular.py.)"""
+    """(The triangular solves themselves: tests/test_ssor.py.)"""
     rng = np.random.default_rng(5)
-    B = ds.sp.random(60, 60, density=0.1, random_state=rng, format="csr")
-    M = (B @ B.T + ds.sp.eye(60)).tocsr()
+    B = sp.random(60, 60, density=0.1, random_state=rng, format="csr")
+    M = (B @ B.T + sp.eye(60)).tocsr()
     M.sort_indices()
     v = rng.normal(size=60)
-    dx, it = ds._pcg_sgs(M, v, 1e-10 * np.linalg.norm(v), 500)
+    dx, it = _pcg_sgs(M, v, 1e-10 * np.linalg.norm(v), 500)
     assert np.linalg.norm(M @ dx - v) <= 1e-10 * np.linalg.norm(v) and it < 60
 
 
 def test_normal_system_sums_blocks_on_non_adjacent_cameras():
     """A block on cameras 0 and 2 (columns not contiguous in the system) adds like the others."""
-    cams, vis, groups, layout = three_camera_blocks(False)
+    cams, vis, groups, layout = three_camera_blocks()
     c0, c2 = cams[0], cams[2]
     q = np.flatnonzero(vis[c0.id].ravel() == 2)
     rng = np.random.default_rng(3)
@@ -738,26 +616,27 @@ def test_normal_system_sums_blocks_on_non_adjacent_cameras():
     assert np.allclose(system.rhs, A.T @ b, rtol=0, atol=1e-12 * np.abs(A.T @ b).max())
 
 
-def test_normal_block_rejects_invisible_pixels_with_constant_centres():
-    cams, vis, groups, layout = three_camera_blocks(False)
+def test_normal_block_rejects_invisible_pixels():
+    cams, vis, groups, layout = three_camera_blocks()
     c, blocks = groups[0]
     hidden = {k: v.copy() for k, v in vis.items()}
     hidden[cams[1].id][:] = 0  # camera 1 pixels referred to by the projective rows are no unknowns
     sub = [cams[0].id, cams[1].id]
-    local = ds.UnknownLayout.from_visibility(sub, [hidden[i] for i in sub], [cams[0].C, cams[1].C],
-                                             estimate_centres=False)
+    local = ds.UnknownLayout.from_visibility(sub, [hidden[i] for i in sub], [cams[0].C, cams[1].C])
     with pytest.raises(ValueError, match=f"invisible pixels of camera {cams[1].id!r}"):
         ds.normal_block(blocks, local)
 
 
-# ---------------------------------------------------------------- compiled normal blocks (workers/normal_kernels.py)
+# ---------------------------------------------------------------- compiled normal blocks (workers/depth/_normal_kernels.py)
 
 
-def _scipy_normal_block(blocks, layout, monkeypatch):
-    """normal_block through scipy (the compiled path switched off)."""
-    with monkeypatch.context() as m:
-        m.setattr(ds, "_pixel_gram", lambda *a, **k: None)
-        return ds.normal_block(blocks, layout)
+def _scipy_normal_block(blocks, layout):
+    """``A^T A`` (sorted) and ``A^T b`` of the assembled rows through scipy, and the rows ``A``, ``b``."""
+    A, b = ds.assemble(blocks, layout)
+    At = A.T.tocsr()
+    pixel = At @ A
+    pixel.sort_indices()
+    return pixel, At @ b, A, b
 
 
 def _same_csr(a, b):
@@ -795,43 +674,45 @@ def _same_csr_to_rounding(got, ref, slack):
 
 
 def _camera_blocks_and_layouts():
-    """Per camera of :func:`three_camera_blocks` (constant centres): its equation blocks and the
-    sub-layout of the cameras they touch, as the equations task builds them."""
-    cams, vis, groups, _ = three_camera_blocks(False)
+    """Per camera of :func:`three_camera_blocks`: its equation blocks and the sub-layout of the cameras
+    they touch, as the equations task builds them."""
+    cams, vis, groups, _ = three_camera_blocks()
     ids = [c.id for c in cams]
     for _, blocks in groups:
         sub = [i for i in ids if i in {cam for blk in blocks for cam in blk.cameras}]
-        yield blocks, ds.UnknownLayout.from_visibility(sub, [vis[i] for i in sub], [cams[ids.index(i)].C for i in sub],
-                                                       estimate_centres=False)
+        yield blocks, ds.UnknownLayout.from_visibility(sub, [vis[i] for i in sub], [cams[ids.index(i)].C for i in sub])
 
 
-def test_compiled_normal_block_equals_scipy_to_rounding(monkeypatch):
+def test_compiled_normal_block_equals_scipy_to_rounding():
     """Surface rows (zero padding), projective rows main-main and supporting (bilinear, nearest-pixel
-    fallback rows with weights 1, 0, 0, 0) and data rows, constant centres: the same CSR pattern, the
-    values within the rounding of their sums (bit for bit where scipy's loops fuse no multiply-adds)."""
+    fallback rows with weights 1, 0, 0, 0) and data rows: the same CSR pattern as scipy's product of the
+    assembled rows, the values within the rounding of their sums (bit for bit where scipy's loops fuse
+    no multiply-adds)."""
     for blocks, local in _camera_blocks_and_layouts():
-        assert ds._pixel_gram([b for b in blocks if b.n_rows], local) is not None  # the compiled path is taken
-        new, old = ds.normal_block(blocks, local), _scipy_normal_block(blocks, local, monkeypatch)
-        slack, rhs_slack = _rounding_slack(*ds._pixel_rows([b for b in blocks if b.n_rows], local))
-        assert _same_csr_to_rounding(new.pixel, old.pixel, slack) and new.pixel.has_sorted_indices
-        assert np.all(np.abs(new.rhs_pixel - old.rhs_pixel) <= rhs_slack)
-        assert new.n_rows == old.n_rows and new.centre_rows == old.centre_rows and new.pixel_counts == old.pixel_counts
+        new = ds.normal_block(blocks, local)
+        pixel, rhs, A, b = _scipy_normal_block(blocks, local)
+        slack, rhs_slack = _rounding_slack(A, b)
+        assert _same_csr_to_rounding(new.pixel, pixel, slack) and new.pixel.has_sorted_indices
+        assert np.all(np.abs(new.rhs_pixel - rhs) <= rhs_slack)
+        assert new.n_rows == A.shape[0] and new.pixel_counts == tuple(int(np.count_nonzero(m >= 0))
+                                                                      for m in local.index_maps)
 
 
-def test_compiled_normal_block_repeated_columns_in_a_row(monkeypatch):
+def test_compiled_normal_block_repeated_columns_in_a_row():
     """Rows that name one pixel several times with non-zero values (summed by scipy entry by entry,
     in entry order), exact cancellation to 0 (dropped), and an empty row."""
     vis = np.full((3, 4), 2, np.uint8)
     vis[0, 0] = 0
-    layout = ds.UnknownLayout.from_visibility(["a"], [vis], np.zeros((1, 3)), estimate_centres=False)
+    layout = ds.UnknownLayout.from_visibility(["a"], [vis], np.zeros((1, 3)))
     cols = np.array([[1, 1, 5, 1], [2, 3, 2, 3], [6, 7, 6, 6], [11, 11, 11, 11]], np.int32)
     vals = np.array([[0.3, 0.7, -1.1, 1e-17], [1.0, 1.0, -1.0, -1.0], [0.1, 0.2, 0.3, 0.0], [0.0, 0, 0, 0]])
     blk = ds.EquationBlock(cols, np.zeros(cols.shape, np.int8), vals, np.array([1.0, -2.0, 0.5, 3.0]), ("a",),
                            "surface")
-    new, old = ds.normal_block([blk], layout), _scipy_normal_block([blk], layout, monkeypatch)
-    slack, rhs_slack = _rounding_slack(*ds._pixel_rows([blk], layout))
-    assert _same_csr_to_rounding(new.pixel, old.pixel, slack) and np.all(np.abs(new.rhs_pixel - old.rhs_pixel) <= rhs_slack)
-    A = ds.assemble([blk], layout)[0].toarray()
+    new = ds.normal_block([blk], layout)
+    pixel, rhs, A, b = _scipy_normal_block([blk], layout)
+    slack, rhs_slack = _rounding_slack(A, b)
+    assert _same_csr_to_rounding(new.pixel, pixel, slack) and np.all(np.abs(new.rhs_pixel - rhs) <= rhs_slack)
+    A = A.toarray()
     assert np.allclose(new.pixel.toarray(), A.T @ A, rtol=0, atol=1e-15)
 
 
@@ -842,7 +723,7 @@ def test_compiled_bilinear_matches_the_formula():
     xy = np.column_stack([rng.uniform(-1.5, W + 0.5, 500), rng.uniform(-1.5, H + 0.5, 500)])
     xy[:20] = np.round(xy[:20])  # integer positions: weight 0 entries
     p = (np.clip(np.floor(xy[:, 1] + 0.5), 0, H - 1) * W + np.clip(np.floor(xy[:, 0] + 0.5), 0, W - 1)).astype(np.int64)
-    index, weight = ds._bilinear(xy, p, vis, W, H)
+    index, weight = bilinear_weights(xy, p, vis, W, H)
     x0, y0 = np.floor(xy[:, 0]).astype(np.int64), np.floor(xy[:, 1]).astype(np.int64)
     fx, fy = xy[:, 0] - x0, xy[:, 1] - y0
     ref_i = np.stack([y0 * W + x0, y0 * W + x0 + 1, (y0 + 1) * W + x0, (y0 + 1) * W + x0 + 1], axis=1)
@@ -885,8 +766,6 @@ def test_gram_against_scipy(duplicates, sort, dtype):
     """nk.gram = scipy's sorted A.T @ A and A.T @ b: the same pattern (exact zeros dropped), exactly symmetric,
     the values within the rounding of their sums (bit for bit without repeated columns in a row where scipy's
     loops fuse no multiply-adds)."""
-    from workers import normal_kernels as nk
-
     rng = np.random.default_rng(11 + 2 * duplicates + sort)
     n_rows, n_cols = 3000, 700
     rowptr, G, V, b = _random_rows(rng, n_rows, n_cols, 9, duplicates=duplicates, zeros=True, sort=sort, dtype=dtype)
@@ -912,8 +791,6 @@ def test_gram_against_scipy(duplicates, sort, dtype):
 def test_gram_consume_empties_the_list_and_handles_long_rows():
     """gram_consume clears its list; a row of 5000 entries on 7 columns (the transpose's packed entries need
     64 bits then) and rows that cancel exactly to 0 (dropped)."""
-    from workers import normal_kernels as nk
-
     rng = np.random.default_rng(5)
     long_cols = np.sort(rng.integers(0, 7, 5000)).astype(np.int32)
     G = np.concatenate([long_cols, np.array([2, 3, 2, 3], np.int32), np.array([8, 9], np.int32)])
@@ -937,8 +814,6 @@ def test_gram_consume_empties_the_list_and_handles_long_rows():
 
 
 def test_gram_rejects_bad_arguments():
-    from workers import normal_kernels as nk
-
     rowptr, G, V, b = np.array([0, 2]), np.array([0, 1], np.int32), np.ones(2), np.ones(1)
     with pytest.raises(ValueError, match="rowptr"):
         nk.gram(np.array([1, 2]), G, V, b, 2)
@@ -955,8 +830,6 @@ def test_gram_rejects_bad_arguments():
 
 def test_block_entries_sorts_each_row():
     """block_entries writes every row's layout columns in increasing order (stable), zeros left out."""
-    from workers import normal_kernels as nk
-
     cols = np.array([[3, 1, 2, 0], [0, 0, 3, 1]], np.int32)
     cams = np.zeros(cols.shape, np.int8)
     vals = np.array([[1.0, 2.0, 3.0, 4.0], [5.0, 6.0, 0.0, 7.0]])
@@ -968,9 +841,9 @@ def test_block_entries_sorts_each_row():
 
 @pytest.mark.parametrize("n_parts", [1, 2, 3])
 def test_merge_rows_is_scipys_chained_sum_bit_for_bit(n_parts):
-    """The depth task's band sum (workers.normal_kernels.merge_rows) against scipy's S_0 + S_1 + ...:
+    """The depth task's band sum (workers.depth._reduction_kernels.merge_rows) against scipy's S_0 + S_1 + ...:
     same columns, same bits, exact cancellations dropped (one part: its explicit zero kept)."""
-    from workers.normal_kernels import merge_rows
+    from workers.depth._reduction_kernels import merge_rows
 
     rng = np.random.default_rng(40 + n_parts)
     n_rows, n_cols, lo = 60, 200, 5
@@ -1022,10 +895,8 @@ def test_normal_system_residual_is_reused_for_the_same_x():
     A = sp.random(n, n, density=0.2, random_state=rng, format="csr")
     P = (A @ A.T + sp.eye(n)).tocsr()
     P.sort_indices()
-    layout = ds.UnknownLayout.from_visibility(["c"], [np.full((5, 6), 2, np.uint8)], np.zeros((1, 3)),
-                                              estimate_centres=False)
-    system = ds.NormalSystem(layout, P, sp.csr_matrix((0, n)), np.zeros((0, 0)), np.zeros((0, 0)),
-                             rng.standard_normal(n), P.diagonal(), n)
+    layout = ds.UnknownLayout.from_visibility(["c"], [np.full((5, 6), 2, np.uint8)], np.zeros((1, 3)))
+    system = ds.NormalSystem(layout, P, rng.standard_normal(n), P.diagonal(), n)
     x = rng.standard_normal(n)
     r1, rel1 = system.residual(x)
     np.testing.assert_allclose(r1, P @ x - system.rhs, rtol=1e-13, atol=1e-13)
@@ -1052,7 +923,6 @@ def test_normal_block_consume_empties_the_list_and_gives_the_same_block():
                  for b in blocks]
         alive = [weakref.ref(b.vals) for b in given if b.n_rows]
         seen = {}
-        from workers import normal_kernels as nk
 
         def spy(*a, **k):  # the rows' arrays are gone by the time the product runs
             seen["alive"] = sum(r() is not None for r in alive)
@@ -1069,11 +939,11 @@ def test_normal_block_consume_empties_the_list_and_gives_the_same_block():
         assert consumed.n_rows == kept.n_rows
 
 
-def test_upper_normal_blocks_sum_to_the_same_system(monkeypatch):
+def test_upper_normal_blocks_sum_to_the_same_system():
     """Blocks kept as upper triangles: the summed system is the one of the whole blocks, bit for bit (the
-    same additions, mirrored), and each block is the upper triangle of its whole block (through scipy:
-    to the rounding of the products' sums)."""
-    cams, vis, groups, layout = three_camera_blocks(False)
+    same additions, mirrored), and each block is the upper triangle of its whole block (against scipy's
+    product: to the rounding of the products' sums)."""
+    cams, vis, groups, layout = three_camera_blocks()
     whole, upper = [], []
     for blocks, local in _camera_blocks_and_layouts():
         full = ds.normal_block(list(blocks), local)
@@ -1084,23 +954,20 @@ def test_upper_normal_blocks_sum_to_the_same_system(monkeypatch):
         whole.append(full)
         upper.append(half)
     blocks, local = next(_camera_blocks_and_layouts())
-    with monkeypatch.context() as m:  # the scipy path keeps the same triangle
-        m.setattr(ds, "_pixel_gram", lambda *a, **k: None)
-        scipy_half = ds.normal_block(list(blocks), local, upper=True)
-    slack, _ = _rounding_slack(*ds._pixel_rows([b for b in blocks if b.n_rows], local))
-    assert scipy_half.upper and _same_csr_to_rounding(scipy_half.pixel, upper[0].pixel, slack)
-    prior = ds.centre_prior(layout, [ds.CentreRowCounts({c.id: 10 for c in cams})])
-    want = ds.normal_system(whole, layout, rows=[prior])
-    got = ds.normal_system(upper, layout, rows=[prior])
+    pixel, _, A, b = _scipy_normal_block(blocks, local)
+    scipy_half = sp.triu(pixel, format="csr")
+    scipy_half.sort_indices()
+    slack, _ = _rounding_slack(A, b)
+    assert _same_csr_to_rounding(scipy_half, upper[0].pixel, slack)
+    want = ds.normal_system(whole, layout)
+    got = ds.normal_system(upper, layout)
     assert _same_csr(got.pixel, want.pixel)
     assert np.array_equal(got.rhs, want.rhs) and np.array_equal(got.diagonal, want.diagonal)
-    mixed = ds.normal_system([upper[0], *whole[1:]], layout, rows=[prior])  # a whole block among upper ones
+    mixed = ds.normal_system([upper[0], *whole[1:]], layout)  # a whole block among upper ones
     assert _same_csr(mixed.pixel, want.pixel)
 
 
 def test_mirror_completes_an_upper_triangle_in_place():
-    from workers import normal_kernels as nk
-
     rng = np.random.default_rng(7)
     M = sp.random(40, 40, density=0.15, random_state=rng, format="csr")
     M = (M + M.T + sp.eye(40) * 3).tocsr()
@@ -1126,29 +993,9 @@ def test_tile_rows_are_the_first_columns_of_each_cameras_tile_rows():
     va[2:4, :] = 0  # its second tile row is empty
     vb = np.zeros((4, 2), int)
     vb[3, 1] = 1
-    layout = ds.UnknownLayout.from_visibility(["a", "b"], [va, vb], np.zeros((2, 3)), estimate_centres=False, tile=2)
+    layout = ds.UnknownLayout.from_visibility(["a", "b"], [va, vb], np.zeros((2, 3)), tile=2)
     # a: 6 unknowns in rows 0-1, 3 in row 4 (columns 6..8); b: its one unknown is column 9
     np.testing.assert_array_equal(layout.tile_rows(), [0, 6, 9])
     assert layout.tile == 2
     with pytest.raises(ValueError, match="sweep_threads"):
         ds.solve_normal(ds.normal_system([], layout), sweep_threads=0)
-
-
-def test_constant_centres_fold_the_centre_columns_into_the_right_side():
-    """With the centres constant, the projective rows without centre columns (their R_to(3) C_from on the
-    right side) give the normal equations that assemble / normal_block make of the rows with them."""
-    A, B, S, vis, corr, _ = plane_scene()
-    layout = ds.UnknownLayout.from_visibility(["a", "b"], [vis["a"], vis["b"]], [A.C, B.C], estimate_centres=False)
-    for ci, cj, X, main in corr:
-        pi, pj = pixel_index(ci, X), pixel_index(cj, X)
-        args = (ci, cj, X, pi, pj, vis[ci.id], vis[cj.id] if main else None)
-        with_c = ds.projective_equations(*args, j_is_main=main, sigma_lambda=0.7)
-        folded = ds.projective_equations(*args, j_is_main=main, sigma_lambda=0.7, constant_centres=True)
-        assert with_c.width == folded.width + 3 and not (folded.cols < 0).any() and folded.centre_row_counts() == {}
-        A1, b1 = ds.assemble([with_c], layout)
-        A2, b2 = ds.assemble([folded], layout)
-        assert (A1 != A2).nnz == 0
-        np.testing.assert_allclose(b2, b1, rtol=1e-13, atol=1e-13)
-        n1, n2 = ds.normal_block([with_c], layout), ds.normal_block([folded], layout)
-        assert (n1.pixel != n2.pixel).nnz == 0
-        np.testing.assert_allclose(n2.rhs_pixel, n1.rhs_pixel, rtol=1e-12, atol=1e-12)

@@ -1,5 +1,5 @@
 """Compiled kernels of the equations tasks: normal-equation products of fixed-width row blocks,
-thesis (3.18)-(3.19), and the bilinear weights of the projective and data rows (3.5.2).
+thesis (3.18)-(3.19).
 
 :func:`workers.depth.normal.normal_block` reduces a camera's equation rows
 (:class:`workers.depth.rows.EquationBlock`: dense ``(n_rows, k)`` column
@@ -25,11 +25,8 @@ products of the full product and half its output before the mirror. So the
 results are bit-identical to ``(A.T @ A).sort_indices()`` and ``A.T @ b``
 (``csr_matvec``) when no row names a column twice; otherwise the products of
 one row's repeated column are summed in another order (equal to rounding;
-``A^T b`` stays bit-identical). The result is exactly symmetric. :func:`bilinear`
-computes the bilinear weights of :func:`workers.depth.rows.bilinear_weights` in one pass.
-:func:`merge_rows` sums the cameras' blocks into the system's band of rows
-(the depth task's reduction) the way scipy's chained CSR additions do, but
-straight into the result's arrays.
+``A^T b`` stays bit-identical). The result is exactly symmetric; :func:`mirror` also
+completes the depth task's sum of upper triangles (:mod:`workers.depth.reduction`).
 """
 
 from __future__ import annotations
@@ -37,7 +34,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["block_entries", "empty", "unsigned", "gram", "gram_consume", "mirror", "bilinear", "merge_rows"]
+__all__ = ["block_entries", "empty", "unsigned", "gram", "gram_consume", "mirror"]
 
 
 @numba.njit(nogil=True, cache=True)
@@ -399,134 +396,3 @@ def mirror(indptr, indices, data, n_cols, *, threads=2, lower=None, out=None):
     else:
         _mirror_fill(indices, data, out, ustart, n_cols, 0, n_cols)
     return out, total
-
-
-@numba.njit(nogil=True, cache=True)
-def _bilinear(xy, p_round, vis, width, height, index, weight):  # pragma: no cover - compiled
-    for n in range(xy.shape[0]):
-        x, y = xy[n, 0], xy[n, 1]
-        x0 = np.int64(np.floor(x))
-        y0 = np.int64(np.floor(y))
-        fx, fy = x - x0, y - y0
-        ok = x0 >= 0 and x0 + 1 < width and y0 >= 0 and y0 + 1 < height
-        if ok:
-            i = y0 * width + x0
-            ok = vis[i] >= 1 and vis[i + 1] >= 1 and vis[i + width] >= 1 and vis[i + width + 1] >= 1
-        if ok:
-            index[n, 0], index[n, 1], index[n, 2], index[n, 3] = i, i + 1, i + width, i + width + 1
-            weight[n, 0] = (1 - fx) * (1 - fy)
-            weight[n, 1] = fx * (1 - fy)
-            weight[n, 2] = (1 - fx) * fy
-            weight[n, 3] = fx * fy
-        else:
-            p = p_round[n]
-            index[n, 0], index[n, 1], index[n, 2], index[n, 3] = p, p, p, p
-            weight[n, 0], weight[n, 1], weight[n, 2], weight[n, 3] = 1.0, 0.0, 0.0, 0.0
-
-
-def bilinear(xy, p_round, visibility, width, height):
-    """Bilinear weights of the 4 pixels around sub-pixel points, nearest pixel where one is not an unknown.
-
-    Compiled, one pass, no temporaries (the weights of :func:`workers.depth.rows.bilinear_weights`).
-
-    Parameters
-    ----------
-    xy : (n, 2) float64
-        Sub-pixel points (x right, y down), finite.
-    p_round : (n,) int
-        Their rounded row-major pixels.
-    visibility : (H, W) int array
-        Unknowns are ``v >= 1``.
-    width, height : int
-
-    Returns
-    -------
-    index : (n, 4) int64
-        Row-major pixels ``(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)``,
-        or the rounded pixel 4 times.
-    weight : (n, 4) float64
-        Bilinear weights, or ``(1, 0, 0, 0)``.
-    """
-    xy = np.asarray(xy, dtype=np.float64)
-    n = xy.shape[0]
-    index = np.empty((n, 4), np.int64)
-    weight = np.empty((n, 4), np.float64)
-    vis = np.ascontiguousarray(visibility).reshape(-1)
-    if vis.size != int(width) * int(height):
-        raise ValueError(f"visibility must have {int(width) * int(height)} pixels, got {vis.size}")
-    _bilinear(xy, np.asarray(p_round).reshape(-1), vis, int(width), int(height), index, weight)
-    return index, weight
-
-
-@numba.njit(nogil=True, cache=True)
-def _merge_rows(datas, inds, ptrs, maps, n_rows, out_data, out_ind, out_ptr, r0, e0):  # pragma: no cover
-    m = len(datas)
-    head = np.empty(m, np.int64)
-    end = np.empty(m, np.int64)
-    e = e0
-    for i in range(n_rows):
-        for q in range(m):
-            head[q] = ptrs[q][i]
-            end[q] = ptrs[q][i + 1]
-        while True:
-            col = -1
-            for q in range(m):  # the smallest column at the parts' heads
-                if head[q] < end[q]:
-                    c = maps[q][inds[q][head[q]]]
-                    if col < 0 or c < col:
-                        col = c
-            if col < 0:
-                break
-            s = 0.0
-            first = True
-            for q in range(m):  # in part order, as (S_0 + S_1) + S_2 ...
-                if head[q] < end[q] and maps[q][inds[q][head[q]]] == col:
-                    v = datas[q][head[q]]
-                    s = v if first else s + v
-                    first = False
-                    head[q] += 1
-            if m == 1 or s != 0:  # one part: its entries as they are; a sum drops exact zeros (csr_binop)
-                out_ind[e] = col
-                out_data[e] = s
-                e += 1
-        out_ptr[r0 + i + 1] = e
-    return e
-
-
-def merge_rows(parts, n_rows, out_data, out_indices, out_indptr, r0, e0):
-    """Sum rows of canonical CSR blocks into rows ``r0 : r0 + n_rows`` of a CSR being written.
-
-    The result is bit-identical to scipy's ``S_0 + S_1 + ...`` of the parts'
-    row slices (with one part: that slice as it is), but is written straight
-    into ``out_*`` from entry ``e0``: no temporary sums.
-
-    Parameters
-    ----------
-    parts : sequence of (data, indices, indptr, col_map)
-        Per block its row slice: ``indptr`` (n_rows + 1,) into ``data`` /
-        ``indices`` (sorted, no duplicates within a row), and ``col_map``
-        (increasing) mapping its columns to the result's.
-    n_rows, r0, e0 : int
-    out_data : float64 array, out_indices : int array
-        At least ``e0`` plus the parts' entries long.
-    out_indptr : int array
-        ``out_indptr[r0 + i + 1]`` is set for every row ``i``.
-
-    Returns
-    -------
-    int
-        The entries written up to here.
-    """
-    if not parts:
-        out_indptr[r0 + 1 : r0 + n_rows + 1] = e0
-        return int(e0)
-    datas = tuple(np.ascontiguousarray(d, np.float64) for d, _, _, _ in parts)
-    inds = tuple(np.ascontiguousarray(i, np.int64) if i.dtype != np.int32 else i for _, i, _, _ in parts)
-    if len({a.dtype for a in inds}) > 1:
-        inds = tuple(np.asarray(a, np.int64) for a in inds)
-    ptrs = tuple(np.asarray(p, np.int64) for _, _, p, _ in parts)
-    maps = tuple(np.asarray(c, np.int64) for _, _, _, c in parts)
-    for p in ptrs:
-        if p.shape != (n_rows + 1,):
-            raise ValueError(f"parts: every indptr must have n_rows + 1 = {n_rows + 1} entries, got {p.shape}")
-    return int(_merge_rows(datas, inds, ptrs, maps, int(n_rows), out_data, out_indices, out_indptr, int(r0), int(e0)))

@@ -16,22 +16,21 @@ bit): each waits, segment by segment, for the rows the others still owe it.
 
 from __future__ import annotations
 
-import platform
-import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
 import scipy.sparse as sp
-from llvmlite import ir
-from numba import types
-from numba.core import cgutils
-from numba.extending import intrinsic
 
 from workers.depth._normal_kernels import empty, unsigned
+from workers.depth._wavefront import _progress, _segment_needs, _segments, _store_release, _wait
 
-__all__ = ["SSORTriangles", "SEGMENT_ROWS"]
+__all__ = ["SSORTriangles"]
+
+#: Row parts of the passes without a sweep (products, CG's vector update) with stripes: two threads
+#: run them when the wavefront has two or more.
+_ROW_PARTS = 2
 
 # The kernels index with unsigned integers (views of the CSR's arrays, _normal_kernels.unsigned): numba
 # then drops the negative-index wraparound it adds to every signed index, which makes
@@ -57,153 +56,6 @@ def _diagonal_offsets(indptr, indices, diag):  # pragma: no cover - compiled
         if e > a and (k == e or indices[k] != i) and bad < 0:
             bad = i
     return bad
-
-
-# --------------------------------------------------------------------------------------
-# wavefront: threads that share one sweep wait for the rows they read (atomics below)
-# --------------------------------------------------------------------------------------
-
-#: Rows of a wavefront segment: a thread publishes its progress after each segment and
-#: checks the other threads' before one. On the thesis-scale system of iteration 1 (stripes
-#: of one 8-pixel tile row), 32 to 128 rows gave the same times (43 to 48 ms for both passes
-#: on two threads, against 70 to 74 ms on one), 512 rows were slower.
-SEGMENT_ROWS = 64
-
-#: Row parts of the passes without a sweep (products, CG's vector update) with stripes: two threads
-#: run them when the wavefront has two or more.
-_ROW_PARTS = 2
-
-#: Spins on a busy thread's progress before a waiting thread yields its core (sched_yield):
-#: only an oversubscribed machine gets there.
-_SPINS = 4096
-_X86 = platform.machine().lower() in ("x86_64", "amd64", "i386", "i686")
-_YIELD = sys.platform != "win32"  # sched_yield is POSIX
-
-
-@intrinsic
-def _load_acquire(typingctx, array, index):  # pragma: no cover - compiled
-    """``array[index]`` read atomically (acquire): the loop that waits on it cannot hoist it."""
-    sig = array.dtype(array, index)
-
-    def codegen(context, builder, signature, args):
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
-        return builder.load_atomic(ptr, ordering="acquire", align=aryty.dtype.bitwidth // 8)
-
-    return sig, codegen
-
-
-@intrinsic
-def _store_release(typingctx, array, index, value):  # pragma: no cover - compiled
-    """``array[index] = value`` atomically (release): every write before it is seen before it."""
-    sig = types.void(array, index, value)
-
-    def codegen(context, builder, signature, args):
-        aryty, _, valty = signature.args
-        ary = context.make_array(aryty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
-        v = context.cast(builder, args[2], valty, aryty.dtype)
-        builder.store_atomic(v, ptr, ordering="release", align=aryty.dtype.bitwidth // 8)
-        return context.get_dummy_value()
-
-    return sig, codegen
-
-
-@intrinsic
-def _relax(typingctx, spins):  # pragma: no cover - compiled
-    """A spin-wait step: the CPU's pause (x86), and from ``_SPINS`` spins on ``sched_yield`` (POSIX)."""
-    sig = types.void(spins)
-
-    def codegen(context, builder, signature, args):
-        many = builder.icmp_signed(">=", args[0], ir.Constant(args[0].type, _SPINS))
-        with builder.if_else(many) as (then, otherwise):
-            with then:
-                if _YIELD:
-                    yield_ = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.IntType(32), []),
-                                                            "sched_yield")
-                    builder.call(yield_, [])
-            with otherwise:
-                if _X86:
-                    pause = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), []),
-                                                           "llvm.x86.sse2.pause")
-                    builder.call(pause, [])
-        return context.get_dummy_value()
-
-    return sig, codegen
-
-
-@numba.njit(nogil=True, cache=True)
-def _segment_needs(indptr, indices, diag, seg, owner, threads):  # pragma: no cover - compiled
-    """Per segment and thread ``w``: the last row of ``w`` below the segment's rows that they read
-    (forward sweeps; -1 if none), and the first above (backward sweeps; ``n`` if none).
-
-    Each row's columns are sorted: the nearest other-thread columns on either side of its
-    diagonal are found by scanning outwards, stopping once every other thread has one.
-    """
-    nseg = owner.size
-    n = seg[nseg]
-    row_owner = np.empty(n, np.uint8)
-    for s in range(nseg):
-        for i in range(seg[s], seg[s + 1]):
-            row_owner[i] = owner[s]
-    lower = np.full((nseg, threads), -1, np.int64)
-    upper = np.full((nseg, threads), n, np.int64)
-    found = np.zeros(threads, np.uint8)
-    for s in range(nseg):
-        me = owner[s]
-        for i in range(seg[s], seg[s + 1]):
-            a, d, e = np.int64(indptr[i]), np.int64(diag[i]), np.int64(indptr[i + 1])
-            found[:] = 0
-            left = threads - 1
-            k = d - 1
-            while k >= a and left > 0:  # below the diagonal, nearest first
-                j = np.int64(indices[k])
-                w = row_owner[j]
-                if w != me and found[w] == 0:
-                    found[w] = 1
-                    left -= 1
-                    if j > lower[s, w]:
-                        lower[s, w] = j
-                k -= 1
-            found[:] = 0
-            left = threads - 1
-            k = d + 1 if d < e and np.int64(indices[d]) == i else d
-            while k < e and left > 0:  # above it
-                j = np.int64(indices[k])
-                w = row_owner[j]
-                if w != me and found[w] == 0:
-                    found[w] = 1
-                    left -= 1
-                    if j < upper[s, w]:
-                        upper[s, w] = j
-                k += 1
-    return lower, upper
-
-
-@numba.njit(nogil=True, cache=True)
-def _progress(marker):  # pragma: no cover - compiled
-    """Every thread's published progress, read once."""
-    seen = np.empty(marker.size, np.int64)
-    for w in range(marker.size):
-        seen[w] = _load_acquire(marker, w)
-    return seen
-
-
-@numba.njit(nogil=True, cache=True)
-def _wait(marker, me, need, s, seen, forward):  # pragma: no cover - compiled
-    """Until every other thread ``w`` has finished the rows segment ``s`` reads from it.
-
-    Forwards, ``w``'s rows below ``marker[w]`` are done and ``need[s, w]`` is the last one read;
-    backwards, its rows from ``marker[w]`` on, and ``need[s, w]`` the first one read.
-    """
-    for w in range(marker.size):
-        if w != me:
-            spins = 0
-            while (seen[w] <= need[s, w]) if forward else (seen[w] > need[s, w]):
-                _relax(spins)
-                spins += 1
-                seen[w] = _load_acquire(marker, w)
 
 
 @numba.njit(nogil=True, cache=True)
@@ -331,22 +183,6 @@ def _parts(indptr, parts):
     return list(zip(edges[:-1], edges[1:]))
 
 
-def _segments(stripes, n, threads):
-    """Segment bounds (at most :data:`SEGMENT_ROWS` rows, within a stripe) and each segment's thread."""
-    stripes = np.asarray(stripes)
-    if stripes.ndim != 1 or not np.issubdtype(stripes.dtype, np.integer):
-        raise ValueError(f"stripes must be a 1-D array of row indices, got {stripes.dtype} shape {stripes.shape}")
-    if stripes.size and (stripes[0] < 0 or stripes[-1] > n or np.any(np.diff(stripes) <= 0)):
-        raise ValueError(f"stripes must increase strictly within [0, {n}], got {stripes[:8]!r} ...")
-    edges = np.unique(np.concatenate([[0, n], stripes.astype(np.int64)]))
-    counts = -(-np.diff(edges) // SEGMENT_ROWS)  # segments a stripe
-    first = np.repeat(edges[:-1], counts)
-    within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    seg = np.append(first + within * SEGMENT_ROWS, n).astype(np.int64)
-    owner = (np.repeat(np.arange(counts.size), counts) % threads).astype(np.uint8)
-    return seg, owner
-
-
 def _checked_matrix(M, threads, stripes):
     """``M`` as canonical square CSR; the wavefront arguments checked."""
     if not (isinstance(threads, (int, np.integer)) and 1 <= threads <= 64):
@@ -386,7 +222,7 @@ class SSORTriangles:
     rows fall into stripes (consecutive ranges, e.g. a camera's tile rows,
     :meth:`workers.depth.layout.UnknownLayout.tile_rows`), stripe ``s`` goes
     to thread ``s % threads``, and a thread starts a segment of
-    :data:`SEGMENT_ROWS` rows only once the other threads have finished
+    :data:`workers.depth._wavefront.SEGMENT_ROWS` rows only once the other threads have finished
     every row it reads (its entries' columns, found once here). Each row is
     computed as in the plain sweep, so the results do not depend on
     ``threads`` (nor on timing), except that ``p . q`` is summed per

@@ -1,5 +1,27 @@
 """Projective rows of the correspondences of a pair, thesis 2.2.1 and 3.5.2: eqs. (2.49), (3.14).
 
+For a main-main pair the rows are made in both directions, ``i -> j`` and
+``j -> i`` (roles swapped). (2.49) treats the two cameras asymmetrically
+(the residual is a depth in ``j``), so one direction would make the result
+depend on the arbitrary order of the pair and would weight the depths of the
+two cameras differently. Most important, (2.49) alone does not use where
+``q`` is, only the depth in ``j`` of the ray point of ``p``: one direction is
+the line ``lambda_jq = a lambda_ip + c`` in the (``lambda_ip``,
+``lambda_jq``) plane and gives no depth by itself; the reverse direction is
+a second line, and the two cross at the triangulated depths (unless ``a a' =
+1``, e.g. cameras with the same rotation, where main-main rows carry no depth
+at all and only supporting cameras and the surface model fix it).
+
+Our refinement of (2.49), with the sub-pixel projections: the ray ``x_ip``
+runs through the correspondence's own projection and the depths
+``lambda_ip``, ``lambda_jq`` at it are the bilinear interpolation of the 4
+surrounding pixels' depths. With the rounded pixel both the ray and the
+depth are off by up to half a pixel, and the pair of rows (2.49) in both
+directions determines the depth along the rays only to ``1 / sin^2`` of the
+triangulation angle (z-depth agreement, not point agreement), so the
+rounding error is amplified about 30 times at 10 degrees; with interpolation
+the rows are exact for exact data on any locally planar surface.
+
 Also :func:`known_depths`, the known ``lambda_jq`` of (3.14) for a main camera
 solved in another group (5.2).
 """
@@ -132,18 +154,8 @@ def projective_equations(
     camera (``j_is_main=False``), ``lambda_jq`` is the known z-depth of ``X``
     in ``j`` and moves to the right side (3.14).
 
-    For a main-main pair the rows are made in both directions: ``i -> j``
-    and ``j -> i`` (roles swapped). (2.49) treats the two cameras
-    asymmetrically (the residual is a depth in ``j``), so one direction would
-    make the result depend on the arbitrary order of the pair and would
-    weight the depths of the two cameras differently. Most important,
-    (2.49) alone does not use where ``q`` is, only the depth in ``j`` of the
-    ray point of ``p``: one direction is the line ``lambda_jq = a lambda_ip +
-    c`` in the (``lambda_ip``, ``lambda_jq``) plane and gives no depth by
-    itself; the reverse direction is a second line, and the two cross at the
-    triangulated depths (unless ``a a' = 1``, e.g. cameras with the same
-    rotation, where main-main rows carry no depth at all and only supporting
-    cameras and the surface model fix it).
+    For a main-main pair the rows are made in both directions, ``i -> j``
+    and ``j -> i`` (see the module).
 
     Only correspondences with ``v_ip = 2`` and ``v_jq = 2`` (supporting
     cameras count as visible) whose projections are inside both images
@@ -170,15 +182,9 @@ def projective_equations(
     subpixel_i, subpixel_j : (M, 2) arrays, optional
         Sub-pixel projections of ``X`` in each camera. When given, the ray
         ``x_ip`` of (2.49) runs through the correspondence's own projection
-        and the depths ``lambda_ip``, ``lambda_jq`` at it are the bilinear
-        interpolation of the 4 surrounding pixels' depths (nearest pixel
-        where one of them is not an unknown). Our refinement of (2.49): with
-        the rounded pixel both the ray and the depth are off by up to half a
-        pixel, and the pair of rows (2.49) in both directions determines the
-        depth along the rays only to ``1 / sin^2`` of the triangulation angle
-        (z-depth agreement, not point agreement), so the rounding error is
-        amplified about 30 times at 10 degrees; with interpolation the rows
-        are exact for exact data on any locally planar surface.
+        and the depths at it are the bilinear interpolation of the 4
+        surrounding pixels' depths (nearest pixel where one of them is not an
+        unknown; see the module).
     depth_j : (M,) array, optional
         With ``j_is_main=False``: the known ``lambda_jq`` of (3.14) per
         correspondence instead of the z-depth of ``X`` in ``j``; NaN drops the

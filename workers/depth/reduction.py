@@ -15,6 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from workers.depth import _normal_kernels as nk
+from workers.depth._reduction_kernels import merge_rows
 from workers.depth.normal import csr_view, triangle
 
 __all__ = ["NormalSystem", "normal_system", "MIN_THREADED_NNZ"]
@@ -151,7 +152,7 @@ def _sum_bands(parts, offsets, n_cols, *, release=False, upper=False):
     ``lo : lo + n_k`` of ``M`` and ``col_map`` (increasing) maps ``M``'s
     columns. Each band of the result is the sorted merge of the blocks' row
     slices (as scipy's canonical CSR addition;
-    :func:`workers.depth._normal_kernels.merge_rows`), written straight into
+    :func:`workers.depth._reduction_kernels.merge_rows`), written straight into
     one preallocated CSR. With ``release`` the list ``parts`` is emptied,
     each part as soon as its last band is summed (so that it can be freed).
     With ``upper`` the parts are upper triangles (so is their sum, the maps
@@ -175,7 +176,7 @@ def _sum_bands(parts, offsets, n_cols, *, release=False, upper=False):
     for k in range(len(offsets) - 1):
         r0, n_k = int(offsets[k]), int(offsets[k + 1]) - int(offsets[k])
         band = _band_rows(parts, k, n_k)
-        e0 = nk.merge_rows(band, n_k, data, indices, indptr, r0, e0)
+        e0 = merge_rows(band, n_k, data, indices, indptr, r0, e0)
         del band
         if release:
             for i, kk in enumerate(last_band):

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from workers.depth._normal_kernels import bilinear
+from workers.depth._bilinear_kernels import bilinear
 
 __all__ = ["EquationBlock"]
 
@@ -112,7 +112,7 @@ def bilinear_weights(xy, p_round, visibility, width, height):
 
     Where one of the 4 pixels is outside the image or not an unknown
     (``v = 0``), the rounded pixel takes weight 1 (nearest neighbour).
-    Compiled (:func:`workers.depth._normal_kernels.bilinear`).
+    Compiled (:func:`workers.depth._bilinear_kernels.bilinear`).
     Returns ``index (n, 4)`` row-major pixels and ``weight (n, 4)``.
     """
     return bilinear(xy, p_round, visibility, width, height)
