@@ -562,8 +562,8 @@ def _take_normal_blocks(equations: list[dict]) -> list:
 def depth_task(plan: Plan, iteration: int, equations: list[dict], final: bool = False,
                group: int | None = None) -> dict:
     """The coupled depth system over all main cameras, thesis 3.5.4-3.5.5: one
-    reduction that sums the cameras' normal-equation blocks and the centre prior
-    (3.15), (3.19), solves them warm-started from the interpolated depths, and
+    reduction that sums the cameras' normal-equation blocks (3.15), (3.19),
+    solves them warm-started from the interpolated depths, and
     writes the depths, the residual (3.25) and the updated centres (3.20).
     The solve's relative residual is ``FusionOptions.solver_tolerance_at(iteration,
     final=final)`` (5.3 "Dynamic parameters"; the receipt's ``solver.tolerance``).

@@ -19,7 +19,7 @@ def _data_block(pixels, depths, camera="a", weight=1.0):
 
 
 def _solve(blocks, visibility, camera="a"):
-    layout = ds.UnknownLayout.from_visibility([camera], [visibility], np.zeros((1, 3)), estimate_centres=False)
+    layout = ds.UnknownLayout.from_visibility([camera], [visibility], np.zeros((1, 3)))
     A, b = ds.assemble(blocks, layout)
     x = spla.lsqr(A, b, atol=1e-14, btol=1e-14, iter_lim=20000)[0]
     m = layout.index_maps[0]

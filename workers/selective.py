@@ -203,9 +203,6 @@ def eliminate_fixed(block, fixed, values):
     the right side, ``b -= a * values[c][p]``, and an explicit zero on one of
     the row's remaining pixel entries (rows keep their width). Rows left with
     no non-zero pixel entry are dropped: they no longer constrain an unknown.
-    Centre entries (``cols < 0``) are left as they are; a dropped row's go
-    with it, so the selective run needs the centres constant in the system
-    (``centre_update="resection"``).
 
     Parameters
     ----------
