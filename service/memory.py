@@ -17,7 +17,7 @@ the command line:
   On machines without that reporting, huge pages save TLB misses in large
   scans; the fusion's hot loops (the solver's sweeps) measure the same with
   and without them, and their buffers never have them
-  (``workers.normal_kernels.empty``).
+  (``workers.depth._normal_kernels.empty``).
 - :func:`trim_in_worker`: hands the memory a finished task freed back to the
   OS, in distributed workers only.
 """

@@ -21,7 +21,7 @@ def project_rounded(cam, X):
     The same numbers as ``workers.geometry.project`` and
     ``workers.initialise.project_points`` (pixel ``floor(x + 0.5)``, -1 behind
     the camera, not finite or outside), compiled
-    (``workers.grid_kernels.project_points_rounded``, GIL released; the two
+    (``workers._projection_kernels.project_points_rounded``, GIL released; the two
     functions would project every point twice, through BLAS).
 
     Parameters
@@ -38,7 +38,7 @@ def project_rounded(cam, X):
     index : (M,) int64
         Row-major pixel index, -1 for points ignored (3.5.1).
     """
-    from workers.grid_kernels import project_points_rounded
+    from workers._projection_kernels import project_points_rounded
 
     X = np.ascontiguousarray(X, dtype=np.float64)
     xy = np.empty((X.shape[0], 2))

@@ -10,7 +10,7 @@ import numpy as np
 
 from storage.store import open_store
 from workers import centres as centres_k
-from workers import depth_system as ds
+from workers import depth as ds
 from workers import selective as sel_k
 
 from ..plan import Plan
@@ -23,7 +23,7 @@ def _take_normal_blocks(equations: list[dict]) -> list:
     """The equations tasks' normal blocks, taken out of their results.
 
     The scheduler holds those results until the depth task ends; taken out,
-    the blocks are freed once :func:`workers.depth_system.normal_system` has
+    the blocks are freed once :func:`workers.depth.normal_system` has
     summed them (about 1 GB fewer at scale 1 during the solve). A retry of a
     depth task that failed after this point finds them gone and says so; the
     job is then resumed (``depfusion resume``), which builds them again.
@@ -99,7 +99,7 @@ def _resect_supporting(plan: Plan, store, iteration: int, cams, supporting, cent
 def depth_task(plan: Plan, iteration: int, equations: list[dict], final: bool = False,
                group: int | None = None) -> dict:
     """The coupled depth system over all main cameras, thesis 3.5.4-3.5.5: one
-    reduction that sums the cameras' normal-equation blocks and the centre prior
+    reduction that sums the cameras' normal-equation blocks
     (3.15), (3.19), solves them warm-started from the interpolated depths, and
     writes the depths, the residual (3.25) and the updated centres (3.20).
     The solve's relative residual is ``FusionOptions.solver_tolerance_at(iteration,
@@ -129,47 +129,27 @@ def depth_task(plan: Plan, iteration: int, equations: list[dict], final: bool = 
 
 
 def _solve(plan: Plan, iteration: int, equations, final, layout, depths0, n_cameras):
-    """Sum the equations tasks' blocks and the centre prior (3.15), (3.19) and solve them from the
-    interpolated depths; returns the solution vector, the solver's receipt, the residual maps (3.25),
-    the system's rows and nonzeros and the time the system was built."""
+    """Sum the equations tasks' blocks (3.15), (3.19) and solve them from the interpolated depths;
+    returns the solution vector, the solver's receipt, the residual maps (3.25), the system's rows
+    and nonzeros and the time the system was built."""
     o = plan.options
     tol = o.solver_tolerance_at(iteration, final=final)
-    normals = _take_normal_blocks(equations) if o.solver_method != "lsmr" else [e["normal"] for e in equations]
-    counts = {}
-    for rows_of in (nb.centre_rows for nb in normals):  # no name left bound to a block
-        for c, n in rows_of.items():
-            counts[c] = counts.get(c, 0) + n
-    prior = ds.centre_prior(layout, [ds.CentreRowCounts(counts)], centre_prior_weight=o.centre_prior_weight,
-                            sigma_lambda=o.sigma_lambda)
+    normals = _take_normal_blocks(equations)
     x0 = ds.initial_vector(layout, depths0)
     maxiter = max(o.solver_max_iterations_per_camera * n_cameras, 1000)
-    method = None if o.solver_method == "default" else o.solver_method
-    if method == "lsmr":  # on the rows (3.15)
-        blocks = [b for e in equations for b in e["blocks"]] + [prior]
-        A, b = ds.assemble(blocks, layout)
-        del blocks
-        t_build = time.perf_counter()
-        x, info = ds.solve(A, b, x0, method=method, tol=tol, maxiter=maxiter)
-        residuals, _ = ds.residual_map(A, x, b, layout)  # eq. (3.25)
-        n_rows, nnz = int(A.shape[0]), int(A.nnz)
-        del A, b
-    else:
-        threads = min(2, _cores())  # the reduction runs alone: its products use two threads
-        system = ds.normal_system(normals, layout, rows=[prior], threads=threads, consume=True)  # (3.19)
-        t_build = time.perf_counter()
-        x, info = ds.solve_normal(system, x0, method=method, tol=tol, maxiter=maxiter,
-                                  sweep_blocks=o.num_sweep_blocks,
-                                  sweep_threads=min(o.num_sweep_threads, _cores()))
-        residuals, _ = ds.normal_residual_map(system, x)  # eq. (3.25)
-        n_rows, nnz = system.n_rows, system.nnz
-        del system
+    threads = min(2, _cores())  # the reduction runs alone: its products use two threads
+    system = ds.normal_system(normals, layout, threads=threads, consume=True)  # (3.19)
+    t_build = time.perf_counter()
+    x, info = ds.solve_normal(system, x0, tol=tol, maxiter=maxiter, sweep_threads=min(o.num_sweep_threads, _cores()))
+    residuals, _ = ds.normal_residual_map(system, x)  # eq. (3.25)
+    n_rows, nnz = system.n_rows, system.nnz
+    del system
     return x, info, residuals, n_rows, nnz, t_build
 
 
 def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, matches, t0, whole=True):
     """The body of :func:`depth_task` for the cameras ``main``; ``io`` runs its writes, ``matches`` is the
     future of :func:`_resection_inputs`; ``whole``: all main cameras (else one solve group: no centres written)."""
-    o = plan.options
     visibilities = [read_state(store, iteration, c, "visibility_discontinuity") for c in main]
     depths0 = [read_state(store, iteration, c, "depth_interpolated") for c in main]
     frozen = {}
@@ -177,9 +157,7 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
         frozen.update(e["receipt"].get("frozen", {}))
     selected = selective_unknowns(store, iteration, main, dict(zip(main, visibilities)), frozen)  # (5.3)
     unknowns = [selected[c] for c in main]
-    layout = ds.UnknownLayout.from_visibility(
-        main, unknowns, np.stack([cams[c].C for c in main]), estimate_centres=o.centres_in_system
-    )
+    layout = ds.UnknownLayout.from_visibility(main, unknowns, np.stack([cams[c].C for c in main]))
     x, info, residuals, n_rows, nnz, t_build = _solve(plan, iteration, equations, final, layout, depths0, len(main))
     solution = ds.unpack(x, layout, cameras=[cams[c] for c in main])
     n_fixed = _keep_fixed(store, iteration, main, solution.depths, residuals, visibilities, unknowns, depths0)
@@ -201,7 +179,7 @@ def _depth_task(plan, iteration, equations, final, store, step, cams, main, io, 
         "build_seconds": t_build - t0,
         "seconds": time.perf_counter() - t0,
     }
-    if not whole:  # (5.2) the group's cameras and their new centres (resected, or solved in the system)
+    if not whole:  # (5.2) the group's cameras and their new (resected) centres
         receipt["cameras"] = main
         receipt["centres"] = {c: [float(v) for v in solution.centres[k]] for k, c in enumerate(main)}
     store.commit(step, receipt, arrays=arrays)
@@ -231,8 +209,8 @@ def _write_maps(store, iteration: int, main, depths, residuals, step: str) -> li
 
 def _new_centres(plan: Plan, store, cams, main, solution, layout, visibilities, matches, whole):
     """Every camera's centre after the solve of ``main`` (3.5.5): resected from the new surface
-    (``centre_update = "resection"``; with ``whole`` also the supporting cameras', and the gauge
-    kept), else the system's; ``solution``'s centres and shifts are updated. Returns the centres
+    (with ``whole`` also the supporting cameras', and the gauge kept), or the input's when
+    ``estimate_centres`` is off; ``solution``'s centres and shifts are updated. Returns the centres
     (all cameras) and the resection receipts."""
     centres = np.stack([cams[c].C for c in plan.camera_ids])
     resection = {}
@@ -273,9 +251,8 @@ def centres_task(plan: Plan, iteration: int, groups: list[dict]) -> dict:
     """The centres after the solve groups' depth tasks (5.2), and the depth step's one receipt.
 
     Each group's task (:func:`depth_task` with ``group``) resected its
-    cameras' centres (3.5.5, ``centre_update = "resection"``; a partner of
-    another group at its depths of the iteration's start) or solved them in
-    its system; here they are written, and the step ``depth-itKKK`` is
+    cameras' centres (3.5.5; a partner of another group at its depths of the
+    iteration's start); here they are written, and the step ``depth-itKKK`` is
     committed with the groups' receipts merged (sums of unknowns, equations
     and seconds; the solver's largest iterations and residual; ``groups``:
     each receipt).

@@ -8,7 +8,7 @@ import numpy as np
 
 from storage.store import open_store
 from workers import correspondences as corr_k
-from workers import depth_system as ds
+from workers import depth as ds
 from workers import selective as sel_k
 
 from ..plan import Plan
@@ -77,7 +77,7 @@ def _pair_rows(plan: Plan, cams, X, i, j, visibilities, others, interior):
             depth_j = None if depth_j is None else depth_j[use]
     block = ds.projective_equations(
         ci, cj, X, pi, pj, visibility, vis_j, j_is_main=j_main, sigma_lambda=o.sigma_lambda,
-        subpixel_i=xi, subpixel_j=xj, constant_centres=not o.centres_in_system, depth_j=depth_j,
+        subpixel_i=xi, subpixel_j=xj, depth_j=depth_j,
     )  # eqs. (2.49), (3.14)
     blocks = [block, ds.data_equations(ci, X, pi, visibility, subpixel=xi, sigma_lambda=o.sigma_lambda)]  # (2.50)
     if j_main:
@@ -125,10 +125,9 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
     rows with order fallback (2.31), (2.37), (2.41) and the projective rows
     (2.49) / (3.14) and data rows (2.50) of the pairs it owns, reduced here (in
     parallel over cameras) to their normal-equation block ``A^T A``, ``A^T b``
-    (3.19) over the cameras they touch. Returns that block (for the solve; with
-    ``solver_method="lsmr"`` the rows too) and writes the model-order map."""
+    (3.19) over the cameras they touch. Returns that block (for the solve) and
+    writes the model-order map."""
     t0 = time.perf_counter()
-    o = plan.options
     store = open_store(plan.store, "r+")
     step = step_name("equations", iteration, camera)
     cams = cameras_at(store, iteration - 1)
@@ -145,11 +144,9 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         del fixed, values, interior
     local = ds.UnknownLayout.from_visibility(
         touched, [unknowns[c] for c in touched], np.stack([cams[c].C for c in touched]),
-        estimate_centres=o.centres_in_system,  # else resected after the solve
     )
-    lsmr = o.solver_method == "lsmr"  # LSMR works on the rows themselves
     # this camera's share of (3.18)-(3.19), as its upper triangle (half the bytes to hold and to send)
-    normal = ds.normal_block(blocks, local, consume=not lsmr, upper=not lsmr)
+    normal = ds.normal_block(blocks, local, consume=True, upper=True)
     arrays = [write_state(store, iteration, camera, "order", order.astype(np.int8), step=step)]
     receipt = {
         "camera": camera,
@@ -161,7 +158,4 @@ def equations_task(plan: Plan, iteration: int, camera: str, *after) -> dict:
         "seconds": time.perf_counter() - t0,
     }
     store.commit(step, receipt, arrays=arrays)
-    out = {"receipt": receipt, "normal": normal}
-    if lsmr:
-        out["blocks"] = blocks
-    return out
+    return {"receipt": receipt, "normal": normal}
