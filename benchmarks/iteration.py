@@ -144,7 +144,7 @@ def prepare(args, scale) -> dict:
     from service.match import match_scene
     from service.synth import MATCH_DARK_THRESHOLD, make_synthetic
     from storage.scene import load_scene, read_matches
-    from storage.store import ingest
+    from service.ingest import ingest
 
     work = Path(args.workdir)
     work.mkdir(parents=True, exist_ok=True)
@@ -253,7 +253,8 @@ def child(args, scale) -> dict:
     """Fuse a fresh copy of the cached store; print one JSON line."""
     from service import fusion as fusion_mod
     from service.fusion import run_fusion
-    from storage.store import copy_store, open_store
+    from storage.copying import copy_store
+    from storage.store import open_store
     from workers.options import FusionOptions
 
     info = prepare(args, scale)

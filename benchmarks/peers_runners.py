@@ -106,7 +106,7 @@ def run_depfusion(scene, work, out, *, iterations=5, config=None):
     """depfusion: ingest the scene, fuse (threads scheduler), export the mesh (3.8)."""
     from service.export import export_mesh
     from service.fusion import run_fusion
-    from storage.store import ingest
+    from service.ingest import ingest
     from workers.options import FusionOptions
 
     store = Path(work) / "depfusion.zarr"

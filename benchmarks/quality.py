@@ -40,7 +40,8 @@ import numpy as np
 from service.fusion import run_fusion
 from service.state import read_state
 from service.synth import make_synthetic
-from storage.store import ingest, open_store
+from service.ingest import ingest
+from storage.store import open_store
 from workers.evaluation import depth_quality
 from workers.options import FusionOptions
 

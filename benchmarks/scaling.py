@@ -88,7 +88,7 @@ def prepare(workdir, scene, *, seed=0, num_cameras=10, ppc=2, width=480, height=
     from service import synth
     from service.match import match_scene
     from storage.scene import load_scene, read_matches
-    from storage.store import ingest
+    from service.ingest import ingest
 
     work = Path(workdir)
     work.mkdir(parents=True, exist_ok=True)
@@ -302,7 +302,8 @@ def _balance(rec):
 
 def bench(args) -> int:
     from service.plan import make_plan
-    from storage.store import copy_store, open_store
+    from storage.copying import copy_store
+    from storage.store import open_store
     from workers.options import FusionOptions
 
     info, store_src = prepare(args.workdir, args.scene, seed=args.seed, num_cameras=args.num_cameras,

@@ -58,14 +58,14 @@ def cmd_validate(args) -> int:
 
 
 def _ingest_bar(items, what):
-    """``storage.store.ingest``'s ``each``: a progress bar of the images, then of the pairs, on a terminal."""
+    """``service.ingest.ingest``'s ``each``: a progress bar of the images, then of the pairs, on a terminal."""
     from service.bars import progress
 
     return progress(items, desc=f"ingest {what}", unit="pair" if what == "pairs" else "image")
 
 
 def cmd_ingest(args) -> int:
-    from storage.store import ingest
+    from service.ingest import ingest
 
     store = ingest(args.scene, args.out, overwrite=args.overwrite, each=_ingest_bar)
     print(f"wrote store {store}")
@@ -192,7 +192,9 @@ def _cluster_spec(args):
 
 def _prepare_store(args):
     """Ingest a scene (or copy a store) into ``--out``; the store location."""
-    from storage.store import copy_store, ingest, open_input, same_location
+    from service.ingest import ingest
+    from storage.copying import copy_store
+    from storage.store import open_input, same_location
 
     kind, _ = open_input(args.input)
     if kind == "scene":

@@ -21,9 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from storage.mesh import MeshPart, up_rotation, write_glb, write_obj, write_ply, write_vrml
+from storage.mesh import MeshPart, write_glb, write_obj, write_ply, write_vrml
 from storage.errors import InputError
 from storage.store import StoreError, open_store
+from workers import geometry
 from workers import initialise as init_k
 from workers import mesh as mesh_k
 from workers.depth_maps import normal_map
@@ -331,7 +332,7 @@ def export_mesh(
     wanted = tuple(p.camera_id for p in parts)
     out = Path(out)
     if format == "glb":
-        rotation = up_rotation(np.stack([cams[c].R for c in wanted])) if (y_up and wanted) else None
+        rotation = geometry.up_rotation(np.stack([cams[c].R for c in wanted])) if (y_up and wanted) else None
         write_glb(out, parts, rotation=rotation)
     else:
         {"ply": write_ply, "obj": write_obj, "wrl": write_vrml}[format](out, parts)

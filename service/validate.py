@@ -32,7 +32,9 @@ def pair_statistics(name: str, cam_i: Camera, cam_j: Camera, xi: np.ndarray, xj:
         return PairStatistics(name, 0, float("nan"), float("nan"), float("nan"))
     F = geometry.fundamental_matrix(cam_i.K, cam_i.R, cam_i.C, cam_j.K, cam_j.R, cam_j.C)
     dist = geometry.epipolar_distance(F, xi, xj)
-    X = geometry.triangulate(cam_i.P, cam_j.P, xi, xj)
+    Pi = geometry.projection_matrix(cam_i.K, cam_i.R, cam_i.C)
+    Pj = geometry.projection_matrix(cam_j.K, cam_j.R, cam_j.C)
+    X = geometry.triangulate(Pi, Pj, xi, xj)
     angle = geometry.triangulation_angle(cam_i.C, cam_j.C, X)
     return PairStatistics(
         name,

@@ -19,7 +19,7 @@ number). Every file is written atomically (temporary file and rename).
   an unlit (``KHR_materials_unlit``), double-sided material so the image
   colours show as they are. glTF is y-up and right-handed; the vertices are
   the world frame of the calibration as is, and an optional ``rotation`` on
-  the root node (e.g. :func:`up_rotation` of the cameras) turns it upright
+  the root node (e.g. ``workers.geometry.up_rotation`` of the cameras) turns it upright
   in viewers without touching the vertex data.
 * :func:`write_obj` -- Wavefront OBJ, one ``o <camera id>`` object per
   camera, vertex colours as the common ``v x y z r g b`` extension (r, g, b
@@ -38,12 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
-from workers.mesh import check_mesh
-
 from .errors import InputError
 from .images import atomic_write_bytes
 
-__all__ = ["MeshPart", "MeshFileError", "write_ply", "write_vrml", "write_glb", "write_obj", "up_rotation", "read_ply"]
+__all__ = ["MeshPart", "MeshFileError", "write_ply", "write_vrml", "write_glb", "write_obj", "read_ply"]
 
 _CHUNK = 65536  # rows formatted per string operation in the VRML writer
 
@@ -78,7 +76,7 @@ class MeshPart:
 
     def __post_init__(self):
         where = f"MeshPart {self.camera_id!r}"
-        v, f, c = check_mesh(self.vertices, self.faces, self.colours, where=where)
+        v, f, c = _mesh_arrays(self.vertices, self.faces, self.colours, where)
         if not (isinstance(self.camera_number, (int, np.integer)) and 0 <= self.camera_number <= 0xFFFF):
             raise ValueError(f"{where}: camera_number must be an integer in [0, 65535], got {self.camera_number!r}")
         if not isinstance(self.camera_id, str) or not self.camera_id:
@@ -87,6 +85,28 @@ class MeshPart:
         object.__setattr__(self, "faces", f.astype(np.int64, copy=False))
         object.__setattr__(self, "colours", c)
         object.__setattr__(self, "camera_number", int(self.camera_number))
+
+
+def _mesh_arrays(vertices, faces, colours, where: str):
+    """The arrays of a :class:`MeshPart` in the writers' formats, checked: ``vertices`` (M, 3) finite
+    float64, ``faces`` (F, 3) integers indexing them (empty: (0, 3) int64), ``colours`` (M, 3) uint8.
+    ``ValueError`` naming the argument (prefixed by ``where``) otherwise."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"{where}: vertices must have shape (M, 3), got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{where}: vertices must be finite")
+    if f.size == 0:
+        f = np.empty((0, 3), dtype=np.int64)
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"{where}: faces must be (F, 3) integers, got {f.shape} {f.dtype}")
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        raise ValueError(f"{where}: faces must index [0, {len(v)}), got [{f.min()}, {f.max()}]")
+    c = np.asarray(colours)
+    if c.shape != v.shape or c.dtype != np.uint8:
+        raise ValueError(f"{where}: colours must be ({len(v)}, 3) uint8, got {c.shape} {c.dtype}")
+    return v, f.astype(np.int64, copy=False), c
 
 
 def _parts(meshes) -> list[MeshPart]:
@@ -220,39 +240,6 @@ def write_vrml(path, meshes) -> None:
     atomic_write_bytes(Path(path), "".join(text).encode("utf-8"))
 
 
-def up_rotation(camera_rotations) -> np.ndarray:
-    """Rotation taking the mean camera up vector to +y (glTF's up axis).
-
-    A camera ``P = K R [I | -C]`` has image y down, so its up vector in the
-    world is ``-R[1]`` (minus the second row of ``R``). The result is the
-    smallest rotation taking the normalised mean of these to ``(0, 1, 0)``
-    (Rodrigues' formula; a half turn about x if they point straight down).
-
-    Parameters
-    ----------
-    camera_rotations : (N, 3, 3) array_like
-        World-to-camera rotations ``R`` of the cameras, N >= 1.
-
-    Returns
-    -------
-    rotation : (3, 3) ndarray, float64
-        Proper rotation, ``rotation @ up_mean = (0, 1, 0)``.
-    """
-    R = np.asarray(camera_rotations, dtype=np.float64)
-    if R.ndim != 3 or R.shape[1:] != (3, 3) or len(R) == 0 or not np.all(np.isfinite(R)):
-        raise ValueError(f"camera_rotations must be a finite (N, 3, 3) array with N >= 1, got {R.shape}")
-    up = -R[:, 1, :].mean(axis=0)
-    norm = np.linalg.norm(up)
-    if norm < 1e-9:
-        raise ValueError("camera_rotations: the cameras' up vectors cancel out, no mean up direction")
-    a, b = up / norm, np.array([0.0, 1.0, 0.0])
-    v, c = np.cross(a, b), float(a @ b)
-    if c < -1 + 1e-12:
-        return np.diag([1.0, -1.0, -1.0])  # half turn about x
-    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + vx + vx @ vx / (1 + c)
-
-
 def _pad4(data: bytes, fill: bytes = b"\x00") -> bytes:
     return data + fill * (-len(data) % 4)
 
@@ -281,7 +268,7 @@ def write_glb(path, meshes, *, rotation=None) -> None:
     Frame: the vertices are the calibration's world coordinates (glTF calls
     +y up, right-handed, metres; our world has whatever orientation and unit
     the calibration gives). ``rotation`` (3x3 proper rotation, e.g.
-    :func:`up_rotation` of the cameras) is stored as the root node's matrix,
+    ``workers.geometry.up_rotation`` of the cameras) is stored as the root node's matrix,
     so viewers show the scene rotated while the vertex data stays in the
     world frame.
 

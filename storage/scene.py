@@ -92,12 +92,6 @@ class Camera:
     R: np.ndarray = field(repr=False)  # (3, 3) rotation, world to camera
     C: np.ndarray = field(repr=False)  # (3,) centre, world units
 
-    @property
-    def P(self) -> np.ndarray:
-        from workers.geometry import projection_matrix
-
-        return projection_matrix(self.K, self.R, self.C)
-
     def to_json(self) -> dict:
         return {
             "id": self.id,

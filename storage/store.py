@@ -1,11 +1,13 @@
-"""The depfusion zarr v3 store (layout 1): ingest a scene, read it back, and record pipeline steps.
+"""The depfusion zarr v3 store (layout 1): open a store, read the scene back, and record pipeline steps.
 
 A store is a zarr v3 group (a directory ``OUT.zarr``) holding the validated
 scene (cameras, images, pairwise matches with their triangulated points) and,
 later, the per-iteration state of the fusion (thesis 2.1.4, 3.1: depth maps
 Lambda, visibility maps V, discontinuities D, residuals, camera centres C and
 repaired correspondences X per iteration). The full layout is in
-``docs/storage.md``.
+``docs/storage.md``. A new store is written by :mod:`storage.ingest` (driven
+by ``service.ingest.ingest``), a copy by :func:`storage.copying.copy_store`;
+where a store lives (path, URL, zarr store object) is :mod:`storage.locations`.
 
 Writing pipeline state is done step by step: a task writes its arrays with
 :meth:`Store.write_array` (each array is built in ``_staging/`` and renamed
@@ -19,16 +21,12 @@ with ``step=``).
 
 from __future__ import annotations
 
-import errno
-import itertools
 import json
 import logging
-import os
 import re
 import shutil
 import time
 import uuid
-import weakref
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -38,21 +36,27 @@ import zarr
 import zarr.errors
 from zarr.abc.store import Store as ZarrStore
 
-from .errors import InputError
-from .images import read_image as _read_image_file
-from .scene import FORMAT as SCENE_FORMAT
-from .scene import Camera, Scene, load_scene, read_matches, read_pair_disparity
+from .errors import InputError, StoreError
+from .locations import (
+    _as_location,
+    _LocalKeys,
+    _memory_name,
+    _replace_dir,
+    _zarr_store,
+    _ZarrKeys,
+    is_url,
+    same_location,
+)
+from .scene import Camera, Scene, load_scene
 
 __all__ = [
     "LAYOUT",
     "StoreError",
     "Store",
-    "ingest",
     "open_store",
     "open_input",
     "state_path",
     "STATE_FIELDS",
-    "copy_store",
     "is_url",
     "same_location",
 ]
@@ -63,15 +67,12 @@ LAYOUT = 1
 ATTRS_KEY = "depfusion"
 COMMIT_KEY = "depfusion_commit"
 # Chunks: every array is written whole by one task and read whole, so an image or map of up to
-# IMAGE_CHUNK pixels a side is one chunk, a match list of up to MATCH_CHUNK rows too. zarr's cost per
-# chunk dominated the tasks' I/O with 256 x 256 tiles (a thesis-scale map read in 15 to 18 ms, whole
-# in 3 to 8 ms, the same bytes; docs/fusion.md, session 15); the limits keep a chunk of a large photo or
-# match list at tens of MB for object stores.
+# IMAGE_CHUNK pixels a side is one chunk, a match list of up to MATCH_CHUNK rows too: zarr's cost
+# per chunk, not the bytes, dominates a task's I/O with small tiles (docs/fusion.md). The limits keep
+# a chunk of a large photo or match list at tens of MB for object stores.
 IMAGE_CHUNK = 4096  # image and per-pixel state tiles are at most IMAGE_CHUNK x IMAGE_CHUNK
 MATCH_CHUNK = 1 << 20  # rows per chunk of match lists
-TRIANGULATE_BLOCK = 262144  # matches triangulated at once during ingest
 _RESERVED = ("_staging", "commits", "_job")
-_URL_RE = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")  # path components and step names
 
 #: Per-pixel state of one main camera per iteration (thesis 2.1.3, 3.1); dims ("y", "x").
@@ -81,10 +82,6 @@ STATE_FIELDS = {
     "discontinuity": np.uint8,  # 0/1, thesis 3.4
     "residual": np.float32,  # depth residual, thesis 3.5
 }
-
-
-class StoreError(InputError):
-    """A path that is not a usable depfusion store; the message names path, field and value."""
 
 
 def state_path(iteration: int, name: str, camera: str | None = None) -> str:
@@ -149,10 +146,9 @@ def _tile_chunks(shape: tuple[int, ...], dims: Sequence[str]) -> tuple[int, ...]
 def _compressors(dtype: np.dtype):
     """Blosc LZ4 with byte shuffle for floating-point arrays, zarr's default (Zstandard) for the rest.
 
-    On thesis-scale arrays (session 15, docs/fusion.md) a float32 depth map
-    wrote in 12 instead of 25 ms and took 0.81 instead of 1.14 MB, the float64
-    points of a pair 26 instead of 65 ms (7.2 instead of 8.0 MB); Zstandard
-    keeps images and label maps smaller (an RGB image 1.43 MB, 2.00 with LZ4).
+    LZ4 with shuffle writes float depth maps and point lists about twice as
+    fast as Zstandard and smaller; Zstandard keeps images and label maps
+    smaller (docs/fusion.md).
     """
     if np.dtype(dtype).kind == "f":
         return (zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"),)
@@ -182,24 +178,6 @@ def _put_array(group: zarr.Group, name: str, data: np.ndarray, dims: Sequence[st
     return arr
 
 
-def _replace_dir(src: Path, dst: Path, trash: Path) -> None:
-    """Move directory ``src`` to ``dst``, replacing whatever ``dst`` held (local filesystems)."""
-    for _ in range(20):
-        try:
-            os.rename(src, dst)
-            return
-        except OSError as exc:
-            if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY, errno.EISDIR, errno.ENOTDIR):
-                raise
-        old = trash / f"{uuid.uuid4().hex}.old"
-        try:
-            os.rename(dst, old)
-        except FileNotFoundError:
-            continue  # someone else moved it away; try again
-        shutil.rmtree(old, ignore_errors=True)
-    raise OSError(f"cannot move {src} to {dst}: it keeps reappearing")
-
-
 def _is_depfusion_store(path: Path) -> bool:
     try:
         meta = json.loads((path / "zarr.json").read_text())
@@ -208,200 +186,24 @@ def _is_depfusion_store(path: Path) -> bool:
     return isinstance(meta, dict) and isinstance(meta.get("attributes", {}).get(ATTRS_KEY), dict)
 
 
-def is_url(location) -> bool:
-    """True for an fsspec URL such as ``s3://bucket/out.zarr`` or ``file:///data/out.zarr``."""
-    return isinstance(location, str) and bool(_URL_RE.match(location))
-
-
-def _as_location(location):
-    """A local :class:`Path`, a URL string, or a zarr store object, from what the user gave."""
-    if isinstance(location, ZarrStore):
-        return location
-    if isinstance(location, str) and is_url(location):
-        if location.startswith("memory://") and location in _MEMORY:
-            return _MEMORY[location]
-        return location.rstrip("/")
-    return Path(location)
-
-
-def same_location(a, b) -> bool:
-    """Whether two store locations (paths or URLs) name the same store."""
-    a, b = _as_location(a), _as_location(b)
-    if isinstance(a, Path) and isinstance(b, Path):
-        return a.resolve() == b.resolve()
-    return a is b if isinstance(a, ZarrStore) or isinstance(b, ZarrStore) else str(a) == str(b)
-
-
-#: In-memory stores opened in this process, by their ``memory://<n>`` name (unit tests, in-process runs).
-_MEMORY: "weakref.WeakValueDictionary[str, ZarrStore]" = weakref.WeakValueDictionary()
-_MEMORY_IDS = itertools.count()
-
-
-def _memory_name(zstore) -> str:
-    for name, obj in list(_MEMORY.items()):
-        if obj is zstore:
-            return name
-    name = f"memory://store{next(_MEMORY_IDS)}"
-    _MEMORY[name] = zstore
-    return name
-
-
-class _LocalKeys:
-    """Small whole-file objects of a local store (commit markers, job records), by key."""
-
-    def __init__(self, root: Path):
-        self.root = Path(root)
-
-    def get(self, key: str) -> bytes | None:
-        try:
-            return (self.root / key).read_bytes()
-        except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
-            return None
-
-    @staticmethod
-    def _tmp(path: Path, data: bytes) -> Path:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.partial")
-        tmp.write_bytes(data)
-        return tmp
-
-    def put(self, key: str, data: bytes) -> None:
-        """Atomically replace (temp file + rename)."""
-        path = self.root / key
-        os.replace(self._tmp(path, data), path)
-
-    def put_new(self, key: str, data: bytes) -> bool:
-        """Create ``key`` only if it does not exist (atomic: hard link); False if it existed."""
-        path = self.root / key
-        tmp = self._tmp(path, data)
-        try:
-            os.link(tmp, path)
-            return True
-        except FileExistsError:
-            return False
-        finally:
-            tmp.unlink(missing_ok=True)
-
-    def delete(self, key: str) -> None:
-        (self.root / key).unlink(missing_ok=True)
-
-    def mtime(self, key: str) -> float | None:
-        """When ``key`` was last written, by the clock of the filesystem that holds it."""
-        try:
-            return (self.root / key).stat().st_mtime
-        except (FileNotFoundError, NotADirectoryError):
-            return None
-
-    def delete_dir(self, prefix: str) -> None:
-        shutil.rmtree(self.root / prefix, ignore_errors=True)
-
-    def list_dir(self, prefix: str) -> list[str]:
-        try:
-            return sorted(os.listdir(self.root / prefix))
-        except (FileNotFoundError, NotADirectoryError):
-            return []
-
-
-class _ZarrKeys:
-    """The same operations through any zarr store (fsspec URL, MemoryStore)."""
-
-    def __init__(self, zstore: ZarrStore):
-        self.zs = zstore
-
-    @staticmethod
-    def _sync(coro):
-        from zarr.core.sync import sync
-
-        return sync(coro)
-
-    @staticmethod
-    def _buffer(data: bytes):
-        from zarr.core.buffer import default_buffer_prototype
-
-        return default_buffer_prototype().buffer.from_bytes(data)
-
-    def get(self, key: str) -> bytes | None:
-        from zarr.core.buffer import default_buffer_prototype
-
-        try:
-            buf = self._sync(self.zs.get(key, prototype=default_buffer_prototype()))
-        except (FileNotFoundError, KeyError):
-            return None
-        return None if buf is None else buf.to_bytes()
-
-    def put(self, key: str, data: bytes) -> None:
-        self._sync(self.zs.set(key, self._buffer(data)))
-
-    def put_new(self, key: str, data: bytes) -> bool:
-        """Create ``key`` if absent, then read it back: False when another writer's object is there.
-
-        Object stores have no portable exclusive create, so two writers racing within
-        the same instant can both see their own write; see docs/storage.md."""
-        self._sync(self.zs.set_if_not_exists(key, self._buffer(data)))
-        return self.get(key) == data
-
-    def delete(self, key: str) -> None:
-        try:
-            self._sync(self.zs.delete(key))
-        except FileNotFoundError:
-            pass
-
-    def delete_dir(self, prefix: str) -> None:
-        self._sync(self.zs.delete_dir(prefix))
-
-    def mtime(self, key: str) -> float | None:
-        """When ``key`` was last written, as the store's filesystem reports it (fsspec's ``info``:
-        ``mtime``, ``LastModified``, ``updated`` or ``created``); None where it reports none
-        (e.g. zarr's MemoryStore)."""
-        fs, base = getattr(self.zs, "fs", None), getattr(self.zs, "path", "")
-        if fs is None or not hasattr(fs, "_info"):
-            return None
-        try:
-            info = self._sync(fs._info(f"{base.rstrip('/')}/{key}" if base else key))
-        except (FileNotFoundError, OSError, KeyError, ValueError):
-            return None
-        for name in ("mtime", "LastModified", "last_modified", "updated", "created"):
-            value = info.get(name)
-            if isinstance(value, (int, float)) and not isinstance(value, bool):
-                return float(value)
-            if isinstance(value, str):
-                try:
-                    value = datetime.fromisoformat(value.replace("Z", "+00:00"))
-                except ValueError:
-                    continue
-            if isinstance(value, datetime):
-                return (value if value.tzinfo else value.replace(tzinfo=timezone.utc)).timestamp()
-        return None
-
-    def list_dir(self, prefix: str) -> list[str]:
-        async def listing():
-            return [k async for k in self.zs.list_dir(prefix)]
-
-        try:
-            return sorted(self._sync(listing()))
-        except FileNotFoundError:
-            return []
-
-    def list_prefix(self, prefix: str) -> list[str]:
-        async def listing():
-            return [k async for k in self.zs.list_prefix(prefix)]
-
-        return sorted(self._sync(listing()))
-
-
-def _zarr_store(location, mode: str, storage_options=None) -> ZarrStore:
-    """The zarr store object behind a URL or store object (not for local paths)."""
-    if isinstance(location, ZarrStore):
-        return location if mode != "r" or location.read_only else location.with_read_only(True)
-    from zarr.storage import FsspecStore
-
-    options = dict(storage_options or {})
-    if location.startswith(("file://", "local://")):
-        options.setdefault("auto_mkdir", True)  # fsspec's local filesystem does not create parents otherwise
+def _clear_zarr_target(zs, name: str, overwrite: bool, what: str) -> None:
+    """Refuse (or, with overwrite, empty) an existing store at a URL."""
+    kv = _ZarrKeys(zs)
+    raw = kv.get("zarr.json")
+    if raw is None and not kv.list_dir(""):
+        return
+    if not overwrite:
+        raise StoreError(f"{name}: {what} = {name!r}: already exists; pass --overwrite to replace it")
     try:
-        return FsspecStore.from_url(location, storage_options=options or None, read_only=(mode == "r"))
-    except (ImportError, ValueError, OSError, TypeError) as exc:
-        raise StoreError(f"{location}: (store) = {location!r}: cannot open the URL with fsspec: {exc}") from None
+        ok = isinstance(json.loads(raw or b"null").get("attributes", {}).get(ATTRS_KEY), dict)
+    except (ValueError, AttributeError):
+        ok = False
+    if not ok:
+        raise StoreError(f"{name}: {what} = {name!r}: exists and is not a depfusion store; refusing to replace it")
+    kv.delete("zarr.json")  # first: the old store stops being a store before its arrays go
+    for key in kv.list_dir(""):
+        kv.delete_dir(key)
+        kv.delete(key)
 
 
 # ---------------------------------------------------------------------------
@@ -822,253 +624,3 @@ def open_input(path) -> tuple[str, Scene | Store]:
         return "store", open_store(path, mode="r")
     what = "does not exist" if not path.exists() else "has neither scene.json nor zarr.json"
     raise InputError(f"{path}: (input) = {str(path)!r}: {what}; expected a scene folder or a depfusion store")
-
-
-# ---------------------------------------------------------------------------
-# ingest
-
-
-def _pair_matches(scene: Scene, pair) -> tuple[np.ndarray, np.ndarray, str]:
-    if pair.matches is not None:
-        xi, xj = read_matches(scene.root, pair)
-        return xi, xj, "matches"
-    from workers.stereo import disparity_to_matches  # lazy: heavy, and optional for match-only scenes
-
-    disparity = read_pair_disparity(scene.root, pair)
-    ca, cb = scene.camera(pair.cameras[0]), scene.camera(pair.cameras[1])
-    xi, xj = disparity_to_matches(
-        disparity, pair.H1, pair.H2, shape1=(ca.height, ca.width), shape2=(cb.height, cb.width)
-    )  # matches outside either image are dropped
-    return np.asarray(xi, dtype=np.float32), np.asarray(xj, dtype=np.float32), "disparity"
-
-
-def _listed(items, what):
-    """The default of ``ingest``'s ``each``: the items as they are."""
-    return items
-
-
-def _write_scene_arrays(scene: Scene, root: zarr.Group, each=_listed) -> dict:
-    from workers.geometry import triangulate
-
-    cams = scene.cameras
-    g = root.create_group("cameras")
-    _put_array(g, "K", np.stack([c.K for c in cams]).astype(np.float64), ("camera", "row", "col"))
-    _put_array(g, "R", np.stack([c.R for c in cams]).astype(np.float64), ("camera", "row", "col"))
-    _put_array(g, "C", np.stack([np.reshape(c.C, 3) for c in cams]).astype(np.float64), ("camera", "xyz"))
-    _put_array(g, "size", np.array([[c.width, c.height] for c in cams], dtype=np.int32), ("camera", "wh"))
-
-    g = root.create_group("images")
-    for cam in each(cams, "images"):
-        img = _read_image_file(scene.path(cam.image))
-        _put_array(g, cam.id, img, ("y", "x", "channel"), chunks=(min(img.shape[0], IMAGE_CHUNK), min(img.shape[1], IMAGE_CHUNK), 3))
-        log.info("ingest: image %s %dx%d", cam.id, img.shape[1], img.shape[0])
-
-    g = root.create_group("pairs")
-    counts = {}
-    for pair in each(scene.pairs, "pairs"):
-        a, b = pair.cameras
-        ia, ib = scene.camera_index(a), scene.camera_index(b)
-        xi, xj, kind = _pair_matches(scene, pair)
-        X = np.zeros((xi.shape[0], 3))
-        for lo in range(0, xi.shape[0], TRIANGULATE_BLOCK):  # blocks bound the (N, 4, 4) DLT temporaries
-            hi = lo + TRIANGULATE_BLOCK
-            X[lo:hi] = triangulate(cams[ia].P, cams[ib].P, xi[lo:hi], xj[lo:hi])
-        pg = g.create_group(pair.name, attributes={"cameras": [a, b], "from": kind, "n_matches": int(xi.shape[0])})
-        _put_array(pg, "xi", xi, ("match", "xy"))
-        _put_array(pg, "xj", xj, ("match", "xy"))
-        _put_array(pg, "X", np.asarray(X, dtype=np.float64), ("match", "xyz"))
-        _put_array(pg, "cameras", np.array([ia, ib], dtype=np.int32), ("side",))
-        counts[pair.name] = int(xi.shape[0])
-        log.info("ingest: pair %s, %d matches from %s", pair.name, xi.shape[0], kind)
-    return counts
-
-
-def _root_info(scene: Scene, scene_root) -> dict:
-    return {
-        "layout": LAYOUT,
-        "scene_format": SCENE_FORMAT,
-        "created": _now(),
-        "source": str(Path(scene_root).resolve()),
-        "camera_ids": list(scene.camera_ids),
-        "main_cameras": None if scene.main_cameras is None else list(scene.main_cameras),
-        "bounds": None if scene.bounds is None else np.asarray(scene.bounds, dtype=float).tolist(),
-        "pairs": [p.name for p in scene.pairs],
-        "scene_extra": _json_ready(dict(scene.extra), "scene extra fields"),
-    }
-
-
-def _fill_store(scene: Scene, root: zarr.Group, store: Store, each=_listed) -> Store:
-    """Write the scene's arrays and the bookkeeping groups into a new store, commit ``ingest``."""
-    counts = _write_scene_arrays(scene, root, each)
-    for name in ("state", "commits", "_staging", "_job"):
-        root.create_group(name)
-    store.commit(
-        "ingest",
-        {
-            "source": store._info["source"],
-            "n_cameras": len(scene.cameras),
-            "n_pairs": len(scene.pairs),
-            "n_matches": counts,
-        },
-        arrays=["cameras/K", "cameras/R", "cameras/C", "cameras/size"]
-        + [f"images/{c}" for c in scene.camera_ids]
-        + [f"pairs/{n}/{a}" for n in counts for a in ("xi", "xj", "X", "cameras")],
-    )
-    return store
-
-
-def _clear_zarr_target(zs, name: str, overwrite: bool, what: str) -> None:
-    """Refuse (or, with overwrite, empty) an existing store at a URL."""
-    kv = _ZarrKeys(zs)
-    raw = kv.get("zarr.json")
-    if raw is None and not kv.list_dir(""):
-        return
-    if not overwrite:
-        raise StoreError(f"{name}: {what} = {name!r}: already exists; pass --overwrite to replace it")
-    try:
-        ok = isinstance(json.loads(raw or b"null").get("attributes", {}).get(ATTRS_KEY), dict)
-    except (ValueError, AttributeError):
-        ok = False
-    if not ok:
-        raise StoreError(f"{name}: {what} = {name!r}: exists and is not a depfusion store; refusing to replace it")
-    kv.delete("zarr.json")  # first: the old store stops being a store before its arrays go
-    for key in kv.list_dir(""):
-        kv.delete_dir(key)
-        kv.delete(key)
-
-
-def _ingest_zarr_store(scene: Scene, scene_root, location, overwrite: bool, each=_listed) -> str:
-    """Ingest into a URL or zarr store object: written in place, the root's
-    ``depfusion`` attributes last (until then ``open_store`` refuses it)."""
-    zs = _zarr_store(location, "r+")
-    name = location if isinstance(location, str) else _memory_name(location)
-    _clear_zarr_target(zs, name, overwrite, "--out")
-    info = _root_info(scene, scene_root)
-    try:
-        root = zarr.open_group(zs, mode="w", attributes={"depfusion_incomplete": True})
-        _fill_store(scene, root, Store(name, root, info, "r+", kv=_ZarrKeys(zs)), each)
-        root.attrs.put({ATTRS_KEY: info})
-    except BaseException:
-        try:
-            _ZarrKeys(zs).delete("zarr.json")
-        except Exception:  # noqa: BLE001 - best effort; the store is not a depfusion store anyway
-            pass
-        raise
-    log.info("ingest: wrote store %s (%d cameras, %d pairs)", name, len(scene.cameras), len(scene.pairs))
-    return name
-
-
-def ingest(scene_root, out, *, overwrite: bool = False, each=None) -> Path:
-    """Validate a scene and write it into a new store ``out`` (layout 1).
-
-    Pairs given as disparity maps become matches via
-    ``workers.stereo.disparity_to_matches``; every pair's matches are
-    triangulated (``workers.geometry.triangulate``). The store is written to
-    ``out.tmp-<pid>`` and renamed to ``out`` at the end, so a failed ingest
-    leaves nothing behind.
-
-    Parameters
-    ----------
-    scene_root : path-like
-        Scene folder (``scene.json``).
-    out : path-like
-        Store to create.
-    overwrite : bool
-        Replace an existing store ``out`` (only after the new one is complete).
-        Only a depfusion store or an empty directory is ever replaced.
-    each : callable, optional
-        ``each(items, what)`` wraps the cameras (``"images"``) and the pairs
-        (``"pairs"``) as they are written, e.g. to show a progress bar.
-
-    Returns
-    -------
-    out : Path
-
-    Raises
-    ------
-    InputError
-        Invalid scene (:class:`storage.scene.SceneError`) or ``out`` exists.
-    """
-    scene = load_scene(scene_root)
-    each = each or _listed
-    location = _as_location(out)
-    if not isinstance(location, Path):
-        return _ingest_zarr_store(scene, scene_root, location, overwrite, each)
-    out = location
-    if out.exists() or out.is_symlink():
-        if not overwrite:
-            raise StoreError(f"{out}: --out = {str(out)!r}: already exists; pass --overwrite to replace it")
-        if not (_is_depfusion_store(out) or (out.is_dir() and not any(out.iterdir()))):
-            raise StoreError(
-                f"{out}: --out = {str(out)!r}: exists and is not a depfusion store; refusing to replace it"
-            )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
-    old = out.with_name(f"{out.name}.old-{os.getpid()}")
-    for stale in (tmp, old):
-        if stale.exists():
-            shutil.rmtree(stale)
-    try:
-        info = _root_info(scene, scene_root)
-        root = zarr.open_group(tmp, mode="w-", attributes={ATTRS_KEY: info})
-        store = _fill_store(scene, root, Store(tmp, root, info, "r+"), each)
-        moved_old = False
-        if out.exists() or out.is_symlink():
-            os.rename(out, old)
-            moved_old = True
-        try:
-            os.rename(tmp, out)
-        except BaseException:
-            if moved_old:
-                os.rename(old, out)
-            raise
-        if moved_old:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    log.info("ingest: wrote store %s (%d cameras, %d pairs)", out, len(scene.cameras), len(scene.pairs))
-    return out
-
-
-def copy_store(src, dst, *, overwrite: bool = False) -> Path:
-    """Copy a depfusion store to ``dst`` (staged, then renamed), e.g. to fuse into a new output.
-
-    Either side may be a URL; then the objects are copied one by one, the root
-    ``zarr.json`` last (job records in ``_job/`` are not copied)."""
-    src_store = open_store(src)
-    dst = _as_location(dst)
-    if not (src_store.local and isinstance(dst, Path)):
-        src_kv = src_store.kv if not src_store.local else _ZarrKeys(zarr.storage.LocalStore(src_store.path, read_only=True))
-        if isinstance(dst, Path):
-            dst.mkdir(parents=True, exist_ok=True)
-            zs, name = zarr.storage.LocalStore(dst), dst
-        else:
-            zs = _zarr_store(dst, "r+")
-            name = dst if isinstance(dst, str) else _memory_name(dst)
-        _clear_zarr_target(zs, str(name), overwrite, "(output)")
-        out = _ZarrKeys(zs)
-        for key in src_kv.list_prefix(""):
-            if key != "zarr.json" and not key.startswith(("_job/", "_staging/")):
-                out.put(key, src_kv.get(key))
-        for key in ("_job/zarr.json", "_staging/zarr.json", "zarr.json"):
-            raw = src_kv.get(key) or json.dumps({"zarr_format": 3, "node_type": "group", "attributes": {}}).encode()
-            out.put(key, raw)
-        return name
-    if dst.exists():
-        if not overwrite:
-            raise StoreError(f"{dst}: (output) = {str(dst)!r}: exists; pass --overwrite to replace it")
-        if not (_is_depfusion_store(dst) or (dst.is_dir() and not any(dst.iterdir()))):
-            raise StoreError(f"{dst}: (output) = {str(dst)!r}: exists and is not a depfusion store; refusing to replace it")
-    tmp = dst.with_name(f"{dst.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
-        shutil.copytree(src_store.path, tmp)
-        if dst.exists():
-            _replace_dir(tmp, dst, tmp.parent)
-        else:
-            os.replace(tmp, dst)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return dst

@@ -8,7 +8,9 @@ import pytest
 from service.fusion import run_fusion
 from service.state import read_state
 from service.synth import make_synthetic
-from storage.store import copy_store, ingest, open_store
+from service.ingest import ingest
+from storage.copying import copy_store
+from storage.store import open_store
 from workers.evaluation import depth_quality
 from workers.options import FusionOptions
 

@@ -358,7 +358,7 @@ def test_cli_json_and_error_exits(tmp_path, capsys):
 def fused_castle(tmp_path_factory):
     from service.fusion import run_fusion
     from service.synth import make_synthetic
-    from storage.store import ingest
+    from service.ingest import ingest
     from workers.options import FusionOptions
 
     root = tmp_path_factory.mktemp("evaluate")
@@ -401,7 +401,7 @@ def test_fused_store_against_its_true_surface(fused_castle, tmp_path, capsys):
 def test_without_true_depth_maps_the_true_mesh_is_rasterized(fused_castle, tmp_path, capsys):
     import shutil
 
-    from storage.store import ingest
+    from service.ingest import ingest
 
     scene, store, _ = fused_castle
     bare = tmp_path / "bare"  # the scene's cameras only: no gt/depth, no info.json

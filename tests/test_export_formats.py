@@ -15,8 +15,9 @@ import trimesh
 from service.cli import main
 from service.fusion import run_fusion
 from service.synth import make_synthetic
-from storage.mesh import MeshPart, up_rotation, write_glb, write_obj, write_ply, write_vrml
-from storage.store import ingest
+from storage.mesh import MeshPart, write_glb, write_obj, write_ply, write_vrml
+from service.ingest import ingest
+from workers.geometry import up_rotation
 from workers.options import FusionOptions
 from workers.simplify import simplify_mesh
 

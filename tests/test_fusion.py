@@ -9,7 +9,8 @@ from service.plan import make_plan
 from service.state import read_state
 from service.tasks import visibility_task
 from service.synth import make_synthetic
-from storage.store import ingest, open_store
+from service.ingest import ingest
+from storage.store import open_store
 from workers.options import FusionOptions
 
 from tests.fusion_runs import fuse_small_castle, quality_against_mean

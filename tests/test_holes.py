@@ -6,7 +6,8 @@ import pytest
 from service.fusion import run_fusion
 from service.state import read_state
 from service.synth import make_synthetic
-from storage.store import ingest, open_store
+from service.ingest import ingest
+from storage.store import open_store
 from workers.geometry import back_project
 from workers.holes import consistent_holes, cover_holes, hole_candidates
 from workers.options import FusionOptions

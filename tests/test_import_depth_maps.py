@@ -186,7 +186,7 @@ def test_colmap_dense_import_gives_the_scene_and_consistent_matches(castle, tmp_
         xa, xb = read_matches(out, pair)
         assert len(xa) > 0.4 * 160 * 120
         ca, cb = (got.camera(c) for c in pair.cameras)
-        X = geometry.triangulate(ca.P, cb.P, xa, xb)
+        X = geometry.triangulate(geometry.projection_matrix(ca.K, ca.R, ca.C), geometry.projection_matrix(cb.K, cb.R, cb.C), xa, xb)
         _, lam = geometry.project(ca.K, ca.R, ca.C, X)
         gt = read_gt_depth(scene.root, ca.id)
         col, row = np.rint(xa[:, 0]).astype(int), np.rint(xa[:, 1]).astype(int)
@@ -309,7 +309,7 @@ def test_half_resolution_depth_maps_give_matches_in_image_pixels(castle, tmp_pat
     pair = got.pairs[0]
     xa, xb = read_matches(got.root, pair)
     ca, cb = (got.camera(c) for c in pair.cameras)
-    X = geometry.triangulate(ca.P, cb.P, xa, xb)
+    X = geometry.triangulate(geometry.projection_matrix(ca.K, ca.R, ca.C), geometry.projection_matrix(cb.K, cb.R, cb.C), xa, xb)
     _, lam = geometry.project(ca.K, ca.R, ca.C, X)
     gt = read_gt_depth(scene.root, ca.id)
     ref = gt[np.rint(xa[:, 1]).astype(int), np.rint(xa[:, 0]).astype(int)]
@@ -342,7 +342,8 @@ def test_bad_cameras_file_names_the_file_line_and_value(castle, tmp_path, capsys
 def _fused_median(scene_root, gt_root, store):
     from service.fusion import run_fusion
     from service.state import read_state
-    from storage.store import ingest, open_store
+    from service.ingest import ingest
+    from storage.store import open_store
     from workers.evaluation import depth_quality
     from workers.options import FusionOptions
 

@@ -18,7 +18,8 @@ import zarr
 from service import lease
 from service.cli import main
 from storage import jobstate
-from storage.store import ingest, open_store
+from service.ingest import ingest
+from storage.store import open_store
 
 from tests.conftest import write_tiny_scene
 

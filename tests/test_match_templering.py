@@ -74,7 +74,7 @@ def pair_metrics(scene: Scene, pair: Pair, sils: dict[str, np.ndarray]) -> dict:
     a, b = (scene.camera(c) for c in pair.cameras)
     F = geometry.fundamental_matrix(a.K, a.R, a.C, b.K, b.R, b.C)
     e = geometry.epipolar_distance(F, x1, x2)
-    X = geometry.triangulate(a.P, b.P, x1, x2)
+    X = geometry.triangulate(geometry.projection_matrix(a.K, a.R, a.C), geometry.projection_matrix(b.K, b.R, b.C), x1, x2)
     inside_all = np.ones(len(X), dtype=bool)
     worst = 1.0
     for cam in scene.cameras:

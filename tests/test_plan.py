@@ -10,7 +10,8 @@ from service import fusion as fusion_mod
 from service.fusion import run_fusion
 from service.plan import PairRef, Plan, balanced_owners, grouped_owners
 from service.state import read_state
-from storage.store import copy_store, open_store
+from storage.copying import copy_store
+from storage.store import open_store
 from tests.fusion_runs import fuse_small_castle
 from workers.options import FusionOptions
 

@@ -20,7 +20,9 @@ from service.state import write_state
 from service.synth import make_synthetic
 from storage.errors import InputError
 from storage.report import ReportDirError, javascript_global
-from storage.store import copy_store, ingest, open_store
+from service.ingest import ingest
+from storage.copying import copy_store
+from storage.store import open_store
 from workers import figures as F
 from workers.options import FusionOptions
 

@@ -20,7 +20,8 @@ import pytest
 from service import jobs
 from service.cli import main
 from storage import jobstate
-from storage.store import copy_store, open_store
+from storage.copying import copy_store
+from storage.store import open_store
 
 from tests.fusion_runs import ITERATIONS, assert_same_maps, final_maps, ingested, reference  # noqa: F401
 TIMEOUT = 90  # seconds for any one wait

@@ -16,7 +16,8 @@ from service.cli import main
 from service.fusion import FusionMonitor, STAGES, run_fusion
 from service.state import step_name
 from storage import jobstate
-from storage.store import StoreError, copy_store, open_store
+from storage.copying import copy_store
+from storage.store import StoreError, open_store
 from workers.options import FusionOptions
 
 from tests.fusion_runs import OPTIONS, assert_same_maps, final_maps, ingested, reference  # noqa: F401

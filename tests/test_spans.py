@@ -7,7 +7,7 @@ from distributed import Client, LocalCluster
 
 from service.fusion import STAGES, run_fusion
 from service.spans import IterationSpans
-from storage.store import ingest
+from service.ingest import ingest
 from tests.conftest import write_tiny_scene
 from workers.options import FusionOptions
 

@@ -13,7 +13,9 @@ import pytest
 import zarr
 
 import workers.geometry
+from service.ingest import ingest
 from storage import store as st
+from storage.copying import copy_store
 from storage.errors import InputError
 from storage.images import read_image, write_image
 from storage.scene import Camera, Pair, Scene, write_matches, write_scene
@@ -87,7 +89,7 @@ def scene(tmp_path):
 
 @pytest.fixture
 def store_path(tmp_path, scene):
-    return st.ingest(scene.root, tmp_path / "out.zarr")
+    return ingest(scene.root, tmp_path / "out.zarr")
 
 
 def test_round_trip(scene, store_path):
@@ -133,7 +135,7 @@ def test_round_trip(scene, store_path):
 
 def test_disparity_pair_becomes_matches(tmp_path, stereo):
     scene = _scene(tmp_path / "scene", disparity=True)
-    s = st.open_store(st.ingest(scene.root, tmp_path / "out.zarr"))
+    s = st.open_store(ingest(scene.root, tmp_path / "out.zarr"))
     assert s.pair_names() == ("a-b", "a-c")
     cams, xi, xj, X = s.read_pair("a-c")
     want_i, want_j = stereo(np.full((H, W), 16.0, np.float32), I3, I3, shape1=(H, W), shape2=(H, W))
@@ -213,7 +215,7 @@ def test_failed_ingest_leaves_nothing(tmp_path, scene, monkeypatch):
     monkeypatch.setattr(workers.geometry, "triangulate", boom)
     before = sorted(p.name for p in tmp_path.iterdir())
     with pytest.raises(RuntimeError, match="triangulation failed"):
-        st.ingest(scene.root, tmp_path / "out.zarr")
+        ingest(scene.root, tmp_path / "out.zarr")
     assert sorted(p.name for p in tmp_path.iterdir()) == before
 
 
@@ -221,7 +223,7 @@ def test_failed_overwrite_keeps_old_store(tmp_path, scene, store_path, monkeypat
     created = st.open_store(store_path).info["created"]
     monkeypatch.setattr(workers.geometry, "triangulate", lambda *a, **k: 1 / 0)
     with pytest.raises(ZeroDivisionError):
-        st.ingest(scene.root, store_path, overwrite=True)
+        ingest(scene.root, store_path, overwrite=True)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.zarr", "scene"]
     s = st.open_store(store_path)
     assert s.info["created"] == created and s.read_pair("a-b")[3].shape == (40, 3)
@@ -230,9 +232,9 @@ def test_failed_overwrite_keeps_old_store(tmp_path, scene, store_path, monkeypat
 def test_overwrite_semantics(tmp_path, store_path):
     other = _scene(tmp_path / "other", seed=1)
     with pytest.raises(st.StoreError, match="--overwrite"):
-        st.ingest(other.root, store_path)
+        ingest(other.root, store_path)
     old_image = st.open_store(store_path).read_image("a")
-    st.ingest(other.root, store_path, overwrite=True)
+    ingest(other.root, store_path, overwrite=True)
     new = st.open_store(store_path)
     assert new.read_image("a").tobytes() == read_image(other.path("images/a.png")).tobytes()
     assert new.read_image("a").tobytes() != old_image.tobytes()
@@ -241,11 +243,11 @@ def test_overwrite_semantics(tmp_path, store_path):
     precious.mkdir()
     (precious / "notes.txt").write_text("keep me")
     with pytest.raises(st.StoreError, match="not a depfusion store"):
-        st.ingest(other.root, precious, overwrite=True)
+        ingest(other.root, precious, overwrite=True)
     assert (precious / "notes.txt").read_text() == "keep me"
     empty = tmp_path / "empty.zarr"
     empty.mkdir()
-    st.open_store(st.ingest(other.root, empty, overwrite=True))
+    st.open_store(ingest(other.root, empty, overwrite=True))
 
 
 def test_steps_write_commit_rerun(store_path):

@@ -12,7 +12,9 @@ import zarr
 from service.cli import main
 from service.state import read_state
 from storage import jobstate
+from service.ingest import ingest
 from storage import store as st
+from storage.copying import copy_store
 from tests.conftest import write_tiny_scene
 
 
@@ -20,7 +22,7 @@ from tests.conftest import write_tiny_scene
 def memory_store(tmp_path):
     scene = write_tiny_scene(tmp_path / "scene")
     zs = zarr.storage.MemoryStore()
-    name = st.ingest(scene.root, zs)
+    name = ingest(scene.root, zs)
     return scene, zs, name
 
 
@@ -89,14 +91,14 @@ def test_url_errors_name_the_url(tmp_path):
         st.open_store(url)
     scene = write_tiny_scene(tmp_path / "scene")
     out = f"file://{tmp_path}/u.zarr"
-    st.ingest(scene.root, out)
+    ingest(scene.root, out)
     with pytest.raises(st.StoreError, match="--overwrite"):
-        st.ingest(scene.root, out)
-    st.ingest(scene.root, out, overwrite=True)
+        ingest(scene.root, out)
+    ingest(scene.root, out, overwrite=True)
     (tmp_path / "plain").mkdir()
     (tmp_path / "plain" / "keep.txt").write_text("x")
     with pytest.raises(st.StoreError, match="not a depfusion store"):
-        st.ingest(scene.root, f"file://{tmp_path}/plain", overwrite=True)
+        ingest(scene.root, f"file://{tmp_path}/plain", overwrite=True)
     assert (tmp_path / "plain" / "keep.txt").read_text() == "x"
 
 
@@ -124,7 +126,7 @@ def test_file_url_store_end_to_end(tmp_path, capsys):
     assert json.loads((tmp_path / "url.zarr" / "_job" / "job.json").read_text())["state"] == "done"
     assert (tmp_path / "url.zarr" / "_job" / "lock.json").exists() is False
     # copies between a path and a URL
-    back = st.copy_store(url, tmp_path / "copy.zarr")
+    back = copy_store(url, tmp_path / "copy.zarr")
     assert set(st.open_store(back).steps()) == set(a.steps())
 
 
@@ -133,7 +135,7 @@ def test_a_group_another_task_is_still_writing_is_read_again(tmp_path, monkeypat
     it empty (JSONDecodeError); the store reads it again instead of failing the task."""
     scene = write_tiny_scene(tmp_path / "scene")
     url = f"file://{tmp_path}/s.zarr"
-    st.ingest(scene.root, url)
+    ingest(scene.root, url)
     s = st.open_store(url, "r+")
     s.write_array("state/it001/a", np.zeros(3), dims=("x",))  # the group exists now
     real = zarr.Group.__getitem__
@@ -162,7 +164,7 @@ def test_export_report_evaluate_read_a_file_url_store(tmp_path, capsys):
     scene = make_synthetic("castle", tmp_path / "castle", width=160, height=120, num_cameras=4)
     url = f"file://{tmp_path}/url.zarr"
     assert main(["run", str(scene.root), "-o", url, "--scheduler", "sync", "--iterations", "1"]) == 0
-    st.copy_store(url, tmp_path / "path.zarr")
+    copy_store(url, tmp_path / "path.zarr")
     for store, tag in ((url, "url"), (str(tmp_path / "path.zarr"), "path")):
         assert main(["export", store, "-o", str(tmp_path / f"{tag}.ply")]) == 0
         assert main(["report", store, "-o", str(tmp_path / f"{tag}-report"), "--no-3d"]) == 0

@@ -373,7 +373,7 @@ def test_end_to_end_matches_triangulate_on_the_true_surface(tmp_path):
         a, b = scene.camera(pair.cameras[0]), scene.camera(pair.cameras[1])
         xi, xj = read_matches(scene.root, pair)
         assert len(xi) > 5000
-        X = geometry.triangulate(a.P, b.P, xi, xj)
+        X = geometry.triangulate(geometry.projection_matrix(a.K, a.R, a.C), geometry.projection_matrix(b.K, b.R, b.C), xi, xj)
         _, z = geometry.project(a.K, a.R, a.C, X)
         gt = read_gt_depth(scene.root, a.id)
         px = np.rint(xi).astype(int)

@@ -15,7 +15,9 @@ from service.match import match_scene
 from service.plan import make_plan
 from service.state import read_state
 from service.synth import make_synthetic
-from storage.store import Store, copy_store, ingest, open_store
+from service.ingest import ingest
+from storage.copying import copy_store
+from storage.store import Store, open_store
 from workers.options import FusionOptions
 
 # every test that compares colours runs: the far side (default), the released lines (from iteration 2),

@@ -6,7 +6,8 @@ import pytest
 from service.fusion import run_fusion
 from service.state import read_state
 from service.synth import make_synthetic
-from storage.store import ingest, open_store
+from service.ingest import ingest
+from storage.store import open_store
 from workers import depth_system as ds
 from workers.options import FusionOptions
 from workers.transfer import nearest_consistent, off_depth_jumps, surface_seen_from, transfer_candidates

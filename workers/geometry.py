@@ -21,6 +21,7 @@ __all__ = [
     "epipolar_distance",
     "triangulation_angle",
     "camera_centre_from_extrinsics",
+    "up_rotation",
 ]
 
 
@@ -203,3 +204,38 @@ def triangulation_angle(C1, C2, points):
     b = np.asarray(C2, dtype=np.float64).reshape(3) - points
     cos = np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def up_rotation(camera_rotations) -> np.ndarray:
+    """Rotation taking the mean camera up vector to +y (glTF's up axis).
+
+    A camera ``P = K R [I | -C]`` has image y down, so its up vector in the
+    world is ``-R[1]`` (minus the second row of ``R``). The result is the
+    smallest rotation taking the normalised mean of these to ``(0, 1, 0)``
+    (Rodrigues' formula; a half turn about x if they point straight down).
+    Not a thesis step: it orients exported meshes for glTF's up axis
+    (thesis 3.8.5, mesh output).
+
+    Parameters
+    ----------
+    camera_rotations : (N, 3, 3) array_like
+        World-to-camera rotations ``R`` of the cameras, N >= 1.
+
+    Returns
+    -------
+    rotation : (3, 3) ndarray, float64
+        Proper rotation, ``rotation @ up_mean = (0, 1, 0)``.
+    """
+    R = np.asarray(camera_rotations, dtype=np.float64)
+    if R.ndim != 3 or R.shape[1:] != (3, 3) or len(R) == 0 or not np.all(np.isfinite(R)):
+        raise ValueError(f"camera_rotations must be a finite (N, 3, 3) array with N >= 1, got {R.shape}")
+    up = -R[:, 1, :].mean(axis=0)
+    norm = np.linalg.norm(up)
+    if norm < 1e-9:
+        raise ValueError("camera_rotations: the cameras' up vectors cancel out, no mean up direction")
+    a, b = up / norm, np.array([0.0, 1.0, 0.0])
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -1 + 1e-12:
+        return np.diag([1.0, -1.0, -1.0])  # half turn about x
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1 + c)
