@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -139,48 +140,175 @@ def evaluate(result, gt=None, *, taus=None, scene=None, spacing=None, min_views=
         ``accuracy_p90`` and more (docs/evaluation.md), ``per_view`` and
         ``centres`` (None when not available).
     """
-    from storage.store import is_url
-
     t_start = time.perf_counter()
     seconds = {}
-    if is_url(result):
-        kind = "store"
-    else:
-        result = Path(result)
-        kind = result_kind(result)
+    x, stages = _read_inputs(result, gt, scene, min_views, redundancy_removal, seconds)
+
+    # cameras for visibility: the true ones (scene), else the store's
+    cameras = x.truth.cameras if x.truth is not None else (tuple(x.store_cams.values()) if x.store_cams else ())
+    t = time.perf_counter()
+    depths, seen_source = _view_depths(x.truth, cameras, x.G_v, x.G_f)
+    seconds["gt_depth"] = time.perf_counter() - t
+    mean_depth = _mean_depth(x.truth, depths)
+    tau_abs, tau_rel = _parse_taus(_default_taus(taus, mean_depth), mean_depth)
+
+    area_gt = float(ev.triangle_areas(x.G_v, x.G_f).sum())
+    area_res = float(ev.triangle_areas(x.R_v, x.R_f).sum()) if len(x.R_f) else 0.0
+    spacing = _spacing(spacing, tau_abs, area_gt, area_res)
+
+    t = time.perf_counter()
+    g_pts, g_ref, g_ref_f = _samples(x.G_v, x.G_f, spacing, seed)
+    r_pts, r_ref, r_ref_f = _samples(x.R_v, x.R_f, spacing, seed + 1)
+    seconds["sample"] = time.perf_counter() - t
+    stages.update()
+
+    t = time.perf_counter()
+    seen = _seen_mask(g_pts, cameras, depths, seen_tolerance, min_views) if seen_source else None
+    seconds["seen"] = time.perf_counter() - t
+    stages.update()
+
+    t = time.perf_counter()
+    cap = DISTANCE_CAP * max(tau_abs)
+    d_rg, d_gr = _distances((r_pts, r_ref, r_ref_f, x.R_v, x.R_f), (g_pts, g_ref, g_ref_f, x.G_v, x.G_f), seen, cap)
+    seconds["distances"] = time.perf_counter() - t
+    stages.update()
+    stages.close()
+    report = ev.scores_from_distances(d_rg, d_gr, tau_abs, gt_seen_mask=seen)
+
+    t = time.perf_counter()
+    per_view = _per_view(x.truth, x.main, x.states, x.R_v, x.R_f)
+    seconds["per_view"] = time.perf_counter() - t
+    report.update({"tau_relative": tau_rel, "mean_depth": mean_depth, "spacing": float(spacing), "distance_cap": float(cap)})
+    report.update(_surface_fields(x, area_res, area_gt))
+    report.update(
+        {
+            "seen": seen_source,
+            "min_views": int(min_views),
+            "gt_seen_share": float(np.mean(seen)) if seen is not None and seen.size else None,
+            "per_view": per_view,
+            "centres": _centres(x.store, x.truth, x.store_cams, x.iteration),
+        }
+    )
+    _finish(report, seconds, t_start, x.result)
+    return report
+
+
+@dataclass
+class _Inputs:
+    """What :func:`evaluate` reads: the result (R_*), its store's state if any, the scene and the truth (G_*)."""
+
+    result: object
+    kind: str
+    store: object
+    R_v: np.ndarray
+    R_f: np.ndarray
+    iteration: int | None
+    main: tuple | None
+    states: dict | None
+    store_cams: dict | None
+    scene: object
+    truth: object
+    gt: Path
+    G_v: np.ndarray
+    G_f: np.ndarray
+
+
+def _read_inputs(result, gt, scene, min_views, redundancy_removal, seconds):
+    """``(_Inputs, stages)``: the result and the true surface read (timed into ``seconds``), and the
+    progress bar of the stages, two of five done."""
+    result, kind = _result_kind(result)
     if int(min_views) < 1:
         raise EvaluateError(f"--min-views (min_views) = {min_views!r}: must be >= 1")
-    store = None
     t = time.perf_counter()
-    if kind == "store":
-        from storage.store import open_store
-
-        store = open_store(result, "r")
-        R_v, R_f, iteration, main, states, store_cams = _store_mesh(store, redundancy_removal)
-    else:
-        R_v, R_f = read_result_mesh(result)
-        iteration = main = states = store_cams = None
+    store, (R_v, R_f, iteration, main, states, store_cams) = _read_result(result, kind, redundancy_removal)
     seconds["read_result"] = time.perf_counter() - t
     stages = progress(total=5, desc="evaluate", unit="stage")  # read, read gt, sample, seen, distances
     stages.update()
 
-    # the scene and its ground truth
+    scene = _find_scene(scene, store, gt)
+    truth = read_scene_truth(scene) if scene is not None else None
+    gt = _gt_path(gt, truth)
+    t = time.perf_counter()
+    G_v, G_f = _read_gt(gt)
+    seconds["read_gt"] = time.perf_counter() - t
+    stages.update()
+    inputs = _Inputs(result, kind, store, R_v, R_f, iteration, main, states, store_cams, scene, truth, gt, G_v, G_f)
+    return inputs, stages
+
+
+def _surface_fields(x: _Inputs, area_res, area_gt) -> dict:
+    """The report's description of what was compared."""
+    return {
+        "result": str(x.result),
+        "result_kind": x.kind,
+        "result_vertices": int(len(x.R_v)),
+        "result_faces": int(len(x.R_f)),
+        "result_area": area_res,
+        "iteration": x.iteration,
+        "gt": str(x.gt),
+        "gt_faces": int(len(x.G_f)),
+        "gt_area": area_gt,
+        "scene": None if x.scene is None else str(x.scene),
+    }
+
+
+def _finish(report, seconds, t_start, result) -> None:
+    """The stage times and JSON-ready statistics (NaN and inf become None) of the report; log it."""
+    seconds["total"] = time.perf_counter() - t_start
+    report["seconds"] = {k: round(v, 3) for k, v in seconds.items()}
+    for key in ("accuracy_mean", "accuracy_median", "accuracy_p90", "completeness_mean", "completeness_median",
+                "completeness_p90"):
+        report[key] = _finite(report[key])
+    log.info("evaluate %s: F = %s at tau = %s (%.1f s)", result, report["fscore"], report["tau"], seconds["total"])
+
+
+def _result_kind(result):
+    """``(result, kind)``: a URL is a store; a path is a store or a mesh file by :func:`result_kind`."""
+    from storage.store import is_url
+
+    if is_url(result):
+        return result, "store"
+    result = Path(result)
+    return result, result_kind(result)
+
+
+def _read_result(result, kind, redundancy_removal):
+    """``(store, (vertices, faces, iteration, main, states, cameras))`` of a store (its fused mesh and
+    per-view state), or ``(None, (vertices, faces, None, None, None, None))`` of a mesh file."""
+    if kind == "store":
+        from storage.store import open_store
+
+        store = open_store(result, "r")
+        return store, _store_mesh(store, redundancy_removal)
+    R_v, R_f = read_result_mesh(result)
+    return None, (R_v, R_f, None, None, None, None)
+
+
+def _find_scene(scene, store, gt):
+    """The scene folder: ``scene`` (checked), else the store's source, else the folder holding ``gt/``."""
     if scene is None:
         candidates = []
         if store is not None and store.info.get("source"):
             candidates.append(Path(store.info["source"]))
         if gt is not None and Path(gt).parent.name == "gt":
             candidates.append(Path(gt).parent.parent)
-        scene = next((c for c in candidates if (c / "scene.json").is_file()), None)
-    elif not (Path(scene) / "scene.json").is_file():
+        return next((c for c in candidates if (c / "scene.json").is_file()), None)
+    if not (Path(scene) / "scene.json").is_file():
         raise EvaluateError(f"{scene}: --scene = {str(scene)!r}: has no scene.json")
-    truth = read_scene_truth(scene) if scene is not None else None
+    return scene
+
+
+def _gt_path(gt, truth) -> Path:
+    """The true surface: ``gt``, else the scene's ``gt/mesh.ply``."""
     if gt is None:
         if truth is None or truth.mesh is None:
             raise EvaluateError("--gt = None: give the true surface (GT.ply), or a --scene with gt/mesh.ply")
         gt = truth.mesh
-    gt = Path(gt)
-    t = time.perf_counter()
+    return Path(gt)
+
+
+def _read_gt(gt: Path):
+    """The true surface's ``(vertices, faces)``: points, or triangles with an area."""
     try:
         G_v, G_f = read_result_mesh(gt)
     except ResultFileError as exc:
@@ -188,57 +316,66 @@ def evaluate(result, gt=None, *, taus=None, scene=None, spacing=None, min_views=
     if len(G_v) == 0 or (len(G_f) and ev.triangle_areas(G_v, G_f).sum() <= 0):
         raise EvaluateError(f"{gt}: --gt = {len(G_v)} vertices, {len(G_f)} faces: the true surface needs points, "
                             "or triangles with an area")
-    seconds["read_gt"] = time.perf_counter() - t
-    stages.update()
+    return G_v, G_f
 
-    # cameras for visibility: the true ones (scene), else the store's
-    cameras = truth.cameras if truth is not None else (tuple(store_cams.values()) if store_cams else ())
+
+def _view_depths(truth, cameras, G_v, G_f):
+    """``(depths, seen_source)``: the true depth maps by camera id (the scene's ``gt/depth``, else the
+    true mesh rasterized in the cameras), and where they came from (None without any)."""
     depths = dict(truth.depths) if truth is not None else {}
     seen_source = "gt/depth" if depths else None
-    t = time.perf_counter()
     if not depths and cameras and len(G_f):
         depths = {c.id: ev.rasterize_depth(G_v, G_f, c.K, c.R, c.C, c.width, c.height) for c in cameras}
         seen_source = "rasterized gt mesh"
-    seconds["gt_depth"] = time.perf_counter() - t
+    return depths, seen_source
+
+
+def _mean_depth(truth, depths):
+    """The mean camera depth: the scene's, else the mean of the true depth maps' positive pixels."""
     mean_depth = truth.mean_depth if truth is not None else None
     if mean_depth is None and depths:
         vals = np.concatenate([d[d > 0].astype(np.float64) for d in depths.values()])
         mean_depth = float(vals.mean()) if vals.size else None
+    return mean_depth
 
-    if taus is None:
-        if mean_depth is None:
-            raise EvaluateError(
-                "--tau = default: the default is 0.5% and 1% of the mean camera depth, but there are no cameras; "
-                "give --tau in world units or a --scene"
-            )
-        taus = [f"{100 * r:g}%" for r in DEFAULT_TAUS]
-    tau_abs, tau_rel = _parse_taus(taus, mean_depth)
 
-    area_gt = float(ev.triangle_areas(G_v, G_f).sum())
-    area_res = float(ev.triangle_areas(R_v, R_f).sum()) if len(R_f) else 0.0
+def _default_taus(taus, mean_depth):
+    """``taus``, or :data:`DEFAULT_TAUS` as percentages of the mean camera depth."""
+    if taus is not None:
+        return taus
+    if mean_depth is None:
+        raise EvaluateError(
+            "--tau = default: the default is 0.5% and 1% of the mean camera depth, but there are no cameras; "
+            "give --tau in world units or a --scene"
+        )
+    return [f"{100 * r:g}%" for r in DEFAULT_TAUS]
+
+
+def _spacing(spacing, tau_abs, area_gt, area_res):
+    """The sampling spacing: ``spacing`` (checked), else ``min(tau) / 2`` raised to at most MAX_SAMPLES."""
     if spacing is None:
         spacing = min(tau_abs) / 2.0
-        spacing = max(spacing, math.sqrt(max(area_gt, area_res) / MAX_SAMPLES))
-    elif not (math.isfinite(spacing) and spacing > 0):
+        return max(spacing, math.sqrt(max(area_gt, area_res) / MAX_SAMPLES))
+    if not (math.isfinite(spacing) and spacing > 0):
         raise EvaluateError(f"spacing = {spacing!r}: must be > 0")
+    return spacing
 
-    t = time.perf_counter()
-    g_pts, g_ref, g_ref_f = _samples(G_v, G_f, spacing, seed)
-    r_pts, r_ref, r_ref_f = _samples(R_v, R_f, spacing, seed + 1)
-    seconds["sample"] = time.perf_counter() - t
-    stages.update()
 
-    t = time.perf_counter()
+def _seen_mask(g_pts, cameras, depths, seen_tolerance, min_views):
+    """Which true-surface samples at least ``min_views`` cameras see (by their true depth maps)."""
     seen_count = np.zeros(len(g_pts), np.int32)
     for c in cameras:
         if c.id in depths:
             seen_count += ev.seen_in_view(g_pts, c.K, c.R, c.C, depths[c.id], tolerance=seen_tolerance)
-    seen = seen_count >= int(min_views) if seen_source else None
-    seconds["seen"] = time.perf_counter() - t
-    stages.update()
+    return seen_count >= int(min_views)
 
-    t = time.perf_counter()
-    cap = DISTANCE_CAP * max(tau_abs)
+
+def _distances(res, true, seen, cap):
+    """``(d_rg, d_gr)``: result samples to the true surface, and the seen true samples to the result
+    (clipped at ``cap``; NaN where unseen). ``res`` and ``true`` are ``(samples, reference,
+    reference faces, vertices, faces)`` of :func:`_samples` and the mesh."""
+    r_pts, r_ref, r_ref_f, R_v, R_f = res
+    g_pts, g_ref, g_ref_f, G_v, G_f = true
     wanted = np.flatnonzero(seen) if seen is not None else np.arange(len(g_pts))
     d_gr = np.full(len(g_pts), np.nan)  # only the seen samples count
     if len(r_pts):
@@ -252,82 +389,51 @@ def evaluate(result, gt=None, *, taus=None, scene=None, spacing=None, min_views=
     else:
         d_rg = np.zeros(0)
         d_gr[wanted] = cap
-    seconds["distances"] = time.perf_counter() - t
-    stages.update()
-    stages.close()
-    report = ev.scores_from_distances(d_rg, d_gr, tau_abs, gt_seen_mask=seen)
+    return d_rg, d_gr
 
-    # per-view depth errors
-    t = time.perf_counter()
-    per_view = None
-    if truth is not None and truth.depths:
-        per_view = []
-        true_cams = {c.id: c for c in truth.cameras}
-        views = main if states is not None else tuple(c.id for c in truth.cameras)
-        for cid in views:
-            if cid not in truth.depths:
-                continue
-            if states is not None:
-                depth, visibility, _ = states[cid]
-                q = ev.depth_quality(depth, visibility >= 1, truth.depths[cid])
-                source = "store"
-            else:
-                c = true_cams[cid]
-                depth = ev.rasterize_depth(R_v, R_f, c.K, c.R, c.C, c.width, c.height)
-                q = ev.depth_quality(depth, depth > 0, truth.depths[cid])
-                source = "rasterized result"
-            per_view.append({"camera": cid, "source": source, **{k: _finite(v) for k, v in q.items()}})
-    seconds["per_view"] = time.perf_counter() - t
 
-    # camera centres
-    centres = None
-    if store is not None and truth is not None and truth.centres_true:
-        ids = [c for c in store.camera_ids if c in truth.centres_true]
-        if ids:
-            true = np.array([truth.centres_true[c] for c in ids])
-            final = np.array([store_cams[c].C for c in ids])
-            initial = np.array([{c.id: c for c in store.cameras()}[c].C for c in ids])
-            e_final = ev.centre_errors(final, true)
-            e_init = ev.centre_errors(initial, true)
-            centres = {
-                "cameras": [
-                    {"camera": c, "initial": float(a), "final": float(b)} for c, a, b in zip(ids, e_init, e_final)
-                ],
-                "mean_initial": float(e_init.mean()),
-                "mean_final": float(e_final.mean()),
-                "iteration": iteration,
-            }
+def _per_view(truth, main, states, R_v, R_f):
+    """Per-view depth errors against the true depth maps: the store's depth maps of its main cameras,
+    or the result mesh rasterized in every true camera; None without true depth maps."""
+    if truth is None or not truth.depths:
+        return None
+    per_view = []
+    true_cams = {c.id: c for c in truth.cameras}
+    views = main if states is not None else tuple(c.id for c in truth.cameras)
+    for cid in views:
+        if cid not in truth.depths:
+            continue
+        if states is not None:
+            depth, visibility, _ = states[cid]
+            q = ev.depth_quality(depth, visibility >= 1, truth.depths[cid])
+            source = "store"
+        else:
+            c = true_cams[cid]
+            depth = ev.rasterize_depth(R_v, R_f, c.K, c.R, c.C, c.width, c.height)
+            q = ev.depth_quality(depth, depth > 0, truth.depths[cid])
+            source = "rasterized result"
+        per_view.append({"camera": cid, "source": source, **{k: _finite(v) for k, v in q.items()}})
+    return per_view
 
-    report.update(
-        {
-            "tau_relative": tau_rel,
-            "mean_depth": mean_depth,
-            "spacing": float(spacing),
-            "distance_cap": float(cap),
-            "result": str(result),
-            "result_kind": kind,
-            "result_vertices": int(len(R_v)),
-            "result_faces": int(len(R_f)),
-            "result_area": area_res,
-            "iteration": iteration,
-            "gt": str(gt),
-            "gt_faces": int(len(G_f)),
-            "gt_area": area_gt,
-            "scene": None if scene is None else str(scene),
-            "seen": seen_source,
-            "min_views": int(min_views),
-            "gt_seen_share": float(np.mean(seen)) if seen is not None and seen.size else None,
-            "per_view": per_view,
-            "centres": centres,
-        }
-    )
-    seconds["total"] = time.perf_counter() - t_start
-    report["seconds"] = {k: round(v, 3) for k, v in seconds.items()}
-    for key in ("accuracy_mean", "accuracy_median", "accuracy_p90", "completeness_mean", "completeness_median",
-                "completeness_p90"):
-        report[key] = _finite(report[key])
-    log.info("evaluate %s: F = %s at tau = %s (%.1f s)", result, report["fscore"], report["tau"], seconds["total"])
-    return report
+
+def _centres(store, truth, store_cams, iteration):
+    """Input and final camera centre errors of a store's cameras with true centres; None otherwise."""
+    if store is None or truth is None or not truth.centres_true:
+        return None
+    ids = [c for c in store.camera_ids if c in truth.centres_true]
+    if not ids:
+        return None
+    true = np.array([truth.centres_true[c] for c in ids])
+    final = np.array([store_cams[c].C for c in ids])
+    initial = np.array([{c.id: c for c in store.cameras()}[c].C for c in ids])
+    e_final = ev.centre_errors(final, true)
+    e_init = ev.centre_errors(initial, true)
+    return {
+        "cameras": [{"camera": c, "initial": float(a), "final": float(b)} for c, a, b in zip(ids, e_init, e_final)],
+        "mean_initial": float(e_init.mean()),
+        "mean_final": float(e_final.mean()),
+        "iteration": iteration,
+    }
 
 
 def _num(x, fmt="{:.4g}"):
