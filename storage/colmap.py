@@ -532,6 +532,30 @@ def _check_images(model: ColmapModel, images_dir: Path) -> None:
             )
 
 
+def _scene_camera(im, cid: str, model, images_dir: Path, tmp: Path, u) -> Camera:
+    """The scene camera ``cid`` of a registered image: its image copied into ``tmp`` (undistorted to
+    pinhole by ``u`` when its camera is distorted), ``K`` from ``u``, ``R`` and ``C`` from the pose."""
+    cam = model.cameras[im.camera_id]
+    src = images_dir / im.name
+    if u.map1 is None:
+        rel, width, height = copy_image(src, tmp, cid, error=ColmapError)
+    else:
+        rgb = read_any_image(src, cid, error=ColmapError)
+        height, width = rgb.shape[:2]
+        if (width, height) == (cam.width, cam.height):
+            rgb = cv2.remap(rgb, u.map1, u.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            rel = f"images/{cid}.png"
+            images.write_image(tmp / rel, rgb)
+    if (width, height) != (cam.width, cam.height):
+        raise ColmapError(
+            f"{src}: image {im.id} ({im.name}): size = {width}x{height}: camera {cam.id} "
+            f"({cam.where}) is {cam.width}x{cam.height}"
+        )
+    R = quat_to_rotation(im.qvec)
+    C = -R.T @ im.tvec
+    return Camera(cid, rel, width, height, u.K, R, C)
+
+
 def import_colmap(model_dir, images_dir, out_dir, *, overwrite: bool = False) -> Scene:
     """Make a pinhole scene from a COLMAP sparse model and its images.
 
@@ -587,28 +611,7 @@ def import_colmap(model_dir, images_dir, out_dir, *, overwrite: bool = False) ->
         f"{n_undist} image(s) undistorted to pinhole",
     }
     with staged_scene_dir(out_dir, overwrite=overwrite) as tmp:
-        cameras = []
-        for im, cid in zip(ordered, ids):
-            cam = model.cameras[im.camera_id]
-            src = images_dir / im.name
-            u = undist[im.camera_id]
-            if u.map1 is None:
-                rel, width, height = copy_image(src, tmp, cid, error=ColmapError)
-            else:
-                rgb = read_any_image(src, cid, error=ColmapError)
-                height, width = rgb.shape[:2]
-                if (width, height) == (cam.width, cam.height):
-                    rgb = cv2.remap(rgb, u.map1, u.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-                    rel = f"images/{cid}.png"
-                    images.write_image(tmp / rel, rgb)
-            if (width, height) != (cam.width, cam.height):
-                raise ColmapError(
-                    f"{src}: image {im.id} ({im.name}): size = {width}x{height}: camera {cam.id} "
-                    f"({cam.where}) is {cam.width}x{cam.height}"
-                )
-            R = quat_to_rotation(im.qvec)
-            C = -R.T @ im.tvec
-            cameras.append(Camera(cid, rel, width, height, u.K, R, C))
+        cameras = [_scene_camera(im, cid, model, images_dir, tmp, undist[im.camera_id]) for im, cid in zip(ordered, ids)]
         scene = Scene(root=tmp, cameras=tuple(cameras), pairs=(), bounds=bounds, extra=extra)
         write_scene(scene, tmp)
     log.info("wrote scene %s: %d cameras (%d undistorted)", out_dir, len(cameras), n_undist)

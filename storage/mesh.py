@@ -280,46 +280,76 @@ def write_glb(path, meshes, *, rotation=None) -> None:
         Root node rotation; None: identity (no ``matrix`` written).
     """
     parts = _parts(meshes)
-    matrix = None
-    if rotation is not None:
-        Q = np.asarray(rotation, dtype=np.float64)
-        if Q.shape != (3, 3) or not np.allclose(Q @ Q.T, np.eye(3), atol=1e-6) or np.linalg.det(Q) < 0:
-            raise ValueError(f"rotation must be a proper 3x3 rotation matrix, got {Q.tolist()}")
-        M = np.eye(4)
-        M[:3, :3] = Q
-        matrix = M.T.reshape(-1).tolist()  # glTF matrices are column-major
-    blob = bytearray()
-    views, accessors, meshes_json, nodes = [], [], [], []
-
-    def view(data: bytes, target: int) -> int:
-        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(data), "target": target})
-        blob.extend(_pad4(data))  # keeps every view's offset a multiple of 4
-        return len(views) - 1
-
+    matrix = _glb_root_matrix(rotation)
+    buffer = _GlbBuffer()
+    meshes_json, nodes = [], []
     for p in parts:
         node = {"name": p.camera_id, "extras": {"camera_number": p.camera_number,
                                                  "vertices": len(p.vertices), "faces": len(p.faces)}}
         if len(p.faces):
-            if len(p.vertices) > np.iinfo(np.uint32).max:
-                raise ValueError(f"meshes: part {p.camera_id!r} has too many vertices for uint32 indices")
-            pos = np.ascontiguousarray(p.vertices, dtype="<f4")
-            rgba = np.empty((len(p.vertices), 4), dtype=np.uint8)
-            rgba[:, :3], rgba[:, 3] = p.colours, 255
-            idx = np.ascontiguousarray(p.faces, dtype="<u4")
-            a_pos = len(accessors)
-            accessors.append({"bufferView": view(pos.tobytes(), _ARRAY_BUFFER), "componentType": _FLOAT,
-                              "count": len(pos), "type": "VEC3",
-                              "min": pos.min(axis=0).astype(float).tolist(), "max": pos.max(axis=0).astype(float).tolist()})
-            accessors.append({"bufferView": view(rgba.tobytes(), _ARRAY_BUFFER), "componentType": _UNSIGNED_BYTE,
-                              "normalized": True, "count": len(rgba), "type": "VEC4"})
-            accessors.append({"bufferView": view(idx.tobytes(), _ELEMENT_ARRAY_BUFFER), "componentType": _UNSIGNED_INT,
-                              "count": int(idx.size), "type": "SCALAR",
-                              "min": [int(idx.min())], "max": [int(idx.max())]})
             node["mesh"] = len(meshes_json)
-            meshes_json.append({"name": p.camera_id, "primitives": [{
-                "attributes": {"POSITION": a_pos, "COLOR_0": a_pos + 1}, "indices": a_pos + 2,
-                "material": 0, "mode": 4}]})
+            meshes_json.append(_glb_mesh(p, buffer))
         nodes.append(node)
+    gltf = _gltf(nodes, matrix, meshes_json, buffer)
+    js = _pad4(json.dumps(gltf, separators=(",", ":")).encode("utf-8"), b" ")
+    chunks = struct.pack("<II", len(js), _GLB_JSON) + js
+    if buffer.blob:
+        chunks += struct.pack("<II", len(buffer.blob), _GLB_BIN) + bytes(buffer.blob)
+    data = struct.pack("<III", _GLB_MAGIC, 2, 12 + len(chunks)) + chunks
+    atomic_write_bytes(Path(path), data)
+
+
+def _glb_root_matrix(rotation) -> list[float] | None:
+    """The root node's column-major 4x4 ``matrix`` of a proper rotation, or None without one."""
+    if rotation is None:
+        return None
+    Q = np.asarray(rotation, dtype=np.float64)
+    if Q.shape != (3, 3) or not np.allclose(Q @ Q.T, np.eye(3), atol=1e-6) or np.linalg.det(Q) < 0:
+        raise ValueError(f"rotation must be a proper 3x3 rotation matrix, got {Q.tolist()}")
+    M = np.eye(4)
+    M[:3, :3] = Q
+    return M.T.reshape(-1).tolist()  # glTF matrices are column-major
+
+
+class _GlbBuffer:
+    """The binary chunk of a GLB with its buffer views and accessors."""
+
+    def __init__(self):
+        self.blob = bytearray()
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def view(self, data: bytes, target: int) -> int:
+        self.views.append({"buffer": 0, "byteOffset": len(self.blob), "byteLength": len(data), "target": target})
+        self.blob.extend(_pad4(data))  # keeps every view's offset a multiple of 4
+        return len(self.views) - 1
+
+
+def _glb_mesh(p: MeshPart, buffer: _GlbBuffer) -> dict:
+    """The glTF mesh of a part with triangles; its POSITION, COLOR_0 and index accessors go to ``buffer``."""
+    if len(p.vertices) > np.iinfo(np.uint32).max:
+        raise ValueError(f"meshes: part {p.camera_id!r} has too many vertices for uint32 indices")
+    pos = np.ascontiguousarray(p.vertices, dtype="<f4")
+    rgba = np.empty((len(p.vertices), 4), dtype=np.uint8)
+    rgba[:, :3], rgba[:, 3] = p.colours, 255
+    idx = np.ascontiguousarray(p.faces, dtype="<u4")
+    accessors = buffer.accessors
+    a_pos = len(accessors)
+    accessors.append({"bufferView": buffer.view(pos.tobytes(), _ARRAY_BUFFER), "componentType": _FLOAT,
+                      "count": len(pos), "type": "VEC3",
+                      "min": pos.min(axis=0).astype(float).tolist(), "max": pos.max(axis=0).astype(float).tolist()})
+    accessors.append({"bufferView": buffer.view(rgba.tobytes(), _ARRAY_BUFFER), "componentType": _UNSIGNED_BYTE,
+                      "normalized": True, "count": len(rgba), "type": "VEC4"})
+    accessors.append({"bufferView": buffer.view(idx.tobytes(), _ELEMENT_ARRAY_BUFFER), "componentType": _UNSIGNED_INT,
+                      "count": int(idx.size), "type": "SCALAR",
+                      "min": [int(idx.min())], "max": [int(idx.max())]})
+    return {"name": p.camera_id, "primitives": [{
+        "attributes": {"POSITION": a_pos, "COLOR_0": a_pos + 1}, "indices": a_pos + 2,
+        "material": 0, "mode": 4}]}
+
+
+def _gltf(nodes: list[dict], matrix, meshes_json: list[dict], buffer: _GlbBuffer) -> dict:
+    """The glTF JSON: scene 0 with the root node ``depfusion`` over the parts' nodes, the unlit material."""
     root = {"name": "depfusion", "children": list(range(1, len(nodes) + 1))}
     if matrix is not None:
         root["matrix"] = matrix
@@ -338,16 +368,11 @@ def write_glb(path, meshes, *, rotation=None) -> None:
                            "pbrMetallicRoughness": {"baseColorFactor": [1.0, 1.0, 1.0, 1.0],
                                                     "metallicFactor": 0.0, "roughnessFactor": 1.0}}],
             "meshes": meshes_json,
-            "accessors": accessors,
-            "bufferViews": views,
-            "buffers": [{"byteLength": len(blob)}],
+            "accessors": buffer.accessors,
+            "bufferViews": buffer.views,
+            "buffers": [{"byteLength": len(buffer.blob)}],
         })
-    js = _pad4(json.dumps(gltf, separators=(",", ":")).encode("utf-8"), b" ")
-    chunks = struct.pack("<II", len(js), _GLB_JSON) + js
-    if blob:
-        chunks += struct.pack("<II", len(blob), _GLB_BIN) + bytes(blob)
-    data = struct.pack("<III", _GLB_MAGIC, 2, 12 + len(chunks)) + chunks
-    atomic_write_bytes(Path(path), data)
+    return gltf
 
 
 def _obj_name(text: str) -> str:

@@ -90,6 +90,28 @@ def read_par_file(par_file) -> list[dict]:
         Naming the file, the line number and the bad value.
     """
     par_file = Path(par_file)
+    rows = _camera_lines(par_file)
+    out = []
+    repaired, worst = 0, 0.0
+    names: dict[str, int] = {}
+    for line_no, ln in rows:
+        row, err = _camera_row(par_file, line_no, ln, names)
+        if err > ROTATION_SILENT_TOLERANCE:
+            repaired += 1
+            worst = max(worst, err)
+        out.append(row)
+    if repaired:
+        log.warning(
+            "%s: re-orthonormalised %d rotation(s) by SVD (largest |R^T R - I| = %.2e)",
+            par_file,
+            repaired,
+            worst,
+        )
+    return out
+
+
+def _camera_lines(par_file: Path) -> list[tuple[int, str]]:
+    """The ``(line number, text)`` of the camera lines of a par file, their count checked."""
     if not par_file.is_file():
         raise MiddleburyError(f"{par_file}: par file is missing")
     try:
@@ -110,67 +132,55 @@ def read_par_file(par_file) -> list[dict]:
         raise MiddleburyError(
             f"{par_file}: line {first_no}: camera count = {count}: the file has {len(rows)} camera line(s)"
         )
-    out = []
-    repaired, worst = 0, 0.0
-    names: dict[str, int] = {}
-    for line_no, ln in rows:
-        fields = ln.split()
-        where = f"{par_file}: line {line_no}"
-        if len(fields) != 22:
-            raise MiddleburyError(
-                f"{where}: {ln.strip()[:80]!r}: has {len(fields)} fields, expected 22 "
-                "(name, 9 of K, 9 of R, 3 of t)"
-            )
-        name = fields[0]
-        if name in names:
-            raise MiddleburyError(f"{where}: image = {name!r}: duplicate of line {names[name]}")
-        names[name] = line_no
-        values = []
-        for k, tok in enumerate(fields[1:], start=2):
-            try:
-                v = float(tok)
-            except ValueError:
-                raise MiddleburyError(f"{where}: field {k} = {tok!r}: not a number") from None
-            if not (np.isfinite(v) and abs(v) <= MAX_MAGNITUDE):
-                raise MiddleburyError(f"{where}: field {k} = {tok!r}: not a finite number within +-{MAX_MAGNITUDE:g}")
-            values.append(v)
-        v = np.array(values)
-        K = v[0:9].reshape(3, 3)
-        R = v[9:18].reshape(3, 3)
-        t = v[18:21]
-        _check_K(K, f"{where} ({name})", error=MiddleburyError)
-        err = _rotation_error(R)
-        if not err < ROTATION_REPAIR_TOLERANCE:
-            raise MiddleburyError(
-                f"{where} ({name}): R = {R.tolist()}: not a rotation, |R^T R - I| = {err:.2e} "
-                f"> {ROTATION_REPAIR_TOLERANCE:g}"
-            )
-        det = float(np.linalg.det(R))
-        if det < 0:
-            raise MiddleburyError(f"{where} ({name}): R = {R.tolist()}: not a rotation, det(R) = {det:.6f}")
-        if err > ROTATION_SILENT_TOLERANCE:
-            repaired += 1
-            worst = max(worst, err)
-        R = orthonormalise(R)
-        out.append(
-            {
-                "line": line_no,
-                "name": name,
-                "view": _view_number(name),
-                "K": K,
-                "R": R,
-                "t": t,
-                "C": -R.T @ t,
-            }
+    return rows
+
+
+def _camera_row(par_file: Path, line_no: int, ln: str, names: dict[str, int]) -> tuple[dict, float]:
+    """One camera line as :func:`read_par_file` returns it, and its rotation's ``|R^T R - I|``.
+
+    ``names`` (image name -> line number, of the lines before) gets this line's name."""
+    fields = ln.split()
+    where = f"{par_file}: line {line_no}"
+    if len(fields) != 22:
+        raise MiddleburyError(
+            f"{where}: {ln.strip()[:80]!r}: has {len(fields)} fields, expected 22 "
+            "(name, 9 of K, 9 of R, 3 of t)"
         )
-    if repaired:
-        log.warning(
-            "%s: re-orthonormalised %d rotation(s) by SVD (largest |R^T R - I| = %.2e)",
-            par_file,
-            repaired,
-            worst,
+    name = fields[0]
+    if name in names:
+        raise MiddleburyError(f"{where}: image = {name!r}: duplicate of line {names[name]}")
+    names[name] = line_no
+    v = _numbers(fields[1:], where)
+    K = v[0:9].reshape(3, 3)
+    R = v[9:18].reshape(3, 3)
+    t = v[18:21]
+    _check_K(K, f"{where} ({name})", error=MiddleburyError)
+    err = _rotation_error(R)
+    if not err < ROTATION_REPAIR_TOLERANCE:
+        raise MiddleburyError(
+            f"{where} ({name}): R = {R.tolist()}: not a rotation, |R^T R - I| = {err:.2e} "
+            f"> {ROTATION_REPAIR_TOLERANCE:g}"
         )
-    return out
+    det = float(np.linalg.det(R))
+    if det < 0:
+        raise MiddleburyError(f"{where} ({name}): R = {R.tolist()}: not a rotation, det(R) = {det:.6f}")
+    R = orthonormalise(R)
+    row = {"line": line_no, "name": name, "view": _view_number(name), "K": K, "R": R, "t": t, "C": -R.T @ t}
+    return row, err
+
+
+def _numbers(tokens, where: str) -> np.ndarray:
+    """The numbers of a camera line's fields 2 onwards, each finite and within +-MAX_MAGNITUDE."""
+    values = []
+    for k, tok in enumerate(tokens, start=2):
+        try:
+            v = float(tok)
+        except ValueError:
+            raise MiddleburyError(f"{where}: field {k} = {tok!r}: not a number") from None
+        if not (np.isfinite(v) and abs(v) <= MAX_MAGNITUDE):
+            raise MiddleburyError(f"{where}: field {k} = {tok!r}: not a finite number within +-{MAX_MAGNITUDE:g}")
+        values.append(v)
+    return np.array(values)
 
 
 _BOX_RE = re.compile(
@@ -227,6 +237,47 @@ def _describe_views(views: list[int]) -> str:
     return ",".join(parts)
 
 
+def _chosen_rows(rows: list[dict], par_file: Path, images_dir: Path, views) -> list[dict]:
+    """The par file rows to import: those of ``views`` (each must have its image), else every row
+    whose image is in ``images_dir``."""
+    if views is not None:
+        return _rows_of_views(rows, par_file, images_dir, views)
+    chosen = [row for row in rows if (images_dir / row["name"]).is_file()]
+    skipped = len(rows) - len(chosen)
+    log.info(
+        "%s: %d of %d camera line(s) have an image in %s; skipped %d with no image",
+        par_file,
+        len(chosen),
+        len(rows),
+        images_dir,
+        skipped,
+    )
+    if not chosen:
+        raise MiddleburyError(f"{images_dir}: --images: none of the {len(rows)} images named in {par_file} is there")
+    return chosen
+
+
+def _rows_of_views(rows: list[dict], par_file: Path, images_dir: Path, views) -> list[dict]:
+    wanted = list(dict.fromkeys(int(v) for v in views))
+    if not wanted:
+        raise MiddleburyError(f"{par_file}: views = []: no view asked for")
+    by_view: dict[int, dict] = {}
+    for row in rows:
+        if row["view"] is not None:
+            by_view.setdefault(row["view"], row)
+    chosen = []
+    for v in wanted:
+        row = by_view.get(v)
+        if row is None:
+            raise MiddleburyError(f"{par_file}: view {v}: no line of the par file names an image numbered {v}")
+        if not (images_dir / row["name"]).is_file():
+            raise MiddleburyError(
+                f"{images_dir / row['name']}: view {v} (par file {par_file}, line {row['line']}): image file is missing"
+            )
+        chosen.append(row)
+    return chosen
+
+
 def import_middlebury(par_file, images_dir, out_dir, *, views=None, overwrite: bool = False) -> Scene:
     """Make a scene from a Middlebury multi-view ``*_par.txt`` and its images.
 
@@ -266,37 +317,7 @@ def import_middlebury(par_file, images_dir, out_dir, *, views=None, overwrite: b
         raise MiddleburyError(f"{images_dir}: --images: folder is missing")
     for row in rows:  # every name, before any is looked at: none may leave the images folder
         source_file(images_dir, row["name"], f"{par_file}: line {row['line']}: image", error=MiddleburyError)
-    if views is not None:
-        wanted = list(dict.fromkeys(int(v) for v in views))
-        if not wanted:
-            raise MiddleburyError(f"{par_file}: views = []: no view asked for")
-        by_view: dict[int, dict] = {}
-        for row in rows:
-            if row["view"] is not None:
-                by_view.setdefault(row["view"], row)
-        chosen = []
-        for v in wanted:
-            row = by_view.get(v)
-            if row is None:
-                raise MiddleburyError(f"{par_file}: view {v}: no line of the par file names an image numbered {v}")
-            if not (images_dir / row["name"]).is_file():
-                raise MiddleburyError(
-                    f"{images_dir / row['name']}: view {v} (par file {par_file}, line {row['line']}): image file is missing"
-                )
-            chosen.append(row)
-    else:
-        chosen = [row for row in rows if (images_dir / row["name"]).is_file()]
-        skipped = len(rows) - len(chosen)
-        log.info(
-            "%s: %d of %d camera line(s) have an image in %s; skipped %d with no image",
-            par_file,
-            len(chosen),
-            len(rows),
-            images_dir,
-            skipped,
-        )
-        if not chosen:
-            raise MiddleburyError(f"{images_dir}: --images: none of the {len(rows)} images named in {par_file} is there")
+    chosen = _chosen_rows(rows, par_file, images_dir, views)
     ids = unique_camera_ids([row["name"] for row in chosen])
     bounds = read_bounding_box(par_file.parent / "README.txt")
     view_numbers = [row["view"] for row in chosen if row["view"] is not None]
