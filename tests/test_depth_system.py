@@ -9,7 +9,7 @@ from numba.core.errors import NumbaWarning
 
 from storage.scene import Camera
 from workers import depth_system as ds
-from workers.geometry import back_project, project
+from workers.geometry import back_project, project, projection_matrix
 from workers.repair import pixel_index
 
 
@@ -147,7 +147,8 @@ def test_plane_exact_correspondences_give_exact_depths():
         assert np.all(d[~v] == 0) and d.dtype == np.float32
     assert sol.centre_shift.max() < 1e-6 * Z
     # relative to the scale of P (entries of ~0 would otherwise be held to atol 1e-8, below the rounding)
-    assert np.allclose(sol.P[1], B.P, rtol=1e-7, atol=1e-9 * np.abs(B.P).max())
+    PB = projection_matrix(B.K, B.R, B.C)
+    assert np.allclose(sol.P[1], PB, rtol=1e-7, atol=1e-9 * np.abs(PB).max())
 
 
 def test_main_main_rows_in_both_directions_triangulate():
