@@ -145,7 +145,7 @@ def prepare(args, scale) -> dict:
     from service.synth import make_synthetic
     from workers.synthetic.scenes import MATCH_DARK_THRESHOLD
     from storage.scene import load_scene, read_matches
-    from storage.store import ingest
+    from service.ingest import ingest
 
     work = Path(args.workdir)
     work.mkdir(parents=True, exist_ok=True)
@@ -254,7 +254,8 @@ def child(args, scale) -> dict:
     """Fuse a fresh copy of the cached store; print one JSON line."""
     from service import fusion as fusion_mod
     from service.fusion import run_fusion
-    from storage.store import copy_store, open_store
+    from storage.copying import copy_store
+    from storage.store import open_store
     from workers.options import FusionOptions
 
     info = prepare(args, scale)

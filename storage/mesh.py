@@ -19,7 +19,7 @@ number). Every file is written atomically (temporary file and rename).
   an unlit (``KHR_materials_unlit``), double-sided material so the image
   colours show as they are. glTF is y-up and right-handed; the vertices are
   the world frame of the calibration as is, and an optional ``rotation`` on
-  the root node (e.g. :func:`up_rotation` of the cameras) turns it upright
+  the root node (e.g. ``workers.geometry.up_rotation`` of the cameras) turns it upright
   in viewers without touching the vertex data.
 * :func:`write_obj` -- Wavefront OBJ, one ``o <camera id>`` object per
   camera, vertex colours as the common ``v x y z r g b`` extension (r, g, b
@@ -38,12 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
-from workers.mesh import check_mesh
-
 from .errors import InputError
 from .images import atomic_write_bytes
 
-__all__ = ["MeshPart", "MeshFileError", "write_ply", "write_vrml", "write_glb", "write_obj", "up_rotation", "read_ply"]
+__all__ = ["MeshPart", "MeshFileError", "write_ply", "write_vrml", "write_glb", "write_obj", "read_ply"]
 
 _CHUNK = 65536  # rows formatted per string operation in the VRML writer
 
@@ -78,7 +76,7 @@ class MeshPart:
 
     def __post_init__(self):
         where = f"MeshPart {self.camera_id!r}"
-        v, f, c = check_mesh(self.vertices, self.faces, self.colours, where=where)
+        v, f, c = _mesh_arrays(self.vertices, self.faces, self.colours, where)
         if not (isinstance(self.camera_number, (int, np.integer)) and 0 <= self.camera_number <= 0xFFFF):
             raise ValueError(f"{where}: camera_number must be an integer in [0, 65535], got {self.camera_number!r}")
         if not isinstance(self.camera_id, str) or not self.camera_id:
@@ -87,6 +85,28 @@ class MeshPart:
         object.__setattr__(self, "faces", f.astype(np.int64, copy=False))
         object.__setattr__(self, "colours", c)
         object.__setattr__(self, "camera_number", int(self.camera_number))
+
+
+def _mesh_arrays(vertices, faces, colours, where: str):
+    """The arrays of a :class:`MeshPart` in the writers' formats, checked: ``vertices`` (M, 3) finite
+    float64, ``faces`` (F, 3) integers indexing them (empty: (0, 3) int64), ``colours`` (M, 3) uint8.
+    ``ValueError`` naming the argument (prefixed by ``where``) otherwise."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"{where}: vertices must have shape (M, 3), got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{where}: vertices must be finite")
+    if f.size == 0:
+        f = np.empty((0, 3), dtype=np.int64)
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"{where}: faces must be (F, 3) integers, got {f.shape} {f.dtype}")
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        raise ValueError(f"{where}: faces must index [0, {len(v)}), got [{f.min()}, {f.max()}]")
+    c = np.asarray(colours)
+    if c.shape != v.shape or c.dtype != np.uint8:
+        raise ValueError(f"{where}: colours must be ({len(v)}, 3) uint8, got {c.shape} {c.dtype}")
+    return v, f.astype(np.int64, copy=False), c
 
 
 def _parts(meshes) -> list[MeshPart]:
@@ -220,39 +240,6 @@ def write_vrml(path, meshes) -> None:
     atomic_write_bytes(Path(path), "".join(text).encode("utf-8"))
 
 
-def up_rotation(camera_rotations) -> np.ndarray:
-    """Rotation taking the mean camera up vector to +y (glTF's up axis).
-
-    A camera ``P = K R [I | -C]`` has image y down, so its up vector in the
-    world is ``-R[1]`` (minus the second row of ``R``). The result is the
-    smallest rotation taking the normalised mean of these to ``(0, 1, 0)``
-    (Rodrigues' formula; a half turn about x if they point straight down).
-
-    Parameters
-    ----------
-    camera_rotations : (N, 3, 3) array_like
-        World-to-camera rotations ``R`` of the cameras, N >= 1.
-
-    Returns
-    -------
-    rotation : (3, 3) ndarray, float64
-        Proper rotation, ``rotation @ up_mean = (0, 1, 0)``.
-    """
-    R = np.asarray(camera_rotations, dtype=np.float64)
-    if R.ndim != 3 or R.shape[1:] != (3, 3) or len(R) == 0 or not np.all(np.isfinite(R)):
-        raise ValueError(f"camera_rotations must be a finite (N, 3, 3) array with N >= 1, got {R.shape}")
-    up = -R[:, 1, :].mean(axis=0)
-    norm = np.linalg.norm(up)
-    if norm < 1e-9:
-        raise ValueError("camera_rotations: the cameras' up vectors cancel out, no mean up direction")
-    a, b = up / norm, np.array([0.0, 1.0, 0.0])
-    v, c = np.cross(a, b), float(a @ b)
-    if c < -1 + 1e-12:
-        return np.diag([1.0, -1.0, -1.0])  # half turn about x
-    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + vx + vx @ vx / (1 + c)
-
-
 def _pad4(data: bytes, fill: bytes = b"\x00") -> bytes:
     return data + fill * (-len(data) % 4)
 
@@ -281,7 +268,7 @@ def write_glb(path, meshes, *, rotation=None) -> None:
     Frame: the vertices are the calibration's world coordinates (glTF calls
     +y up, right-handed, metres; our world has whatever orientation and unit
     the calibration gives). ``rotation`` (3x3 proper rotation, e.g.
-    :func:`up_rotation` of the cameras) is stored as the root node's matrix,
+    ``workers.geometry.up_rotation`` of the cameras) is stored as the root node's matrix,
     so viewers show the scene rotated while the vertex data stays in the
     world frame.
 
@@ -293,46 +280,76 @@ def write_glb(path, meshes, *, rotation=None) -> None:
         Root node rotation; None: identity (no ``matrix`` written).
     """
     parts = _parts(meshes)
-    matrix = None
-    if rotation is not None:
-        Q = np.asarray(rotation, dtype=np.float64)
-        if Q.shape != (3, 3) or not np.allclose(Q @ Q.T, np.eye(3), atol=1e-6) or np.linalg.det(Q) < 0:
-            raise ValueError(f"rotation must be a proper 3x3 rotation matrix, got {Q.tolist()}")
-        M = np.eye(4)
-        M[:3, :3] = Q
-        matrix = M.T.reshape(-1).tolist()  # glTF matrices are column-major
-    blob = bytearray()
-    views, accessors, meshes_json, nodes = [], [], [], []
-
-    def view(data: bytes, target: int) -> int:
-        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(data), "target": target})
-        blob.extend(_pad4(data))  # keeps every view's offset a multiple of 4
-        return len(views) - 1
-
+    matrix = _glb_root_matrix(rotation)
+    buffer = _GlbBuffer()
+    meshes_json, nodes = [], []
     for p in parts:
         node = {"name": p.camera_id, "extras": {"camera_number": p.camera_number,
                                                  "vertices": len(p.vertices), "faces": len(p.faces)}}
         if len(p.faces):
-            if len(p.vertices) > np.iinfo(np.uint32).max:
-                raise ValueError(f"meshes: part {p.camera_id!r} has too many vertices for uint32 indices")
-            pos = np.ascontiguousarray(p.vertices, dtype="<f4")
-            rgba = np.empty((len(p.vertices), 4), dtype=np.uint8)
-            rgba[:, :3], rgba[:, 3] = p.colours, 255
-            idx = np.ascontiguousarray(p.faces, dtype="<u4")
-            a_pos = len(accessors)
-            accessors.append({"bufferView": view(pos.tobytes(), _ARRAY_BUFFER), "componentType": _FLOAT,
-                              "count": len(pos), "type": "VEC3",
-                              "min": pos.min(axis=0).astype(float).tolist(), "max": pos.max(axis=0).astype(float).tolist()})
-            accessors.append({"bufferView": view(rgba.tobytes(), _ARRAY_BUFFER), "componentType": _UNSIGNED_BYTE,
-                              "normalized": True, "count": len(rgba), "type": "VEC4"})
-            accessors.append({"bufferView": view(idx.tobytes(), _ELEMENT_ARRAY_BUFFER), "componentType": _UNSIGNED_INT,
-                              "count": int(idx.size), "type": "SCALAR",
-                              "min": [int(idx.min())], "max": [int(idx.max())]})
             node["mesh"] = len(meshes_json)
-            meshes_json.append({"name": p.camera_id, "primitives": [{
-                "attributes": {"POSITION": a_pos, "COLOR_0": a_pos + 1}, "indices": a_pos + 2,
-                "material": 0, "mode": 4}]})
+            meshes_json.append(_glb_mesh(p, buffer))
         nodes.append(node)
+    gltf = _gltf(nodes, matrix, meshes_json, buffer)
+    js = _pad4(json.dumps(gltf, separators=(",", ":")).encode("utf-8"), b" ")
+    chunks = struct.pack("<II", len(js), _GLB_JSON) + js
+    if buffer.blob:
+        chunks += struct.pack("<II", len(buffer.blob), _GLB_BIN) + bytes(buffer.blob)
+    data = struct.pack("<III", _GLB_MAGIC, 2, 12 + len(chunks)) + chunks
+    atomic_write_bytes(Path(path), data)
+
+
+def _glb_root_matrix(rotation) -> list[float] | None:
+    """The root node's column-major 4x4 ``matrix`` of a proper rotation, or None without one."""
+    if rotation is None:
+        return None
+    Q = np.asarray(rotation, dtype=np.float64)
+    if Q.shape != (3, 3) or not np.allclose(Q @ Q.T, np.eye(3), atol=1e-6) or np.linalg.det(Q) < 0:
+        raise ValueError(f"rotation must be a proper 3x3 rotation matrix, got {Q.tolist()}")
+    M = np.eye(4)
+    M[:3, :3] = Q
+    return M.T.reshape(-1).tolist()  # glTF matrices are column-major
+
+
+class _GlbBuffer:
+    """The binary chunk of a GLB with its buffer views and accessors."""
+
+    def __init__(self):
+        self.blob = bytearray()
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def view(self, data: bytes, target: int) -> int:
+        self.views.append({"buffer": 0, "byteOffset": len(self.blob), "byteLength": len(data), "target": target})
+        self.blob.extend(_pad4(data))  # keeps every view's offset a multiple of 4
+        return len(self.views) - 1
+
+
+def _glb_mesh(p: MeshPart, buffer: _GlbBuffer) -> dict:
+    """The glTF mesh of a part with triangles; its POSITION, COLOR_0 and index accessors go to ``buffer``."""
+    if len(p.vertices) > np.iinfo(np.uint32).max:
+        raise ValueError(f"meshes: part {p.camera_id!r} has too many vertices for uint32 indices")
+    pos = np.ascontiguousarray(p.vertices, dtype="<f4")
+    rgba = np.empty((len(p.vertices), 4), dtype=np.uint8)
+    rgba[:, :3], rgba[:, 3] = p.colours, 255
+    idx = np.ascontiguousarray(p.faces, dtype="<u4")
+    accessors = buffer.accessors
+    a_pos = len(accessors)
+    accessors.append({"bufferView": buffer.view(pos.tobytes(), _ARRAY_BUFFER), "componentType": _FLOAT,
+                      "count": len(pos), "type": "VEC3",
+                      "min": pos.min(axis=0).astype(float).tolist(), "max": pos.max(axis=0).astype(float).tolist()})
+    accessors.append({"bufferView": buffer.view(rgba.tobytes(), _ARRAY_BUFFER), "componentType": _UNSIGNED_BYTE,
+                      "normalized": True, "count": len(rgba), "type": "VEC4"})
+    accessors.append({"bufferView": buffer.view(idx.tobytes(), _ELEMENT_ARRAY_BUFFER), "componentType": _UNSIGNED_INT,
+                      "count": int(idx.size), "type": "SCALAR",
+                      "min": [int(idx.min())], "max": [int(idx.max())]})
+    return {"name": p.camera_id, "primitives": [{
+        "attributes": {"POSITION": a_pos, "COLOR_0": a_pos + 1}, "indices": a_pos + 2,
+        "material": 0, "mode": 4}]}
+
+
+def _gltf(nodes: list[dict], matrix, meshes_json: list[dict], buffer: _GlbBuffer) -> dict:
+    """The glTF JSON: scene 0 with the root node ``depfusion`` over the parts' nodes, the unlit material."""
     root = {"name": "depfusion", "children": list(range(1, len(nodes) + 1))}
     if matrix is not None:
         root["matrix"] = matrix
@@ -351,16 +368,11 @@ def write_glb(path, meshes, *, rotation=None) -> None:
                            "pbrMetallicRoughness": {"baseColorFactor": [1.0, 1.0, 1.0, 1.0],
                                                     "metallicFactor": 0.0, "roughnessFactor": 1.0}}],
             "meshes": meshes_json,
-            "accessors": accessors,
-            "bufferViews": views,
-            "buffers": [{"byteLength": len(blob)}],
+            "accessors": buffer.accessors,
+            "bufferViews": buffer.views,
+            "buffers": [{"byteLength": len(buffer.blob)}],
         })
-    js = _pad4(json.dumps(gltf, separators=(",", ":")).encode("utf-8"), b" ")
-    chunks = struct.pack("<II", len(js), _GLB_JSON) + js
-    if blob:
-        chunks += struct.pack("<II", len(blob), _GLB_BIN) + bytes(blob)
-    data = struct.pack("<III", _GLB_MAGIC, 2, 12 + len(chunks)) + chunks
-    atomic_write_bytes(Path(path), data)
+    return gltf
 
 
 def _obj_name(text: str) -> str:

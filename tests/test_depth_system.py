@@ -14,7 +14,7 @@ from workers.depth import _normal_kernels as nk
 from workers.depth import reduction
 from workers.depth.rows import bilinear_weights
 from workers.depth.solver import _pcg_sgs
-from workers.geometry import back_project, project
+from workers.geometry import back_project, project, projection_matrix
 from workers.repair import pixel_index
 
 
@@ -151,7 +151,8 @@ def test_plane_exact_correspondences_give_exact_depths():
         assert np.all(d[~v] == 0) and d.dtype == np.float32
     assert np.array_equal(sol.centres, layout.centres) and not sol.centre_shift.any()  # constants of the solve
     # relative to the scale of P (entries of ~0 would otherwise be held to atol 1e-8, below the rounding)
-    assert np.allclose(sol.P[1], B.P, rtol=1e-7, atol=1e-9 * np.abs(B.P).max())
+    PB = projection_matrix(B.K, B.R, B.C)
+    assert np.allclose(sol.P[1], PB, rtol=1e-7, atol=1e-9 * np.abs(PB).max())
 
 
 def test_main_main_rows_in_both_directions_triangulate():

@@ -6,7 +6,8 @@ import pytest
 
 from service.fusion import run_fusion
 from service.options_doc import COMMAND, options_markdown
-from storage.store import copy_store, open_store
+from storage.copying import copy_store
+from storage.store import open_store
 from tests.fusion_runs import OPTIONS, final_maps, ingested, reference  # noqa: F401
 from workers.options import CameraSelection, DepthErrorReference, FusionOptions
 

@@ -20,8 +20,10 @@ from service.state import write_state
 from service.synth import make_synthetic
 from storage.errors import InputError
 from storage.report import ReportDirError, javascript_global
-from storage.store import copy_store, ingest, open_store
+from service.ingest import ingest
 from service.report import figures as F
+from storage.copying import copy_store
+from storage.store import open_store
 from workers.options import FusionOptions
 
 BACKGROUND = np.array([0x1E, 0x2A, 0x38])  # the viewer's scene background (viewer.js)
