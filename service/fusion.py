@@ -418,7 +418,7 @@ def _stages(out: dict, eq_receipts: list[dict]) -> dict:
     solve_r = out["depth"][-1]  # (after the solve groups' receipts, 5.2)
     stages = {
         "discontinuity": _stage_record(out["discontinuity"], counts=(
-            "interpolated", "interpolation_failed", "discontinuity_pixels", "transferred")),
+            "interpolated", "interpolation_failed", "discontinuity_pixels")),
         "equations": _stage_record(eq_receipts, counts=("surface_rows", "correspondences_used")),
         "depth": {"tasks": len(out["depth"]), "seconds": solve_r["seconds"], "unknowns": solve_r["unknowns"],
                   "fixed": solve_r.get("fixed", 0),

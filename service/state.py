@@ -19,7 +19,6 @@ Per iteration ``k`` (``state/itNNN/...``):
 ``<cam>/colour_error``              float32 (y, x), image colour error (3.23)
 ``<cam>/depth_error_residual``      float32 (y, x), 8-neighbour depth error (3.24)
 ``<cam>/histogram_match``           float32 (y, x), invisible-histogram match (3.27)-(3.28)
-``<cam>/transferred``               float32 (y, x), depths transferred from the other main cameras (5.3)
 ``centres``                         float64 (camera, xyz), all cameras
 ``pairs/<a>-<b>/X``                 float64 (match, xyz), repaired points
 ``pairs/<a>-<b>/visible``           bool (match, side), data visibility per side

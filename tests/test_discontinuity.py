@@ -360,7 +360,7 @@ def test_discontinuity_step_is_the_chain_of_3_4():
     assert r.failed[15, 2] and r.visibility[15, 2] == 0
     assert r.discontinuity[1:-1, 14:16].any(axis=1).all()  # the step is a line (thinning may shorten its ends)
     assert np.all(r.visibility[r.discontinuity] == 0) and np.all(r.depth[r.visibility == 0] == 0)
-    assert r.transferred is None and not (r.kept.any() or r.released.any() or r.far_side.any())
+    assert not (r.kept.any() or r.released.any() or r.far_side.any())
     # the kernels one after the other give the same maps
     filled, failed = interpolate_depths(depth, (visibility >= 1) & (depth > 0), (visibility >= 1) & (depth == 0))
     visible = (visibility >= 1) & ~failed

@@ -18,9 +18,8 @@ from service.synth import make_synthetic
 from storage.store import Store, copy_store, ingest, open_store
 from workers.options import FusionOptions
 
-# every test that compares colours runs: the far side (default), the released lines (from iteration 2)
-# and the transfer
-OPTIONS = FusionOptions(num_iterations=2, min_iterations=2, keep_discontinuity_from=1, transfer_from_iteration=2)
+# every test that compares colours runs: the far side (default) and the released lines (from iteration 2)
+OPTIONS = FusionOptions(num_iterations=2, min_iterations=2, keep_discontinuity_from=1)
 
 
 def images_opened(store, options) -> dict[str, list[str]]:

@@ -515,7 +515,7 @@ def keep_gauge(centres, reference):
     return C0.mean(axis=0) + scale * a, scale
 
 
-def resection_step(cameras, views, depths, visibilities, links, *, main, centre_step=1.0, threads=1):
+def resection_step(cameras, views, depths, visibilities, links, *, main, threads=1):
     """New centres of ``cameras`` from the lines their matches put them on (ours, 3.5.5).
 
     For a match of a pair (i, j) with measured pixels x_i, x_j and the fused
@@ -528,9 +528,9 @@ def resection_step(cameras, views, depths, visibilities, links, *, main, centre_
       x_i: ``C_i`` on the line through that point along i's ray (resection;
       the only one for a supporting i, whose centre the main cameras' surface holds).
 
-    Each centre is :func:`centre_from_lines` of its lines, then moved by
-    ``centre_step`` of the way from its old position. A camera with too few
-    lines keeps its centre (a warning is logged).
+    Each centre is :func:`centre_from_lines` of its lines, formed as the old
+    centre plus the change. A camera with too few lines keeps its centre (a
+    warning is logged).
 
     Parameters
     ----------
@@ -545,8 +545,6 @@ def resection_step(cameras, views, depths, visibilities, links, *, main, centre_
         pixels (N, 2) float64 on each side.
     main : collection of str
         The main cameras.
-    centre_step : float
-        Fraction of the change applied (``FusionOptions.centre_step``).
     threads : int
         Cameras resected in parallel (the kernels release the GIL).
 
@@ -597,6 +595,7 @@ def resection_step(cameras, views, depths, visibilities, links, *, main, centre_
 
     with ThreadPoolExecutor(max(1, int(threads))) as pool:
         results = list(pool.map(resect, cameras))
-    new = {i: views[i].C + centre_step * (C - views[i].C) for i, (C, _) in zip(cameras, results)}
+    # the old centre plus the change (C itself can differ from it in the last bit)
+    new = {i: views[i].C + (C - views[i].C) for i, (C, _) in zip(cameras, results)}
     info = {i: r for i, (_, r) in zip(cameras, results)}
     return new, info

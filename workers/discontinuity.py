@@ -4,8 +4,8 @@ Depth interpolation for newly visible pixels (edge-preserving median,
 eq. (3.9)), the local depth error on the visible 4-neighbourhood
 (eqs. (3.10), (3.11)), thresholding (eq. (3.12)) and the binary morphology
 of MATLAB's ``bwmorph``: 'clean', 'bridge', 'thin', 'diag'. The whole step of
-one main camera, with the lines kept over the iterations, the far-side colour
-test and the transfer of 5.3, is :func:`discontinuity_step`.
+one main camera, with the lines kept over the iterations and the far-side
+colour test, is :func:`discontinuity_step`.
 
 The morphology uses 3 x 3 lookup tables over a correlation with a
 powers-of-two kernel, as ``bwmorph``/``applylut`` do; outside the image is 0.
@@ -510,8 +510,6 @@ class DiscontinuityStep:
         Line pixels kept from the previous iteration, and kept pixels re-admitted (``v = 1``).
     far_side : (H, W) bool
         Pixels the far-side colour test hid.
-    transferred : (H, W) float32 or None
-        Depths transferred from the other main cameras (0 where none), None without the transfer.
     """
 
     depth: np.ndarray
@@ -524,11 +522,10 @@ class DiscontinuityStep:
     kept: np.ndarray
     released: np.ndarray
     far_side: np.ndarray
-    transferred: np.ndarray | None = None
 
 
 def discontinuity_step(depth, visibility, previous_discontinuity=None, image=None, others=(), *, camera=None,
-                       threshold=None, options: FusionOptions, transfer_sources=None) -> DiscontinuityStep:
+                       threshold=None, options: FusionOptions) -> DiscontinuityStep:
     """Discontinuity estimation of one main camera, thesis 3.4, with our additions.
 
     In order: median interpolation of the newly visible pixels, eq. (3.9)
@@ -539,10 +536,8 @@ def discontinuity_step(depth, visibility, previous_discontinuity=None, image=Non
     confirm their depth (:func:`smooth_line_pixels`,
     :func:`workers.visibility.colour_consistent`); ``v = 0`` on ``d = 1``
     (3.4.3); the far-side colour test (after 3.6.1,
-    :func:`workers.visibility.far_side_colour_test`); with
-    ``transfer_sources`` the transfer of 5.3
-    (:func:`workers.transfer.transfer_step`: ``v = 1`` at the transferred
-    depth); finally depth 0 where ``v = 0``.
+    :func:`workers.visibility.far_side_colour_test`); finally depth 0 where
+    ``v = 0``.
 
     Parameters
     ----------
@@ -553,7 +548,7 @@ def discontinuity_step(depth, visibility, previous_discontinuity=None, image=Non
     previous_discontinuity : (H, W) bool array, optional
         The last iteration's lines, to keep (``keep_discontinuity_from``); None: not kept.
     image : (H, W, 3) uint8 array, optional
-        This camera's image; required by the colour tests (far side, released lines, transfer).
+        This camera's image; required by the colour tests (far side, released lines).
     others : sequence of (K, R, C, image)
         The cameras this one shares a pair with, for the colour tests.
     camera : Camera-like
@@ -563,9 +558,7 @@ def discontinuity_step(depth, visibility, previous_discontinuity=None, image=Non
     options : FusionOptions
         ``min_interpolation_neighbours``, ``max_interpolation_radius_px``,
         ``sigma_lambda``, ``discontinuity_factor``, ``release_line_*``,
-        ``far_side_colour_*`` and, with the transfer, ``transfer_*``.
-    transfer_sources : sequence of (depth, visibility, discontinuity or None, Camera-like), optional
-        The other main cameras' last maps (:func:`workers.transfer.transfer_step`); None: no transfer.
+        ``far_side_colour_*``.
 
     Returns
     -------
@@ -607,15 +600,6 @@ def discontinuity_step(depth, visibility, previous_discontinuity=None, image=Non
             depth, visibility >= 1, image, view, others, window_px=o.far_side_colour_px,
             colour_ratio=o.far_side_colour_ratio, colour_floor=o.far_side_colour_floor)
         visibility[far_side] = 0
-    transferred = None
-    if transfer_sources is not None:  # 5.3 "transfer of interpolated depths" (ours)
-        from workers.transfer import transfer_step
-
-        transferred = transfer_step(depth, visibility, discontinuity, image, others, camera=camera,
-                                    sources=transfer_sources, options=o)
-        moved = transferred > 0
-        visibility[moved] = 1  # interpolated (v = 1), with a data row at the depth (the equations)
-        depth[moved] = transferred[moved]
     depth[visibility == 0] = 0
     return DiscontinuityStep(depth, visibility, discontinuity, np.asarray(normalised, np.float32), used,
-                             wanted & ~failed, failed, kept, released, far_side, transferred)
+                             wanted & ~failed, failed, kept, released, far_side)

@@ -91,25 +91,6 @@ class FusionOptions:
     # [0, 1], bilinear; workers.visibility.colour_consistent) at most this ...
     release_line_cameras: int = 2  # ours: ... in at least this many other cameras
     discontinuity_factor: float = 20.0  # K_D of 3.4.3: delta_0 = K_D * median error (no value given)
-    transfer_from_iteration: int = 0  # ours, 5.3 "transfer of interpolated depths to other cameras": from
-    # this iteration on, a main camera's hidden pixels off its lines take the nearest other main camera's
-    # surface (v >= 1, triangulated as for the export, rendered into it; workers.transfer) where that depth
-    # explains their colour in the other cameras, as v = 1 pixels with a data row (2.50) at that depth
-    # (0: off, the default: each map covers 2 to 3 points more of the surface, but the mesh's F-score
-    # stays the same and thesis-scale iterations from 2 on take 27 to 39% longer; docs/fusion.md)
-    transfer_max_depth_jump: float = 0.02  # ours: ... the source's triangles span at most this relative
-    # depth range (export_max_depth_jump's rule) ...
-    transfer_colour_floor: float = 0.005  # ours: ... squared colour difference (RGB in [0, 1], bilinear;
-    # workers.visibility.colour_consistent) at most this ...
-    transfer_colour_cameras: int = 1  # ours: ... in at least this many other cameras, and the colour not
-    # one of the other hidden pixels' (transfer_histogram_bin_width) ...
-    transfer_min_region_px: int = 4  # ours: ... in 4-connected regions of at least this many pixels unless
-    # they touch the visible surface
-    transfer_sigma_factor: float = 1.0  # ours: the transferred depths' rows have sigma_lambda times this
-    transfer_histogram_bin_width: int = 8  # ours: the bins of the invisible histogram (eqs. (3.27)-(3.28),
-    # h0 = histogram_threshold) whose colours the transfer does not take: coarser than w_bin = 4, over
-    # which a dark background's noise spreads
-
     # --- depth system, 3.5 ------------------------------------------------------------------
     surface_order: int = 2  # O of 3.5.3, eqs. (2.31), (2.37), (2.41); order 2 in all experiments, 4.2
     smoothing_sigma: float = 2.0  # sigma of the surface model, 4.2 ("order 2, sigma = 2");
@@ -127,7 +108,6 @@ class FusionOptions:
     estimate_centres: bool = True  # 3.5.5: re-estimate main camera centres with the depths; ours: the
     # depths are solved with the centres fixed, then each main centre is resected from the surface seen by
     # its partners (workers/centres.py; the unrepaired points re-triangulated)
-    centre_step: float = 1.0  # ours: fraction of the resected centre change applied per iteration
     freeze_max_change: float = 1e-4  # ours, 5.3 "selective run": from iteration 3, a depth that moved by
     # less than this share of itself between the last two solves, with no label, depth or correspondence
     # change within freeze_margin_px, is fixed in the next solve (workers/selective.py; the final
@@ -183,10 +163,6 @@ class FusionOptions:
         """Centres are resected after each depth solve (ours, 3.5.5; constants in the solve)."""
         return self.estimate_centres
 
-    def transfers_at(self, iteration: int) -> bool:
-        """Whether ``iteration`` transfers depths between the main cameras (5.3, ``transfer_from_iteration``)."""
-        return 0 < self.transfer_from_iteration <= iteration
-
     def solver_tolerance_at(self, iteration: int, *, final: bool = False) -> float:
         """The depth solve's relative residual in ``iteration`` (1, 2, ...), after 5.3 "Dynamic parameters".
 
@@ -232,14 +208,6 @@ class FusionOptions:
             ("release_line_depth_jump", self.release_line_depth_jump >= 0, "must be >= 0"),
             ("release_line_colour_floor", self.release_line_colour_floor >= 0, "must be >= 0"),
             ("release_line_cameras", self.release_line_cameras >= 1, "must be >= 1"),
-            ("transfer_from_iteration", self.transfer_from_iteration >= 0, "must be >= 0"),
-            ("transfer_max_depth_jump", self.transfer_max_depth_jump > 0, "must be > 0"),
-            ("transfer_colour_floor", self.transfer_colour_floor >= 0, "must be >= 0"),
-            ("transfer_colour_cameras", self.transfer_colour_cameras >= 1, "must be >= 1"),
-            ("transfer_min_region_px", self.transfer_min_region_px >= 1, "must be >= 1"),
-            ("transfer_sigma_factor", self.transfer_sigma_factor > 0, "must be > 0"),
-            ("transfer_histogram_bin_width", self.transfer_histogram_bin_width in (1, 2, 4, 8, 16, 32),
-             "must divide 256: 1, 2, 4, ..., 32"),
             ("surface_order", self.surface_order in (0, 1, 2), "must be 0, 1 or 2"),
             ("smoothing_sigma", self.smoothing_sigma > 0, "must be > 0"),
             ("min_contrast", 0 < self.min_contrast <= 1, "must be in (0, 1]"),
@@ -249,7 +217,6 @@ class FusionOptions:
              f"must be 0 (off) or in [solver_tolerance = {self.solver_tolerance!r}, 1)"),
             ("solver_tolerance_decay", 0 < self.solver_tolerance_decay <= 1, "must be in (0, 1]"),
             ("solver_max_iterations_per_camera", self.solver_max_iterations_per_camera >= 1, "must be >= 1"),
-            ("centre_step", 0 < self.centre_step <= 1, "must be in (0, 1]"),
             ("freeze_max_change", 0 <= self.freeze_max_change < 1, "must be in [0, 1)"),
             ("freeze_margin_px", self.freeze_margin_px >= 0, "must be >= 0"),
             ("num_sweep_threads", 1 <= self.num_sweep_threads <= 64, "must be in [1, 64]"),

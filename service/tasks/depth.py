@@ -79,7 +79,6 @@ def _resect(plan: Plan, cams, depths, visibilities, matches, cameras):
             xa, xb = matches[pair.name]
             links[i].append((j, *((xa, xb) if side == 0 else (xb, xa))))
     return centres_k.resection_step(cameras, cams, depths, visibilities, links, main=set(plan.main),
-                                    centre_step=plan.options.centre_step,
                                     threads=min(2, _cores(), len(cameras)))
 
 

@@ -18,7 +18,7 @@ from ._common import _task_resources, label_counts
 
 def colour_partners(plan: Plan, camera: str) -> set[str]:
     """The cameras whose images the colour tests of ``camera``'s discontinuity task compare with (the far
-    side, the released lines, the transfer): the cameras it shares a pair with. A task so holds its own
+    side, the released lines): the cameras it shares a pair with. A task so holds its own
     image and its partners', never every camera's (docs/service.md)."""
     return set(plan.partners(camera))
 
@@ -27,19 +27,6 @@ def _images(store, plan: Plan, camera: str, cams):
     """This camera's image and its colour partners' ``(K, R, C, image)``."""
     partners = colour_partners(plan, camera)
     return store.read_image(camera), [(oc.K, oc.R, oc.C, store.read_image(j)) for j, oc in cams.items() if j in partners]
-
-
-def _transfer_sources(store, plan: Plan, iteration: int, camera: str, cams):
-    """The other main cameras' maps of the last iteration for the transfer (5.3): ``(depth, visibility,
-    lines or None, camera)`` (iteration 0 has no lines)."""
-    sources = []
-    for i in plan.main:
-        if i == camera:
-            continue
-        lines = read_state(store, iteration - 1, i, "discontinuity") > 0 if iteration > 1 else None
-        sources.append((read_state(store, iteration - 1, i, "depth"), read_state(store, iteration - 1, i, "visibility"),
-                        lines, cams[i]))
-    return sources
 
 
 @_task_resources
@@ -56,21 +43,17 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
     solved = read_state(store, iteration - 1, camera, "depth")
     keep = 0 < o.keep_discontinuity_from <= iteration - 1  # the lines do not vanish (ours, 3.4.3, 5.2)
     previous = read_state(store, iteration - 1, camera, "discontinuity").astype(bool) if keep else None
-    transfers = o.transfers_at(iteration)
-    coloured = o.far_side_colour_px > 0 or transfers or (keep and o.release_line_depth_jump > 0)
+    coloured = o.far_side_colour_px > 0 or (keep and o.release_line_depth_jump > 0)
     image, others = _images(store, plan, camera, cams) if coloured else (None, ())
     r = disc_k.discontinuity_step(
         solved, read_state(store, iteration - 1, camera, "visibility"), previous, image, others,
-        camera=cams[camera], threshold=threshold, options=o,
-        transfer_sources=_transfer_sources(store, plan, iteration, camera, cams) if transfers else None)
+        camera=cams[camera], threshold=threshold, options=o)
     arrays = [
         write_state(store, iteration, camera, "depth_interpolated", r.depth, step=step),
         write_state(store, iteration, camera, "visibility_discontinuity", r.visibility, step=step),
         write_state(store, iteration, camera, "discontinuity", r.discontinuity.astype(np.uint8), step=step),
         write_state(store, iteration, camera, "depth_error", r.normalised_error, step=step),  # Fig. 3.5
     ]
-    if r.transferred is not None:
-        arrays.append(write_state(store, iteration, camera, "transferred", r.transferred, step=step))
     frozen = 0
     if o.freeze_max_change > 0 and iteration >= 3 and not final:
         active = _active_pixels(store, plan, iteration, camera, solved, r.visibility, cams)
@@ -94,7 +77,6 @@ def _receipt(camera: str, r: disc_k.DiscontinuityStep, frozen: int, seconds: flo
         "discontinuity_kept": count(r.kept),
         "discontinuity_released": count(r.released),
         "far_side_hidden": count(r.far_side),
-        "transferred": 0 if r.transferred is None else count(r.transferred),
         "threshold": r.threshold,
         "labels": label_counts(r.visibility),
         "seconds": seconds,

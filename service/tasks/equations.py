@@ -98,17 +98,13 @@ def _selective(store, iteration: int, touched, visibilities: dict, frozen: dict)
 
 
 def _camera_rows(plan: Plan, store, iteration: int, camera: str, cams, owned, visibilities, others, interior):
-    """All rows the task builds: the surface model's (and the transferred depths', 5.3), then each owned
-    pair share's (:func:`_pair_rows`); with the model-order map, the surface rows and the
-    correspondences used."""
+    """All rows the task builds: the surface model's, then each owned pair share's (:func:`_pair_rows`);
+    with the model-order map, the surface rows and the correspondences used."""
     o = plan.options
     surface, order = ds.surface_equations(
         visibilities[camera], read_state(store, 0, camera, "contrast"), camera=camera, surface_order=o.surface_order,
         smoothing_sigma=o.smoothing_sigma, min_contrast=o.min_contrast)
     blocks = [surface]
-    if o.transfers_at(iteration):  # (5.3) depths transferred from the other main cameras
-        blocks.append(ds.transfer_equations(camera, read_state(store, iteration, camera, "transferred"),
-                                            sigma_lambda=o.sigma_lambda * o.transfer_sigma_factor))
     n_corr = 0
     for pair, i, j, first, last in owned:
         X, _ = pair_points(store, iteration - 1, pair.name)

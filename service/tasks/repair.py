@@ -8,7 +8,6 @@ import numpy as np
 
 from storage.store import open_store
 from workers import repair as repair_k
-from workers import transfer as transfer_k
 
 from ..plan import Plan
 from ..state import cameras_at, pair_points, read_state, step_name, write_state
@@ -21,15 +20,6 @@ def _oriented(plan: Plan, pair):
     if plan.is_main(a):
         return a, b, False
     return b, a, True
-
-
-def _repair_visibility(plan: Plan, store, iteration: int, camera: str):
-    """The labels the repair (3.5.6) reads: the solve's (``visibility_discontinuity``), with the
-    transferred pixels (5.3) hidden again (:func:`workers.transfer.untransferred`)."""
-    visibility = read_state(store, iteration, camera, "visibility_discontinuity")
-    if plan.options.transfers_at(iteration):
-        visibility = transfer_k.untransferred(visibility, read_state(store, iteration, camera, "transferred"))
-    return visibility
 
 
 def _measured(store, pair_name: str, i: str):
@@ -54,8 +44,8 @@ def repair_task(plan: Plan, iteration: int, pair_name: str, *after) -> dict:
     moved = o.centres_resected and any(np.any(before[c].C != after_[c].C) for c in (i, j))
     j_main = plan.is_main(j)
     r = repair_k.repair_step(
-        X, visible, _repair_visibility(plan, store, iteration, i), read_state(store, iteration, i, "depth"),
-        _repair_visibility(plan, store, iteration, j) if j_main else None,
+        X, visible, read_state(store, iteration, i, "visibility_discontinuity"), read_state(store, iteration, i, "depth"),
+        read_state(store, iteration, j, "visibility_discontinuity") if j_main else None,
         read_state(store, iteration, j, "depth") if j_main else None,
         _measured(store, pair_name, i) if moved else None,  # (3.5.5) unrepaired points follow their measurements
         cameras_before=(before[i], before[j]), cameras_after=(after_[i], after_[j]), swapped=swapped,

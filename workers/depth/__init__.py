@@ -23,7 +23,7 @@ and :func:`solve` solves it (the same solver on ``A^T A``).
 """
 
 from workers.depth.assembly import assemble
-from workers.depth.data import data_equations, transfer_equations
+from workers.depth.data import data_equations
 from workers.depth.layout import UNKNOWN_TILE, UnknownLayout, initial_vector
 from workers.depth.normal import NormalBlock, normal_block
 from workers.depth.projective import known_depths, projective_equations
@@ -45,7 +45,6 @@ __all__ = [
     "surface_equations",
     "projective_equations",
     "data_equations",
-    "transfer_equations",
     "known_depths",
     "assemble",
     "initial_vector",

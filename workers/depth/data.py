@@ -1,4 +1,4 @@
-"""Data rows of the depth system: eq. (2.50), and transferred depths (5.3)."""
+"""Data rows of the depth system, eq. (2.50)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 
 from workers.depth.rows import EquationBlock, bilinear_weights, check_index, check_points, depth_along
 
-__all__ = ["data_equations", "transfer_equations"]
+__all__ = ["data_equations"]
 
 
 def data_equations(cam, X, pixel_index, visibility, *, subpixel=None, sigma_lambda=1.0):
@@ -66,40 +66,3 @@ def data_equations(cam, X, pixel_index, visibility, *, subpixel=None, sigma_lamb
         idx.astype(np.int32), np.zeros(idx.shape, np.int8), w * inv, depth * inv, (cam.id,), "data"
     )
 
-
-def transfer_equations(camera, transferred, *, sigma_lambda=1.0):
-    """Rows ``(lambda_bar_jq - lambda_jq) / sigma_lambda`` of depths transferred from another camera (5.3).
-
-    The data row of eq. (2.50) for a pixel ``q`` whose depth ``lambda_bar``
-    is not a correspondence's but another main camera's surface seen from
-    this camera (:mod:`workers.transfer`): one row per pixel, at the pixel
-    itself. The transferred depth is that surface's at the start of the
-    iteration, a known value, as the depths of a main camera of another
-    solve group are in (3.14).
-
-    Parameters
-    ----------
-    camera : str
-        The camera's id.
-    transferred : (H, W) array_like of float
-        Transferred z-depths, 0 (or not finite) where none.
-    sigma_lambda : float, optional
-        > 0: the rows' standard deviation.
-
-    Returns
-    -------
-    block : EquationBlock
-        ``kind="data"``, width 1.
-    """
-    transferred = np.asarray(transferred, dtype=np.float64)
-    if transferred.ndim != 2:
-        raise ValueError(f"transferred must be an (H, W) depth map, got shape {transferred.shape}")
-    if not (np.isfinite(sigma_lambda) and sigma_lambda > 0):
-        raise ValueError(f"sigma_lambda must be > 0, got {sigma_lambda!r}")
-    flat = transferred.reshape(-1)
-    if flat.size >= 2**31:
-        raise ValueError(f"transferred: {flat.size} pixels, more than int32 indices hold")
-    p = np.flatnonzero(np.isfinite(flat) & (flat > 0))
-    inv = 1.0 / sigma_lambda
-    return EquationBlock(p.astype(np.int32)[:, None], np.zeros((p.size, 1), np.int8), np.full((p.size, 1), inv),
-                         flat[p] * inv, (camera,), "data")
