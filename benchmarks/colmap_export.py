@@ -22,11 +22,11 @@ import numpy as np
 def main(argv=None) -> int:
     import pycolmap
 
-    from service.export import export_colmap_dense
-    from service.state import cameras_at
-    from storage.colmap_dense import read_mat
-    from storage.store import open_store
-    from workers.geometry import project
+    from depfusion.service.export import export_colmap_dense
+    from depfusion.service.state import cameras_at
+    from depfusion.storage.colmap_dense import read_mat
+    from depfusion.storage.store import open_store
+    from depfusion.workers.geometry import project
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("store")

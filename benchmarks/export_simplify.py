@@ -13,7 +13,7 @@ import time
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
-from workers.simplify import simplify_mesh
+from depfusion.workers.simplify import simplify_mesh
 
 def surface_distance(points, V, F, k=32):
     """Exact point-to-triangle distance over the k triangles with the nearest centroids (upper bound)."""

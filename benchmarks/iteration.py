@@ -141,11 +141,11 @@ def case_name(args, scale) -> str:
 
 def prepare(args, scale) -> dict:
     """Render + match + ingest (cached); returns the scene's counts."""
-    from service.match import match_scene
-    from service.synth import make_synthetic
-    from workers.synthetic.scenes import MATCH_DARK_THRESHOLD
-    from storage.scene import load_scene, read_matches
-    from service.ingest import ingest
+    from depfusion.service.match import match_scene
+    from depfusion.service.synth import make_synthetic
+    from depfusion.workers.synthetic.scenes import MATCH_DARK_THRESHOLD
+    from depfusion.storage.scene import load_scene, read_matches
+    from depfusion.service.ingest import ingest
 
     work = Path(args.workdir)
     work.mkdir(parents=True, exist_ok=True)
@@ -252,11 +252,11 @@ class _TreeMemory:
 
 def child(args, scale) -> dict:
     """Fuse a fresh copy of the cached store; print one JSON line."""
-    from service import fusion as fusion_mod
-    from service.fusion import run_fusion
-    from storage.copying import copy_store
-    from storage.store import open_store
-    from workers.options import FusionOptions
+    from depfusion.service import fusion as fusion_mod
+    from depfusion.service.fusion import run_fusion
+    from depfusion.storage.copying import copy_store
+    from depfusion.storage.store import open_store
+    from depfusion.workers.options import FusionOptions
 
     info = prepare(args, scale)
     work = Path(args.workdir)
@@ -329,7 +329,7 @@ def child(args, scale) -> dict:
         tree_cpu.append(tree.cpu())
     t0 = time.perf_counter()
     if args.scheduler == "local":  # the product's default (depfusion run): a LocalCluster of 1-thread processes
-        from service.cluster import ClusterSpec, connect
+        from depfusion.service.cluster import ClusterSpec, connect
 
         with connect(ClusterSpec(), location=str(run_dir)) as (client, _):
             result = run_fusion(run_dir, options, scheduler=client,

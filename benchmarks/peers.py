@@ -81,7 +81,7 @@ def child_main(argv):
 
 
 def make_scenes(work, names, *, width, height, num_cameras, perturb):
-    from service.synth import make_synthetic
+    from depfusion.service.synth import make_synthetic
 
     scenes = []
     for name in names:
@@ -96,8 +96,8 @@ def make_scenes(work, names, *, width, height, num_cameras, perturb):
 
 
 def score(ply, scene):
-    from service.evaluate import evaluate
-    from storage.synth import read_gt_info
+    from depfusion.service.evaluate import evaluate
+    from depfusion.storage.synth import read_gt_info
 
     mean_depth = float(read_gt_info(scene)["mean_depth"])
     # samples every 0.25% of the mean depth (half the smaller tau): the evaluator's default (tau/4) is 10x slower

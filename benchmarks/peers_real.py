@@ -35,10 +35,10 @@ def _depfusion(*args):
 
 
 def silhouette_scores(ply, scene_root):
-    from storage.results import read_result_mesh
-    from storage.scene import load_scene
-    from storage import images as img_io
-    from workers.matching.silhouette import silhouette_consistency, silhouette_mask
+    from depfusion.storage.results import read_result_mesh
+    from depfusion.storage.scene import load_scene
+    from depfusion.storage import images as img_io
+    from depfusion.workers.matching.silhouette import silhouette_consistency, silhouette_mask
 
     scene = load_scene(scene_root)
     cams = [(c.K, c.R, c.C) for c in scene.cameras]

@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from storage.mesh import MeshPart, write_ply
-from storage.store import open_store
-from workers import mesh as mesh_k
-from workers.depth_maps import normal_map
+from depfusion.storage.mesh import MeshPart, write_ply
+from depfusion.storage.store import open_store
+from depfusion.workers import mesh as mesh_k
+from depfusion.workers.depth_maps import normal_map
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +41,7 @@ __all__ = ["RUNNERS", "load_input", "normal_map", "run"]
 def mean_depth_maps(cams, pairs, ids):
     """The per-pixel mean depth (thesis eq. (3.8)) of every camera in ``ids`` from the points of all
     its pairs, projected and rounded as in 3.3.1 (``workers.initialise``); 0 where no point falls."""
-    from workers import initialise as init_k
+    from depfusion.workers import initialise as init_k
 
     parts = {c: ([], []) for c in ids}
     for a, b, _, X in pairs:
@@ -104,10 +104,10 @@ def _write_points(out, parts):
 
 def run_depfusion(scene, work, out, *, iterations=5, config=None):
     """depfusion: ingest the scene, fuse (threads scheduler), export the mesh (3.8)."""
-    from service.export import export_mesh
-    from service.fusion import run_fusion
-    from service.ingest import ingest
-    from workers.options import FusionOptions
+    from depfusion.service.export import export_mesh
+    from depfusion.service.fusion import run_fusion
+    from depfusion.service.ingest import ingest
+    from depfusion.workers.options import FusionOptions
 
     store = Path(work) / "depfusion.zarr"
     ingest(scene, store, overwrite=True)
@@ -214,7 +214,7 @@ def run_colmap(store, work, out, *, min_num_pixels=2, max_depth_error=0.01, max_
     """
     import pycolmap
 
-    from storage.colmap_dense import pair_tracks, write_dense_workspace
+    from depfusion.storage.colmap_dense import pair_tracks, write_dense_workspace
 
     cams, main, images, depths, pairs = load_input(store, cameras=cameras)
     order = list(cams)

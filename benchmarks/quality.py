@@ -36,13 +36,13 @@ from pathlib import Path
 
 import numpy as np
 
-from service.fusion import run_fusion
-from service.state import read_state
-from service.synth import make_synthetic
-from service.ingest import ingest
-from storage.store import open_store
-from workers.evaluation import depth_quality
-from workers.options import FusionOptions
+from depfusion.service.fusion import run_fusion
+from depfusion.service.state import read_state
+from depfusion.service.synth import make_synthetic
+from depfusion.service.ingest import ingest
+from depfusion.storage.store import open_store
+from depfusion.workers.evaluation import depth_quality
+from depfusion.workers.options import FusionOptions
 
 KEYS = ("median", "within", "floaters", "coverage")
 

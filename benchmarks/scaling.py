@@ -43,7 +43,7 @@ a synthetic castle of 34 cameras on an arc (8 deg triangulation angle between
 neighbours, so the arc spans 305 deg without wrapping), up to 7 pairs per
 camera (``match_scene(max_pairs_per_camera=7)``: 111 pairs, neighbours 1 to 4
 steps apart), 544 x 408 so that the pairs hold about 10 M correspondences. It
-runs through the real service, ``python -m service.cli run STORE --out OUT
+runs through the real service, ``python -m depfusion.service.cli run STORE --out OUT
 --workers 2 --threads-per-worker 1 --iterations 2 --main-cameras ...``, while
 a thread samples the RSS of every process of the run (driver with the
 scheduler, worker processes) every 0.25 s; the stage times come from the
@@ -85,11 +85,11 @@ def case_name(scene, seed, num_cameras, ppc, width, height, baseline=None) -> st
 def prepare(workdir, scene, *, seed=0, num_cameras=10, ppc=2, width=480, height=360, baseline=None,
             match_processes=2) -> tuple[dict, Path]:
     """Render + match + ingest once (cached under ``workdir``); returns (info, store path)."""
-    from service.synth import make_synthetic
-    from service.match import match_scene
-    from storage.scene import load_scene, read_matches
-    from service.ingest import ingest
-    from workers.synthetic.scenes import MATCH_DARK_THRESHOLD, scene_spec
+    from depfusion.service.synth import make_synthetic
+    from depfusion.service.match import match_scene
+    from depfusion.storage.scene import load_scene, read_matches
+    from depfusion.service.ingest import ingest
+    from depfusion.workers.synthetic.scenes import MATCH_DARK_THRESHOLD, scene_spec
 
     work = Path(workdir)
     work.mkdir(parents=True, exist_ok=True)
@@ -163,7 +163,7 @@ def _warm():
     """Import what the tasks import lazily (so the first timed task does not pay for it)."""
     import importlib
 
-    for mod in ("service.tasks", "workers.depth", "scipy.sparse.linalg", "scipy.ndimage", "maxflow"):
+    for mod in ("depfusion.service.tasks", "depfusion.workers.depth", "scipy.sparse.linalg", "scipy.ndimage", "maxflow"):
         try:
             importlib.import_module(mod)
         except ImportError:
@@ -203,8 +203,8 @@ class Runner:
         return time.perf_counter() - t0, results
 
     def run(self, iterations):
-        from service.state import step_name
-        from service.tasks import (depth_task, discontinuity_task, equations_task, initialise_task, repair_task,
+        from depfusion.service.state import step_name
+        from depfusion.service.tasks import (depth_task, discontinuity_task, equations_task, initialise_task, repair_task,
                                    visibility_task)
 
         plan = self.plan
@@ -264,7 +264,7 @@ def _cluster(n_workers, memory_limit):
 
     import dask
 
-    from service.cluster import LOCAL_WORKER_CONFIG
+    from depfusion.service.cluster import LOCAL_WORKER_CONFIG
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
     with dask.config.set(LOCAL_WORKER_CONFIG):  # the workers `depfusion run` starts
@@ -299,10 +299,10 @@ def _balance(rec):
 
 
 def bench(args) -> int:
-    from service.plan import make_plan
-    from storage.copying import copy_store
-    from storage.store import open_store
-    from workers.options import FusionOptions
+    from depfusion.service.plan import make_plan
+    from depfusion.storage.copying import copy_store
+    from depfusion.storage.store import open_store
+    from depfusion.workers.options import FusionOptions
 
     info, store_src = prepare(args.workdir, args.scene, seed=args.seed, num_cameras=args.num_cameras,
                               ppc=args.pairs_per_camera, width=args.width, height=args.height,
@@ -462,7 +462,7 @@ class Sampler(threading.Thread):
 
 
 def large(args) -> int:
-    from storage.store import open_store
+    from depfusion.storage.store import open_store
 
     t0 = time.perf_counter()
     info, store_src = prepare(args.workdir, args.scene, seed=args.seed, num_cameras=args.num_cameras,
@@ -488,7 +488,7 @@ def large(args) -> int:
           f"{sum(info['matches'][p] for p in used)} correspondences", flush=True)
     out = Path(args.workdir) / (store_src.stem + ".large-run.zarr")
     shutil.rmtree(out, ignore_errors=True)
-    cmd = [sys.executable, "-m", "service.cli", "run", str(store_src), "--out", str(out), "--iterations",
+    cmd = [sys.executable, "-m", "depfusion.service.cli", "run", str(store_src), "--out", str(out), "--iterations",
            str(args.iterations), "--workers", "2", "--threads-per-worker", "1", "--main-cameras", main]
     if args.memory_limit != "auto":
         cmd += ["--memory-limit", args.memory_limit]

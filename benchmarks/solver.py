@@ -32,8 +32,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from workers import depth as ds
-from workers.geometry import project
+from depfusion.workers import depth as ds
+from depfusion.workers.geometry import project
 
 
 def height(x, y):

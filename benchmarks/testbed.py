@@ -67,7 +67,7 @@ def scene_root(work, name, size, regime):
 
 def ensure_scene(work, name, size, regime, seed):
     """The cached scene folder of ``name`` in ``regime``, generated when absent."""
-    from service.synth import make_synthetic
+    from depfusion.service.synth import make_synthetic
 
     root = scene_root(work, name, size, regime)
     if (root / "scene.json").is_file():
@@ -85,9 +85,9 @@ def ensure_scene(work, name, size, regime, seed):
 
 def perturbed_copy(exact, out, fraction, seed):
     """Copy the exact scene to ``out`` and move every centre by ``fraction`` of the mean depth."""
-    from service.synth import perturb_written_centres
-    from storage.images import atomic_write_bytes
-    from storage.synth import read_gt_info
+    from depfusion.service.synth import perturb_written_centres
+    from depfusion.storage.images import atomic_write_bytes
+    from depfusion.storage.synth import read_gt_info
 
     tmp = out.parent / f".{out.name}.tmp{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -103,8 +103,8 @@ def perturbed_copy(exact, out, fraction, seed):
 def match_errors(primitives, cam_a, cam_b, xa, xb):
     """Distance (px) in camera b between each match ``xb`` and the true image of the surface point
     seen at ``xa`` in camera a (ray cast into the analytic scene); ``inf`` where that ray hits nothing."""
-    from workers import geometry
-    from workers import synthetic as rd
+    from depfusion.workers import geometry
+    from depfusion.workers import synthetic as rd
 
     rays = np.column_stack([xa.astype(np.float64), np.ones(len(xa))]) @ (cam_a.R.T @ np.linalg.inv(cam_a.K)).T
     t, hit = rd.cast(primitives, cam_a.C, rays)
@@ -117,7 +117,7 @@ def match_errors(primitives, cam_a, cam_b, xa, xb):
 
 def match_quality(work, name, size, seed):
     """Share of matches within 1 px (and 2 px) of the truth per pair of the exact scene, cached."""
-    from storage.scene import load_scene, read_matches
+    from depfusion.storage.scene import load_scene, read_matches
 
     root = scene_root(work, name, size, "exact")
     cache = root.parent / f"{root.name}.matches.json"
@@ -144,7 +144,7 @@ def match_quality(work, name, size, seed):
 
 def _depfusion_cli():
     exe = Path(sys.executable).with_name("depfusion")
-    return [str(exe)] if exe.is_file() else [sys.executable, "-c", "import sys; from service.cli import main; sys.exit(main())"]
+    return [str(exe)] if exe.is_file() else [sys.executable, "-c", "import sys; from depfusion.service.cli import main; sys.exit(main())"]
 
 
 def _cli(args, log):
@@ -172,7 +172,7 @@ def ingest(scene, run):
 
 def run_depfusion(store, run, extra):
     """``depfusion run`` (defaults + ``extra``) and ``depfusion export``, as a user types them."""
-    from storage.store import open_store
+    from depfusion.storage.store import open_store
 
     out, ply, log = run / "depfusion.zarr", run / "depfusion.ply", run / "depfusion.log"
     shutil.rmtree(out, ignore_errors=True)
@@ -196,9 +196,9 @@ def run_peer(method, store, run):
 def centre_errors(in_store, out_store, root):
     """Mean centre error of all cameras / mean depth: input and output, raw and similarity-aligned."""
     from quality import _similarity
-    from service.state import cameras_at
-    from storage.store import open_store
-    from storage.synth import read_cameras_true, read_gt_info
+    from depfusion.service.state import cameras_at
+    from depfusion.storage.store import open_store
+    from depfusion.storage.synth import read_cameras_true, read_gt_info
 
     true = read_cameras_true(root)
     mean_depth = float(read_gt_info(root)["mean_depth"])

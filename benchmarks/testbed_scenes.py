@@ -45,8 +45,8 @@ import functools
 
 import numpy as np
 
-from workers.synthetic.scenes import SyntheticSpec
-from workers import synthetic as rd
+from depfusion.workers.synthetic.scenes import SyntheticSpec
+from depfusion.workers import synthetic as rd
 
 __all__ = ["SCENES", "PHOTOS", "photo", "testbed_spec", "default_size"]
 

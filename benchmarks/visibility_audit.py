@@ -34,12 +34,12 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from service.fusion import committed_history  # noqa: E402
-from service.state import cameras_at, pair_points, read_state  # noqa: E402
-from storage.store import open_store, state_path  # noqa: E402
-from storage.synth import read_cameras_true, read_gt_depth  # noqa: E402
-from workers.geometry import back_project, project  # noqa: E402
-from workers.initialise import mean_depth, project_points  # noqa: E402
+from depfusion.service.fusion import committed_history  # noqa: E402
+from depfusion.service.state import cameras_at, pair_points, read_state  # noqa: E402
+from depfusion.storage.store import open_store, state_path  # noqa: E402
+from depfusion.storage.synth import read_cameras_true, read_gt_depth  # noqa: E402
+from depfusion.workers.geometry import back_project, project  # noqa: E402
+from depfusion.workers.initialise import mean_depth, project_points  # noqa: E402
 
 LABELS = ("hidden", "interpolated", "data")
 

@@ -13,7 +13,7 @@ import os
 import sys
 from pathlib import Path
 
-from storage.errors import InputError
+from depfusion.storage.errors import InputError
 
 log = logging.getLogger("depfusion")
 
@@ -49,8 +49,8 @@ def _fraction(text: str) -> float:
 
 
 def cmd_validate(args) -> int:
-    from service.validate import summarize, summarize_store
-    from storage.store import open_input
+    from depfusion.service.validate import summarize, summarize_store
+    from depfusion.storage.store import open_input
 
     kind, obj = open_input(args.scene)
     print(summarize(obj) if kind == "scene" else summarize_store(obj))
@@ -59,13 +59,13 @@ def cmd_validate(args) -> int:
 
 def _ingest_bar(items, what):
     """``service.ingest.ingest``'s ``each``: a progress bar of the images, then of the pairs, on a terminal."""
-    from service.bars import progress
+    from depfusion.service.bars import progress
 
     return progress(items, desc=f"ingest {what}", unit="pair" if what == "pairs" else "image")
 
 
 def cmd_ingest(args) -> int:
-    from service.ingest import ingest
+    from depfusion.service.ingest import ingest
 
     store = ingest(args.scene, args.out, overwrite=args.overwrite, each=_ingest_bar)
     print(f"wrote store {store}")
@@ -73,7 +73,7 @@ def cmd_ingest(args) -> int:
 
 
 def cmd_import_middlebury(args) -> int:
-    from storage.middlebury import import_middlebury
+    from depfusion.storage.middlebury import import_middlebury
 
     scene = import_middlebury(args.par_file, args.images, args.out, views=args.views, overwrite=args.overwrite)
     print(f"wrote scene {scene.root}: {len(scene.cameras)} cameras")
@@ -81,7 +81,7 @@ def cmd_import_middlebury(args) -> int:
 
 
 def cmd_import_colmap(args) -> int:
-    from storage.colmap import import_colmap
+    from depfusion.storage.colmap import import_colmap
 
     scene = import_colmap(args.model_dir, args.images, args.out, overwrite=args.overwrite)
     print(f"wrote scene {scene.root}: {len(scene.cameras)} cameras")
@@ -89,14 +89,14 @@ def cmd_import_colmap(args) -> int:
 
 
 def cmd_import_colmap_dense(args) -> int:
-    from service.depth_import import import_colmap_dense
+    from depfusion.service.depth_import import import_colmap_dense
 
     print(import_colmap_dense(args.workspace, args.out, depth_kind=args.depth_kind, **_depth_import_kwargs(args)))
     return 0
 
 
 def cmd_import_depth_maps(args) -> int:
-    from service.depth_import import import_depth_maps
+    from depfusion.service.depth_import import import_depth_maps
 
     print(import_depth_maps(args.folder, args.out, **_depth_import_kwargs(args)))
     return 0
@@ -108,7 +108,7 @@ def _depth_import_kwargs(args) -> dict:
 
 
 def cmd_match(args) -> int:
-    from service.match import match_scene
+    from depfusion.service.match import match_scene
 
     report = match_scene(
         args.scene,
@@ -121,8 +121,8 @@ def cmd_match(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    from service.synth import SynthError, make_synthetic, write_colmap_copies
-    from storage.colmap_dense import check_workspace_out
+    from depfusion.service.synth import SynthError, make_synthetic, write_colmap_copies
+    from depfusion.storage.colmap_dense import check_workspace_out
 
     outs = {"--colmap": args.colmap, "--colmap-dense": args.colmap_dense}
     for flag, folder in outs.items():  # before anything is rendered: bad outputs leave nothing behind
@@ -164,8 +164,8 @@ def _location(text: str):
 
 
 def _fusion_options(args):
-    from storage.config import ConfigError, read_config
-    from workers.options import FusionOptions
+    from depfusion.storage.config import ConfigError, read_config
+    from depfusion.workers.options import FusionOptions
 
     values = read_config(args.config) if args.config else {}
     if args.iterations is not None:
@@ -179,7 +179,7 @@ def _fusion_options(args):
 
 
 def _cluster_spec(args):
-    from service.cluster import ClusterSpec
+    from depfusion.service.cluster import ClusterSpec
 
     return ClusterSpec(
         scheduler=args.scheduler,
@@ -192,9 +192,9 @@ def _cluster_spec(args):
 
 def _prepare_store(args):
     """Ingest a scene (or copy a store) into ``--out``; the store location."""
-    from service.ingest import ingest
-    from storage.copying import copy_store
-    from storage.store import open_input, same_location
+    from depfusion.service.ingest import ingest
+    from depfusion.storage.copying import copy_store
+    from depfusion.storage.store import open_input, same_location
 
     kind, _ = open_input(args.input)
     if kind == "scene":
@@ -224,8 +224,8 @@ EXIT_FAILED, EXIT_CANCELLED = 1, 3
 
 def _drive(store, **kwargs) -> int:
     """Run a job in this process (run, resume, or a detached driver), reporting how it ended."""
-    from service.fusion import FusionStopped, SchedulerLost
-    from service.jobs import LeaseLost, run_job
+    from depfusion.service.fusion import FusionStopped, SchedulerLost
+    from depfusion.service.jobs import LeaseLost, run_job
 
     def started(record):
         print(f"job {record['job_id']} on {record['store']}", flush=True)
@@ -263,7 +263,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_submit(args) -> int:
-    from service.jobs import submit_job
+    from depfusion.service.jobs import submit_job
 
     options = _fusion_options(args)
     cluster = _cluster_spec(args).check()  # before the store is made: bad flags leave nothing behind
@@ -277,7 +277,7 @@ def cmd_submit(args) -> int:
 
 def cmd_resume(args) -> int:
     if args.detach:
-        from service.jobs import submit_job
+        from depfusion.service.jobs import submit_job
 
         record = submit_job(args.store, cluster=_cluster_spec(args), resume=True, verbose=args.verbose)
         print(record["job_id"])
@@ -286,8 +286,8 @@ def cmd_resume(args) -> int:
 
 
 def cmd_unlock(args) -> int:
-    from service.lease import unlock
-    from storage.store import open_store
+    from depfusion.service.lease import unlock
+    from depfusion.storage.store import open_store
 
     print(unlock(open_store(args.store, "r+"), confirmed=args.yes))
     return 0
@@ -296,7 +296,7 @@ def cmd_unlock(args) -> int:
 def cmd_status(args) -> int:
     import json
 
-    from service.jobs import format_status, job_status
+    from depfusion.service.jobs import format_status, job_status
 
     status = job_status(args.store)
     print(json.dumps(status, sort_keys=True) if args.json else format_status(status))
@@ -304,7 +304,7 @@ def cmd_status(args) -> int:
 
 
 def cmd_cancel(args) -> int:
-    from service.jobs import cancel_job, format_status
+    from depfusion.service.jobs import cancel_job, format_status
 
     status = cancel_job(args.store, wait=args.wait)
     print(format_status(status))
@@ -331,7 +331,7 @@ def _default_export(store, format) -> Path:
 
 
 def cmd_export(args) -> int:
-    from service.export import export
+    from depfusion.service.export import export
 
     summary = export(
         args.store,
@@ -351,7 +351,7 @@ def cmd_export(args) -> int:
 def cmd_evaluate(args) -> int:
     import json
 
-    from service.evaluate import evaluate, format_table
+    from depfusion.service.evaluate import evaluate, format_table
 
     report = evaluate(args.result, args.gt, taus=args.tau, scene=args.scene, min_views=args.min_views)
     print(json.dumps(report, allow_nan=False) if args.json else format_table(report))
@@ -359,7 +359,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from service.report import build_report
+    from depfusion.service.report import build_report
 
     summary = build_report(
         args.store, args.out, cameras=args.cameras, dpi=args.dpi, processes=args.processes,
@@ -501,7 +501,7 @@ def _add_jobs(sub):
 
 
 def _add_export(sub):
-    from service.export import FORMATS
+    from depfusion.service.export import FORMATS
 
     p = _command(sub, "export", "write the fused surface as a mesh or point cloud (PLY, glTF binary, OBJ, VRML) "
                  "or as a COLMAP dense workspace", cmd_export)
@@ -569,12 +569,19 @@ def _add_report(sub):
     p.add_argument("--no-3d", action="store_true", help="no 3D view (skip the GLB export)")
 
 
+def _version() -> str:
+    from depfusion import __version__
+
+    return __version__
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="depfusion",
         description="Fuse pairwise stereo matches into consistent depth maps and a textured mesh (Tylecek 2008).",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
+    parser.add_argument("--version", action="version", version=f"depfusion {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     p = _command(sub, "validate", "check a scene (or a store) and print a one-screen summary", cmd_validate)
     p.add_argument("scene", type=_location, help="scene folder (with scene.json) or a depfusion zarr store (path or URL)")
@@ -599,7 +606,7 @@ def main(argv=None) -> int:
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
-    from service.memory import small_pages
+    from depfusion.service.memory import small_pages
 
     small_pages()  # this process' arrays too (export, in-process schedulers): see service/memory.py
     try:

@@ -17,7 +17,7 @@ import os
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-from storage.errors import InputError
+from depfusion.storage.errors import InputError
 
 log = logging.getLogger(__name__)
 
@@ -31,7 +31,7 @@ DASHBOARD = "127.0.0.1:8787"  # taken -> distributed picks a free port and says 
 #: also pins the mmap threshold at its 128 KB default, so every camera-sized numpy
 #: array is a fresh mmap that page-faults in (an allocation-heavy numpy loop ran 24%
 #: slower with it, with numpy's huge pages still on). Local workers run without
-#: it (the tasks trim instead, service.memory.trim_in_worker). Left alone, glibc then
+#: it (the tasks trim instead, depfusion.service.memory.trim_in_worker). Left alone, glibc then
 #: raises its mmap threshold as it frees mmapped chunks, up to 32 MB, and the arrays
 #: below it come from the heap, which fragments: the workers' resident
 #: memory grew by about 40 MB an iteration in free pieces malloc_trim cannot return
@@ -41,7 +41,7 @@ DASHBOARD = "127.0.0.1:8787"  # taken -> distributed picks a free port and says 
 #: every larger array on its own, returned when freed: the peaks were 2.0 to 2.3 GB in
 #: iterations 1 and 2 and 2.2 to 2.4 GB in that final iteration, at the same speed
 #: (docs/service.md, "Memory").
-#: Numpy's huge-page advice is off in the tasks (service.memory.small_pages), so an
+#: Numpy's huge-page advice is off in the tasks (depfusion.service.memory.small_pages), so an
 #: mmapped array faults in 4 KB pages.
 MMAP_THRESHOLD = 4 << 20
 LOCAL_WORKER_CONFIG = {
@@ -81,11 +81,11 @@ class ClusterSpec:
         """
         security = None
         if self.tls_config is not None:
-            from service.security import load_security
+            from depfusion.service.security import load_security
 
             security = load_security(self.tls_config)
         if self.kind == "remote":
-            from service.security import address_for
+            from depfusion.service.security import address_for
 
             address_for(self.scheduler, security)
         return self
@@ -106,10 +106,10 @@ def probe_worker(location: str) -> dict:
     """Run on each worker before the fusion: can it import depfusion and open the store?"""
     import socket
 
-    from storage.store import open_store
+    from depfusion.storage.store import open_store
 
     open_store(location, "r")
-    import service.tasks  # noqa: F401 - the tasks' module must import on the worker
+    import depfusion.service.tasks  # noqa: F401 - the tasks' module must import on the worker
 
     return {"host": socket.gethostname(), "pid": os.getpid()}
 
@@ -150,7 +150,7 @@ def connect(spec: ClusterSpec, *, location: str | None = None):
 
     security = None
     if spec.tls_config is not None:
-        from service.security import load_security  # lazy: only with --tls-config
+        from depfusion.service.security import load_security  # lazy: only with --tls-config
 
         security = load_security(spec.tls_config)
     if not logging.getLogger().isEnabledFor(logging.INFO):
@@ -187,7 +187,7 @@ def connect(spec: ClusterSpec, *, location: str | None = None):
                     "with --scheduler ADDRESS; ignored")
     address = spec.scheduler
     try:
-        from service.security import address_for
+        from depfusion.service.security import address_for
 
         address = address_for(address, security)
     except ImportError:

@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from storage.depth_inputs import DepthInputError, read_depth, read_depth_folder
-from storage.errors import InputError
-from storage.importing import copy_image, staged_scene_dir, unique_camera_ids
-from storage.scene import Camera, Pair, Scene, load_scene, write_matches, write_scene
-from workers.depth_maps import DEPTH_TOLERANCE, MAX_REPROJECTION, consistent_matches
+from depfusion.storage.depth_inputs import DepthInputError, read_depth, read_depth_folder
+from depfusion.storage.errors import InputError
+from depfusion.storage.importing import copy_image, staged_scene_dir, unique_camera_ids
+from depfusion.storage.scene import Camera, Pair, Scene, load_scene, write_matches, write_scene
+from depfusion.workers.depth_maps import DEPTH_TOLERANCE, MAX_REPROJECTION, consistent_matches
 
 from .bars import progress
 
@@ -58,7 +58,7 @@ class DepthImportReport:
 
 def import_colmap_dense(workspace, out, *, depth_kind=None, **options) -> DepthImportReport:
     """A scene from a COLMAP dense workspace; ``options`` are :func:`import_depth_input`'s."""
-    from storage.colmap_dense import read_dense_workspace
+    from depfusion.storage.colmap_dense import read_dense_workspace
 
     return import_depth_input(read_dense_workspace(workspace, depth_kind), out, **options)
 
@@ -129,7 +129,7 @@ def import_depth_input(depth_input, out, *, max_pairs_per_camera: int = 2, depth
 
     Parameters
     ----------
-    depth_input : storage.depth_inputs.DepthInput
+    depth_input : depfusion.storage.depth_inputs.DepthInput
     out : path
         Scene folder to create (staged beside it, validated, renamed; an
         existing non-empty folder only with ``overwrite``, and only a scene).

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from storage.errors import InputError
-from storage.results import ResultFileError, read_result_mesh, read_scene_truth, result_kind
-from workers import evaluation as ev
+from depfusion.storage.errors import InputError
+from depfusion.storage.results import ResultFileError, read_result_mesh, read_scene_truth, result_kind
+from depfusion.workers import evaluation as ev
 
 from .bars import progress
 
@@ -68,7 +68,7 @@ def _parse_taus(taus, mean_depth):
 
 def _store_mesh(store, redundancy_removal=True):
     """The mesh of a fused store as ``service.export.export_mesh`` builds it, plus its per-view state."""
-    from service.export import fused_mesh
+    from depfusion.service.export import fused_mesh
 
     mesh = fused_mesh(store.path, redundancy_removal=redundancy_removal)
     verts, faces, base = [], [], 0
@@ -264,7 +264,7 @@ def _finish(report, seconds, t_start, result) -> None:
 
 def _result_kind(result):
     """``(result, kind)``: a URL is a store; a path is a store or a mesh file by :func:`result_kind`."""
-    from storage.store import is_url
+    from depfusion.storage.store import is_url
 
     if is_url(result):
         return result, "store"
@@ -276,7 +276,7 @@ def _read_result(result, kind, redundancy_removal):
     """``(store, (vertices, faces, iteration, main, states, cameras))`` of a store (its fused mesh and
     per-view state), or ``(None, (vertices, faces, None, None, None, None))`` of a mesh file."""
     if kind == "store":
-        from storage.store import open_store
+        from depfusion.storage.store import open_store
 
         store = open_store(result, "r")
         return store, _store_mesh(store, redundancy_removal)

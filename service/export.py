@@ -21,13 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from storage.mesh import MeshPart, write_glb, write_obj, write_ply, write_vrml
-from storage.errors import InputError
-from storage.store import StoreError, open_store
-from workers import geometry
-from workers import initialise as init_k
-from workers import mesh as mesh_k
-from workers.depth_maps import normal_map
+from depfusion.storage.mesh import MeshPart, write_glb, write_obj, write_ply, write_vrml
+from depfusion.storage.errors import InputError
+from depfusion.storage.store import StoreError, open_store
+from depfusion.workers import geometry
+from depfusion.workers import initialise as init_k
+from depfusion.workers import mesh as mesh_k
+from depfusion.workers.depth_maps import normal_map
 
 from .bars import progress
 from .plan import Plan, PairRef
@@ -88,7 +88,7 @@ def final_state(store, iteration: int, camera: str) -> tuple[np.ndarray, np.ndar
     return depth, visibility, discontinuity
 
 
-def _fusion_record(store):
+def fusion_record(store):
     record = store.committed("fusion")
     if record is None:
         raise StoreError(
@@ -163,7 +163,7 @@ class FusedMesh:
 
     iteration: int
     plan: Plan
-    cameras: dict  # camera id -> storage.scene.Camera at ``iteration`` (centres re-estimated)
+    cameras: dict  # camera id -> depfusion.storage.scene.Camera at ``iteration`` (centres re-estimated)
     states: dict  # main camera id -> (depth, visibility, discontinuity), see ``final_state``
     parts: list  # MeshPart per exported camera
     faces_before: int  # triangles before simplification
@@ -211,9 +211,9 @@ class _Surfaces:
 
 def _surfaces(store_path, *, redundancy_removal=True, cameras=None, options=None) -> _Surfaces:
     store = open_store(store_path, "r")
-    record = _fusion_record(store)
+    record = fusion_record(store)
     iteration = int(record["iterations"])
-    from workers.options import FusionOptions
+    from depfusion.workers.options import FusionOptions
 
     options = FusionOptions.from_dict({**record["options"], **(options or {})}, source=f"{store.path}/commits/fusion")
     main = tuple(record["main_cameras"])
@@ -253,7 +253,7 @@ def fused_mesh(store_path, *, redundancy_removal: bool = True, cameras=None, sim
         )
         faces_before += len(faces)
         if simplify is not None and simplify < 1.0 and len(faces):
-            from workers.simplify import simplify_mesh
+            from depfusion.workers.simplify import simplify_mesh
 
             vertices, faces, colours = simplify_mesh(vertices, faces, colours, ratio=simplify)
         parts.append(MeshPart(c, plan.camera_number(c), vertices, faces, colours))
@@ -361,7 +361,7 @@ def fused_points(store_path, *, redundancy_removal: bool = True, cameras=None) -
     Returns
     -------
     iteration : int
-    parts : list of storage.mesh.MeshPart (no faces)
+    parts : list of depfusion.storage.mesh.MeshPart (no faces)
     normals : list of (M, 3) float32, one per part
     """
     f = _surfaces(store_path, redundancy_removal=redundancy_removal, cameras=cameras)
@@ -406,7 +406,7 @@ def export_colmap_dense(store_path, out, *, overwrite: bool = False, cameras=Non
     Redundancy removal (3.8.1) is off by default: COLMAP's fusion merges the
     maps where they overlap.
     """
-    from storage.colmap_dense import check_workspace_out, pair_tracks, write_dense_workspace
+    from depfusion.storage.colmap_dense import check_workspace_out, pair_tracks, write_dense_workspace
 
     out = Path(out)
     if out.suffix.lower().lstrip(".") in MESH_FORMATS:

@@ -41,9 +41,9 @@ from dask import delayed
 from dask.callbacks import Callback
 from dask.utils import key_split
 
-from storage import jobstate
-from storage.store import StoreError, open_store
-from workers.options import FusionOptions
+from depfusion.storage import jobstate
+from depfusion.storage.store import StoreError, open_store
+from depfusion.workers.options import FusionOptions
 
 from .plan import Plan, make_plan
 from .spans import IterationSpans
@@ -506,7 +506,7 @@ def run_fusion(
     resume : bool
         Continue after the last committed iteration instead of starting over
         (a new run first uncommits every fusion step of an earlier one).
-    lease : service.lease.Lease, optional
+    lease : depfusion.service.lease.Lease, optional
         The store's lock, already held by the caller (a job); without it the
         lock is taken for the run (:class:`service.lease.JobLockedError` when
         another job holds it; with ``resume``, a stale lock is taken over).

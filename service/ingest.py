@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from storage.ingest import writing_store
-from storage.scene import Scene, load_scene, read_matches, read_pair_disparity
+from depfusion.storage.ingest import writing_store
+from depfusion.storage.scene import Scene, load_scene, read_matches, read_pair_disparity
 
 __all__ = ["ingest", "pair_matches", "triangulate_pair"]
 
@@ -34,7 +34,7 @@ def pair_matches(scene: Scene, pair) -> tuple[np.ndarray, np.ndarray, str]:
     if pair.matches is not None:
         xi, xj = read_matches(scene.root, pair)
         return xi, xj, "matches"
-    from workers.matching.stereo import disparity_to_matches  # lazy: heavy, and optional for match-only scenes
+    from depfusion.workers.matching.stereo import disparity_to_matches  # lazy: heavy, and optional for match-only scenes
 
     disparity = read_pair_disparity(scene.root, pair)
     ca, cb = scene.camera(pair.cameras[0]), scene.camera(pair.cameras[1])
@@ -46,7 +46,7 @@ def pair_matches(scene: Scene, pair) -> tuple[np.ndarray, np.ndarray, str]:
 
 def triangulate_pair(scene: Scene, pair, xi: np.ndarray, xj: np.ndarray) -> np.ndarray:
     """The points ``X`` (N, 3) float64 of a pair's matches, triangulated in blocks of TRIANGULATE_BLOCK."""
-    from workers import geometry
+    from depfusion.workers import geometry
 
     ca, cb = scene.camera(pair.cameras[0]), scene.camera(pair.cameras[1])
     Pa = geometry.projection_matrix(ca.K, ca.R, ca.C)

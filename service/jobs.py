@@ -24,9 +24,9 @@ import sys
 import time
 from datetime import datetime, timezone
 
-from storage import jobstate
-from storage.store import open_store
-from workers.options import FusionOptions
+from depfusion.storage import jobstate
+from depfusion.storage.store import open_store
+from depfusion.workers.options import FusionOptions
 
 from .cluster import ClusterSpec, connect
 from .lease import JobError, JobLockedError, LeaseLost, acquire, host_name, lock_info, new_job_id
@@ -302,7 +302,7 @@ def submit_job(
     resume: bool = False,
     verbose: bool = False,
 ) -> dict:
-    """Start a detached driver (``python -m service.cli run STORE --out STORE --job-id ID``) and return at once.
+    """Start a detached driver (``python -m depfusion.service.cli run STORE --out STORE --job-id ID``) and return at once.
 
     The lock is taken here (so a second submit is refused at once; with
     ``resume`` a stale lock is taken over) as a handover lease, and the driver
@@ -337,13 +337,13 @@ def submit_job(
         jobstate.write_job(store, record)
         if jobstate.read_cancel(store) is not None:
             jobstate.delete_cancel(store)
-        argv = [sys.executable, "-m", "service.cli"] + (["-v"] if verbose else []) + [
+        argv = [sys.executable, "-m", "depfusion.service.cli"] + (["-v"] if verbose else []) + [
             "run", store.location, "--out", store.location, "--job-id", job_id] + cluster.to_args()
         env = dict(os.environ, DEPFUSION_LOCK_TOKEN=lease.record["token"])
         with out:
             proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
                                     start_new_session=True, close_fds=True, env=env)
-        lease.handed_to(proc.pid)  # the driver adopts the lock with the token (service.lease)
+        lease.handed_to(proc.pid)  # the driver adopts the lock with the token (depfusion.service.lease)
         record["pid"] = proc.pid
         return record
     except BaseException:

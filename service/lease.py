@@ -41,8 +41,8 @@ import uuid
 from dataclasses import dataclass
 from datetime import datetime, timezone
 
-from storage import jobstate
-from storage.store import StoreError
+from depfusion.storage import jobstate
+from depfusion.storage.store import StoreError
 
 log = logging.getLogger(__name__)
 

@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from storage import images
-from storage.errors import InputError
-from storage.scene import Pair, load_scene, write_matches, write_scene
-from workers import geometry
-from workers.matching import pairs as pairs_kernels, silhouette, stereo
+from depfusion.storage import images
+from depfusion.storage.errors import InputError
+from depfusion.storage.scene import Pair, load_scene, write_matches, write_scene
+from depfusion.workers import geometry
+from depfusion.workers.matching import pairs as pairs_kernels, silhouette, stereo
 
 from .bars import progress
 
@@ -40,7 +40,7 @@ __all__ = [
     "match_scene",
 ]
 
-from storage.pairs_file import PairsFileError, parse_pairs, read_pairs_file  # noqa: F401 (re-exported)
+from depfusion.storage.pairs_file import PairsFileError, parse_pairs, read_pairs_file  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """The table of the fusion options, docs/options.md, generated from :class:`workers.options.FusionOptions`.
 
-``python -m service.options_doc > docs/options.md`` writes it; tests/test_options.py
+``python -m depfusion.service.options_doc > docs/options.md`` writes it; tests/test_options.py
 checks that the file is what this module generates. Every row comes from the
 dataclass: the field's name, its type, its default (as JSON, the form of a
 ``--config`` file) and its comment in workers/options.py (the comment on the
@@ -20,11 +20,11 @@ import tokenize
 from dataclasses import fields
 from enum import Enum
 
-from workers.options import FusionOptions
+from depfusion.workers.options import FusionOptions
 
 __all__ = ["COMMAND", "options_markdown"]
 
-COMMAND = "python -m service.options_doc > docs/options.md"
+COMMAND = "python -m depfusion.service.options_doc > docs/options.md"
 
 
 def _comments(source: str) -> dict[int, str]:

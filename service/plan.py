@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from storage.store import Store, StoreError
-from workers.cameras import camera_groups, covering_main_cameras, pair_coverage, select_main_cameras
-from workers.options import CameraSelection, FusionOptions
+from depfusion.storage.store import Store, StoreError
+from depfusion.workers.cameras import camera_groups, covering_main_cameras, pair_coverage, select_main_cameras
+from depfusion.workers.options import CameraSelection, FusionOptions
 
 __all__ = ["Plan", "make_plan", "balanced_owners", "grouped_owners"]
 

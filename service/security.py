@@ -22,8 +22,8 @@ from __future__ import annotations
 import ssl
 from pathlib import Path
 
-from storage.config import ConfigError
-from storage.jsonfile import read_json
+from depfusion.storage.config import ConfigError
+from depfusion.storage.jsonfile import read_json
 
 __all__ = ["TLSConfigError", "load_security", "is_secure", "protocol_for", "address_for"]
 

@@ -31,8 +31,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from storage.scene import Camera
-from storage.store import Store, state_path
+from depfusion.storage.scene import Camera
+from depfusion.storage.store import Store, state_path
 
 __all__ = [
     "step_name",

@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from storage.errors import InputError
-from storage.scene import Camera, Scene, load_scene, write_scene
-from storage.synth import staged_directory, write_synthetic_scene
-from workers import synthetic as rd
-from workers.synthetic.scenes import SCENES, SyntheticSpec, scene_bounds, scene_spec, spec_cameras
+from depfusion.storage.errors import InputError
+from depfusion.storage.scene import Camera, Scene, load_scene, write_scene
+from depfusion.storage.synth import staged_directory, write_synthetic_scene
+from depfusion.workers import synthetic as rd
+from depfusion.workers.synthetic.scenes import SCENES, SyntheticSpec, scene_bounds, scene_spec, spec_cameras
 
 log = logging.getLogger(__name__)
 
@@ -81,9 +81,9 @@ def _render_views(spec, rig, width, height, samples, seed, threads):
 def _match(root, spec):
     """Run the project's matcher on the written scene (with the spec's dark mask)."""
     try:
-        from service.match import match_scene
+        from depfusion.service.match import match_scene
     except ImportError as exc:
-        raise RuntimeError("service.match.match_scene is not available; "
+        raise RuntimeError("depfusion.service.match.match_scene is not available; "
                            "make_synthetic(..., match=False) skips matching") from exc
     t1 = time.perf_counter()
     kwargs = {}
@@ -211,8 +211,8 @@ def make_synthetic(name, out, *, seed=0, perturb_centres=0.0, width=640, height=
 
 def _true_pair_points(scene, depths, per_pair, rng):
     """Per pair of ``scene``: (index a, index b, points of a's true depth map that b sees too)."""
-    from workers.evaluation import seen_in_view
-    from workers.geometry import back_project
+    from depfusion.workers.evaluation import seen_in_view
+    from depfusion.workers.geometry import back_project
 
     out = []
     for pair in scene.pairs:
@@ -259,10 +259,10 @@ def write_colmap_copies(scene_root, *, colmap=None, colmap_dense=None, depth_noi
     list of Path
         The folders written.
     """
-    from storage.colmap_dense import pair_tracks, write_colmap_model, write_dense_workspace
-    from storage.synth import read_gt_depth
-    from storage import images as image_io
-    from workers.depth_maps import normal_map
+    from depfusion.storage.colmap_dense import pair_tracks, write_colmap_model, write_dense_workspace
+    from depfusion.storage.synth import read_gt_depth
+    from depfusion.storage import images as image_io
+    from depfusion.workers.depth_maps import normal_map
 
     if not (isinstance(depth_noise, (int, float)) and 0.0 <= depth_noise < 0.1):
         raise SynthError(f"synth: depth_noise = {depth_noise!r}: must be a fraction in [0, 0.1)")

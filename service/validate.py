@@ -11,8 +11,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from storage.scene import Camera, Pair, Scene, read_matches, read_pair_disparity
-from workers import geometry
+from depfusion.storage.scene import Camera, Pair, Scene, read_matches, read_pair_disparity
+from depfusion.workers import geometry
 
 __all__ = ["PairStatistics", "pair_statistics", "summarize", "summarize_store", "format_summary"]
 
@@ -50,7 +50,7 @@ def _scene_pair_matches(scene: Scene) -> Iterable[tuple[Pair, np.ndarray, np.nda
         if pair.matches is not None:
             xi, xj = read_matches(scene.root, pair)
         else:
-            from workers.matching.stereo import disparity_to_matches
+            from depfusion.workers.matching.stereo import disparity_to_matches
 
             xi, xj = disparity_to_matches(read_pair_disparity(scene.root, pair), pair.H1, pair.H2)
         yield pair, xi, xj

@@ -269,7 +269,7 @@ def write_sparse_model(model_dir, cameras, points, tracks, *, text=False, names=
     model_dir : path
         Folder to write ``cameras``, ``images``, ``points3D`` (``.bin``, or
         ``.txt`` with ``text``) into (created).
-    cameras : sequence of storage.scene.Camera
+    cameras : sequence of depfusion.storage.scene.Camera
         ``P = K R [I | -C]``; image ``i`` has id ``i + 1``.
     points : (N, 3) array_like
         World points.
@@ -316,7 +316,7 @@ def write_dense_workspace(root, cameras, images, depth_maps, normal_maps, points
     root : path
         Workspace folder to create (absent or empty; with ``overwrite`` also
         one this function wrote before, and no other folder).
-    cameras : sequence of storage.scene.Camera
+    cameras : sequence of depfusion.storage.scene.Camera
         All cameras of the sparse model.
     images : dict camera id -> (H, W, 3) uint8
         One image per camera of ``cameras``.
@@ -439,14 +439,14 @@ def read_dense_workspace(root, depth_kind: str | None = None):
 
     Returns
     -------
-    storage.depth_inputs.DepthInput
+    depfusion.storage.depth_inputs.DepthInput
         One view per registered image, ordered by name; ``K`` unchanged (the
         dense stages' pixel convention, module docstring); bounds from the
         sparse points as ``depfusion import colmap`` gives them.
 
     Raises
     ------
-    DenseWorkspaceError, storage.colmap.ColmapError
+    DenseWorkspaceError, depfusion.storage.colmap.ColmapError
         A missing folder, an unreadable model (naming file, line or record,
         and value), a camera that is not undistorted, an image missing or of
         another size, a depth map path leaving its folder, no depth map.

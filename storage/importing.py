@@ -1,4 +1,4 @@
-"""Helpers shared by the importers (storage.middlebury, storage.colmap).
+"""Helpers shared by the importers (depfusion.storage.middlebury, depfusion.storage.colmap).
 
 Staged, atomic creation of a scene folder, camera-id sanitising, image
 copying and rotation repair.

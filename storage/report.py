@@ -37,7 +37,7 @@ __all__ = [
 
 #: Marker file that identifies a depfusion report folder (safe to replace).
 MARKER = ".depfusion-report"
-ASSET_PACKAGE = "service.report"
+ASSET_PACKAGE = "depfusion.service.report"
 ASSET_DIR = "assets"
 
 

@@ -256,7 +256,7 @@ class SceneTruth:
     Attributes
     ----------
     root : Path
-    cameras : tuple of storage.scene.Camera
+    cameras : tuple of depfusion.storage.scene.Camera
         The scene's cameras, with the true centres of ``gt/cameras_true.json`` when present.
     depths : {camera id: (H, W) float32}
         ``gt/depth/<id>.npy`` of the cameras that have one.

@@ -2,7 +2,7 @@
 
 Layout (``docs/synthetic.md``)::
 
-    SCENE/scene.json                 depfusion-scene/1 (written by storage.scene.write_scene)
+    SCENE/scene.json                 depfusion-scene/1 (written by depfusion.storage.scene.write_scene)
     SCENE/images/<cam>.png           8-bit RGB
     SCENE/gt/depth/<cam>.npy         float32 (H, W) z-depth at pixel centres, 0 = no surface
     SCENE/gt/mesh.ply                the exact surfaces, triangulated

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from storage import images
-from storage.scene import Camera, Pair, Scene, write_matches, write_scene
-from workers import geometry
+from depfusion.storage import images
+from depfusion.storage.scene import Camera, Pair, Scene, write_matches, write_scene
+from depfusion.workers import geometry
 
 def _middlebury() -> Path:
     """Middlebury data for the real-data tests: ``$DEPFUSION_MIDDLEBURY`` when set (a folder

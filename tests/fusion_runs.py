@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.fusion import run_fusion
-from service.state import read_state
-from service.synth import make_synthetic
-from service.ingest import ingest
-from storage.copying import copy_store
-from storage.store import open_store
-from workers.evaluation import depth_quality
-from workers.options import FusionOptions
+from depfusion.service.fusion import run_fusion
+from depfusion.service.state import read_state
+from depfusion.service.synth import make_synthetic
+from depfusion.service.ingest import ingest
+from depfusion.storage.copying import copy_store
+from depfusion.storage.store import open_store
+from depfusion.workers.evaluation import depth_quality
+from depfusion.workers.options import FusionOptions
 
 ITERATIONS = 2
 OPTIONS = FusionOptions(num_iterations=ITERATIONS, min_iterations=ITERATIONS)

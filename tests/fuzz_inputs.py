@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.cli import main as cli_main
+from depfusion.service.cli import main as cli_main
 
 from tests import inputs
 
@@ -402,7 +402,7 @@ def main(argv=None) -> int:
     parser.add_argument("--cases", type=int, default=600)
     args = parser.parse_args(argv)
     args.workdir.mkdir(parents=True, exist_ok=True)
-    logging.getLogger("storage.images").setLevel(logging.ERROR)  # the decoder warnings are expected here
+    logging.getLogger("depfusion.storage.images").setLevel(logging.ERROR)  # the decoder warnings are expected here
     print(json.dumps(run(args.workdir, args.seed, args.cases)))
     return 0
 

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from storage import images
-from storage.scene import Pair, load_scene, write_scene
+from depfusion.storage import images
+from depfusion.storage.scene import Pair, load_scene, write_scene
 
 from tests.conftest import write_tiny_scene
 from tests.test_import_colmap import (

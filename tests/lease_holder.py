@@ -11,8 +11,8 @@ import sys
 import threading
 import time
 
-from service.lease import JobLockedError, LeaseLost, acquire
-from storage.store import open_store
+from depfusion.service.lease import JobLockedError, LeaseLost, acquire
+from depfusion.storage.store import open_store
 
 
 def main(argv) -> int:

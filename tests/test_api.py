@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import depfusion
-from service.synth import make_synthetic
+from depfusion.service.synth import make_synthetic
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 

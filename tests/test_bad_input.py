@@ -18,9 +18,9 @@ import cv2
 import numpy as np
 import pytest
 
-from service.cli import main
-from storage import images
-from storage.scene import load_scene
+from depfusion.service.cli import main
+from depfusion.storage import images
+from depfusion.storage.scene import load_scene
 
 from tests import inputs
 
@@ -35,7 +35,7 @@ def run_limited(argv, cwd=None):
 
     repo = Path(__file__).resolve().parents[1]
     env = dict(os.environ, PYTHONPATH=str(repo))
-    return subprocess.run([sys.executable, "-m", "service.cli", *map(str, argv)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "depfusion.service.cli", *map(str, argv)], capture_output=True, text=True,
                           preexec_fn=limit, cwd=cwd or repo, env=env, timeout=120)
 
 
@@ -265,7 +265,7 @@ def test_libjpeg_warnings_do_not_reach_stderr(scene, capfd, caplog):
     data = buf.tobytes()
     (scene / "images" / "cam00.jpg").write_bytes(data[:-2] + b"\x00\x01\x02" + data[-2:])  # junk before EOI
     _edit(scene, lambda r: r["cameras"][0].update(image="images/cam00.jpg"))
-    with caplog.at_level(logging.WARNING, logger="storage.images"):
+    with caplog.at_level(logging.WARNING, logger="depfusion.storage.images"):
         assert main(["validate", str(scene)]) == 0
     assert "Corrupt JPEG data" not in capfd.readouterr().err
     assert "cam00.jpg: the image decoder said: Corrupt JPEG data" in caplog.text

@@ -1,6 +1,6 @@
 import pytest
 
-from workers.cameras import camera_groups, covering_main_cameras, pair_coverage, select_main_cameras
+from depfusion.workers.cameras import camera_groups, covering_main_cameras, pair_coverage, select_main_cameras
 
 IDS = [f"c{i}" for i in range(6)]
 

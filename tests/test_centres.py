@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from workers import centres as ck
-from workers.depth import surface_equations
-from workers.geometry import project, projection_matrix, triangulate
+from depfusion.workers import centres as ck
+from depfusion.workers.depth import surface_equations
+from depfusion.workers.geometry import project, projection_matrix, triangulate
 
 
 def _camera(C, yaw=0.0):
@@ -45,7 +45,7 @@ def test_resection_trims_outliers():
 
 
 def test_centre_from_lines_of_a_supporting_partner_and_own_depths():
-    """The line rows of workers.centres.resection_step: own surface offsets o_k
+    """The line rows of depfusion.workers.centres.resection_step: own surface offsets o_k
     through the partner's rays give back the true centre."""
     Ki, Ri, Ci = _camera([0.0, 0.0, 0.0])
     Kj, Rj, Cj = _camera([1.0, 0.1, 0.0], yaw=0.17)

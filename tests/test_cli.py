@@ -7,9 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from service.cli import build_parser, main
-from storage.store import open_store
-from workers import geometry
+from depfusion.service.cli import build_parser, main
+from depfusion.storage.store import open_store
+from depfusion.workers import geometry
 
 
 def test_every_subcommand_has_help():
@@ -21,7 +21,7 @@ def test_every_subcommand_has_help():
 
 
 def test_console_script_runs():
-    out = subprocess.run([sys.executable, "-m", "service.cli", "--help"], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-m", "depfusion.service.cli", "--help"], capture_output=True, text=True, check=True)
     assert "validate" in out.stdout and "synth" in out.stdout
 
 

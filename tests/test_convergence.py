@@ -1,7 +1,7 @@
-"""The termination criterion of 5.2 (service.fusion.has_converged) on iteration logs."""
+"""The termination criterion of 5.2 (depfusion.service.fusion.has_converged) on iteration logs."""
 
-from service.fusion import has_converged
-from workers.options import FusionOptions
+from depfusion.service.fusion import has_converged
+from depfusion.workers.options import FusionOptions
 
 IT0 = {"labels": [0, 0, 100_000]}
 

@@ -241,7 +241,7 @@ def test_slurm_cluster_renders_a_job_script_of_single_threaded_workers():
 
 
 def test_slurm_cluster_with_tls_puts_the_certificates_in_the_job_script(tmp_path):
-    from service.security import load_security
+    from depfusion.service.security import load_security
 
     make_certs = DEPLOY / "tls" / "make-certs.sh"
     subprocess.run(["sh", str(make_certs), str(tmp_path), "worker"], check=True, capture_output=True, timeout=60)
@@ -336,7 +336,7 @@ def _depfusion_commands() -> list[tuple[str, list[str]]]:
 
 
 def test_every_depfusion_command_in_deploy_parses_with_the_cli():
-    from service.cli import build_parser
+    from depfusion.service.cli import build_parser
 
     commands = _depfusion_commands()
     where = {w.split(":")[0] for w, _ in commands}
@@ -359,7 +359,7 @@ def test_tls_example_config_loads_once_its_certificates_exist(tmp_path):
     import json
     import shutil
 
-    from service.security import load_security
+    from depfusion.service.security import load_security
 
     example = json.loads((DEPLOY / "tls" / "tls.example.json").read_text())
     assert set(example) == {"ca_file", "cert", "key", "require_encryption"}

@@ -8,14 +8,14 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numba.core.errors import NumbaWarning
 
-from storage.scene import Camera
-from workers import depth as ds
-from workers.depth import _normal_kernels as nk
-from workers.depth import reduction
-from workers.depth.rows import bilinear_weights
-from workers.depth.solver import _pcg_sgs
-from workers.geometry import back_project, project, projection_matrix
-from workers.repair import pixel_index
+from depfusion.storage.scene import Camera
+from depfusion.workers import depth as ds
+from depfusion.workers.depth import _normal_kernels as nk
+from depfusion.workers.depth import reduction
+from depfusion.workers.depth.rows import bilinear_weights
+from depfusion.workers.depth.solver import _pcg_sgs
+from depfusion.workers.geometry import back_project, project, projection_matrix
+from depfusion.workers.repair import pixel_index
 
 
 def make_cam(cid, C, R=np.eye(3), f=40.0, W=40, H=30, cx=None, cy=None):
@@ -842,9 +842,9 @@ def test_block_entries_sorts_each_row():
 
 @pytest.mark.parametrize("n_parts", [1, 2, 3])
 def test_merge_rows_is_scipys_chained_sum_bit_for_bit(n_parts):
-    """The depth task's band sum (workers.depth._reduction_kernels.merge_rows) against scipy's S_0 + S_1 + ...:
+    """The depth task's band sum (depfusion.workers.depth._reduction_kernels.merge_rows) against scipy's S_0 + S_1 + ...:
     same columns, same bits, exact cancellations dropped (one part: its explicit zero kept)."""
-    from workers.depth._reduction_kernels import merge_rows
+    from depfusion.workers.depth._reduction_kernels import merge_rows
 
     rng = np.random.default_rng(40 + n_parts)
     n_rows, n_cols, lo = 60, 200, 5

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from workers.discontinuity import (
+from depfusion.workers.discontinuity import (
     bwmorph_bridge,
     bwmorph_clean,
     bwmorph_diag,
@@ -211,7 +211,7 @@ def test_keep_discontinuity_checks_shapes():
 
 # --- compiled kernels against the vectorised definitions they replaced -------------------------
 def _thin_reference(bw):
-    from workers.discontinuity import _THIN_LUT1, _THIN_LUT2, _codes
+    from depfusion.workers.discontinuity import _THIN_LUT1, _THIN_LUT2, _codes
 
     skel = bw.copy()
     while True:
@@ -256,7 +256,7 @@ def _local_depth_error_reference(depth, visible, sigma):
 
 @pytest.mark.parametrize("shape", [(1, 6), (6, 1), (2, 2), (23, 31)])
 def test_compiled_morphology_equals_lookup_tables(shape):
-    from workers.discontinuity import _BRIDGE_LUT, _CLEAN_LUT, _DIAG_LUT, _codes
+    from depfusion.workers.discontinuity import _BRIDGE_LUT, _CLEAN_LUT, _DIAG_LUT, _codes
 
     rng = np.random.default_rng(7)
     for p in (0.1, 0.4, 0.7):
@@ -342,8 +342,8 @@ def test_smooth_line_pixels_checks_arguments():
 def test_discontinuity_step_is_the_chain_of_3_4():
     """discontinuity_step without the colour tests: (3.9) fills the newly visible pixels, a depth step
     becomes a line (3.12) with v = 0 and depth 0 on it, and a pixel the median cannot reach is hidden."""
-    from workers.discontinuity import discontinuity_step
-    from workers.options import FusionOptions
+    from depfusion.workers.discontinuity import discontinuity_step
+    from depfusion.workers.options import FusionOptions
 
     H, W = 20, 30
     depth = np.full((H, W), 4.0)

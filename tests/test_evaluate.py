@@ -8,12 +8,12 @@ import struct
 import numpy as np
 import pytest
 
-from service.cli import main
-from service.evaluate import evaluate, format_table
-from storage.mesh import MeshPart, write_ply
-from storage.results import ResultFileError, read_glb, read_result_mesh
-from workers import evaluation as ev
-from workers import geometry
+from depfusion.service.cli import main
+from depfusion.service.evaluate import evaluate, format_table
+from depfusion.storage.mesh import MeshPart, write_ply
+from depfusion.storage.results import ResultFileError, read_glb, read_result_mesh
+from depfusion.workers import evaluation as ev
+from depfusion.workers import geometry
 
 SQUARE_F = np.array([[0, 1, 2], [0, 2, 3]])
 
@@ -356,10 +356,10 @@ def test_cli_json_and_error_exits(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def fused_castle(tmp_path_factory):
-    from service.fusion import run_fusion
-    from service.synth import make_synthetic
-    from service.ingest import ingest
-    from workers.options import FusionOptions
+    from depfusion.service.fusion import run_fusion
+    from depfusion.service.synth import make_synthetic
+    from depfusion.service.ingest import ingest
+    from depfusion.workers.options import FusionOptions
 
     root = tmp_path_factory.mktemp("evaluate")
     scene = make_synthetic("castle", root / "castle", width=128, height=96, num_cameras=3, perturb_centres=0.002)
@@ -401,7 +401,7 @@ def test_fused_store_against_its_true_surface(fused_castle, tmp_path, capsys):
 def test_without_true_depth_maps_the_true_mesh_is_rasterized(fused_castle, tmp_path, capsys):
     import shutil
 
-    from service.ingest import ingest
+    from depfusion.service.ingest import ingest
 
     scene, store, _ = fused_castle
     bare = tmp_path / "bare"  # the scene's cameras only: no gt/depth, no info.json

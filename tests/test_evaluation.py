@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from workers.evaluation import depth_quality
+from depfusion.workers.evaluation import depth_quality
 
 
 def test_depth_quality_by_hand():

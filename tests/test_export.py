@@ -8,8 +8,8 @@ import numpy as np
 import plyfile
 import pytest
 
-from storage.mesh import MeshPart, write_ply, write_vrml
-from workers import mesh
+from depfusion.storage.mesh import MeshPart, write_ply, write_vrml
+from depfusion.workers import mesh
 
 
 def _parts():

@@ -13,15 +13,15 @@ import numpy as np
 import plyfile
 import pytest
 
-from service.cli import main
-from service.depth_import import import_colmap_dense
-from service.export import fused_mesh
-from service.state import cameras_at
-from storage.scene import load_scene
-from storage.store import open_store
-from storage.synth import read_gt_depth
+from depfusion.service.cli import main
+from depfusion.service.depth_import import import_colmap_dense
+from depfusion.service.export import fused_mesh
+from depfusion.service.state import cameras_at
+from depfusion.storage.scene import load_scene
+from depfusion.storage.store import open_store
+from depfusion.storage.synth import read_gt_depth
 from tests.fusion_runs import OPTIONS, fuse_small_castle
-from workers import geometry
+from depfusion.workers import geometry
 from tests.test_import_depth_maps import _quat_R, _spec_cameras_txt, _spec_images_txt, _spec_mat
 
 

@@ -12,14 +12,14 @@ import pygltflib
 import pytest
 import trimesh
 
-from service.cli import main
-from service.fusion import run_fusion
-from service.synth import make_synthetic
-from storage.mesh import MeshPart, write_glb, write_obj, write_ply, write_vrml
-from service.ingest import ingest
-from workers.geometry import up_rotation
-from workers.options import FusionOptions
-from workers.simplify import simplify_mesh
+from depfusion.service.cli import main
+from depfusion.service.fusion import run_fusion
+from depfusion.service.synth import make_synthetic
+from depfusion.storage.mesh import MeshPart, write_glb, write_obj, write_ply, write_vrml
+from depfusion.service.ingest import ingest
+from depfusion.workers.geometry import up_rotation
+from depfusion.workers.options import FusionOptions
+from depfusion.workers.simplify import simplify_mesh
 
 
 def _parts():
@@ -294,7 +294,7 @@ def test_cli_rejects_a_bad_simplify_ratio(fused_store, tmp_path, capsys, value):
 
 
 def test_export_mesh_api_names_a_bad_simplify(fused_store, tmp_path):
-    from service.export import export_mesh
+    from depfusion.service.export import export_mesh
 
     store, _ = fused_store
     with pytest.raises(ValueError, match="simplify"):

@@ -4,14 +4,14 @@ import numpy as np
 import plyfile
 import pytest
 
-from service.cli import main
-from service.plan import make_plan
-from service.state import read_state
-from service.tasks import visibility_task
-from service.synth import make_synthetic
-from service.ingest import ingest
-from storage.store import open_store
-from workers.options import FusionOptions
+from depfusion.service.cli import main
+from depfusion.service.plan import make_plan
+from depfusion.service.state import read_state
+from depfusion.service.tasks import visibility_task
+from depfusion.service.synth import make_synthetic
+from depfusion.service.ingest import ingest
+from depfusion.storage.store import open_store
+from depfusion.workers.options import FusionOptions
 
 from tests.fusion_runs import fuse_small_castle, quality_against_mean
 
@@ -135,8 +135,8 @@ def test_solve_groups_pull_perturbed_centres_back_as_the_coupled_system(tmp_path
     3 iterations: measured mean centre error 0.761 of the input's against 0.735 for the coupled
     system (0.698 / 0.686 after 6; this small scene does not reach the 0.5 of the fusion issue,
     which benchmarks/quality.py checks)."""
-    from service.fusion import run_fusion
-    from storage.synth import read_cameras_true
+    from depfusion.service.fusion import run_fusion
+    from depfusion.storage.synth import read_cameras_true
 
     scene = make_synthetic("castle", tmp_path / "castle", width=160, height=120, num_cameras=4,
                            perturb_centres=0.003)
@@ -230,7 +230,7 @@ def test_bad_config_names_the_field(tmp_path, capsys):
 
 
 def test_convergence_criterion_of_5_2():
-    from service.fusion import has_converged
+    from depfusion.service.fusion import has_converged
 
     o = FusionOptions()  # max_changed_fraction 0.002, convergence_tolerance 0.05
 
@@ -249,10 +249,10 @@ def test_convergence_criterion_of_5_2():
 def test_supporting_centres_are_resected_and_the_gauge_is_the_inputs(tmp_path):
     """Main cameras named by the user (cam01, cam02): the supporting cam00 and cam03 are resected from
     the main cameras' surface too (3.5.5), and the estimated centres keep the input's mean (the gauge
-    no image fixes, workers.centres.keep_gauge). Every centre perturbed by 0.3% of the mean depth."""
-    from service.fusion import run_fusion
-    from storage.synth import read_cameras_true
-    from workers.centres import keep_gauge
+    no image fixes, depfusion.workers.centres.keep_gauge). Every centre perturbed by 0.3% of the mean depth."""
+    from depfusion.service.fusion import run_fusion
+    from depfusion.storage.synth import read_cameras_true
+    from depfusion.workers.centres import keep_gauge
 
     scene = make_synthetic("castle", tmp_path / "castle", width=160, height=120, num_cameras=4,
                            perturb_centres=0.003)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from workers import geometry
+from depfusion.workers import geometry
 from tests.conftest import look_at
 
 

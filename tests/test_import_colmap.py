@@ -1,4 +1,4 @@
-"""storage.colmap.import_colmap: text and binary COLMAP models -> pinhole scenes."""
+"""depfusion.storage.colmap.import_colmap: text and binary COLMAP models -> pinhole scenes."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from storage.colmap import ColmapError, import_colmap, quat_to_rotation
-from storage.errors import InputError
-from storage.images import read_image, write_image
-from storage.importing import ImportOutputError
-from workers.geometry import project
+from depfusion.storage.colmap import ColmapError, import_colmap, quat_to_rotation
+from depfusion.storage.errors import InputError
+from depfusion.storage.images import read_image, write_image
+from depfusion.storage.importing import ImportOutputError
+from depfusion.workers.geometry import project
 
 MODEL_IDS = {
     "SIMPLE_PINHOLE": 0,

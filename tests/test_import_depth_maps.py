@@ -13,15 +13,15 @@ import shutil
 import numpy as np
 import pytest
 
-from service.cli import main
-from service.depth_import import import_colmap_dense, import_depth_maps
-from service.synth import make_synthetic, write_colmap_copies
-from storage.colmap_dense import DenseWorkspaceError, read_dense_workspace, read_mat
-from storage.images import write_pfm
-from storage.scene import load_scene, read_matches
-from storage.synth import read_gt_depth
-from workers import geometry
-from workers.depth_maps import consistent_matches, normal_map, one_way_matches
+from depfusion.service.cli import main
+from depfusion.service.depth_import import import_colmap_dense, import_depth_maps
+from depfusion.service.synth import make_synthetic, write_colmap_copies
+from depfusion.storage.colmap_dense import DenseWorkspaceError, read_dense_workspace, read_mat
+from depfusion.storage.images import write_pfm
+from depfusion.storage.scene import load_scene, read_matches
+from depfusion.storage.synth import read_gt_depth
+from depfusion.workers import geometry
+from depfusion.workers.depth_maps import consistent_matches, normal_map, one_way_matches
 
 
 def _spec_mat(path):
@@ -180,7 +180,7 @@ def test_colmap_dense_import_gives_the_scene_and_consistent_matches(castle, tmp_
     assert got.camera_ids == scene.camera_ids
     for a, b in zip(scene.cameras, got.cameras):
         assert np.allclose(a.K, b.K) and np.allclose(a.R, b.R) and np.allclose(a.C, b.C)
-    # the pairs are the matcher's choice (service.match.auto_pairs) among the cameras with depth maps
+    # the pairs are the matcher's choice (depfusion.service.match.auto_pairs) among the cameras with depth maps
     assert sorted(p.cameras for p in got.pairs) == sorted(p.cameras for p in scene.pairs)
     for pair in got.pairs:
         xa, xb = read_matches(out, pair)
@@ -340,12 +340,12 @@ def test_bad_cameras_file_names_the_file_line_and_value(castle, tmp_path, capsys
 
 
 def _fused_median(scene_root, gt_root, store):
-    from service.fusion import run_fusion
-    from service.state import read_state
-    from service.ingest import ingest
-    from storage.store import open_store
-    from workers.evaluation import depth_quality
-    from workers.options import FusionOptions
+    from depfusion.service.fusion import run_fusion
+    from depfusion.service.state import read_state
+    from depfusion.service.ingest import ingest
+    from depfusion.storage.store import open_store
+    from depfusion.workers.evaluation import depth_quality
+    from depfusion.workers.options import FusionOptions
 
     ingest(scene_root, store)
     result = run_fusion(store, FusionOptions(num_iterations=2, min_iterations=2), scheduler="sync")

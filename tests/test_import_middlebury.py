@@ -1,4 +1,4 @@
-"""storage.middlebury.import_middlebury: *_par.txt + images -> scene."""
+"""depfusion.storage.middlebury.import_middlebury: *_par.txt + images -> scene."""
 
 from __future__ import annotations
 
@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from service.cli import main
-from storage.errors import InputError
-from storage.images import write_image
-from storage.middlebury import ImportOutputError, MiddleburyError, import_middlebury, read_bounding_box
-from storage.scene import load_scene
-from workers.geometry import project
+from depfusion.service.cli import main
+from depfusion.storage.errors import InputError
+from depfusion.storage.images import write_image
+from depfusion.storage.middlebury import ImportOutputError, MiddleburyError, import_middlebury, read_bounding_box
+from depfusion.storage.scene import load_scene
+from depfusion.workers.geometry import project
 
 from tests.conftest import MIDDLEBURY
 
@@ -51,7 +51,7 @@ def small_set(tmp_path):
 
 def test_known_cameras(small_set, tmp_path, caplog):
     d, names, rots, ts = small_set
-    with caplog.at_level(logging.INFO, logger="storage.middlebury"):
+    with caplog.at_level(logging.INFO, logger="depfusion.storage.middlebury"):
         scene = import_middlebury(d / "toy_par.txt", d, tmp_path / "scene")
     assert "skipped 1" in caplog.text
     assert scene.camera_ids == ("toyR0001", "toyR0002", "toyR0004")
@@ -113,7 +113,7 @@ def test_rotation_repaired_or_refused(small_set, tmp_path, caplog):
     d, names, rots, ts = small_set
     noisy = rots[0] + 3e-6 * np.array([[1, -1, 0], [0, 1, 1], [1, 0, -1]])
     p = _write_par(tmp_path, [_line(names[0], K, noisy, ts[0])])
-    with caplog.at_level(logging.WARNING, logger="storage.middlebury"):
+    with caplog.at_level(logging.WARNING, logger="depfusion.storage.middlebury"):
         scene = import_middlebury(p, d, tmp_path / "ok")
     assert "re-orthonormalised 1 rotation" in caplog.text
     R = scene.cameras[0].R

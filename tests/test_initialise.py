@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from workers import geometry
-from workers.initialise import (
+from depfusion.workers import geometry
+from depfusion.workers.initialise import (
     data_penalty,
     data_visibility,
     image_contrast,
@@ -12,7 +12,7 @@ from workers.initialise import (
     mean_depth,
     project_points,
 )
-from workers.maxflow_grid import binary_maxflow
+from depfusion.workers.maxflow_grid import binary_maxflow
 
 
 def _disk(h, w, cy, cx, r):

@@ -15,11 +15,11 @@ from pathlib import Path
 import pytest
 import zarr
 
-from service import lease
-from service.cli import main
-from storage import jobstate
-from service.ingest import ingest
-from storage.store import open_store
+from depfusion.service import lease
+from depfusion.service.cli import main
+from depfusion.storage import jobstate
+from depfusion.service.ingest import ingest
+from depfusion.storage.store import open_store
 
 from tests.conftest import write_tiny_scene
 
@@ -53,7 +53,7 @@ def finish(proc) -> tuple[int, str]:
 
 
 def cli(argv, host="beta"):
-    return subprocess.run([sys.executable, "-m", "service.cli", *map(str, argv)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "depfusion.service.cli", *map(str, argv)], capture_output=True, text=True,
                           cwd=REPO, env=_env(host), timeout=120)
 
 
@@ -155,7 +155,7 @@ def test_the_detached_driver_never_takes_a_live_lock(store, capsys, monkeypatch)
 
 def test_a_lease_in_a_store_without_modification_times(tmp_path):
     """zarr's MemoryStore has no mtimes: the holder's own renewal time stands in."""
-    from storage.store import _memory_name
+    from depfusion.storage.store import _memory_name
 
     zs = zarr.storage.MemoryStore()
     scene = write_tiny_scene(tmp_path / "scene")

@@ -7,12 +7,12 @@ import io
 import numpy as np
 import pytest
 
-from service.cli import build_parser, main
-from service.match import match_scene
-from service.synth import make_synthetic
-from storage.images import read_image, write_image
-from storage.scene import load_scene, read_matches
-from workers.matching.silhouette import dark_backdrop
+from depfusion.service.cli import build_parser, main
+from depfusion.service.match import match_scene
+from depfusion.service.synth import make_synthetic
+from depfusion.storage.images import read_image, write_image
+from depfusion.storage.scene import load_scene, read_matches
+from depfusion.workers.matching.silhouette import dark_backdrop
 
 
 def test_dark_backdrop_sees_a_black_frame_not_a_dark_textured_surface():

@@ -17,12 +17,12 @@ import pytest
 if __name__ == "__main__":  # script use: make the repo importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service.match import MatchOptionError, PairsFileError, match_scene, parse_pairs
-from storage.errors import InputError
-from storage.images import read_image
-from storage.scene import Camera, Pair, Scene, load_scene, read_matches, write_matches, write_scene
-from workers import geometry
-from workers.matching.silhouette import silhouette_mask
+from depfusion.service.match import MatchOptionError, PairsFileError, match_scene, parse_pairs
+from depfusion.storage.errors import InputError
+from depfusion.storage.images import read_image
+from depfusion.storage.scene import Camera, Pair, Scene, load_scene, read_matches, write_matches, write_scene
+from depfusion.workers import geometry
+from depfusion.workers.matching.silhouette import silhouette_mask
 
 from tests.conftest import MIDDLEBURY
 

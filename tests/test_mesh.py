@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import look_at
-from workers import geometry, mesh
+from depfusion.workers import geometry, mesh
 
 
 def _K(f=100.0, w=40, h=30):

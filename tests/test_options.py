@@ -4,12 +4,12 @@ from pathlib import Path
 
 import pytest
 
-from service.fusion import run_fusion
-from service.options_doc import COMMAND, options_markdown
-from storage.copying import copy_store
-from storage.store import open_store
+from depfusion.service.fusion import run_fusion
+from depfusion.service.options_doc import COMMAND, options_markdown
+from depfusion.storage.copying import copy_store
+from depfusion.storage.store import open_store
 from tests.fusion_runs import OPTIONS, final_maps, ingested, reference  # noqa: F401
-from workers.options import CameraSelection, DepthErrorReference, FusionOptions
+from depfusion.workers.options import CameraSelection, DepthErrorReference, FusionOptions
 
 
 def test_thesis_defaults():
@@ -69,7 +69,7 @@ def test_modes_are_enums_given_as_strings():
 
 
 def test_options_table_is_generated_from_the_dataclass():
-    """docs/options.md is the output of service.options_doc; regenerate it when the options change."""
+    """docs/options.md is the output of depfusion.service.options_doc; regenerate it when the options change."""
     text = (Path(__file__).resolve().parents[1] / "docs" / "options.md").read_text()
     assert text == options_markdown(), f"docs/options.md is out of date: run `{COMMAND}`"
     table = options_markdown()
@@ -126,7 +126,7 @@ def test_solver_tolerance_schedule():
     ({"camera_selection": "some"}, "c.json: camera_selection = 'some': must be one of all, thesis"),
 ])
 def test_cli_rejects_bad_options_with_exit_2(tmp_path, capsys, config, message):
-    from service.cli import main
+    from depfusion.service.cli import main
 
     (tmp_path / "c.json").write_text(json.dumps(config))
     out = tmp_path / "out.zarr"

@@ -7,10 +7,10 @@ benchmark, since pycolmap is an optional extra.)
 import numpy as np
 import pytest
 
-from storage.colmap import quat_to_rotation, read_model_binary
-from storage.colmap_dense import mat_bytes, read_mat, rotation_to_quat, write_dense_workspace, write_mat
-from storage.scene import Camera
-from workers.matching.silhouette import silhouette_consistency
+from depfusion.storage.colmap import quat_to_rotation, read_model_binary
+from depfusion.storage.colmap_dense import mat_bytes, read_mat, rotation_to_quat, write_dense_workspace, write_mat
+from depfusion.storage.scene import Camera
+from depfusion.workers.matching.silhouette import silhouette_consistency
 
 
 def _camera(cid, C, f=100.0, w=40, h=30):

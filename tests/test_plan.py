@@ -6,14 +6,14 @@ import dataclasses
 
 import numpy as np
 
-from service import fusion as fusion_mod
-from service.fusion import run_fusion
-from service.plan import PairRef, Plan, balanced_owners, grouped_owners
-from service.state import read_state
-from storage.copying import copy_store
-from storage.store import open_store
+from depfusion.service import fusion as fusion_mod
+from depfusion.service.fusion import run_fusion
+from depfusion.service.plan import PairRef, Plan, balanced_owners, grouped_owners
+from depfusion.service.state import read_state
+from depfusion.storage.copying import copy_store
+from depfusion.storage.store import open_store
 from tests.fusion_runs import fuse_small_castle
-from workers.options import FusionOptions
+from depfusion.workers.options import FusionOptions
 
 
 def _ring(n_cameras, offsets):

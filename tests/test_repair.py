@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from storage.scene import Camera
-from workers.repair import mark_data_visibility, pixel_index, repair_correspondences
+from depfusion.storage.scene import Camera
+from depfusion.workers.repair import mark_data_visibility, pixel_index, repair_correspondences
 
 H, W = 30, 40
 

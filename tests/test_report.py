@@ -13,18 +13,18 @@ import cv2
 import numpy as np
 import pytest
 
-from service.cli import main
-from service.fusion import run_fusion
-from service.report import CONVERGENCE, build_report
-from service.state import write_state
-from service.synth import make_synthetic
-from storage.errors import InputError
-from storage.report import ReportDirError, javascript_global
-from service.ingest import ingest
-from service.report import figures as F
-from storage.copying import copy_store
-from storage.store import open_store
-from workers.options import FusionOptions
+from depfusion.service.cli import main
+from depfusion.service.fusion import run_fusion
+from depfusion.service.report import CONVERGENCE, build_report
+from depfusion.service.state import write_state
+from depfusion.service.synth import make_synthetic
+from depfusion.storage.errors import InputError
+from depfusion.storage.report import ReportDirError, javascript_global
+from depfusion.service.ingest import ingest
+from depfusion.service.report import figures as F
+from depfusion.storage.copying import copy_store
+from depfusion.storage.store import open_store
+from depfusion.workers.options import FusionOptions
 
 BACKGROUND = np.array([0x1E, 0x2A, 0x38])  # the viewer's scene background (viewer.js)
 IT0 = {"depth0", "contrast", "visibility0"}

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from service.cli import main
-from storage import images
-from storage.scene import SceneError, load_scene, read_matches, write_scene
+from depfusion.service.cli import main
+from depfusion.storage import images
+from depfusion.storage.scene import SceneError, load_scene, read_matches, write_scene
 
 
 def _edit(scene, fn):

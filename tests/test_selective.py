@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 
-from service.state import read_state
-from storage.store import open_store
+from depfusion.service.state import read_state
+from depfusion.storage.store import open_store
 from tests.fusion_runs import fuse_small_castle, quality_against_mean
-from workers import depth as ds
-from workers.options import FusionOptions
-from workers.selective import active_pixels, eliminate_fixed, fixed_interior, moved_points, partner_changed
+from depfusion.workers import depth as ds
+from depfusion.workers.options import FusionOptions
+from depfusion.workers.selective import active_pixels, eliminate_fixed, fixed_interior, moved_points, partner_changed
 
 
 def _data_block(pixels, depths, camera="a", weight=1.0):
@@ -211,7 +211,7 @@ def test_a_selective_run_with_solve_groups_fixes_settled_depths_too(selective_ru
 def test_the_selective_step_marks_the_moved_matches_and_their_margin():
     """selective_step: a moved correspondence's pixel and its margin stay active; with settled depths
     and labels the rest is fixed; the centres' test and the rows' choice of matches."""
-    from workers.selective import centres_settled, matches_with_unknowns, selective_step, selective_unknowns
+    from depfusion.workers.selective import centres_settled, matches_with_unknowns, selective_step, selective_unknowns
 
     depth = np.full((10, 12), 5.0)
     vis = np.full((10, 12), 2, np.uint8)

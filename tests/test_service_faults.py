@@ -17,11 +17,11 @@ import time
 
 import pytest
 
-from service import jobs
-from service.cli import main
-from storage import jobstate
-from storage.copying import copy_store
-from storage.store import open_store
+from depfusion.service import jobs
+from depfusion.service.cli import main
+from depfusion.storage import jobstate
+from depfusion.storage.copying import copy_store
+from depfusion.storage.store import open_store
 
 from tests.fusion_runs import ITERATIONS, assert_same_maps, final_maps, ingested, reference  # noqa: F401
 TIMEOUT = 90  # seconds for any one wait
@@ -196,7 +196,7 @@ def test_scheduler_restart_then_resume(ingested, reference, procs, tmp_path, cap
 
 
 def test_tasks_run_without_numpys_huge_page_advice():
-    from service import memory, tasks
+    from depfusion.service import memory, tasks
 
     switch = memory._SET_HUGEPAGE  # numpy's flag behind NUMPY_MADVISE_HUGEPAGE; returns its previous state
     before = switch(True)  # on, as numpy starts on Linux
@@ -213,7 +213,7 @@ def test_tasks_run_without_numpys_huge_page_advice():
 def test_tasks_trim_freed_memory_only_in_distributed_workers(monkeypatch):
     import distributed
 
-    from service import memory, tasks
+    from depfusion.service import memory, tasks
 
     calls = []
 

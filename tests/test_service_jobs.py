@@ -11,14 +11,14 @@ import time
 import pytest
 from dask.utils import key_split
 
-from service import jobs, lease
-from service.cli import main
-from service.fusion import FusionMonitor, STAGES, run_fusion
-from service.state import step_name
-from storage import jobstate
-from storage.copying import copy_store
-from storage.store import StoreError, open_store
-from workers.options import FusionOptions
+from depfusion.service import jobs, lease
+from depfusion.service.cli import main
+from depfusion.service.fusion import FusionMonitor, STAGES, run_fusion
+from depfusion.service.state import step_name
+from depfusion.storage import jobstate
+from depfusion.storage.copying import copy_store
+from depfusion.storage.store import StoreError, open_store
+from depfusion.workers.options import FusionOptions
 
 from tests.fusion_runs import OPTIONS, assert_same_maps, final_maps, ingested, reference  # noqa: F401
 
@@ -193,9 +193,8 @@ def test_resume_refuses_other_options(store):
 def test_cancel_stops_the_job_and_resume_finishes_it(store, reference, monkeypatch):
     s = open_store(store, "r+")
     errors = []
-    import service.fusion
-
-    discontinuity = service.fusion.discontinuity_task
+    import depfusion.service.fusion
+    discontinuity = depfusion.service.fusion.discontinuity_task
 
     def held_at_iteration_2(plan, k, *args, **kwargs):  # the job waits for the cancel request in iteration 2
         deadline = time.monotonic() + 60
@@ -203,7 +202,7 @@ def test_cancel_stops_the_job_and_resume_finishes_it(store, reference, monkeypat
             time.sleep(0.02)
         return discontinuity(plan, k, *args, **kwargs)
 
-    monkeypatch.setattr(service.fusion, "discontinuity_task", held_at_iteration_2)  # (sync: runs in this process)
+    monkeypatch.setattr(depfusion.service.fusion, "discontinuity_task", held_at_iteration_2)  # (sync: runs in this process)
 
     def drive():
         try:
@@ -224,7 +223,7 @@ def test_cancel_stops_the_job_and_resume_finishes_it(store, reference, monkeypat
     assert not s.committed("fusion") and status["committed_iterations"][:2] == [0, 1]
     with pytest.raises(jobs.JobError, match="no queued or running job"):
         jobs.cancel_job(store)
-    monkeypatch.setattr(service.fusion, "discontinuity_task", discontinuity)
+    monkeypatch.setattr(depfusion.service.fusion, "discontinuity_task", discontinuity)
     result, record = jobs.run_job(store, resume=True, cluster=jobs.ClusterSpec("sync"))
     assert record["command"] == "resume" and jobs.job_status(store)["state"] == "done"
     assert_same_maps(final_maps(store), reference)
@@ -254,7 +253,7 @@ def test_status_without_a_job(store, capsys):
 def test_depth_task_takes_the_normal_blocks_once():
     """The depth task takes the blocks out of the equations results (freed once summed);
     a retry of a failed attempt says that the job must be resumed."""
-    from service.tasks import _take_normal_blocks
+    from depfusion.service.tasks import _take_normal_blocks
 
     equations = [{"receipt": {"camera": "a"}, "normal": "block a"}, {"receipt": {"camera": "b"}, "normal": "block b"}]
     assert _take_normal_blocks(equations) == ["block a", "block b"]

@@ -5,11 +5,11 @@ from __future__ import annotations
 import dask
 from distributed import Client, LocalCluster
 
-from service.fusion import STAGES, run_fusion
-from service.spans import IterationSpans
-from service.ingest import ingest
+from depfusion.service.fusion import STAGES, run_fusion
+from depfusion.service.spans import IterationSpans
+from depfusion.service.ingest import ingest
 from tests.conftest import write_tiny_scene
-from workers.options import FusionOptions
+from depfusion.workers.options import FusionOptions
 
 
 def test_one_span_per_stage_of_an_iteration():

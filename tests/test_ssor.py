@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from workers.depth._ssor import SSORTriangles
-from workers.depth.solver import _pcg_sgs, _SweepPace
+from depfusion.workers.depth._ssor import SSORTriangles
+from depfusion.workers.depth.solver import _pcg_sgs, _SweepPace
 
 
 def _spd(n=300, seed=0, empty=()):
@@ -166,7 +166,7 @@ def _striped(n=900, seed=20):
 def test_segment_needs_are_the_nearest_rows_of_the_other_threads():
     """Against a brute force: per segment and thread, the last row of that thread below the
     segment's rows that they read, and the first one above."""
-    from workers.depth._wavefront import _segment_needs, _segments
+    from depfusion.workers.depth._wavefront import _segment_needs, _segments
 
     M, stripes = _striped()
     n = M.shape[0]

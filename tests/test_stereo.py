@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from tests.conftest import look_at
-from workers import geometry
-from workers.matching import pairs, silhouette, stereo
+from depfusion.workers import geometry
+from depfusion.workers.matching import pairs, silhouette, stereo
 
 W, H = 160, 120
 K = np.array([[150.0, 0.0, (W - 1) / 2], [0.0, 150.0, (H - 1) / 2], [0.0, 0.0, 1.0]])

@@ -37,5 +37,5 @@ def test_storage_imports_no_workers_or_service():
 
 def test_the_scan_sees_lazy_and_relative_imports(tmp_path):
     probe = tmp_path / "probe.py"
-    probe.write_text("def f():\n    from workers.geometry import triangulate\n\nfrom .scene import Camera\nimport workers\n")
-    assert sorted(_imported_modules(probe)) == [(2, "workers.geometry"), (4, "storage.scene"), (5, "workers")]
+    probe.write_text("def f():\n    from depfusion.workers.geometry import triangulate\n\nfrom .scene import Camera\nimport workers\n")
+    assert sorted(_imported_modules(probe)) == [(2, "depfusion.workers.geometry"), (4, "depfusion.storage.scene"), (5, "workers")]

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 import zarr
 
-import workers.geometry
-from service.ingest import ingest
-from storage import store as st
-from storage.copying import copy_store
-from storage.errors import InputError
-from storage.images import read_image, write_image
-from storage.scene import Camera, Pair, Scene, write_matches, write_scene
-from workers.geometry import project
+import depfusion.workers.geometry
+from depfusion.service.ingest import ingest
+from depfusion.storage import store as st
+from depfusion.storage.copying import copy_store
+from depfusion.storage.errors import InputError
+from depfusion.storage.images import read_image, write_image
+from depfusion.storage.scene import Camera, Pair, Scene, write_matches, write_scene
+from depfusion.workers.geometry import project
 
 F = 64.0
 W, H = 48, 32
@@ -30,7 +30,7 @@ BASE_C = np.array([2.0, 0.0, 0.0])  # camera c: rectified partner of a (H1 = H2 
 
 
 def _fake_disparity_to_matches(disparity, H1, H2, *, shape1=None, shape2=None):
-    """Stand-in for workers.matching.stereo.disparity_to_matches: xj = xi - d in rectified coordinates."""
+    """Stand-in for depfusion.workers.matching.stereo.disparity_to_matches: xj = xi - d in rectified coordinates."""
     h, w = disparity.shape
     y, x = np.mgrid[0:h, 0:w].astype(np.float64)
     ok = np.isfinite(disparity) & (disparity > 0)
@@ -50,11 +50,11 @@ def _fake_disparity_to_matches(disparity, H1, H2, *, shape1=None, shape2=None):
 @pytest.fixture
 def stereo(monkeypatch):
     """The real disparity_to_matches if it exists yet, else a fake installed in sys.modules."""
-    if importlib.util.find_spec("workers.matching.stereo") is None:
-        fake = types.ModuleType("workers.matching.stereo")
+    if importlib.util.find_spec("depfusion.workers.matching.stereo") is None:
+        fake = types.ModuleType("depfusion.workers.matching.stereo")
         fake.disparity_to_matches = _fake_disparity_to_matches
-        monkeypatch.setitem(sys.modules, "workers.matching.stereo", fake)
-    from workers.matching.stereo import disparity_to_matches
+        monkeypatch.setitem(sys.modules, "depfusion.workers.matching.stereo", fake)
+    from depfusion.workers.matching.stereo import disparity_to_matches
 
     return disparity_to_matches
 
@@ -212,7 +212,7 @@ def test_failed_ingest_leaves_nothing(tmp_path, scene, monkeypatch):
     def boom(*args, **kwargs):
         raise RuntimeError("triangulation failed")
 
-    monkeypatch.setattr(workers.geometry, "triangulate", boom)
+    monkeypatch.setattr(depfusion.workers.geometry, "triangulate", boom)
     before = sorted(p.name for p in tmp_path.iterdir())
     with pytest.raises(RuntimeError, match="triangulation failed"):
         ingest(scene.root, tmp_path / "out.zarr")
@@ -221,7 +221,7 @@ def test_failed_ingest_leaves_nothing(tmp_path, scene, monkeypatch):
 
 def test_failed_overwrite_keeps_old_store(tmp_path, scene, store_path, monkeypatch):
     created = st.open_store(store_path).info["created"]
-    monkeypatch.setattr(workers.geometry, "triangulate", lambda *a, **k: 1 / 0)
+    monkeypatch.setattr(depfusion.workers.geometry, "triangulate", lambda *a, **k: 1 / 0)
     with pytest.raises(ZeroDivisionError):
         ingest(scene.root, store_path, overwrite=True)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.zarr", "scene"]

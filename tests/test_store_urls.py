@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import zarr
 
-from service.cli import main
-from service.state import read_state
-from storage import jobstate
-from service.ingest import ingest
-from storage import store as st
-from storage.copying import copy_store
+from depfusion.service.cli import main
+from depfusion.service.state import read_state
+from depfusion.storage import jobstate
+from depfusion.service.ingest import ingest
+from depfusion.storage import store as st
+from depfusion.storage.copying import copy_store
 from tests.conftest import write_tiny_scene
 
 
@@ -104,7 +104,7 @@ def test_url_errors_name_the_url(tmp_path):
 
 def test_file_url_store_end_to_end(tmp_path, capsys):
     """run, status on a file:// URL (zarr's FsspecStore), equal to the same run on a plain path."""
-    from service.synth import make_synthetic
+    from depfusion.service.synth import make_synthetic
 
     scene = make_synthetic("castle", tmp_path / "castle", width=160, height=120, num_cameras=4)
     url = f"file://{tmp_path}/url.zarr"
@@ -159,7 +159,7 @@ def test_a_group_another_task_is_still_writing_is_read_again(tmp_path, monkeypat
 
 def test_export_report_evaluate_read_a_file_url_store(tmp_path, capsys):
     """export, report and evaluate take a URL store like run does, with the same results as its path."""
-    from service.synth import make_synthetic
+    from depfusion.service.synth import make_synthetic
 
     scene = make_synthetic("castle", tmp_path / "castle", width=160, height=120, num_cameras=4)
     url = f"file://{tmp_path}/url.zarr"

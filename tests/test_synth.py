@@ -7,16 +7,16 @@ import json
 import numpy as np
 import pytest
 
-from service.cli import main
-from service.synth import SynthError, make_synthetic
-from workers.synthetic.scenes import SCENES, scene_spec
-from storage import images
-from storage.errors import InputError
-from storage.mesh import MeshPart, read_ply, write_ply
-from storage.scene import load_scene, read_matches
-from storage.synth import OutputExistsError, read_cameras_true, read_gt_depth, read_gt_info
-from workers import geometry
-from workers import synthetic as rd
+from depfusion.service.cli import main
+from depfusion.service.synth import SynthError, make_synthetic
+from depfusion.workers.synthetic.scenes import SCENES, scene_spec
+from depfusion.storage import images
+from depfusion.storage.errors import InputError
+from depfusion.storage.mesh import MeshPart, read_ply, write_ply
+from depfusion.storage.scene import load_scene, read_matches
+from depfusion.storage.synth import OutputExistsError, read_cameras_true, read_gt_depth, read_gt_info
+from depfusion.workers import geometry
+from depfusion.workers import synthetic as rd
 
 W, H, N = 160, 120, 3
 
@@ -302,12 +302,11 @@ def test_refuses_non_empty_out_and_overwrites_on_request(tmp_path):
 
 
 def test_failure_leaves_nothing_behind(tmp_path, monkeypatch):
-    import service.match
-
+    import depfusion.service.match
     def boom(*args, **kwargs):
         raise RuntimeError("matcher failed")
 
-    monkeypatch.setattr(service.match, "match_scene", boom)
+    monkeypatch.setattr(depfusion.service.match, "match_scene", boom)
     with pytest.raises(RuntimeError, match="matcher failed"):
         make_synthetic("castle", tmp_path / "s", width=32, height=24, num_cameras=2)
     assert list(tmp_path.iterdir()) == []

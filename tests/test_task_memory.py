@@ -9,16 +9,16 @@ import numpy as np
 from dask.callbacks import Callback
 from dask.utils import key_split
 
-from service.tasks import discontinuity as discontinuity_tasks
-from service.fusion import run_fusion
-from service.match import match_scene
-from service.plan import make_plan
-from service.state import read_state
-from service.synth import make_synthetic
-from service.ingest import ingest
-from storage.copying import copy_store
-from storage.store import Store, open_store
-from workers.options import FusionOptions
+from depfusion.service.tasks import discontinuity as discontinuity_tasks
+from depfusion.service.fusion import run_fusion
+from depfusion.service.match import match_scene
+from depfusion.service.plan import make_plan
+from depfusion.service.state import read_state
+from depfusion.service.synth import make_synthetic
+from depfusion.service.ingest import ingest
+from depfusion.storage.copying import copy_store
+from depfusion.storage.store import Store, open_store
+from depfusion.workers.options import FusionOptions
 
 # every test that compares colours runs: the far side (default) and the released lines (from iteration 2)
 OPTIONS = FusionOptions(num_iterations=2, min_iterations=2, keep_discontinuity_from=1)

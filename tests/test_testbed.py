@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.synth import make_synthetic
-from storage.scene import load_scene
-from workers import geometry
-from workers import synthetic as rd
+from depfusion.service.synth import make_synthetic
+from depfusion.storage.scene import load_scene
+from depfusion.workers import geometry
+from depfusion.workers import synthetic as rd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import testbed  # noqa: E402

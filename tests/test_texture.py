@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.synth import SynthError, make_synthetic
-from workers.synthetic.scenes import SyntheticSpec
-from storage import images
-from storage.synth import read_gt_info
-from workers import geometry
-from workers import synthetic as rd
-from workers.synthetic.photo_texture import PhotoMaterial, mip_pyramid, photo_albedo, sample_mirrored
+from depfusion.service.synth import SynthError, make_synthetic
+from depfusion.workers.synthetic.scenes import SyntheticSpec
+from depfusion.storage import images
+from depfusion.storage.synth import read_gt_info
+from depfusion.workers import geometry
+from depfusion.workers import synthetic as rd
+from depfusion.workers.synthetic.photo_texture import PhotoMaterial, mip_pyramid, photo_albedo, sample_mirrored
 
 
 def _smooth_photo(h=64, w=80, seed=0):

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.security import TLSConfigError, address_for, is_secure, load_security, protocol_for
-from storage.errors import InputError
-from storage.scene import SceneError, load_scene, read_matches
+from depfusion.service.security import TLSConfigError, address_for, is_secure, load_security, protocol_for
+from depfusion.storage.errors import InputError
+from depfusion.storage.scene import SceneError, load_scene, read_matches
 from tests.conftest import write_tiny_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -224,7 +224,7 @@ def test_tls_scheduler_refuses_plain_tcp_and_foreign_certificates(certs, tls_clu
 
 def test_depfusion_run_fuses_on_the_tls_cluster(certs, tls_cluster, tmp_path):
     """The deployment story end to end: the store on a path the worker sees, the run on a TLS scheduler."""
-    from storage.store import open_store
+    from depfusion.storage.store import open_store
 
     write_tiny_scene(tmp_path / "scene", npoints=300)
     plain = tls_cluster["address"].replace("tls://", "tcp://")  # --tls-config turns it into tls://
@@ -317,13 +317,13 @@ def _served_hosts(client) -> dict:
 
     info = client.run_on_scheduler(on_scheduler)
     workers = client.scheduler_info()["workers"]
-    addresses = info["listeners"] + list(workers) + [w["nanny"] for w in workers.values() if w.get("nanny")]
+    addresses = info["listeners"] + list(workers) + [w["nanny"] for w in depfusion.workers.values() if w.get("nanny")]
     return {"addresses": addresses, "http": info["http"], "pids": list(client.run(os.getpid).values())}
 
 
 @pytest.mark.parametrize("tls", [False, True], ids=["tcp", "tls"])
 def test_the_service_local_cluster_listens_on_loopback_only(certs, tls):
-    from service.cluster import ClusterSpec, connect
+    from depfusion.service.cluster import ClusterSpec, connect
 
     spec = ClusterSpec(workers=1, threads_per_worker=1, tls_config=str(certs["client"]) if tls else None)
     with connect(spec) as (client, dashboard):
@@ -331,7 +331,7 @@ def test_the_service_local_cluster_listens_on_loopback_only(certs, tls):
         worker_sockets = {pid: _listening(pid) for pid in served["pids"]}
         assert client.submit(pow, 2, 10).result(timeout=START_TIMEOUT) == 1024
         # the workers run without the nanny's MALLOC_TRIM_THRESHOLD_ and with a fixed mmap threshold
-        # (service.cluster.LOCAL_WORKER_CONFIG)
+        # (depfusion.service.cluster.LOCAL_WORKER_CONFIG)
         env = client.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_")
         assert list(env.values()) == [None], env
         env = client.run(os.environ.get, "MALLOC_MMAP_THRESHOLD_")

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from workers.initialise import data_penalty
-from workers.visibility import (
+from depfusion.workers.initialise import data_penalty
+from depfusion.workers.visibility import (
     colour_consistent,
     depth_error_8,
     estimate_visibility,
@@ -90,7 +90,7 @@ def test_depth_error_8_outlier_and_neighbours():
 
 def test_depth_error_8_thesis_is_eq_3_24_as_printed():
     """d_p = 1 / (2 sigma_p^2 |N(p|V)|) sum_{q in N8(p|V)} (lambda_p - lambda_q)^2, by hand on a 2 x 3 grid."""
-    from workers.options import FusionOptions
+    from depfusion.workers.options import FusionOptions
 
     depth = np.array([[1.0, 2.0, 4.0], [3.0, 5.0, 60.0]])
     vis = np.array([[True, True, True], [True, True, False]])  # the 60 is hidden: no neighbour of anyone
@@ -379,10 +379,10 @@ def test_compiled_penalties_equal_their_definitions(shape):
 
 
 def test_compiled_projection_equals_project_points():
-    from workers.correspondences import project_rounded as _project_rounded
-    from storage.scene import Camera
-    from workers.geometry import project
-    from workers.initialise import project_points
+    from depfusion.workers.correspondences import project_rounded as _project_rounded
+    from depfusion.storage.scene import Camera
+    from depfusion.workers.geometry import project
+    from depfusion.workers.initialise import project_points
 
     rng = np.random.default_rng(12)
     K = np.array([[500.0, 0.5, 160.0], [0.0, 510.0, 120.0], [0.0, 0.0, 1.0]])

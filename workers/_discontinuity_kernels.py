@@ -16,7 +16,7 @@ __all__ = ["lut_apply", "thin_passes", "median_interpolate", "local_depth_error_
 
 @numba.njit(nogil=True, cache=True, inline="always")
 def _code(bw, y, x, h, w):  # pragma: no cover - compiled
-    """3 x 3 neighbourhood code of workers.discontinuity (bit k: neighbour k, E NE N NW W SW S SE; bit 8: centre)."""
+    """3 x 3 neighbourhood code of depfusion.workers.discontinuity (bit k: neighbour k, E NE N NW W SW S SE; bit 8: centre)."""
     c = 256 if bw[y, x] else 0
     up = y > 0
     dn = y < h - 1

@@ -438,7 +438,7 @@ def retriangulate(X, P_before_i, P_before_j, P_after_i, P_after_j, xi, xj, *, rt
         Ps.append(P)
     out = np.array(X, dtype=np.float64, order="C")  # a copy
     changed = np.zeros(len(X), bool)
-    # both DLTs (workers.geometry.triangulate, the same operations) in one compiled pass per match
+    # both DLTs (depfusion.workers.geometry.triangulate, the same operations) in one compiled pass per match
     _retriangulate_kernel(out, *Ps, np.ascontiguousarray(xi), np.ascontiguousarray(xj), float(rtol), out, changed)
     return out, changed
 

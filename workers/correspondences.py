@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from workers import initialise as _init
+from depfusion.workers import initialise as _init
 
 __all__ = ["project_rounded", "camera_correspondences", "visibility_correspondences", "concatenate"]
 
@@ -38,7 +38,7 @@ def project_rounded(cam, X):
     index : (M,) int64
         Row-major pixel index, -1 for points ignored (3.5.1).
     """
-    from workers._projection_kernels import project_points_rounded
+    from depfusion.workers._projection_kernels import project_points_rounded
 
     X = np.ascontiguousarray(X, dtype=np.float64)
     xy = np.empty((X.shape[0], 2))

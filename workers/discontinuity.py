@@ -19,11 +19,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy import ndimage
 
-from workers import _discontinuity_kernels as _dk
-from workers import visibility as _vis
+from depfusion.workers import _discontinuity_kernels as _dk
+from depfusion.workers import visibility as _vis
 
 if TYPE_CHECKING:
-    from workers.options import FusionOptions
+    from depfusion.workers.options import FusionOptions
 
 __all__ = [
     "DiscontinuityStep",
@@ -204,7 +204,7 @@ def bwmorph_thin(bw, *, max_iterations=None):
     skel = np.array(_as_bw(bw), dtype=bool, copy=True, order="C")
     if max_iterations is not None and max_iterations < 0:
         raise ValueError(f"max_iterations must be >= 0, got {max_iterations}")
-    # compiled (workers._discontinuity_kernels): each sub-iteration reads the codes before deleting, as
+    # compiled (depfusion.workers._discontinuity_kernels): each sub-iteration reads the codes before deleting, as
     # ``skel[lut[_codes(skel)]] = False`` did; a pass that deletes nothing ends the loop
     return _dk.thin_passes(skel, _THIN_LUT1, _THIN_LUT2, -1 if max_iterations is None else int(max_iterations))
 
@@ -278,7 +278,7 @@ def interpolate_depths(
     out = depth.astype(np.float32, copy=True)
     failed = np.zeros((h, w), dtype=bool)
     rows, cols = np.nonzero(wanted)
-    # compiled (workers._discontinuity_kernels), per wanted pixel: the smallest radius with >= N_min known
+    # compiled (depfusion.workers._discontinuity_kernels), per wanted pixel: the smallest radius with >= N_min known
     # depths, their median in float32 (as the sorted window blocks of radius 1 .. r_max did)
     _dk.median_interpolate(values, known, rows, cols, n_min, r_max, out, failed)  # eq. (3.9)
     return out, failed
@@ -312,7 +312,7 @@ def local_depth_error(depth, visible, *, sigma_lambda=1.0):
     lam = np.where(visible, depth, 0.0).astype(np.float64)
     if not np.all(np.isfinite(lam)):
         raise ValueError("depth must be finite where visible")
-    # compiled (workers._discontinuity_kernels): per pixel the sums of the vertical and horizontal pairs in the
+    # compiled (depfusion.workers._discontinuity_kernels): per pixel the sums of the vertical and horizontal pairs in the
     # order of the vectorised version, divided by 2 sigma^2 (eq. (3.10)) and by the depth (eq. (3.11))
     err, norm = _dk.local_depth_error_kernel(lam, visible, 2.0 * sigma_lambda**2)
     return err.astype(np.float32), norm.astype(np.float32)

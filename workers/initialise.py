@@ -14,8 +14,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from workers import geometry
-from workers.maxflow_grid import binary_maxflow
+from depfusion.workers import geometry
+from depfusion.workers.maxflow_grid import binary_maxflow
 
 __all__ = [
     "project_points",

@@ -6,7 +6,7 @@ comment says so. :meth:`FusionOptions.check` raises a ``ValueError`` naming
 the field; it runs on construction, so an options object out of range
 cannot exist. Modes are ``str`` enums, given as their strings in JSON and
 on the command line. The table of every field is docs/options.md
-(``python -m service.options_doc > docs/options.md``).
+(``python -m depfusion.service.options_doc > docs/options.md``).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ __all__ = ["FusionOptions", "CameraSelection", "DepthErrorReference"]
 class CameraSelection(str, Enum):
     """Which cameras are main when the user names none (3.2)."""
 
-    ALL = "all"  # every camera with a pair (or a covering set of max_main_cameras, workers.cameras)
+    ALL = "all"  # every camera with a pair (or a covering set of max_main_cameras, depfusion.workers.cameras)
     THESIS = "thesis"  # 3.2: in at least min_pairs_per_main_camera pairs, connected through main-main pairs
 
 
@@ -49,12 +49,12 @@ class FusionOptions:
     camera_selection: CameraSelection = CameraSelection.ALL  # ours: every camera main (its pairs are data the
     # fusion otherwise drops, and its centre is estimated); "thesis": the rule of 3.2
     max_main_cameras: int = 0  # ours: with camera_selection "all", at most this many main cameras, chosen to
-    # cover the most correspondences (workers.cameras.covering_main_cameras); 0: no limit
+    # cover the most correspondences (depfusion.workers.cameras.covering_main_cameras); 0: no limit
     min_pairs_per_main_camera: int = 2  # 3.2 (camera_selection "thesis"): a main camera is in at least two
     # disparity maps
     max_cameras_per_solve: int = 0  # ours, 5.2 "Scenes with high complexity" ("decompose the problem to
     # subsets of cameras"): with more main cameras than this, they are split into groups of at most this
-    # many neighbours (workers.cameras.camera_groups), each group's depths one coupled system and one depth
+    # many neighbours (depfusion.workers.cameras.camera_groups), each group's depths one coupled system and one depth
     # task (memory per task bounded, the groups solved in parallel); a main camera of another group enters
     # a group's rows like a supporting camera, at its current depths (3.14). 0 (default): all main cameras
     # in one system, as 3.5.4
@@ -74,21 +74,21 @@ class FusionOptions:
     max_interpolation_radius_px: int = 5  # r_max of eq. (3.9), pixels (thesis gives no value)
     sigma_lambda: float = 1.0  # sigma_lambda of eqs. (3.10), (2.44): "sigma_lambda = 1 is fixed", 3.4.3
     keep_discontinuity_from: int = 3  # ours (3.4.3, 5.2 "vanishing discontinuity"): d = 1 pixels found
-    # in this iteration or later stay d = 1 (workers.discontinuity.keep_discontinuity); 0: off, a hidden
+    # in this iteration or later stay d = 1 (depfusion.workers.discontinuity.keep_discontinuity); 0: off, a hidden
     # line is not found in the next iteration and its pixels toggle with period 2. Not 1: the first
     # lines come from the per-pixel mean depths (3.8) and would stay with their errors
     far_side_colour_px: int = 3  # ours (after 3.4.3, 3.6.1): after the discontinuity detection, hide (v = 0)
     # visible pixels with a deeper visible pixel (> 3%) within this many pixels whose depth explains their
-    # colour in the other cameras better (workers.visibility.far_side_colour_test: the matcher fattens the
+    # colour in the other cameras better (depfusion.workers.visibility.far_side_colour_test: the matcher fattens the
     # foreground into the background; 0: off)
     far_side_colour_ratio: float = 0.5  # ours: ... "better" = far side's colour error below this times own
     far_side_colour_floor: float = 0.005  # ours: ... and own squared colour error (RGB in [0, 1]) above this
     release_line_depth_jump: float = 0.03  # ours (3.4.3, 5.2): a kept line pixel (keep_discontinuity_from)
     # whose 8 neighbours are all lines or visible, with depths within this relative range, no longer
-    # separates two depths (workers.discontinuity.smooth_line_pixels); it is re-admitted (v = 1, median depth
+    # separates two depths (depfusion.workers.discontinuity.smooth_line_pixels); it is re-admitted (v = 1, median depth
     # of the neighbours) when that depth explains its colour in the other cameras (next fields); 0: off
     release_line_colour_floor: float = 0.002  # ours (after 3.6.1): ... squared colour difference (RGB in
-    # [0, 1], bilinear; workers.visibility.colour_consistent) at most this ...
+    # [0, 1], bilinear; depfusion.workers.visibility.colour_consistent) at most this ...
     release_line_cameras: int = 2  # ours: ... in at least this many other cameras
     discontinuity_factor: float = 20.0  # K_D of 3.4.3: delta_0 = K_D * median error (no value given)
     # --- depth system, 3.5 ------------------------------------------------------------------
@@ -117,12 +117,12 @@ class FusionOptions:
     # preconditioner as a wavefront over the cameras' tile rows (workers/depth/_ssor.py; capped at the
     # worker's CPUs). Results independent of it; on the thesis-scale system of iteration 1 the solve takes
     # 4.9 to 5.2 s with 2 threads against 6.7 to 6.8 s with 1; when a core is busy the solve falls back
-    # to 1 thread by itself (workers.depth.solver._SweepPace)
+    # to 1 thread by itself (depfusion.workers.depth.solver._SweepPace)
 
     # --- visibility, 3.6 --------------------------------------------------------------------
     sigma_image_sq: float = 0.16  # sigma_I^2 of eq. (3.23), 3.6.1 (colours in [0, 1])
     sigma_lambda0_sq: float = 1e-4  # sigma^2_lambda0 of eq. (3.26), relative to depth^2 (1% of the
-    # depth; thesis gives no value or unit, see workers.visibility.residual_sigma)
+    # depth; thesis gives no value or unit, see depfusion.workers.visibility.residual_sigma)
     histogram_bin_width: int = 4  # w_bin of 3.6.3
     histogram_threshold: float = 0.02  # h0 of eq. (3.28), 3.6.3
     depth_error_reference: DepthErrorReference = DepthErrorReference.PLANAR  # ours, 3.6.2: eq. (3.24) compares
@@ -131,20 +131,20 @@ class FusionOptions:
     # visible pair of opposite neighbours ("locally flat", 2.3, read as locally planar), the 8-neighbour form
     # where no pair is visible. "planar" keeps the oblique surfaces' data: F at tau = 0.5% of the mean
     # depth 0.787 against 0.647 on the synthetic castle, 0.885 against 0.876 on the test bed's bark
-    # (workers.visibility.depth_error_8)
+    # (depfusion.workers.visibility.depth_error_8)
 
     # --- visualisation, 3.8 -----------------------------------------------------------------
     redundancy_low: float = 0.9  # 3.8.1: r < 0.9 -> data removed
     redundancy_high: float = 1.1  # 3.8.1: r in [0.9, 1.1] -> lower camera number loses
     redundancy_overlap_px: int = 2  # ours, 3.8.1: pixels removed by redundancy removal within this many
-    # pixels of the kept surface stay (a seam of overlap between cameras; workers.mesh.keep_overlap; 0: off)
+    # pixels of the kept surface stay (a seam of overlap between cameras; depfusion.workers.mesh.keep_overlap; 0: off)
     export_data_fill: bool = True  # ours, after 3.8.2: hidden pixels with correspondences (discontinuity
     # lines, max-flow v = 0; not those removed by 3.8.1) become vertices at their data depth (eq. (3.8)
-    # of the final correspondences; workers.mesh.data_fill); False: the thesis' export
+    # of the final correspondences; depfusion.workers.mesh.data_fill); False: the thesis' export
     export_data_tolerance: float = 0.005  # ours, after 3.8.2: a vertex whose fused depth is off its data
     # depth by more than this share of it takes the data depth (0: off)
     export_max_depth_jump: float = 0.02  # ours, 3.8.3: no triangle whose relative depth range
-    # (max - min) / min exceeds this (workers.mesh.triangulate_grid; 0: off, the thesis' rule only)
+    # (max - min) / min exceeds this (depfusion.workers.mesh.triangulate_grid; 0: off, the thesis' rule only)
 
     def __post_init__(self) -> None:
         """Modes given as their strings become the enum members; then :meth:`check`."""

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workers.geometry import back_project, project
+from depfusion.workers.geometry import back_project, project
 
 __all__ = ["RepairStep", "repair_step", "RepairResult", "repair_correspondences", "pixel_index", "mark_data_visibility"]
 
@@ -270,10 +270,10 @@ def repair_step(X, visible, visibility_i, depth_i, visibility_j=None, depth_j=No
     -------
     RepairStep
     """
-    from workers import centres as _centres_k
-    from workers.correspondences import project_rounded
-    from workers.geometry import projection_matrix
-    from workers.selective import moved_correspondence_pixels
+    from depfusion.workers import centres as _centres_k
+    from depfusion.workers.correspondences import project_rounded
+    from depfusion.workers.geometry import projection_matrix
+    from depfusion.workers.selective import moved_correspondence_pixels
 
     X_in = X
     retriangulated = 0

@@ -13,10 +13,10 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from workers import _visibility_kernels as _vk
-from workers.initialise import check_pixel_index
-from workers.maxflow_grid import binary_maxflow
-from workers.options import DepthErrorReference
+from depfusion.workers import _visibility_kernels as _vk
+from depfusion.workers.initialise import check_pixel_index
+from depfusion.workers.maxflow_grid import binary_maxflow
+from depfusion.workers.options import DepthErrorReference
 
 __all__ = [
     "gather_colours",
@@ -124,7 +124,7 @@ def image_colour_error(image_i, pixel_index_i, colours_j, *, sigma_image_sq=0.16
     ok = idx >= 0
     if not ok.all():
         idx, cj = idx[ok], cj[ok]
-    # compiled (workers._visibility_kernels): the squared differences summed per pixel in the order of
+    # compiled (depfusion.workers._visibility_kernels): the squared differences summed per pixel in the order of
     # the correspondences, as np.bincount(p, weights=...) over the (N, 3) float64 colours did
     collector, counter = _vk.colour_error_sums(image_i.reshape(-1, 3), idx, cj, scale, h * w)
     mean = np.zeros(h * w)
@@ -254,7 +254,7 @@ def depth_error_8(depth, visible, residual_sigma_sq, *, reference=DepthErrorRefe
     lam = np.where(visible, depth, 0.0).astype(np.float64)
     if not np.all(np.isfinite(lam)):
         raise ValueError("depth must be finite where visible")
-    # compiled (workers._visibility_kernels): the sums of the vectorised version, pixel by pixel
+    # compiled (depfusion.workers._visibility_kernels): the sums of the vectorised version, pixel by pixel
     out = _vk.depth_error_8_kernel(lam, visible, np.ascontiguousarray(sig), planar)  # eq. (3.24)
     return out.astype(np.float32)
 
@@ -297,7 +297,7 @@ def invisible_histogram(image, visible, *, histogram_bin_width=4, histogram_thre
     n_inv = int(invisible.sum())
     if n_inv == 0:
         return np.zeros((h, w), dtype=np.float32)
-    # compiled (workers._visibility_kernels): the median filter picks one of the nine values and
+    # compiled (depfusion.workers._visibility_kernels): the median filter picks one of the nine values and
     # count -> count / n_inv is increasing, so the filtered integer counts divided afterwards are
     # the filtered float64 shares (eq. (3.27), ndimage.median_filter(size=3, mode="reflect"))
     return _vk.histogram_match(image, invisible, wbin, float(histogram_threshold))  # eq. (3.28)
@@ -362,7 +362,7 @@ def estimate_visibility(
     names = ("colour_error", "histogram_match", "depth_error", "data_penalty")
     maps = [np.ascontiguousarray(_map(m, shape, name, _float_dtype(m)))
             for name, m in zip(names, (colour_error, histogram_match, depth_error, data_penalty))]
-    # compiled (workers._visibility_kernels): both sums in float64 as (hist + colour) + data and depth + data,
+    # compiled (depfusion.workers._visibility_kernels): both sums in float64 as (hist + colour) + data and depth + data,
     # clipped, and the check of every map in one pass
     image_pen, depth_pen, bad = _vk.penalty_sums(*maps)
     for name, b in zip(names, bad):

@@ -171,7 +171,7 @@ def _security(args, stack):
         log.warning("--no-tls: scheduler and workers talk plain TCP; anyone who reaches them can run code")
         return False, None
     if args.tls_config is not None:
-        from service.security import load_security
+        from depfusion.service.security import load_security
 
         return load_security(args.tls_config), args.tls_config
     where = Path(args.out).absolute().parent if args.out is not None else None

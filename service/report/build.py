@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from storage.report import ReportFolder, javascript_global, read_bytes
-from storage.store import StoreError, open_store
-from workers.options import FusionOptions
+from depfusion.storage.report import ReportFolder, javascript_global, read_bytes
+from depfusion.storage.store import StoreError, open_store
+from depfusion.workers.options import FusionOptions
 
 from .. import export as export_service
 from ..bars import progress

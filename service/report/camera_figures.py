@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from storage.report import write_png
-from storage.store import open_store, state_path
-from workers import discontinuity as disc_k
-from workers import visibility as vis_k
-from workers.options import FusionOptions
+from depfusion.storage.report import write_png
+from depfusion.storage.store import open_store, state_path
+from depfusion.workers import discontinuity as disc_k
+from depfusion.workers import visibility as vis_k
+from depfusion.workers.options import FusionOptions
 
 from . import figures as fig_k
 

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from storage.report import javascript_global, read_asset
+from depfusion.storage.report import javascript_global, read_asset
 
 from .camera_figures import KINDS
 
@@ -54,7 +54,7 @@ def importmap_script() -> str:
         for a, b in _REWRITE.items():
             src = src.replace(f'"{a}"', f'"{b}"').replace(f"'{a}'", f"'{b}'")
         if _RELATIVE_IMPORT.search(src):
-            raise RuntimeError(f"vendored module {rel} still has a relative import; extend service.report.page._REWRITE")
+            raise RuntimeError(f"vendored module {rel} still has a relative import; extend depfusion.service.report.page._REWRITE")
         imports[spec] = "data:text/javascript;base64," + base64.b64encode(src.encode("utf-8")).decode("ascii")
     return (
         javascript_global("DEPFUSION_IMPORTS", imports)

@@ -9,7 +9,7 @@ import os
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from workers import correspondences as corr_k
+from depfusion.workers import correspondences as corr_k
 
 from .. import memory
 from ..plan import Plan

@@ -8,10 +8,10 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from storage.store import open_store
-from workers import centres as centres_k
-from workers import depth as ds
-from workers import selective as sel_k
+from depfusion.storage.store import open_store
+from depfusion.workers import centres as centres_k
+from depfusion.workers import depth as ds
+from depfusion.workers import selective as sel_k
 
 from ..plan import Plan
 from ..state import cameras_at, read_state, step_name, write_state
@@ -41,7 +41,7 @@ def _supporting(plan: Plan) -> list[str]:
 
 def _keep_gauge(store, plan: Plan, centres, estimated) -> None:
     """Apply to the rows ``estimated`` of ``centres`` (all cameras, in place) the translation and scale
-    that fit them to the input centres (workers.centres.keep_gauge: no image fixes those)."""
+    that fit them to the input centres (depfusion.workers.centres.keep_gauge: no image fixes those)."""
     rows = [plan.camera_number(c) for c in estimated]
     reference = np.stack([c.C for c in store.cameras()])[rows]
     centres[rows], _ = centres_k.keep_gauge(centres[rows], reference)

@@ -6,10 +6,10 @@ import time
 
 import numpy as np
 
-from storage.store import open_store
-from workers import correspondences as corr_k
-from workers import discontinuity as disc_k
-from workers import selective as sel_k
+from depfusion.storage.store import open_store
+from depfusion.workers import correspondences as corr_k
+from depfusion.workers import discontinuity as disc_k
+from depfusion.workers import selective as sel_k
 
 from ..plan import Plan
 from ..state import cameras_at, moved_pixels, pair_points, read_state, step_name, write_state

@@ -6,8 +6,8 @@ import time
 
 import numpy as np
 
-from storage.store import open_store
-from workers import initialise as init_k
+from depfusion.storage.store import open_store
+from depfusion.workers import initialise as init_k
 
 from ..plan import Plan
 from ..state import cameras_at, step_name, write_state

@@ -22,16 +22,16 @@ unpacks depth maps and the residual ``Lambda_res`` of eq. (3.25)
 and :func:`solve` solves it (the same solver on ``A^T A``).
 """
 
-from workers.depth.assembly import assemble
-from workers.depth.data import data_equations
-from workers.depth.layout import UNKNOWN_TILE, UnknownLayout, initial_vector
-from workers.depth.normal import NormalBlock, normal_block
-from workers.depth.projective import known_depths, projective_equations
-from workers.depth.reduction import NormalSystem, normal_system
-from workers.depth.results import DepthSolution, normal_residual_map, residual_map, unpack
-from workers.depth.rows import EquationBlock
-from workers.depth.solver import METHOD, normal_residual, solve, solve_normal
-from workers.depth.surface import STENCILS, surface_equations
+from depfusion.workers.depth.assembly import assemble
+from depfusion.workers.depth.data import data_equations
+from depfusion.workers.depth.layout import UNKNOWN_TILE, UnknownLayout, initial_vector
+from depfusion.workers.depth.normal import NormalBlock, normal_block
+from depfusion.workers.depth.projective import known_depths, projective_equations
+from depfusion.workers.depth.reduction import NormalSystem, normal_system
+from depfusion.workers.depth.results import DepthSolution, normal_residual_map, residual_map, unpack
+from depfusion.workers.depth.rows import EquationBlock
+from depfusion.workers.depth.solver import METHOD, normal_residual, solve, solve_normal
+from depfusion.workers.depth.surface import STENCILS, surface_equations
 
 __all__ = [
     "UNKNOWN_TILE",

@@ -23,8 +23,8 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
-from workers.depth._normal_kernels import empty, unsigned
-from workers.depth._wavefront import _progress, _segment_needs, _segments, _store_release, _wait
+from depfusion.workers.depth._normal_kernels import empty, unsigned
+from depfusion.workers.depth._wavefront import _progress, _segment_needs, _segments, _store_release, _wait
 
 __all__ = ["SSORTriangles"]
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from workers.depth import _normal_kernels as nk
+from depfusion.workers.depth import _normal_kernels as nk
 
 __all__ = ["NormalBlock", "normal_block"]
 

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from workers.depth.rows import EquationBlock, bilinear_weights, check_index, check_points, depth_along
+from depfusion.workers.depth.rows import EquationBlock, bilinear_weights, check_index, check_points, depth_along
 
 __all__ = ["projective_equations", "known_depths"]
 

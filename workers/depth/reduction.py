@@ -14,9 +14,9 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import scipy.sparse as sp
 
-from workers.depth import _normal_kernels as nk
-from workers.depth._reduction_kernels import merge_rows
-from workers.depth.normal import csr_view, triangle
+from depfusion.workers.depth import _normal_kernels as nk
+from depfusion.workers.depth._reduction_kernels import merge_rows
+from depfusion.workers.depth.normal import csr_view, triangle
 
 __all__ = ["NormalSystem", "normal_system", "MIN_THREADED_NNZ"]
 
@@ -167,7 +167,7 @@ def _sum_bands(parts, offsets, n_cols, *, release=False, upper=False):
         bound *= 2
     idx_dtype = np.int32 if max(bound, n_cols) < 2**31 - 1 else np.int64
     # allocated at the bound, written band by band: pages past the final nnz are never touched (no RSS);
-    # without transparent huge pages, whose first touch can stall (workers.depth._normal_kernels.empty)
+    # without transparent huge pages, whose first touch can stall (depfusion.workers.depth._normal_kernels.empty)
     data = nk.empty(bound, np.float64)
     indices = nk.empty(bound, idx_dtype)
     indptr = np.empty(n_rows + 1, idx_dtype)

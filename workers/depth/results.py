@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workers.depth.solver import normal_residual
-from workers.geometry import projection_matrix
+from depfusion.workers.depth.solver import normal_residual
+from depfusion.workers.geometry import projection_matrix
 
 __all__ = ["DepthSolution", "unpack", "residual_map", "normal_residual_map"]
 

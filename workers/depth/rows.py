@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from workers.depth._bilinear_kernels import bilinear
+from depfusion.workers.depth._bilinear_kernels import bilinear
 
 __all__ = ["EquationBlock"]
 

@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
-from workers.depth._ssor import SSORTriangles
+from depfusion.workers.depth._ssor import SSORTriangles
 
 log = logging.getLogger(__name__)
 

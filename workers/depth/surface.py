@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from workers.depth.rows import EquationBlock, empty_block
+from depfusion.workers.depth.rows import EquationBlock, empty_block
 
 __all__ = ["STENCILS", "surface_equations"]
 
