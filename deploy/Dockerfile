@@ -16,6 +16,7 @@ COPY pyproject.toml README.md constraints.txt ./
 COPY storage/ storage/
 COPY workers/ workers/
 COPY service/ service/
+COPY depfusion/ depfusion/
 
 # `.` installs depfusion and its [project].dependencies at the versions of constraints.txt
 # (bokeh among them: it serves the dashboard on port 8787).

@@ -178,7 +178,7 @@ def test_dockerfile_installs_the_package_at_the_locked_versions():
     assert lines[0] == "FROM python:3.11-slim"
     assert SpecifierSet(PYPROJECT["project"]["requires-python"]).contains("3.11")
     copied = {w.rstrip("/") for ln in lines if ln.startswith("COPY ") for w in shlex.split(ln)[1:-1]}
-    packages = {p.split(".")[0] for p in PYPROJECT["tool"]["setuptools"]["packages"]}  # top-level folders
+    packages = set(PYPROJECT["tool"]["setuptools"]["package-dir"].values())  # the folders that install
     needed = {"pyproject.toml", "constraints.txt", PYPROJECT["project"]["readme"], *packages}
     assert needed <= copied
     workdir_before_install = [ln for ln in lines if ln.startswith("WORKDIR ")][0]
