@@ -40,14 +40,3 @@ def test_no_module_imports_the_folders_by_their_bare_names():
                     names = [node.module]
                 bad += [f"{path.relative_to(REPO)}:{node.lineno}: {n}" for n in names if n.split(".")[0] in FOLDERS]
     assert not bad, "\n".join(bad[:20])
-
-
-def test_storage_imports_nothing_of_workers_or_service():
-    bad = []
-    for path in (REPO / "storage").rglob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            mods = [a.name for a in node.names] if isinstance(node, ast.Import) else (
-                [node.module] if isinstance(node, ast.ImportFrom) and node.module else [])
-            bad += [f"{path.name}:{node.lineno}: {m}" for m in mods
-                    if m.startswith(("depfusion.workers", "depfusion.service"))]
-    assert not bad, bad

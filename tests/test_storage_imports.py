@@ -17,7 +17,7 @@ def _imported_modules(path: Path) -> list[tuple[int, str]]:
             found += [(node.lineno, alias.name) for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level == 1:  # from .scene import ...: a module of storage itself
-                found.append((node.lineno, ".".join(["storage"] + ([node.module] if node.module else []))))
+                found.append((node.lineno, ".".join(["depfusion.storage"] + ([node.module] if node.module else []))))
             else:  # absolute, or relative beyond the package ("..workers")
                 found.append((node.lineno, "." * node.level + (node.module or "")))
     return found
@@ -30,7 +30,7 @@ def test_storage_imports_no_workers_or_service():
         f"{path.name}:{line} imports {module}"
         for path in files
         for line, module in _imported_modules(path)
-        if module.split(".")[0] in ("workers", "service") or module.startswith("..")
+        if module.removeprefix("depfusion.").split(".")[0] in ("workers", "service") or module.startswith("..")
     ]
     assert bad == []
 
