@@ -317,7 +317,7 @@ def _served_hosts(client) -> dict:
 
     info = client.run_on_scheduler(on_scheduler)
     workers = client.scheduler_info()["workers"]
-    addresses = info["listeners"] + list(workers) + [w["nanny"] for w in depfusion.workers.values() if w.get("nanny")]
+    addresses = info["listeners"] + list(workers) + [w["nanny"] for w in workers.values() if w.get("nanny")]
     return {"addresses": addresses, "http": info["http"], "pids": list(client.run(os.getpid).values())}
 
 
