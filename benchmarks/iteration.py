@@ -13,7 +13,7 @@ cache names hold every scene parameter):
   cameras cam01..cam04 (``--main-cameras``). At scale 1: 1.51M initially
   visible pixels (40% of 4 x 935k), 3.14M correspondences (matches: 332k to
   371k per pair); at 0.25: 0.38M and 0.78M.
-* ``castle62``, the case of the earlier sessions (same cache names as then):
+* ``castle62``, the castle with automatic pairs and main cameras:
   the castle, 6 cameras, default focal, automatic pairs (the 5 neighbours,
   ``--pairs-per-camera 2``), automatic main cameras (the 4 middle ones, 2
   pairs each); at scale 1 2.31M visible (62%) and 2.61M correspondences.
