@@ -57,6 +57,7 @@ from .tasks import (
     repair_task,
     visibility_task,
 )
+from .tasks.visibility import CONVERGENCE_LAG
 
 log = logging.getLogger(__name__)
 
@@ -124,7 +125,7 @@ def _sum_labels(label_lists) -> list[int]:
     return [sum(labels[k] for labels in label_lists) for k in range(3)]
 
 
-def has_converged(history: list[dict], options: FusionOptions) -> bool:
+def has_converged(history: list[dict], options: FusionOptions, *, lag: int = CONVERGENCE_LAG) -> bool:
     """The termination criterion of 5.2 (an open problem there) on the iteration logs.
 
     Two quantities must have settled in the last iteration: the visibility
@@ -133,17 +134,17 @@ def has_converged(history: list[dict], options: FusionOptions) -> bool:
     iterations"). Each has settled when it is a small fraction
     (``max_changed_fraction``) of the visible pixels / the correspondences, or
     when its count "stopped changing": within ``convergence_tolerance`` of the
-    count of one of the ``convergence_lag`` previous iterations. The changed
+    count of one of the ``lag`` previous iterations. The changed
     labels are the pixels whose label differs from the nearest of the last
-    ``convergence_lag`` visibility maps (``changed_since``; logs without it
+    ``lag`` visibility maps (``changed_since``; logs without it
     use ``changed_labels``), so a label map that alternates between two states
     (period 2, with the default lag) counts as settled, and so do repair
-    counts that alternate.
+    counts that alternate. ``lag`` is ``CONVERGENCE_LAG``
+    (depfusion.service.tasks.visibility), as many maps as the visibility task counts against.
     """
     if len(history) < 3:  # iteration 0 plus two iterations at least
         return False
     last = history[-1]
-    lag = options.convergence_lag
     earlier = [e for e in history[-1 - lag:-1] if "changed_labels" in e and "repaired" in e]
     visible = max(1, sum(last["labels"][1:]))
     small = options.max_changed_fraction

@@ -17,7 +17,7 @@ def entry(changed, repaired, since=None, visible=100_000, corr=50_000):
 def test_a_two_cycle_of_the_counts_settles_with_lag_2():
     cycle = [IT0, entry(3000, 2000), entry(6000, 1600), entry(3050, 2030)]  # period 2, within 5% of k-2
     assert has_converged(cycle, FusionOptions())
-    assert not has_converged(cycle, FusionOptions(convergence_lag=1))  # the old test: against k-1 only
+    assert not has_converged(cycle, FusionOptions(), lag=1)  # against k-1 only it does not
 
 
 def test_a_two_cycle_of_the_labels_is_small_against_k_minus_2():

@@ -354,8 +354,8 @@ def test_discontinuity_step_is_the_chain_of_3_4():
     depth[10:, :8] = 0
     visibility[10:, :8] = 0
     visibility[15, 2] = 1  # newly visible among hidden pixels only: the interpolation fails
-    options = FusionOptions(far_side_colour_px=0, release_line_depth_jump=0)  # (both compare images)
-    r = discontinuity_step(depth, visibility, options=options)
+    options = FusionOptions(release_line_depth_jump=0)  # (the colour tests compare images)
+    r = discontinuity_step(depth, visibility, options=options, far_side_colour_px=0)
     assert r.interpolated[5, 5] and r.depth[5, 5] == 4.0 and r.visibility[5, 5] == 1
     assert r.failed[15, 2] and r.visibility[15, 2] == 0
     assert r.discontinuity[1:-1, 14:16].any(axis=1).all()  # the step is a line (thinning may shorten its ends)
@@ -370,5 +370,6 @@ def test_discontinuity_step_is_the_chain_of_3_4():
     # kept lines: last iteration's line pixels stay lines
     previous = np.zeros((H, W), bool)
     previous[2, 20] = True
-    kept = discontinuity_step(depth, visibility, previous, options=options, threshold=r.threshold)
+    kept = discontinuity_step(depth, visibility, previous, options=options, threshold=r.threshold,
+                              far_side_colour_px=0)
     assert kept.kept[2, 20] and kept.discontinuity[2, 20] and kept.visibility[2, 20] == 0

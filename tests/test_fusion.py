@@ -64,7 +64,7 @@ def test_fused_depths_beat_the_per_pixel_mean(fused):
     Measured on this scene (160x120, 4 cameras, 3 iterations): median relative
     error -26% to -27% per camera, floaters (> 5% off) -25% to -55%, the share
     within 1% +2 to +5 points, the covered true surface -0.9 to +1.2 points
-    (with the far-side colour test, ``far_side_colour_px`` = 3, on the mean of
+    (with the far-side colour test, ``FAR_SIDE_COLOUR_PX`` = 3, on the mean of
     the cameras: median 0.72, floaters 0.52, within +4.0, coverage -0.6 points).
     The margins below are below those numbers, not the fusion issue's targets
     (-30% median, floaters halved), which this small scene does not reach."""

@@ -31,7 +31,7 @@ def test_thesis_defaults():
     "field, value",
     [("surface_order", 3), ("alpha", 1.5), ("num_iterations", 0), ("histogram_bin_width", 3),
      ("redundancy_high", 0.5), ("solver_tolerance", 0.0),
-     ("release_line_depth_jump", -0.01), ("release_line_colour_floor", -1.0), ("release_line_cameras", 0),
+     ("release_line_depth_jump", -0.01), ("release_line_colour_floor", -1.0),
      ("num_sweep_threads", 0), ("solver_tolerance_start", 1e-7),
      ("solver_tolerance_start", 1.0), ("solver_tolerance_decay", 0.0), ("solver_tolerance_decay", 1.5),
      ("max_cameras_per_solve", -1)],
@@ -99,7 +99,7 @@ def test_from_dict():
 
 def test_line_release_defaults_and_off_switch():
     o = FusionOptions()
-    assert (o.release_line_depth_jump, o.release_line_colour_floor, o.release_line_cameras) == (0.03, 0.002, 2)
+    assert (o.release_line_depth_jump, o.release_line_colour_floor) == (0.03, 0.002)
     assert FusionOptions.from_dict({"release_line_depth_jump": 0}).release_line_depth_jump == 0.0
 
 

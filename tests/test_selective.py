@@ -133,11 +133,6 @@ def test_moved_points_relative_to_the_distance():
         moved_points(X, X0[:2], C)
 
 
-def test_options_refuse_a_negative_freeze_margin():
-    with pytest.raises(ValueError, match="freeze_margin_px"):
-        FusionOptions(freeze_margin_px=-1).check()
-
-
 @pytest.fixture(scope="module")
 def selective_run(tmp_path_factory):
     # (this small scene's resected centres move by up to 1.1e-4 of the depth per iteration, which blocks

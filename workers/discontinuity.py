@@ -26,6 +26,8 @@ if TYPE_CHECKING:
     from depfusion.workers.options import FusionOptions
 
 __all__ = [
+    "FAR_SIDE_COLOUR_PX",
+    "RELEASE_LINE_CAMERAS",
     "DiscontinuityStep",
     "discontinuity_step",
     "keep_discontinuity",
@@ -38,6 +40,15 @@ __all__ = [
     "bwmorph_thin",
     "bwmorph_diag",
 ]
+
+#: Ours (after 3.4.3, 3.6.1): after the discontinuity detection, hide (v = 0) visible pixels with a deeper
+#: visible pixel (> 3%) within this many pixels whose depth explains their colour in the other cameras
+#: better (depfusion.workers.visibility.far_side_colour_test: the matcher fattens the foreground into the
+#: background; :func:`discontinuity_step`, 0: off).
+FAR_SIDE_COLOUR_PX = 3
+#: Ours (3.4.3, 5.2): a released line pixel's depth explains its colour in at least this many other
+#: cameras (:func:`discontinuity_step`, ``release_line_*`` of FusionOptions).
+RELEASE_LINE_CAMERAS = 2
 
 # ---------------------------------------------------------------------------------------
 # 3 x 3 neighbourhood codes. Bit k of the code is the neighbour ``_OFFSETS[k]`` (dy, dx);
@@ -525,7 +536,8 @@ class DiscontinuityStep:
 
 
 def discontinuity_step(depth, visibility, previous_discontinuity=None, image=None, others=(), *, camera=None,
-                       threshold=None, options: FusionOptions) -> DiscontinuityStep:
+                       threshold=None, options: FusionOptions,
+                       far_side_colour_px: int = FAR_SIDE_COLOUR_PX) -> DiscontinuityStep:
     """Discontinuity estimation of one main camera, thesis 3.4, with our additions.
 
     In order: median interpolation of the newly visible pixels, eq. (3.9)
@@ -559,6 +571,8 @@ def discontinuity_step(depth, visibility, previous_discontinuity=None, image=Non
         ``min_interpolation_neighbours``, ``max_interpolation_radius_px``,
         ``sigma_lambda``, ``discontinuity_factor``, ``release_line_*``,
         ``far_side_colour_*``.
+    far_side_colour_px : int, optional
+        Window of the far-side colour test, pixels (``FAR_SIDE_COLOUR_PX``; 0: off).
 
     Returns
     -------
@@ -588,16 +602,16 @@ def discontinuity_step(depth, visibility, previous_discontinuity=None, image=Non
                                                   depth_jump=o.release_line_depth_jump)
             released = _vis.colour_consistent(estimate, smooth, image, view, others,
                                               colour_floor=o.release_line_colour_floor,
-                                              min_cameras=o.release_line_cameras)
+                                              min_cameras=RELEASE_LINE_CAMERAS)
             discontinuity &= ~released
             kept &= ~released
             visibility[released] = 1  # re-admitted with the neighbours' median depth (3.9)
             depth[released] = estimate[released]
     visibility[discontinuity] = 0  # 3.4.3: v = 0 where d = 1
     far_side = np.zeros(visibility.shape, bool)
-    if o.far_side_colour_px > 0:  # the matcher's fattening (ours, after 3.6.1)
+    if far_side_colour_px > 0:  # the matcher's fattening (ours, after 3.6.1)
         far_side = _vis.far_side_colour_test(
-            depth, visibility >= 1, image, view, others, window_px=o.far_side_colour_px,
+            depth, visibility >= 1, image, view, others, window_px=far_side_colour_px,
             colour_ratio=o.far_side_colour_ratio, colour_floor=o.far_side_colour_floor)
         visibility[far_side] = 0
     depth[visibility == 0] = 0

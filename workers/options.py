@@ -41,9 +41,8 @@ class FusionOptions:
     max_changed_fraction: float = 0.002  # ours (5.2): converged when the changed visibility labels and
     # the repaired correspondences, as fractions of visible pixels / correspondences, are both below this,
     convergence_tolerance: float = 0.05  # ours (5.2): ... or when both counts "stop changing": each
-    # differs from the previous iteration's by less than this fraction
-    convergence_lag: int = 2  # ours (5.2): "previous" above is any of the last this many iterations, and
-    # the changed labels are counted against the nearest of their visibility maps (2: a 2-cycle settles)
+    # differs from one of the last depfusion.service.tasks.visibility.CONVERGENCE_LAG iterations' by less
+    # than this fraction
 
     # --- camera selection, 3.2 --------------------------------------------------------------
     camera_selection: CameraSelection = CameraSelection.ALL  # ours: every camera main (its pairs are data the
@@ -77,25 +76,22 @@ class FusionOptions:
     # in this iteration or later stay d = 1 (depfusion.workers.discontinuity.keep_discontinuity); 0: off, a hidden
     # line is not found in the next iteration and its pixels toggle with period 2. Not 1: the first
     # lines come from the per-pixel mean depths (3.8) and would stay with their errors
-    far_side_colour_px: int = 3  # ours (after 3.4.3, 3.6.1): after the discontinuity detection, hide (v = 0)
-    # visible pixels with a deeper visible pixel (> 3%) within this many pixels whose depth explains their
-    # colour in the other cameras better (depfusion.workers.visibility.far_side_colour_test: the matcher fattens the
-    # foreground into the background; 0: off)
-    far_side_colour_ratio: float = 0.5  # ours: ... "better" = far side's colour error below this times own
+    far_side_colour_ratio: float = 0.5  # ours (after 3.4.3, 3.6.1): the far-side colour test
+    # (depfusion.workers.discontinuity.FAR_SIDE_COLOUR_PX) hides a pixel whose far side explains its colour
+    # "better" = far side's colour error below this times own
     far_side_colour_floor: float = 0.005  # ours: ... and own squared colour error (RGB in [0, 1]) above this
     release_line_depth_jump: float = 0.03  # ours (3.4.3, 5.2): a kept line pixel (keep_discontinuity_from)
     # whose 8 neighbours are all lines or visible, with depths within this relative range, no longer
     # separates two depths (depfusion.workers.discontinuity.smooth_line_pixels); it is re-admitted (v = 1, median depth
     # of the neighbours) when that depth explains its colour in the other cameras (next fields); 0: off
     release_line_colour_floor: float = 0.002  # ours (after 3.6.1): ... squared colour difference (RGB in
-    # [0, 1], bilinear; depfusion.workers.visibility.colour_consistent) at most this ...
-    release_line_cameras: int = 2  # ours: ... in at least this many other cameras
+    # [0, 1], bilinear; depfusion.workers.visibility.colour_consistent) at most this, in at least
+    # depfusion.workers.discontinuity.RELEASE_LINE_CAMERAS other cameras
     discontinuity_factor: float = 20.0  # K_D of 3.4.3: delta_0 = K_D * median error (no value given)
     # --- depth system, 3.5 ------------------------------------------------------------------
     surface_order: int = 2  # O of 3.5.3, eqs. (2.31), (2.37), (2.41); order 2 in all experiments, 4.2
     smoothing_sigma: float = 2.0  # sigma of the surface model, 4.2 ("order 2, sigma = 2");
     # sigma_c,p = smoothing_sigma * contrast_p, eq. (2.28)
-    min_contrast: float = 0.05  # ours: floor of the normalised contrast in sigma_c,p (keeps weights finite)
     solver_tolerance: float = 1e-6  # relative residual Lambda_rel of eq. (3.25), 3.9.1
     solver_tolerance_start: float = 1e-4  # ours, 5.3 "Dynamic parameters" ("the target residual for QMR
     # solver could decrease as the errors are continually removed"): iteration 1's relative residual; each
@@ -110,9 +106,9 @@ class FusionOptions:
     # its partners (workers/centres.py; the unrepaired points re-triangulated)
     freeze_max_change: float = 1e-4  # ours, 5.3 "selective run": from iteration 3, a depth that moved by
     # less than this share of itself between the last two solves, with no label, depth or correspondence
-    # change within freeze_margin_px, is fixed in the next solve (workers/selective.py; the final
-    # iteration is solved whole; 0: off, every visible pixel an unknown in every solve as in 3.5.4)
-    freeze_margin_px: int = 4  # ours, 5.3: pixels within this many px of a change stay unknowns
+    # change within depfusion.workers.selective.FREEZE_MARGIN_PX pixels, is fixed in the next solve
+    # (workers/selective.py; the final iteration is solved whole; 0: off, every visible pixel an unknown in
+    # every solve as in 3.5.4)
     num_sweep_threads: int = 2  # ours, 3.5.4: threads that share each sweep of the depth solver's SSOR
     # preconditioner as a wavefront over the cameras' tile rows (workers/depth/_ssor.py; capped at the
     # worker's CPUs). Results independent of it; on the thesis-scale system of iteration 1 the solve takes
@@ -189,7 +185,6 @@ class FusionOptions:
             ("min_iterations", self.min_iterations >= 1, "must be >= 1"),
             ("max_changed_fraction", 0 <= self.max_changed_fraction < 1, "must be in [0, 1)"),
             ("convergence_tolerance", 0 <= self.convergence_tolerance < 1, "must be in [0, 1)"),
-            ("convergence_lag", self.convergence_lag >= 1, "must be >= 1"),
             ("max_main_cameras", self.max_main_cameras >= 0, "must be >= 0 (0: no limit)"),
             ("min_pairs_per_main_camera", self.min_pairs_per_main_camera >= 1, "must be >= 1"),
             ("max_cameras_per_solve", self.max_cameras_per_solve >= 0, "must be >= 0 (0: one system)"),
@@ -202,15 +197,12 @@ class FusionOptions:
             ("sigma_lambda", self.sigma_lambda > 0, "must be > 0"),
             ("discontinuity_factor", self.discontinuity_factor > 0, "must be > 0"),
             ("keep_discontinuity_from", self.keep_discontinuity_from >= 0, "must be >= 0"),
-            ("far_side_colour_px", self.far_side_colour_px >= 0, "must be >= 0"),
             ("far_side_colour_ratio", 0 < self.far_side_colour_ratio <= 1, "must be in (0, 1]"),
             ("far_side_colour_floor", self.far_side_colour_floor >= 0, "must be >= 0"),
             ("release_line_depth_jump", self.release_line_depth_jump >= 0, "must be >= 0"),
             ("release_line_colour_floor", self.release_line_colour_floor >= 0, "must be >= 0"),
-            ("release_line_cameras", self.release_line_cameras >= 1, "must be >= 1"),
             ("surface_order", self.surface_order in (0, 1, 2), "must be 0, 1 or 2"),
             ("smoothing_sigma", self.smoothing_sigma > 0, "must be > 0"),
-            ("min_contrast", 0 < self.min_contrast <= 1, "must be in (0, 1]"),
             ("solver_tolerance", 0 < self.solver_tolerance < 1, "must be in (0, 1)"),
             ("solver_tolerance_start", self.solver_tolerance_start == 0
              or self.solver_tolerance <= self.solver_tolerance_start < 1,
@@ -218,7 +210,6 @@ class FusionOptions:
             ("solver_tolerance_decay", 0 < self.solver_tolerance_decay <= 1, "must be in (0, 1]"),
             ("solver_max_iterations_per_camera", self.solver_max_iterations_per_camera >= 1, "must be >= 1"),
             ("freeze_max_change", 0 <= self.freeze_max_change < 1, "must be in [0, 1)"),
-            ("freeze_margin_px", self.freeze_margin_px >= 0, "must be >= 0"),
             ("num_sweep_threads", 1 <= self.num_sweep_threads <= 64, "must be in [1, 64]"),
             ("sigma_image_sq", self.sigma_image_sq > 0, "must be > 0"),
             ("sigma_lambda0_sq", self.sigma_lambda0_sq > 0, "must be > 0"),

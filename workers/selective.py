@@ -27,7 +27,10 @@ import numpy as np
 
 from .depth.rows import EquationBlock
 
-__all__ = ["selective_step", "centres_settled", "active_pixels", "moved_points", "partner_changed",
+#: Ours, 5.3 (selective run): pixels within this many px of a change stay unknowns (:func:`active_pixels`).
+FREEZE_MARGIN_PX = 4
+
+__all__ = ["FREEZE_MARGIN_PX", "selective_step", "centres_settled", "active_pixels", "moved_points", "partner_changed",
            "moved_correspondence_pixels", "selective_unknowns", "fixed_pixels", "fixed_interior",
            "matches_with_unknowns", "eliminate_fixed", "keep_fixed"]
 
@@ -119,7 +122,7 @@ def partner_changed(pixel, partner_pixel, partner_depth, partner_previous_depth,
 
 
 def active_pixels(depth, previous_depth, visibility, previous_visibility, *, moved=None, max_change=1e-5,
-                  margin_px=4):
+                  margin_px=FREEZE_MARGIN_PX):
     """Unknowns of this iteration's depth system under the selective run (5.3).
 
     A visible pixel is *changed* when it was not visible at the previous
@@ -296,7 +299,7 @@ def centres_settled(depth, centres, previous_centres, *, max_change):
 
 
 def selective_step(depth, previous_depth, visibility, previous_visibility, moved, partners, *, max_change,
-                   margin_px):
+                   margin_px=FREEZE_MARGIN_PX):
     """The selective run's unknowns of one main camera (5.3): :func:`active_pixels` with the moves marked.
 
     The changed pixels are the pixels of every correspondence that moved,
@@ -320,8 +323,8 @@ def selective_step(depth, previous_depth, visibility, previous_visibility, moved
         Per pair with a main camera of another solve group, the arguments of :func:`partner_changed`.
     max_change : float
         ``freeze_max_change``.
-    margin_px : int
-        ``freeze_margin_px``.
+    margin_px : int, optional
+        ``FREEZE_MARGIN_PX``.
 
     Returns
     -------

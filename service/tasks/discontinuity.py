@@ -43,7 +43,7 @@ def discontinuity_task(plan: Plan, iteration: int, camera: str, threshold: float
     solved = read_state(store, iteration - 1, camera, "depth")
     keep = 0 < o.keep_discontinuity_from <= iteration - 1  # the lines do not vanish (ours, 3.4.3, 5.2)
     previous = read_state(store, iteration - 1, camera, "discontinuity").astype(bool) if keep else None
-    coloured = o.far_side_colour_px > 0 or (keep and o.release_line_depth_jump > 0)
+    coloured = disc_k.FAR_SIDE_COLOUR_PX > 0 or (keep and o.release_line_depth_jump > 0)
     image, others = _images(store, plan, camera, cams) if coloured else (None, ())
     r = disc_k.discontinuity_step(
         solved, read_state(store, iteration - 1, camera, "visibility"), previous, image, others,
@@ -108,4 +108,4 @@ def _active_pixels(store, plan: Plan, iteration: int, camera: str, solved, visib
     return sel_k.selective_step(
         solved, read_state(store, iteration - 2, camera, "depth"), visibility,
         read_state(store, iteration - 1, camera, "visibility_discontinuity"), moved, partners,
-        max_change=o.freeze_max_change, margin_px=o.freeze_margin_px)
+        max_change=o.freeze_max_change)

@@ -103,7 +103,7 @@ def _camera_rows(plan: Plan, store, iteration: int, camera: str, cams, owned, vi
     o = plan.options
     surface, order = ds.surface_equations(
         visibilities[camera], read_state(store, 0, camera, "contrast"), camera=camera, surface_order=o.surface_order,
-        smoothing_sigma=o.smoothing_sigma, min_contrast=o.min_contrast)
+        smoothing_sigma=o.smoothing_sigma)
     blocks = [surface]
     n_corr = 0
     for pair, i, j, first, last in owned:

@@ -32,6 +32,12 @@ def _visibility_correspondences(store, plan: Plan, iteration: int, camera: str, 
     return cat(data_all, np.int64), cat(idx_all, np.int64), cat(colour_all, np.uint8, (3,))
 
 
+#: Ours (5.2): the convergence test's "previous" iteration is any of the last this many iterations, and
+#: the changed labels are counted against the nearest of their visibility maps (2: a 2-cycle settles;
+#: depfusion.service.fusion.has_converged).
+CONVERGENCE_LAG = 2
+
+
 def _changed_since(store, iteration: int, camera: str, visibility, lag: int) -> list[int]:
     """The pixels whose label differs from each visibility map of the last ``lag`` iterations, newest
     first (the convergence test of 5.2, :func:`service.fusion.has_converged`)."""
@@ -76,7 +82,7 @@ def visibility_task(plan: Plan, iteration: int, camera: str, solve_receipt: dict
         "camera": camera,
         "labels": label_counts(visibility),
         "changed": int(np.count_nonzero(visibility != previous)),
-        "changed_since": _changed_since(store, iteration, camera, visibility, o.convergence_lag),
+        "changed_since": _changed_since(store, iteration, camera, visibility, CONVERGENCE_LAG),
         "data_hidden": int(np.count_nonzero((data_vis == 2) & (visibility < 2))),
         "seconds": time.perf_counter() - t0,
     }

@@ -10,7 +10,10 @@ import numpy as np
 
 from depfusion.workers.depth.rows import EquationBlock, empty_block
 
-__all__ = ["STENCILS", "surface_equations"]
+__all__ = ["MIN_CONTRAST", "STENCILS", "surface_equations"]
+
+#: Ours: floor of the normalised contrast in sigma_c,p (keeps weights finite), eq. (2.28), 3.5.3.
+MIN_CONTRAST = 0.05
 
 #: Finite-difference stencils of the surface model, index = order (3.5.3):
 #: order 0 eq. (2.31), order 1 eq. (2.37), order 2 eq. (2.41) (Pascal's triangle).
@@ -76,7 +79,7 @@ def surface_equations(
     camera=0,
     surface_order=2,
     smoothing_sigma=2.0,
-    min_contrast=0.05,
+    min_contrast=MIN_CONTRAST,
 ):
     """Surface-model rows of one main camera with order fallback, 3.5.3.
 
@@ -111,7 +114,7 @@ def surface_equations(
     smoothing_sigma : float, optional
         ``sigma`` of the surface model (4.2: 2).
     min_contrast : float, optional
-        Floor of the contrast in ``sigma_c,p`` (keeps weights finite).
+        Floor of the contrast in ``sigma_c,p`` (keeps weights finite; ``MIN_CONTRAST``).
 
     Returns
     -------
