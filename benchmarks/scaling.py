@@ -11,7 +11,7 @@ fusion run = ``initialise`` + ``--iterations`` iterations, every stage
 called three ways on one store with one plan (``service.plan.make_plan``):
 
 * ``direct``: a loop in this process calling the task functions of
-  ``service/tasks.py`` (the same kernels, same arguments, no dask);
+  ``service/tasks/`` (the same kernels, same arguments, no dask);
 * ``1w``: a ``distributed.LocalCluster`` of 1 worker process x 1 thread
   (127.0.0.1), each stage's tasks submitted with their service keys
   (``equations-it001-cam03``) and waited for before the next stage (a
