@@ -10,6 +10,7 @@ import pytest
 
 import depfusion
 from depfusion.service.synth import make_synthetic
+from depfusion.storage.errors import InputError
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -51,7 +52,7 @@ def test_fuse_export_open_result(scene_dir, tmp_path):
     assert set(maps.cameras) >= set(maps.main) and maps.cameras[maps.main[0]].K.shape == (3, 3)
     written = depfusion.export(result, tmp_path / "mesh.obj")
     assert written == tmp_path / "mesh.obj" and written.read_text().count("\nf ") > 1000
-    with pytest.raises(Exception, match="exists"):  # nothing of the user's is overwritten unasked
+    with pytest.raises(InputError, match="exists"):  # nothing of the user's is overwritten unasked
         depfusion.export(tmp_path / "out.zarr", tmp_path / "mesh.obj")
 
 
