@@ -469,9 +469,11 @@ _ORDER_HELP = ("surface model of the depth equations (thesis 2.3): 0 constant (f
 
 
 def _fusion_options_args(p):
+    from depfusion.workers.options import FusionOptions
+
     p.add_argument("input", type=_location, help="scene folder or depfusion store (path or fsspec URL)")
     _out(p, "output store, a path or URL (a scene is ingested into it)", type=_location)
-    p.add_argument("--iterations", type=int, default=None, help="iterations (default 10, thesis 3.7); stops earlier on convergence")
+    p.add_argument("--iterations", type=int, default=None, help=f"iterations (default {FusionOptions.num_iterations}, thesis 3.7); stops earlier on convergence")
     p.add_argument("--main-cameras", type=_camera_list, default=None, help="main cameras a,b,c (default: every camera with a pair; see the camera_selection and max_main_cameras options)")
     p.add_argument("--order", type=int, choices=(0, 1, 2), default=None, help=_ORDER_HELP)
     p.add_argument("--config", type=Path, default=None, help="JSON file of options (see docs/fusion.md)")
